@@ -1,0 +1,38 @@
+# Thin targets over the Python entry points; each creates .venv and installs the project first.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SCENARIOS := $(if $(SCENARIO),scenarios/$(SCENARIO).toml,$(wildcard scenarios/*.toml))
+PAPER := $(wildcard scenarios/paper_*.toml)
+
+.PHONY: all codegen sim test bench regen lint clean
+
+all: sim
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+codegen: $(STAMP)
+	$(PY) -m codegen $(SCENARIOS)
+
+sim: $(STAMP)
+	$(PY) -m sim $(SCENARIOS) --summary
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m bench
+
+regen: $(STAMP)
+	$(PY) -m codegen $(PAPER)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check codegen sim tests bench
+
+clean:
+	rm -rf build results .pytest_cache

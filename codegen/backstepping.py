@@ -1,0 +1,131 @@
+"""The distributed adaptive backstepping controller of one agent (paper section IV-A).
+
+z_1 = S lives on edges, z_2..z_n on agents. The virtual controls are propagated as jets
+(value and time derivatives along the integrator chains): alpha_1's jet comes from
+:mod:`codegen.derivatives`, and every later alpha_q is linear in x_{i,q}, the z's and
+alpha_{q-1}'s jet (eqs. alpha2, alphaq), so its jet follows by shifting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from .derivatives import time_jet
+from .performance import CASADI
+from .regressors import phi
+from .scenario import Scenario
+
+INPUTS = ("t", "x", "x_nbr", "theta_hat")
+OUTPUTS = ("u", "theta_hat_dot", "margin")
+
+
+@dataclass(frozen=True)
+class AgentController:
+    """Agent i's controller: ``function`` has SPEC section 2's signature; ``internals`` the
+    same inputs and the design's intermediate signals, for tests and reports."""
+
+    agent: int
+    neighbours: tuple[int, ...]
+    edges: tuple[int, ...]  # 1-based edges agent i uses
+    function: ca.Function
+    internals: ca.Function
+
+
+def _nan_min(a: ca.SX, b: ca.SX) -> ca.SX:
+    """min(a, b) that returns NaN when either is NaN (fmin would drop it)."""
+    return 0.5 * (a + b - ca.fabs(a - b))
+
+
+def build_agent(scn: Scenario, agent: int, method: str = "taylor",
+                name: str | None = None) -> AgentController:
+    """CasADi function agent_<i>(t, x, x_nbr, theta_hat) -> (u, theta_hat_dot, margin)."""
+    n, d, nu = scn.order, scn.dim, scn.nu
+    graph = scn.graph
+    nbrs = graph.neighbours(agent)
+    used = graph.used_edges(agent)
+    local = {agent: 0} | {j: p + 1 for p, j in enumerate(nbrs)}
+
+    t = ca.SX.sym("t")
+    x = ca.SX.sym("x", n * d)
+    x_nbr = ca.SX.sym("x_nbr", len(nbrs) * n * d)
+    theta_hat = ca.SX.sym("theta_hat", nu)
+    states = [x] + [x_nbr[p * n * d:(p + 1) * n * d] for p in range(len(nbrs))]
+    chains = [[s[q * d:(q + 1) * d] for q in range(n)] for s in states]
+
+    c = scn.gains
+    coefficient = {k: float(graph.alpha_matrix[agent - 1, k]) for k in used}
+
+    def edge_error(positions, k):
+        tail, head = scn.edges[k]
+        return positions[local[tail]] - positions[local[head]] - ca.DM(scn.offsets[k])
+
+    def alpha1(ops, time, positions):
+        """eq. (alpha1) / (alpha1undirected): -c_1 sum_k M_ik W_k s_k."""
+        total = 0.0
+        for k in used:
+            tr = scn.performance[k].transform(ops, edge_error(positions, k), time)
+            total = total + coefficient[k] * tr.W * tr.s
+        return -c[0] * total
+
+    own = chains[0]
+    if used:
+        alpha = time_jet(method, alpha1, t, chains, n - 1)
+    else:
+        alpha = [ca.SX.zeros(d) for _ in range(n)]
+    alphas = [alpha]
+    zs: list[list[ca.SX]] = []  # zs[q-2] = jet of z_q
+    for q in range(2, n + 1):
+        length = n - q + 1  # derivatives of x_{i,q} the chain gives
+        z = [own[q - 1 + p] - alpha[p] for p in range(length)]  # eq. (zq)
+        zs.append(z)
+        if q == n:
+            break
+        nxt = [-c[q - 1] * z[p] + alpha[p + 1] for p in range(length)]  # eq. (alpha2)
+        if q >= 3:
+            nxt = [nxt[p] - zs[-2][p] for p in range(length)]  # eq. (alphaq)
+        alpha = nxt
+        alphas.append(alpha)
+
+    state = ca.reshape(x, d, n).T  # rows x_{i,1}..x_{i,n}
+    regressor = phi(scn.regressor, state, scn.parameters)  # nu x d
+    z_n = zs[-1][0]
+    u = -c[n - 1] * z_n + alpha[1] - ca.mtimes(regressor.T, theta_hat)  # eq. (u)
+    if n >= 3:
+        u = u - zs[-2][0]
+    theta_hat_dot = ca.DM(scn.adaptation) * ca.mtimes(regressor, z_n)  # eq. (adaptive)
+
+    margin = ca.SX(float("inf"))
+    s_values, zeta_values = [], []
+    for k in used:
+        perf = scn.performance[k]
+        e = edge_error([ch[0] for ch in chains], k)
+        tr = perf.transform(CASADI, e, t)
+        s_values.append(tr.s)
+        zeta_values.append(tr.zeta)
+        zeta = perf.zeta_robust(CASADI, e, t)
+        for a in range(d):
+            pair = _nan_min(zeta[a] + perf.delta_lower, perf.delta_upper - zeta[a])
+            margin = pair if margin.is_constant() else _nan_min(margin, pair)
+
+    fname = name or f"agent_{agent}"
+    inputs = [t, x, x_nbr, theta_hat]
+    outputs = ca.cse([u, theta_hat_dot, margin])
+    function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
+
+    internal_names = (["alpha_jet", "z", "s", "zeta"])
+    internal_values = [
+        ca.vertcat(*[ca.vertcat(*jet) for jet in alphas]),
+        ca.vertcat(*[z[0] for z in zs]),
+        ca.vertcat(*s_values) if s_values else ca.SX(0, 1),
+        ca.vertcat(*zeta_values) if zeta_values else ca.SX(0, 1),
+    ]
+    internals = ca.Function(f"{fname}_internals", inputs, internal_values, list(INPUTS),
+                            internal_names)
+    return AgentController(agent, nbrs, tuple(k + 1 for k in used), function, internals)
+
+
+def build_all(scn: Scenario, method: str = "taylor") -> tuple[AgentController, ...]:
+    """Every agent's controller, agent 1..N."""
+    return tuple(build_agent(scn, i, method) for i in range(1, scn.agents + 1))

@@ -1,0 +1,187 @@
+"""The sensing graph and its edge Laplacian (paper section II-A, Assumption 1, Lemma 1).
+
+Agents are numbered 1..N and edges 1..m in file order, as in the paper; matrices are
+indexed from 0. Edge k = [i, j] means agent j obtains information from agent i, and
+e_k = x_{i,1} - x_{j,1} (i initial node, j terminal node).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import networkx as nx
+import numpy as np
+
+DIRECTED_TREE = "directed spanning tree"
+DIRECTED_CYCLE = "directed cycle"
+UNDIRECTED = "connected undirected graph"
+
+
+class GraphError(ValueError):
+    """The graph is outside Assumption 1; the message says which property fails."""
+
+
+def classify(agents: int, edges: tuple[tuple[int, int], ...], directed: bool) -> str:
+    """The Assumption 1 class of the graph, or GraphError naming the failing property."""
+    if not directed:
+        g = nx.Graph()
+        g.add_nodes_from(range(1, agents + 1))
+        g.add_edges_from(edges)
+        parts = sorted(sorted(c) for c in nx.connected_components(g))
+        if len(parts) > 1:
+            others = sorted(a for part in parts[1:] for a in part)
+            raise GraphError(
+                f"the undirected graph is not connected: agents {others} cannot reach agent "
+                f"{parts[0][0]}; Assumption 1 needs a connected undirected graph")
+        return UNDIRECTED
+    indeg = {a: 0 for a in range(1, agents + 1)}
+    outdeg = dict(indeg)
+    for i, j in edges:
+        outdeg[i] += 1
+        indeg[j] += 1
+    m = len(edges)
+    roots = [a for a, d in indeg.items() if d == 0]
+    if m == agents - 1:
+        many = [a for a, d in indeg.items() if d > 1]
+        if many:
+            raise GraphError(
+                f"not a directed spanning tree: agent {many[0]} has {indeg[many[0]]} incoming "
+                "edges; every agent but the root needs exactly one")
+        g = nx.DiGraph(edges)
+        g.add_nodes_from(range(1, agents + 1))
+        reach = nx.descendants(g, roots[0]) | {roots[0]}
+        missing = sorted(set(range(1, agents + 1)) - reach)
+        if len(roots) != 1 or missing:
+            raise GraphError(
+                f"not a directed spanning tree: agents {missing} cannot be reached from agent "
+                f"{roots[0]}; a directed spanning tree has one root that reaches every agent")
+        return DIRECTED_TREE
+    if m == agents:
+        bad = [a for a in indeg if indeg[a] != 1 or outdeg[a] != 1]
+        if bad:
+            a = bad[0]
+            raise GraphError(
+                f"not a directed cycle: agent {a} has {indeg[a]} incoming and {outdeg[a]} "
+                "outgoing edges; a directed cycle needs exactly one of each at every agent")
+        g = nx.DiGraph(edges)
+        if not nx.is_strongly_connected(g):
+            raise GraphError(
+                "not a directed cycle: the edges form several disjoint cycles; Assumption 1 "
+                "needs one directed cycle through all agents")
+        return DIRECTED_CYCLE
+    raise GraphError(
+        f"a directed graph with {agents} agents and {m} edges is neither a directed spanning "
+        f"tree ({agents - 1} edges) nor a directed cycle ({agents} edges); Assumption 1 allows "
+        "only those, or a connected undirected graph (directed = false)")
+
+
+@dataclass(frozen=True)
+class SensingGraph:
+    """An admissible sensing graph with its incidence matrices and neighbour sets."""
+
+    agents: int
+    edges: tuple[tuple[int, int], ...]
+    directed: bool
+
+    @cached_property
+    def kind(self) -> str:
+        return classify(self.agents, self.edges, self.directed)
+
+    @property
+    def m(self) -> int:
+        return len(self.edges)
+
+    @cached_property
+    def incidence(self) -> np.ndarray:
+        """E (N x m): +1 at the initial node, -1 at the terminal node of each edge."""
+        return self.out_incidence + self.in_incidence
+
+    @cached_property
+    def in_incidence(self) -> np.ndarray:
+        """E_odot (N x m): -1 at the terminal node."""
+        E = np.zeros((self.agents, self.m))
+        for k, (_, j) in enumerate(self.edges):
+            E[j - 1, k] = -1.0
+        return E
+
+    @cached_property
+    def out_incidence(self) -> np.ndarray:
+        """E_otimes (N x m): +1 at the initial node."""
+        E = np.zeros((self.agents, self.m))
+        for k, (i, _) in enumerate(self.edges):
+            E[i - 1, k] = 1.0
+        return E
+
+    @cached_property
+    def edge_laplacian(self) -> np.ndarray:
+        """L_e = E^T E_odot (directed), E^T E (undirected)."""
+        E = self.incidence
+        return E.T @ (self.in_incidence if self.directed else E)
+
+    @cached_property
+    def laplacian(self) -> np.ndarray:
+        """L = E_odot E^T (directed), E E^T (undirected)."""
+        E = self.incidence
+        return (self.in_incidence if self.directed else E) @ E.T
+
+    @cached_property
+    def alpha_matrix(self) -> np.ndarray:
+        """The matrix M of alpha_1 = -c_1 M W z_1: E_odot (eq. alpha1) or E (eq. alpha1undirected)."""
+        return self.in_incidence if self.directed else self.incidence
+
+    @cached_property
+    def tree_edges(self) -> tuple[int, ...]:
+        """0-based edges of a spanning tree G_t, chosen greedily in file order."""
+        g = nx.utils.UnionFind(range(1, self.agents + 1))
+        chosen = []
+        for k, (i, j) in enumerate(self.edges):
+            if g[i] != g[j]:
+                g.union(i, j)
+                chosen.append(k)
+        return tuple(chosen)
+
+    @cached_property
+    def edge_permutation(self) -> tuple[int, ...]:
+        """Edge order [tree edges, remaining edges] with E[:, perm] = [E_t E_c]."""
+        rest = [k for k in range(self.m) if k not in self.tree_edges]
+        return self.tree_edges + tuple(rest)
+
+    @cached_property
+    def tree_incidence(self) -> np.ndarray:
+        """E_t (N x (N-1)), full column rank."""
+        return self.incidence[:, list(self.tree_edges)]
+
+    @cached_property
+    def T(self) -> np.ndarray:
+        """T = (E_t^T E_t)^{-1} E_t^T E_c."""
+        Et = self.tree_incidence
+        Ec = self.incidence[:, list(self.edge_permutation[len(self.tree_edges):])]
+        return np.linalg.solve(Et.T @ Et, Et.T @ Ec)
+
+    @cached_property
+    def R(self) -> np.ndarray:
+        """R = [I_{N-1} T], so that E[:, perm] = E_t R."""
+        return np.hstack([np.eye(len(self.tree_edges)), self.T])
+
+    def used_edges(self, agent: int) -> tuple[int, ...]:
+        """0-based edges agent i uses: incoming [j, i] (directed) or all containing i."""
+        column = self.alpha_matrix[agent - 1]
+        return tuple(int(k) for k in np.flatnonzero(column))
+
+    def neighbours(self, agent: int) -> tuple[int, ...]:
+        """N_i (SPEC section 2): the other agents of the edges agent i uses, ascending."""
+        others = {a for k in self.used_edges(agent) for a in self.edges[k] if a != agent}
+        return tuple(sorted(others))
+
+    def gain_condition(self, c1: float) -> tuple[float, str]:
+        """Smallest c_2 of the proof's sufficient condition (c'_1 > 0 and c'_2 > 0), and its formula."""
+        Et = self.tree_incidence
+        EtE = np.linalg.eigvalsh(Et.T @ Et)
+        if self.kind == DIRECTED_TREE:
+            Les = 0.5 * (self.edge_laplacian + self.edge_laplacian.T)
+            lam = np.linalg.eigvalsh(Les)[0]
+            return EtE[-1] / (4 * c1 * lam), "lambda_max(Et'Et) / (4 c1 lambda_min(Le^s))"
+        if self.kind == DIRECTED_CYCLE:
+            return EtE[-1] / (2 * c1 * EtE[0]), "lambda_max(Et'Et) / (2 c1 lambda_min(Et'Et))"
+        return EtE[-1] / (4 * c1 * EtE[0]), "lambda_max(Et'Et) / (4 c1 lambda_min(Et'Et))"

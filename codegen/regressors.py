@@ -1,0 +1,44 @@
+"""Registry of known regressors phi_i: x_{i,n}' = u_i + phi_i(xbar_i)^T theta_i (SPEC section 1).
+
+A regressor maps one agent's state (an n x d matrix of rows x_{i,1}..x_{i,n}) to the
+nu x d matrix phi_i, so that phi_i^T theta_i is the d-vector of uncertain accelerations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+
+
+@dataclass(frozen=True)
+class Regressor:
+    """One registry entry: its parameter keys (with defaults) and phi."""
+
+    name: str
+    parameters: Mapping[str, float]
+    nu: Callable[[int], int]
+    phi: Callable[[ca.SX, Mapping[str, float]], ca.SX]
+
+
+def _phi_none(state: ca.SX, params: Mapping[str, float]) -> ca.SX:
+    return ca.SX(0, state.size2())
+
+
+def _phi_friction(state: ca.SX, params: Mapping[str, float]) -> ca.SX:
+    """phi_i = -diag(tanh(k1 v) - tanh(k2 v)), v = x_{i,2}: the paper's robot friction (eq. vi)."""
+    v = state[1, :].T
+    return -ca.diag(ca.tanh(params["k1"] * v) - ca.tanh(params["k2"] * v))
+
+
+REGRESSORS: dict[str, Regressor] = {
+    "none": Regressor("none", {}, lambda d: 0, _phi_none),
+    "friction": Regressor("friction", {"k1": 10.0, "k2": 100.0}, lambda d: d, _phi_friction),
+}
+
+
+def phi(name: str, state: Any, params: Mapping[str, float]) -> ca.SX:
+    """phi_i (nu x d) of the regressor ``name`` at one agent's state (n x d SX)."""
+    return REGRESSORS[name].phi(state, params)

@@ -1,0 +1,309 @@
+"""ctypes front end for the C Dormand-Prince 5(4) barrier integrator in ``sim/csrc/dopri5.c``.
+
+The caller builds one shared library that contains ``dopri5.c`` and its own right-hand side
+(``int rhs(void *ctx, double t, const double *y, double *dydt, double *margin)``), then calls
+:func:`integrate` with the name of the rhs symbol.  Dense output follows scipy's RK45.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import enum
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "CSRC_DIR",
+    "DOPRI5_HEADER",
+    "DOPRI5_SOURCE",
+    "IntegrationStats",
+    "Status",
+    "Trajectory",
+    "build_shared_library",
+    "integrate",
+]
+
+CSRC_DIR = Path(__file__).resolve().parent / "csrc"
+DOPRI5_SOURCE = CSRC_DIR / "dopri5.c"
+DOPRI5_HEADER = CSRC_DIR / "dopri5.h"
+
+N_DENSE = 5  # coefficients per state component and step (quartic in theta)
+
+
+class Status(enum.IntEnum):
+    """Termination codes of ``ef_integrate`` (``EF_STATUS_*`` in dopri5.h)."""
+
+    INVALID = -1
+    OK = 0
+    BARRIER = 1
+    MAX_STEPS = 2
+    NONFINITE = 3
+    RHS_ERROR = 4
+    BUFFER_FULL = 5
+    STEP_UNDERFLOW = 6
+
+
+class _Options(ctypes.Structure):
+    _fields_ = [
+        ("rtol", ctypes.c_double),
+        ("atol", ctypes.c_double),
+        ("h0", ctypes.c_double),
+        ("hmax", ctypes.c_double),
+        ("hmin", ctypes.c_double),
+        ("max_steps", ctypes.c_long),
+    ]
+
+
+class _Stats(ctypes.Structure):
+    _fields_ = [
+        ("n_steps", ctypes.c_long),
+        ("n_accepted", ctypes.c_long),
+        ("n_rejected", ctypes.c_long),
+        ("n_rejected_barrier", ctypes.c_long),
+        ("n_rhs", ctypes.c_long),
+        ("t_end", ctypes.c_double),
+        ("t_fail", ctypes.c_double),
+        ("status", ctypes.c_int),
+    ]
+
+
+_DoublePtr = ctypes.POINTER(ctypes.c_double)
+_INTEGRATE_PROTO = ctypes.CFUNCTYPE(
+    ctypes.c_int,
+    ctypes.c_void_p,  # rhs function pointer
+    ctypes.c_void_p,  # ctx
+    ctypes.c_int,  # ny
+    ctypes.c_double,  # t0
+    ctypes.c_double,  # tf
+    _DoublePtr,  # y0
+    ctypes.POINTER(_Options),
+    ctypes.c_long,  # cap
+    _DoublePtr,  # t_out
+    _DoublePtr,  # y_out
+    _DoublePtr,  # dense_out
+    _DoublePtr,  # work
+    ctypes.POINTER(_Stats),
+)
+_WORK_SIZE_PROTO = ctypes.CFUNCTYPE(ctypes.c_long, ctypes.c_int)
+
+
+@dataclass(frozen=True)
+class IntegrationStats:
+    """Counters and termination information reported by ``ef_integrate``."""
+
+    status: Status
+    n_steps: int
+    n_accepted: int
+    n_rejected: int
+    n_rejected_barrier: int
+    n_rhs: int
+    t_end: float
+    t_fail: float
+    cap: int
+
+    @property
+    def success(self) -> bool:
+        """True if the integration reached ``tf``."""
+        return self.status == Status.OK
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Accepted nodes plus per-step quartic dense output of one integration.
+
+    ``dense[s, k]`` holds ``c_k`` for the step ``t[s] -> t[s+1]``; with
+    ``theta = (t - t[s]) / (t[s+1] - t[s])`` the state is ``sum_k c_k theta**k``.
+    """
+
+    t: NDArray[np.float64]
+    y: NDArray[np.float64]
+    dense: NDArray[np.float64]
+    stats: IntegrationStats
+
+    @property
+    def ny(self) -> int:
+        """State dimension."""
+        return int(self.y.shape[1])
+
+    @property
+    def n_steps(self) -> int:
+        """Number of accepted steps (``len(t) - 1``)."""
+        return int(self.t.shape[0] - 1)
+
+    def __call__(self, times: ArrayLike) -> NDArray[np.float64]:
+        """Evaluate the continuous extension at ``times``; returns shape ``(len(times), ny)``.
+
+        Raises ``ValueError`` for times outside ``[t[0], t[-1]]``.
+        """
+        tq = np.atleast_1d(np.asarray(times, dtype=np.float64))
+        if tq.ndim != 1:
+            raise ValueError("times must be a scalar or a 1-D array")
+        lo, hi = sorted((float(self.t[0]), float(self.t[-1])))
+        if tq.size and (np.any(~np.isfinite(tq)) or tq.min() < lo or tq.max() > hi):
+            raise ValueError(f"times must lie in [{lo}, {hi}]")
+        if self.n_steps == 0:
+            return np.repeat(self.y[:1], tq.size, axis=0)
+        forward = self.t[-1] >= self.t[0]
+        key, nodes = (tq, self.t) if forward else (-tq, -self.t)
+        idx = np.clip(np.searchsorted(nodes, key, side="right") - 1, 0, self.n_steps - 1)
+        h = self.t[idx + 1] - self.t[idx]
+        theta = ((tq - self.t[idx]) / h)[:, None]
+        c = self.dense[idx]  # (m, 5, ny)
+        out = c[:, N_DENSE - 1]
+        for k in range(N_DENSE - 2, -1, -1):
+            out = c[:, k] + theta * out
+        return out
+
+    def sample(self, points_per_step: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Return ``(times, states)`` with ``points_per_step`` points per step plus the last node.
+
+        Every node is included exactly (``times[::points_per_step] == t``).
+        """
+        if points_per_step < 1:
+            raise ValueError("points_per_step must be >= 1")
+        if self.n_steps == 0:
+            return self.t.copy(), self.y.copy()
+        theta = np.arange(points_per_step, dtype=np.float64) / points_per_step
+        h = np.diff(self.t)
+        times = (self.t[:-1, None] + h[:, None] * theta[None, :]).ravel()
+        powers = theta[None, :] ** np.arange(N_DENSE)[:, None]  # (5, p)
+        states = np.einsum("skn,kp->spn", self.dense, powers).reshape(-1, self.ny)
+        states[::points_per_step] = self.y[:-1]
+        return np.append(times, self.t[-1]), np.vstack([states, self.y[-1:]])
+
+
+def _compiler(compiler: str | None) -> str:
+    candidates = [compiler] if compiler else [os.environ.get("CC", ""), "cc", "gcc"]
+    for cand in candidates:
+        if cand and shutil.which(cand):
+            return cand
+    raise RuntimeError(f"no C compiler found (tried {[c for c in candidates if c]})")
+
+
+def build_shared_library(
+    sources: Sequence[Path],
+    out: Path,
+    include_dirs: Iterable[Path] = (),
+    extra_flags: Iterable[str] = (),
+    compiler: str | None = None,
+) -> Path:
+    """Compile ``sources`` into the shared library ``out`` (``-O2 -fPIC -shared -std=c99``).
+
+    The compiler is ``compiler``, else ``$CC``, else ``cc``/``gcc``; failures raise
+    ``RuntimeError`` carrying the compiler's stderr.  ``out`` is replaced atomically.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cc = _compiler(compiler)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    cmd = [cc, "-O2", "-fPIC", "-shared", "-std=c99"]
+    cmd += [f"-I{Path(d)}" for d in include_dirs]
+    cmd += list(extra_flags)
+    cmd += [str(Path(s)) for s in sources]
+    cmd += ["-o", str(tmp), "-lm"]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"compilation failed (exit {proc.returncode}): {' '.join(cmd)}\n{proc.stderr}"
+            )
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def _as_ptr(arr: NDArray[np.float64]) -> Any:
+    return arr.ctypes.data_as(_DoublePtr)
+
+
+def integrate(
+    lib: ctypes.CDLL,
+    rhs_symbol: str,
+    ctx: ctypes.c_void_p | int | None,
+    y0: ArrayLike,
+    t0: float,
+    tf: float,
+    rtol: float = 1e-6,
+    atol: float = 1e-9,
+    *,
+    h0: float = 0.0,
+    hmax: float = 0.0,
+    hmin: float = 0.0,
+    max_steps: int = 0,
+    cap: int = 1024,
+    max_cap: int = 1 << 22,
+) -> Trajectory:
+    """Integrate with ``ef_integrate`` from ``lib`` using the C rhs exported as ``rhs_symbol``.
+
+    ``ctx`` is passed verbatim to the rhs (keep its memory alive).  On a full buffer the run is
+    repeated from ``t0`` with ``cap`` quadrupled, up to ``max_cap`` points; beyond that the
+    truncated trajectory is returned with ``stats.status == Status.BUFFER_FULL``.
+    """
+    y0_arr = np.ascontiguousarray(np.asarray(y0, dtype=np.float64).ravel())
+    ny = int(y0_arr.size)
+    if ny < 1:
+        raise ValueError("y0 must have at least one component")
+    if cap < 1 or max_cap < 1:
+        raise ValueError("cap and max_cap must be >= 1")
+    run = _INTEGRATE_PROTO(("ef_integrate", lib))
+    work_size = int(_WORK_SIZE_PROTO(("ef_work_size", lib))(ny))
+    rhs_ptr = ctypes.cast(lib[rhs_symbol], ctypes.c_void_p)
+    ctx_ptr = ctx if isinstance(ctx, ctypes.c_void_p) else ctypes.c_void_p(ctx)
+    opts = _Options(float(rtol), float(atol), float(h0), float(hmax), float(hmin), int(max_steps))
+    work = np.empty(work_size, dtype=np.float64)
+    size = min(int(cap), int(max_cap))
+    while True:
+        t_out = np.empty(size, dtype=np.float64)
+        y_out = np.empty((size, ny), dtype=np.float64)
+        dense = np.empty((size, N_DENSE, ny), dtype=np.float64)
+        st = _Stats()
+        status = run(
+            rhs_ptr,
+            ctx_ptr,
+            ny,
+            float(t0),
+            float(tf),
+            _as_ptr(y0_arr),
+            ctypes.byref(opts),
+            size,
+            _as_ptr(t_out),
+            _as_ptr(y_out),
+            _as_ptr(dense),
+            _as_ptr(work),
+            ctypes.byref(st),
+        )
+        if status == Status.INVALID:
+            raise ValueError("ef_integrate rejected its arguments (check tolerances and y0)")
+        if status != Status.BUFFER_FULL or size >= max_cap:
+            break
+        size = min(4 * size, int(max_cap))
+    n_out = st.n_accepted + 1
+    stats = IntegrationStats(
+        status=Status(status),
+        n_steps=st.n_steps,
+        n_accepted=st.n_accepted,
+        n_rejected=st.n_rejected,
+        n_rejected_barrier=st.n_rejected_barrier,
+        n_rhs=st.n_rhs,
+        t_end=st.t_end,
+        t_fail=st.t_fail,
+        cap=size,
+    )
+    return Trajectory(
+        t=t_out[:n_out].copy(),
+        y=y_out[:n_out].copy(),
+        dense=dense[: n_out - 1].copy(),
+        stats=stats,
+    )
