@@ -20,7 +20,7 @@ codegen: $(STAMP)
 	$(PY) -m codegen $(SCENARIOS)
 
 sim: $(STAMP)
-	$(PY) -m sim $(SCENARIOS) --summary
+	$(PY) -m sim $(SCENARIOS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -24,7 +24,14 @@ OUTPUTS = ("u", "theta_hat_dot", "margin")
 @dataclass(frozen=True)
 class AgentController:
     """Agent i's controller: ``function`` has SPEC section 2's signature; ``internals`` the
-    same inputs and the design's intermediate signals, for tests and reports."""
+    same inputs and the design's intermediate signals, for tests and reports:
+
+    * ``alpha_jet``: [alpha_1, alpha_1', ..., alpha_1^(n-1); alpha_2, ..., alpha_2^(n-2); ...;
+      alpha_{n-1}, alpha_{n-1}'], each a d-vector (empty jets of an agent without edges are 0);
+    * ``z``: z_2..z_n of this agent (d each);
+    * ``s``, ``zeta``, ``W``, ``D``: per used edge (ascending edge number), d each, with
+      D_k = -J_k beta_k' zeta_k (the D of eq. dS).
+    """
 
     agent: int
     neighbours: tuple[int, ...]
@@ -97,13 +104,15 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     theta_hat_dot = ca.DM(scn.adaptation) * ca.mtimes(regressor, z_n)  # eq. (adaptive)
 
     margin = ca.SX(float("inf"))
-    s_values, zeta_values = [], []
+    per_edge: dict[str, list[ca.SX]] = {"s": [], "zeta": [], "W": [], "D": []}
     for k in used:
         perf = scn.performance[k]
         e = edge_error([ch[0] for ch in chains], k)
         tr = perf.transform(CASADI, e, t)
-        s_values.append(tr.s)
-        zeta_values.append(tr.zeta)
+        per_edge["s"].append(tr.s)
+        per_edge["zeta"].append(tr.zeta)
+        per_edge["W"].append(tr.W)
+        per_edge["D"].append(-tr.J * perf.beta_dot(CASADI, t) * tr.zeta)  # D = J diag(-beta') zeta
         zeta = perf.zeta_robust(CASADI, e, t)
         for a in range(d):
             pair = _nan_min(zeta[a] + perf.delta_lower, perf.delta_upper - zeta[a])
@@ -114,12 +123,11 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     outputs = ca.cse([u, theta_hat_dot, margin])
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
 
-    internal_names = (["alpha_jet", "z", "s", "zeta"])
+    internal_names = ["alpha_jet", "z", *per_edge]
     internal_values = [
         ca.vertcat(*[ca.vertcat(*jet) for jet in alphas]),
         ca.vertcat(*[z[0] for z in zs]),
-        ca.vertcat(*s_values) if s_values else ca.SX(0, 1),
-        ca.vertcat(*zeta_values) if zeta_values else ca.SX(0, 1),
+        *[ca.vertcat(*v) if v else ca.SX(0, 1) for v in per_edge.values()],
     ]
     internals = ca.Function(f"{fname}_internals", inputs, internal_values, list(INPUTS),
                             internal_names)

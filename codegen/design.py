@@ -62,21 +62,22 @@ def design_report(scn: Scenario) -> DesignReport:
 
     c1, c2 = scn.gains[0], scn.gains[1]
     needed, formula = g.gain_condition(c1)
-    holds = c2 > needed
+    holds = bool(c2 > needed)
     lines.append(f"  gain condition (sufficient): c_2 > {formula} = {needed:.6g}; "
                  f"c_2 = {c2:g}: {'holds' if holds else 'FAILS'}")
-    Et = g.tree_incidence
-    if g.kind == DIRECTED_TREE:
-        les = np.linalg.eigvalsh(0.5 * (g.edge_laplacian + g.edge_laplacian.T))
-        lines.append(f"  Lemma 1: L_e^s positive definite, eigenvalues in [{les[0]:.6g}, "
-                     f"{les[-1]:.6g}]")
-    else:
-        ev = np.linalg.eigvalsh(Et.T @ Et)
-        lines.append(f"  Lemma 1: E_t^T E_t positive definite, eigenvalues in [{ev[0]:.6g}, "
-                     f"{ev[-1]:.6g}] (spanning tree: edges "
-                     f"{', '.join(str(k + 1) for k in g.tree_edges)})")
+    ev = g.lemma1_eigenvalues()
+    lemma_ok = bool(ev[0] > 1e-12)
+    which = "L_e^s" if g.kind == DIRECTED_TREE else "E_t^T E_t"
+    tree = ("" if g.kind == DIRECTED_TREE else
+            f" (spanning tree: edges {', '.join(str(k + 1) for k in g.tree_edges)})")
+    lines.append(f"  Lemma 1: {which} {'positive definite' if lemma_ok else 'NOT positive definite'},"
+                 f" eigenvalues in [{ev[0]:.6g}, {ev[-1]:.6g}]{tree}")
     warnings = []
-    if not holds:
+    if not lemma_ok:
+        warnings.append(f"{scn.path}: graph.edges: {which} is not positive definite for this "
+                        f"{g.kind} (lambda_min = {ev[0]:.6g}), so Lemma 1 and the proof's gain "
+                        "condition do not cover it; the controller is still built")
+    elif not holds:
         warnings.append(f"{scn.path}: control.gains: c_2 = {c2:g} does not satisfy the "
                         f"sufficient gain condition c_2 > {needed:.6g} (stability is not "
                         "guaranteed by the proof, but may still hold)")

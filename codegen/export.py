@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from pathlib import Path
 import casadi as ca
 
 from . import __version__
+from .atomic import replace_directory
 from .backstepping import INPUTS, OUTPUTS, AgentController, build_all
 from .scenario import Scenario
 
@@ -104,15 +104,20 @@ def _codegen(function: ca.Function, real: str) -> tuple[str, str]:
                 Path(tmp, function.name() + ".h").read_text())
 
 
-def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
-    fname = ctrl.function.name()
-    code, header = _codegen(ctrl.function, real)
+def c_source(function: ca.Function, real: str, first_line: str) -> tuple[str, str]:
+    """Embedded-clean C and CasADi's header for one function, its symbols prefixed by its name."""
+    fname = function.name()
+    code, header = _codegen(function, real)
     code = _PREFIX_BLOCK.sub(f"#define CASADI_PREFIX(ID) {fname}_ ## ID\n", code)
     code = re.sub(r"^(casadi_real casadi_\w+\()", r"static \1", code, flags=re.M)
     code = _silence_unused(code)
     if real == "float":
         code = _single_precision(code)
-    code = f"/* {banner(scn)} */\n{code}"
+    return f"/* {first_line} */\n{code}", header
+
+
+def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
+    code, header = c_source(ctrl.function, real, banner(scn))
     return code, _header(scn, ctrl, header)
 
 
@@ -271,21 +276,8 @@ def generate(scn: Scenario, method: str = "taylor", real: str = "double") -> Gen
 
 def write(generated: GeneratedSet, out: Path) -> Written:
     """Write into out/<name>/ atomically: a temporary folder renamed into place."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    target = out / generated.name
-    tmp = Path(tempfile.mkdtemp(prefix=f".{generated.name}.", dir=out))
-    try:
+    with replace_directory(Path(out), generated.name) as tmp:
         for fname, text in sorted(generated.files.items()):
             (tmp / fname).write_text(text)
-        old = None
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{generated.name}.old.", dir=out))
-            target.rename(old / generated.name)
-        tmp.rename(target)
-        if old is not None:
-            shutil.rmtree(old)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    target = Path(out) / generated.name
     return Written(target, tuple(target / f for f in sorted(generated.files)))

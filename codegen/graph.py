@@ -174,14 +174,36 @@ class SensingGraph:
         others = {a for k in self.used_edges(agent) for a in self.edges[k] if a != agent}
         return tuple(sorted(others))
 
-    def gain_condition(self, c1: float) -> tuple[float, str]:
-        """Smallest c_2 of the proof's sufficient condition (c'_1 > 0 and c'_2 > 0), and its formula."""
-        Et = self.tree_incidence
-        EtE = np.linalg.eigvalsh(Et.T @ Et)
+    def lemma1_eigenvalues(self) -> np.ndarray:
+        """Eigenvalues of the matrix Lemma 1 says is positive definite: L_e^s for a directed
+        tree, E_t^T E_t otherwise.
+
+        For a directed tree L_e^s = I - (P + P^T)/2 (P: which edge feeds which), so it is
+        positive definite only while the largest eigenvalue of P + P^T is below 2; a tree
+        with an agent of four or more outgoing edges, fed by another, violates the lemma.
+        """
         if self.kind == DIRECTED_TREE:
-            Les = 0.5 * (self.edge_laplacian + self.edge_laplacian.T)
-            lam = np.linalg.eigvalsh(Les)[0]
-            return EtE[-1] / (4 * c1 * lam), "lambda_max(Et'Et) / (4 c1 lambda_min(Le^s))"
-        if self.kind == DIRECTED_CYCLE:
-            return EtE[-1] / (2 * c1 * EtE[0]), "lambda_max(Et'Et) / (2 c1 lambda_min(Et'Et))"
-        return EtE[-1] / (4 * c1 * EtE[0]), "lambda_max(Et'Et) / (4 c1 lambda_min(Et'Et))"
+            return np.linalg.eigvalsh(0.5 * (self.edge_laplacian + self.edge_laplacian.T))
+        Et = self.tree_incidence
+        return np.linalg.eigvalsh(Et.T @ Et)
+
+    def gain_condition(self, c1: float) -> tuple[float, str]:
+        """Smallest c_2 of the proof's sufficient condition (c'_1 > 0 and c'_2 > 0), and its
+        formula; inf when Lemma 1 fails for this graph (no c_2 satisfies the proof)."""
+        Et = self.tree_incidence
+        lam_max = np.linalg.eigvalsh(Et.T @ Et)[-1]
+        lam_min = self.lemma1_eigenvalues()[0]
+        if lam_min <= 1e-12:
+            bound = float("inf")
+        elif self.kind == DIRECTED_TREE:
+            bound = lam_max / (4 * c1 * lam_min)
+        elif self.kind == DIRECTED_CYCLE:
+            bound = lam_max / (2 * c1 * lam_min)
+        else:
+            bound = lam_max / (4 * c1 * lam_min)
+        formula = {
+            DIRECTED_TREE: "lambda_max(Et'Et) / (4 c1 lambda_min(Le^s))",
+            DIRECTED_CYCLE: "lambda_max(Et'Et) / (2 c1 lambda_min(Et'Et))",
+            UNDIRECTED: "lambda_max(Et'Et) / (4 c1 lambda_min(Et'Et))",
+        }[self.kind]
+        return float(bound), formula

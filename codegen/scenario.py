@@ -126,6 +126,7 @@ class Scenario:
             fixes["delta_lower"] = below
         if lower_ok and above < 1:
             fixes["delta_upper"] = above
+        beta0 = max(beta0, max(p.beta_inf for p in self.performance))  # beta_inf < beta0
         if beta0 < min(p.P.iota for p in self.performance):
             fixes["beta0"] = beta0
         return fixes

@@ -247,9 +247,8 @@ def integrate(
 ) -> Trajectory:
     """Integrate with ``ef_integrate`` from ``lib`` using the C rhs exported as ``rhs_symbol``.
 
-    ``ctx`` is passed verbatim to the rhs (keep its memory alive).  On a full buffer the run is
-    repeated from ``t0`` with ``cap`` quadrupled, up to ``max_cap`` points; beyond that the
-    truncated trajectory is returned with ``stats.status == Status.BUFFER_FULL``.
+    ``ctx`` goes verbatim to the rhs.  A full buffer reruns from ``t0`` with ``cap`` x4 up to
+    ``max_cap`` points, then returns the truncated run (``Status.BUFFER_FULL``).
     """
     y0_arr = np.ascontiguousarray(np.asarray(y0, dtype=np.float64).ravel())
     ny = int(y0_arr.size)

@@ -12,7 +12,8 @@ Conventions (all indices 1-based, every axis ``a = 1..d`` treated independently)
   ``x_{j,q}' = x_{j,q+1}`` (``q < n``) and ``x_{j,n}' = u_j + phi_j^T theta_j``;
 * edge ``k = [i0, j0]`` has the formation error ``e~_k = x_{i0,1} - x_{j0,1} - ed_k``;
 * performance map ``P`` (``"sqrt"``: ``y / sqrt(1 - y^2)``; ``"tan"``: ``tan``),
-  ``eta = P^{-1}(e~)``, ``xi = dP^{-1}/de``, ``beta(t) = (beta0 - beta_inf) exp(-lam t) + beta_inf``,
+  ``eta = P^{-1}(e~)``, ``xi = dP^{-1}/de``,
+  ``beta(t) = (beta0 - beta_inf) exp(-lam t) + beta_inf``,
   ``zeta = eta / beta``, ``s = zeta / ((dl + zeta)(du - zeta))``,
   ``mu = (dl du + zeta^2) / ((dl + zeta)^2 (du - zeta)^2)``, ``J = mu / beta``, ``W = J xi``;
 * ``alpha_1 = -c_1 sum_k M_{ik} W_k s_k`` with ``M`` the in-incidence matrix ``E_odot``

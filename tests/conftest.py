@@ -1,0 +1,148 @@
+"""Shared fixtures and the NAMED TOLERANCES of the controller-math tests.
+
+Every tolerance is a module constant with a one-line reason; the tests read them through the
+``tol`` fixture (or import them). Measured worst errors are noted next to each (at the time of
+writing), so a tolerance that is loose or tight by orders of magnitude stands out.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from closed_loop import ClosedLoop
+from codegen.scenario import Scenario, parse
+from factory import scenario_dict
+
+# ---------------------------------------------------------------------- named tolerances
+#: taylor vs forward alpha-dot methods, same inputs: both are exact derivatives, so only
+#: rounding differs (~100 ulp through <= 5 nested derivative levels); the brief's 1e-12.
+METHODS_RTOL = 1e-12
+
+#: CasADi controller vs the SymPy/mpmath oracle (30 digits, rounded once): the CasADi side's
+#: double rounding amplified by the derivative nesting (measured <= ~1e-13); the brief's 1e-10.
+ORACLE_RTOL = 1e-10
+
+#: jet entry alpha_q^(p) vs Richardson central differences of alpha_q^(p-1) along the
+#: DOP853 dense output: interpolant error ~1e-13 amplified ~1/h_min = 400 by differencing,
+#: plus O(h^6) truncation (h = FD_STEP); measured <= ~1e-8, so 1e-6 leaves a 100x margin while a
+#: wrong term (gain, missing beta', wrong order) shows as >= 1e-3.
+ALPHA_DOT_RTOL = 1e-6
+
+#: the proof's closed-loop error equations (z_1 = S, z_2..z_n, theta_hat), same differencing
+#: budget as ALPHA_DOT_RTOL (z_q is a difference of states and alphas).
+ERROR_EQUATION_RTOL = 1e-6
+
+#: agents sharing an undirected edge compute its s, zeta, W, D from the same formula on the
+#: same numbers; only CSE/operation order may differ (a few ulp).
+SHARED_EDGE_RTOL = 1e-13
+
+#: a deliberately wrong equation (sanity checks) must miss by at least this factor times the
+#: tolerance it is checked with, so the tolerance is far from vacuous.
+MUTANT_FACTOR = 100.0
+
+#: agent-level relative errors are normed by max(||own||, SCALE_FLOOR * ||all agents||): an agent
+#: whose signal happens to be tiny is not judged by rounding noise relative to its own size.
+SCALE_FLOOR = 1e-3
+
+# ---------------------------------------------------------------------- numerical settings
+#: largest central-difference step (s) and Richardson levels (steps h, h/2, h/4 -> O(h^6)).
+FD_STEP = 1e-2
+FD_LEVELS = 3
+#: closed-loop horizon (s) and the times at which derivatives are checked.
+HORIZON = 1.0
+CHECK_TIMES = (0.1, 0.45, 0.9)
+
+
+@pytest.fixture(scope="session")
+def tol() -> SimpleNamespace:
+    """The named tolerances and numerical settings above."""
+    return SimpleNamespace(
+        methods=METHODS_RTOL, oracle=ORACLE_RTOL, alpha_dot=ALPHA_DOT_RTOL,
+        error_equation=ERROR_EQUATION_RTOL, shared_edge=SHARED_EDGE_RTOL,
+        mutant_factor=MUTANT_FACTOR, scale_floor=SCALE_FLOOR, fd_step=FD_STEP,
+        fd_levels=FD_LEVELS, horizon=HORIZON, check_times=CHECK_TIMES)
+
+
+# ---------------------------------------------------------------------- scenarios
+def case_seed(*key: Any) -> int:
+    """A stable seed from the case parameters (independent of test order and hash seeds)."""
+    return zlib.crc32(repr(key).encode())
+
+
+def build_scenario(agents: int, order: int, dim: int, kind: str, function: str,
+                   regressor: str = "friction", seed: int = 0, k1: float = 10.0,
+                   k2: float = 100.0, gains_scale: float = 1.0) -> Scenario:
+    """A random feasible scenario from tests/factory.py, with per-agent true theta_i and a
+    nonzero initial theta_hat (so theta~ is nontrivial), and the given friction constants."""
+    rng = np.random.default_rng(case_seed(agents, order, dim, kind, function, regressor, seed))
+    for _ in range(100):
+        raw = scenario_dict(rng, agents=agents, order=order, dim=dim, kind=kind,
+                            function=function, regressor=regressor)
+        raw["control"]["gains"] = [gains_scale * g for g in raw["control"]["gains"]]
+        if regressor == "friction":
+            raw["model"] |= {"k1": k1, "k2": k2,
+                             "theta": rng.uniform(0.1, 0.5, (agents, dim)).tolist()}
+            raw["initial"]["theta_hat"] = rng.uniform(-0.3, 0.3, (agents, dim)).tolist()
+            raw["control"]["adaptation"] = rng.uniform(0.5, 2.0, dim).tolist()
+        scn = parse(raw, "<test>")
+        if not scn.initial_violations():
+            return scn
+    raise RuntimeError("could not draw a feasible random scenario")
+
+
+_SCENARIOS: dict[tuple, Scenario] = {}
+_LOOPS: dict[tuple, tuple[ClosedLoop, Any]] = {}
+
+
+@pytest.fixture(scope="session")
+def scenario_of() -> Callable[..., Scenario]:
+    """Cached :func:`build_scenario`."""
+    def get(*args: Any, **kwargs: Any) -> Scenario:
+        key = (args, tuple(sorted(kwargs.items())))
+        if key not in _SCENARIOS:
+            _SCENARIOS[key] = build_scenario(*args, **kwargs)
+        return _SCENARIOS[key]
+    return get
+
+
+@pytest.fixture(scope="session")
+def simulated(scenario_of) -> Callable[..., tuple[ClosedLoop, Any]]:
+    """Cached closed loop: ``simulated(method, agents, order, dim, kind, function, ...)`` ->
+    (ClosedLoop, solve_ivp solution over [0, HORIZON] with dense output). Shared by the
+    alpha-dot and error-equation tests, so each trajectory is integrated once per session."""
+    def get(method: str, *args: Any, **kwargs: Any) -> tuple[ClosedLoop, Any]:
+        key = (method, args, tuple(sorted(kwargs.items())))
+        if key not in _LOOPS:
+            loop = ClosedLoop(scenario_of(*args, **kwargs), method)
+            _LOOPS[key] = (loop, loop.simulate(HORIZON))
+        return _LOOPS[key]
+    return get
+
+
+# ---------------------------------------------------------------------- worst-error report
+_WORST: dict[str, tuple[float, str]] = {}
+
+
+@pytest.fixture(scope="session")
+def record_worst() -> Callable[[str, float, str], None]:
+    """record_worst(family, error, where): keep the largest error per test family; printed in
+    the terminal summary (the measured numbers behind the tolerances above)."""
+    def record(family: str, error: float, where: str) -> None:
+        if family not in _WORST or error > _WORST[family][0]:
+            _WORST[family] = (float(error), where)
+    return record
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    if not _WORST:
+        return
+    terminalreporter.section("controller-math worst errors")
+    for family in sorted(_WORST):
+        error, where = _WORST[family]
+        terminalreporter.write_line(f"{family:40s} {error:10.3e}  {where}")
