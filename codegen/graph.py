@@ -24,6 +24,12 @@ class GraphError(ValueError):
 
 def classify(agents: int, edges: tuple[tuple[int, int], ...], directed: bool) -> str:
     """The Assumption 1 class of the graph, or GraphError naming the failing property."""
+    m = len(edges)
+    if directed and m not in (agents - 1, agents):
+        raise GraphError(
+            f"a directed graph with {agents} agents and {m} edges is neither a directed spanning "
+            f"tree ({agents - 1} edges) nor a directed cycle ({agents} edges); Assumption 1 allows "
+            "only those, or a connected undirected graph (directed = false)")
     if not directed:
         g = nx.Graph()
         g.add_nodes_from(range(1, agents + 1))
@@ -40,7 +46,6 @@ def classify(agents: int, edges: tuple[tuple[int, int], ...], directed: bool) ->
     for i, j in edges:
         outdeg[i] += 1
         indeg[j] += 1
-    m = len(edges)
     roots = [a for a, d in indeg.items() if d == 0]
     if m == agents - 1:
         many = [a for a, d in indeg.items() if d > 1]
@@ -57,23 +62,17 @@ def classify(agents: int, edges: tuple[tuple[int, int], ...], directed: bool) ->
                 f"not a directed spanning tree: agents {missing} cannot be reached from agent "
                 f"{roots[0]}; a directed spanning tree has one root that reaches every agent")
         return DIRECTED_TREE
-    if m == agents:
-        bad = [a for a in indeg if indeg[a] != 1 or outdeg[a] != 1]
-        if bad:
-            a = bad[0]
-            raise GraphError(
-                f"not a directed cycle: agent {a} has {indeg[a]} incoming and {outdeg[a]} "
-                "outgoing edges; a directed cycle needs exactly one of each at every agent")
-        g = nx.DiGraph(edges)
-        if not nx.is_strongly_connected(g):
-            raise GraphError(
-                "not a directed cycle: the edges form several disjoint cycles; Assumption 1 "
-                "needs one directed cycle through all agents")
-        return DIRECTED_CYCLE
-    raise GraphError(
-        f"a directed graph with {agents} agents and {m} edges is neither a directed spanning "
-        f"tree ({agents - 1} edges) nor a directed cycle ({agents} edges); Assumption 1 allows "
-        "only those, or a connected undirected graph (directed = false)")
+    bad = [a for a in indeg if indeg[a] != 1 or outdeg[a] != 1]
+    if bad:
+        a = bad[0]
+        raise GraphError(
+            f"not a directed cycle: agent {a} has {indeg[a]} incoming and {outdeg[a]} "
+            "outgoing edges; a directed cycle needs exactly one of each at every agent")
+    if not nx.is_strongly_connected(nx.DiGraph(edges)):
+        raise GraphError(
+            "not a directed cycle: the edges form several disjoint cycles; Assumption 1 "
+            "needs one directed cycle through all agents")
+    return DIRECTED_CYCLE
 
 
 @dataclass(frozen=True)

@@ -27,10 +27,22 @@ def _phi_none(state: ca.SX, params: Mapping[str, float]) -> ca.SX:
     return ca.SX(0, state.size2())
 
 
+def _one_minus_tanh(x: ca.SX) -> ca.SX:
+    """1 - tanh(x) for x >= 0, without cancellation."""
+    q = ca.exp(-2 * x)
+    return 2 * q / (1 + q)
+
+
 def _phi_friction(state: ca.SX, params: Mapping[str, float]) -> ca.SX:
-    """phi_i = -diag(tanh(k1 v) - tanh(k2 v)), v = x_{i,2}: the paper's robot friction (eq. vi)."""
+    """phi_i = -diag(tanh(k1 v) - tanh(k2 v)), v = x_{i,2}: the paper's robot friction (eq. vi).
+
+    Evaluated as sign(v) ((1 - tanh k1|v|) - (1 - tanh k2|v|)): the literal difference of two
+    tanh values near 1 cancels (all digits lost beyond |v| ~ 1.8 with k1 = 10).
+    """
     v = state[1, :].T
-    return -ca.diag(ca.tanh(params["k1"] * v) - ca.tanh(params["k2"] * v))
+    a = ca.fabs(v)
+    return ca.diag(ca.sign(v) * (_one_minus_tanh(params["k1"] * a)
+                                 - _one_minus_tanh(params["k2"] * a)))
 
 
 REGRESSORS: dict[str, Regressor] = {

@@ -185,7 +185,11 @@ class _Reader:
     def real(self, value: Any, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(key, f"must be a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise self.fail(key, "must be a finite number, got an integer too large for a "
+                                 "float") from None
         if not math.isfinite(value):
             raise self.fail(key, f"must be a finite number, got {value}")
         return value
@@ -276,12 +280,14 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     r.table(control, "control.", {"gains": True, "adaptation": True})
     gains_raw = control["gains"]
     if not isinstance(gains_raw, list) or len(gains_raw) != n:
-        raise r.fail("control.gains", f"must be a list of exactly n = {n} gains c_1..c_n > 0")
+        got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
+        raise r.fail("control.gains", f"must be a list of exactly n = {n} gains c_1..c_n > 0, "
+                                      f"got {got}")
     gains = tuple(r.positive(g, f"control.gains[{i}]") for i, g in enumerate(gains_raw))
 
     model = r.section(data, "model")
     reg_name = model.get("regressor")
-    if reg_name not in REGRESSORS:
+    if not isinstance(reg_name, str) or reg_name not in REGRESSORS:
         if "regressor" not in model:
             raise r.fail("model.regressor", "missing required key")
         raise r.fail("model.regressor", f"unknown regressor {reg_name!r}; known: "
@@ -327,6 +333,9 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
 def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int], ...]:
     if not isinstance(raw, list) or not raw:
         raise r.fail("graph.edges", "must be a non-empty list of [i, j] pairs")
+    if len(raw) < N - 1:
+        raise r.fail("graph.edges", f"{len(raw)} edges cannot connect {N} agents; Assumption 1 "
+                                    f"needs at least N - 1 = {N - 1} edges")
     edges: list[tuple[int, int]] = []
     seen: dict[Any, int] = {}
     for k, e in enumerate(raw, start=1):
@@ -342,17 +351,22 @@ def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int
             raise r.fail(key, f"self loop [{i}, {j}]; an edge joins two different agents")
         ident = (i, j) if directed else frozenset((i, j))
         if ident in seen:
-            raise r.fail(key, f"duplicate of edge {seen[ident]} {list(edges[seen[ident] - 1])}")
+            same = "" if directed else " ([i, j] and [j, i] are the same undirected edge)"
+            raise r.fail(key, f"duplicate of edge {seen[ident]} {list(edges[seen[ident] - 1])}"
+                              f"{same}; each edge may appear once")
         seen[ident] = k
         edges.append((i, j))
     return tuple(edges)
 
 
 def _performance(r: _Reader, table: dict, m: int) -> tuple[EdgePerformance, ...]:
+    """Per-edge bounds: the defaults, then [[performance.edges]] overrides; each value is
+    checked under the key it was written at."""
     allowed = {k: True for k in PERFORMANCE_KEYS} | {"edges": False}
     r.table(table, "performance.", allowed)
-    defaults = {k: table[k] for k in PERFORMANCE_KEYS}
-    per_edge: list[dict[str, Any]] = [dict(defaults) for _ in range(m)]
+    defaults = {k: (table[k], f"performance.{k}") for k in PERFORMANCE_KEYS}
+    _edge_performance(r, defaults)  # the defaults must be valid even if every edge overrides
+    per_edge = [dict(defaults) for _ in range(m)]
     overrides = table.get("edges", [])
     if not isinstance(overrides, list):
         raise r.fail("performance.edges", "must be an array of tables ([[performance.edges]])")
@@ -366,32 +380,34 @@ def _performance(r: _Reader, table: dict, m: int) -> tuple[EdgePerformance, ...]
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= m:
             raise r.fail(key + ".edge", f"must name an existing edge 1..{m}, got {k!r}")
         if k in overridden:
-            raise r.fail(key + ".edge", f"edge {k} is overridden twice")
+            raise r.fail(key + ".edge", f"edge {k} is overridden twice; give one "
+                                        "[[performance.edges]] table per edge")
         overridden.add(k)
-        per_edge[k - 1].update({kk: v for kk, v in o.items() if kk != "edge"})
-    result = []
-    for k, p in enumerate(per_edge, start=1):
-        where = "performance" if (k not in overridden) else f"performance.edges (edge {k})"
-        fn = p["function"]
-        if fn not in FUNCTIONS:
-            raise r.fail(f"{where}.function", f"must be one of {', '.join(FUNCTIONS)}, got {fn!r}")
-        iota = FUNCTIONS[fn].iota
-        dl = r.real(p["delta_lower"], f"{where}.delta_lower")
-        du = r.real(p["delta_upper"], f"{where}.delta_upper")
-        for key, v in (("delta_lower", dl), ("delta_upper", du)):
-            if not 0 < v <= 1:
-                raise r.fail(f"{where}.{key}", f"must satisfy 0 < {key} <= 1, got {v}")
-        b0 = r.real(p["beta0"], f"{where}.beta0")
-        binf = r.real(p["beta_inf"], f"{where}.beta_inf")
-        if not b0 <= iota:
-            raise r.fail(f"{where}.beta0",
-                         f"must satisfy beta0 <= iota = {iota!r} for function {fn!r}, got {b0}")
-        if not 0 < binf < b0:
-            raise r.fail(f"{where}.beta_inf",
-                         f"must satisfy 0 < beta_inf < beta0 = {b0}, got {binf}")
-        decay = r.positive(p["decay"], f"{where}.decay")
-        result.append(EdgePerformance(fn, dl, du, b0, binf, decay))
-    return tuple(result)
+        per_edge[k - 1].update({kk: (v, f"{key}.{kk}") for kk, v in o.items() if kk != "edge"})
+    return tuple(_edge_performance(r, p) for p in per_edge)
+
+
+def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]]) -> EdgePerformance:
+    """One edge's EdgePerformance from (value, key) pairs."""
+    (fn, fn_key), value = p["function"], {k: v for k, (v, _) in p.items()}
+    where = {k: key for k, (_, key) in p.items()}
+    if not isinstance(fn, str) or fn not in FUNCTIONS:
+        raise r.fail(fn_key, f"must be one of {', '.join(FUNCTIONS)}, got {fn!r}")
+    iota = FUNCTIONS[fn].iota
+    num = {k: r.real(value[k], where[k]) for k in PERFORMANCE_KEYS[1:]}
+    for k in ("delta_lower", "delta_upper"):
+        if not 0 < num[k] <= 1:
+            raise r.fail(where[k], f"must satisfy 0 < {k} <= 1, got {num[k]}")
+    if not 0 < num["beta0"] <= iota:
+        raise r.fail(where["beta0"], f"must satisfy 0 < beta0 <= iota = {iota!r} for function "
+                                     f"{fn!r}, got {num['beta0']}")
+    if not 0 < num["beta_inf"] < num["beta0"]:
+        raise r.fail(where["beta_inf"], f"must satisfy 0 < beta_inf < beta0 = {num['beta0']}, "
+                                        f"got {num['beta_inf']}")
+    if num["decay"] <= 0:
+        raise r.fail(where["decay"], f"must be > 0, got {num['decay']}")
+    return EdgePerformance(fn, num["delta_lower"], num["delta_upper"], num["beta0"],
+                           num["beta_inf"], num["decay"])
 
 
 def _per_agent(r: _Reader, raw: Any, key: str, N: int, nu: int) -> tuple[tuple[float, ...], ...]:

@@ -18,9 +18,7 @@ from codegen.design import fixes_text
 from codegen.errors import ScenarioError
 from codegen.scenario import Scenario, load
 
-from . import report
-from .harness import build
-from .simulate import Settings, run
+from .simulate import Settings
 
 
 def infeasible_message(scn: Scenario) -> str:
@@ -64,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from . import report  # after validation: matplotlib is slow to import
+    from .harness import build
+    from .simulate import run
+
     settings = Settings(rtol=args.rtol, atol=args.atol, force=args.force)
     many = len(scenarios) > 1
     codes, rows = [], []

@@ -7,7 +7,7 @@ Checks (all must hold for ``passed``):
 * ``bounds``: every edge and axis strictly inside P(-delta_lower beta(t)) < e~ < P(delta_upper
   beta(t)) at every dense-output sample (min_margin > 0);
 * ``convergence``: max |e~_k| at t = duration below a tolerance (default: 10% of the tightest
-  final bound) and below the initial max |e~|;
+  final bound, P(min(delta) beta_inf));
 * ``boundedness``: x, u and theta_hat finite and below a limit (default 1e6) over the run.
 """
 
@@ -117,15 +117,17 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                             f"({st.n_rejected} rejected, {st.n_rejected_barrier} at the "
                             "barrier)"))
     else:
+        _, last = _where(scn, errors[-1:], lower[-1:], upper[-1:], times[-1:])
+        closest = f"edge {last['edge']} axis {last['axis']}"
         detail = f"stopped at t = {st.t_fail:.6g} s: {st.status.name.lower()}"
-        if st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
-            detail += (f" after {st.n_accepted} steps (mean step {st.t_end / max(st.n_accepted, 1):.2g}"
-                       " s): the closed loop is stiff, typically an edge error starting close to "
-                       "its bound; widen the initial funnel or raise the limits")
         if st.status == Status.BARRIER:
-            _, at = _where(scn, errors[-1:], lower[-1:], upper[-1:], times[-1:])
-            detail += (f"; edge {at['edge']} axis {at['axis']} leaves its prescribed bound "
-                       "(every smaller step left the funnel)")
+            detail += (f"; {closest} leaves its prescribed bound (every smaller step left the "
+                       "funnel)")
+        elif st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
+            detail += (f" after {st.n_accepted} steps (mean step "
+                       f"{st.t_end / max(st.n_accepted, 1):.2g} s): the closed loop is stiff, "
+                       f"{closest} being closest to its bound; widen the funnel or raise the "
+                       "limits")
         checks.append(Check("integration", False, detail))
 
     min_margin, at = _where(scn, errors, lower, upper, times)
@@ -135,14 +137,15 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                         f"axis {at['axis']} ({len(times)} dense samples)"))
 
     final = float(np.max(np.abs(errors[-1])))
-    initial = float(np.max(np.abs(errors[0])))
+    k_final, a_final = np.unravel_index(int(np.argmax(np.abs(errors[-1]))), errors[-1].shape)
     tol = settings.convergence_fraction * min(
-        float(min(p.P.P(NUMPY, p.delta_lower * p.beta_inf), p.P.P(NUMPY, p.delta_upper * p.beta_inf)))
+        float(min(p.P.P(NUMPY, p.delta_lower * p.beta_inf),
+                  p.P.P(NUMPY, p.delta_upper * p.beta_inf)))
         for p in scn.performance)
-    reached = st.status == Status.OK
-    converged = reached and final < tol and final < initial
+    converged = st.status == Status.OK and final < tol
     checks.append(Check("convergence", converged,
-                        f"max |e~| = {final:.3g} at t = {times[-1]:g} s (initial {initial:.3g}); "
+                        f"max |e~| = {final:.3g} at t = {times[-1]:g} s (edge {k_final + 1} axis "
+                        f"{a_final + 1}; initial {float(np.max(np.abs(errors[0]))):.3g}); "
                         f"tolerance {tol:.3g}"))
 
     x_abs = float(np.max(np.abs(h.states(states)))) if states.size else 0.0

@@ -182,24 +182,31 @@ class ClosedLoop:
 
 # ---------------------------------------------------------------------- numerical helpers
 def richardson_derivative(values: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """d/dt at t0 from samples at t0 +- h/2^l, l = 0..L-1, by Richardson-extrapolated central
-    differences.
+    """d/dt at t0 from samples at t0 +- h/2^l, l = 0..L-1: Richardson-extrapolated central
+    differences with Ridders' choice of the best table entry.
 
     ``values`` has shape (L, 2, ...): values[l, 0] at t0 + h/2^l, values[l, 1] at t0 - h/2^l.
-    The central difference has an error expansion in even powers of the step, so the Neville
-    table R[l][j] = R[l][j-1] + (R[l][j-1] - R[l-1][j-1]) / (4^j - 1) removes h^2, h^4, ...;
-    returns (R[L-1][L-1], |R[L-1][L-1] - R[L-1][L-2]|), the second an error estimate.
+    The central difference's error expands in even powers of the step, so the Neville table
+    T[l][j] = T[l][j-1] + (T[l][j-1] - T[l-1][j-1]) / (4^j - 1) removes h^2, h^4, ... Each
+    entry's error is estimated by its distance to the two entries it was built from; per
+    element the entry with the smallest estimate is returned, with that estimate. Big steps
+    win where the signal is smooth (rounding noise ~1/step stays small), small steps where a
+    fast transient (e.g. tanh(k2 v) with v crossing 0) spoils the high-order terms.
     """
     values = np.asarray(values, dtype=float)
     levels = values.shape[0]
-    table = [[(values[l, 0] - values[l, 1]) / (2 * h / 2**l)] for l in range(levels)]
-    for l in range(1, levels):
-        for j in range(1, l + 1):
-            prev, coarse = table[l][j - 1], table[l - 1][j - 1]
-            table[l].append(prev + (prev - coarse) / (4**j - 1))
-    best = table[-1][-1]
-    estimate = np.abs(best - table[-1][-2]) if levels > 1 else np.full_like(best, np.inf)
-    return best, estimate
+    table = [[(values[lev, 0] - values[lev, 1]) / (2 * h / 2**lev)] for lev in range(levels)]
+    best = table[0][0]
+    error = np.full_like(best, np.inf)
+    for lev in range(1, levels):
+        for j in range(1, lev + 1):
+            prev, coarse = table[lev][j - 1], table[lev - 1][j - 1]
+            entry = prev + (prev - coarse) / (4**j - 1)
+            table[lev].append(entry)
+            estimate = np.maximum(np.abs(entry - prev), np.abs(entry - coarse))
+            better = estimate < error
+            best, error = np.where(better, entry, best), np.where(better, estimate, error)
+    return best, error
 
 
 def stencil(t0: float, h: float, levels: int) -> np.ndarray:

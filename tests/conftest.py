@@ -14,46 +14,50 @@ from typing import Any
 
 import numpy as np
 import pytest
-
 from closed_loop import ClosedLoop
-from codegen.scenario import Scenario, parse
 from factory import scenario_dict
+
+from codegen.scenario import Scenario, parse
 
 # ---------------------------------------------------------------------- named tolerances
 #: taylor vs forward alpha-dot methods, same inputs: both are exact derivatives, so only
 #: rounding differs (~100 ulp through <= 5 nested derivative levels); the brief's 1e-12.
+#: Measured <= 1e-13 (n = 6).
 METHODS_RTOL = 1e-12
 
-#: CasADi controller vs the SymPy/mpmath oracle (30 digits, rounded once): the CasADi side's
-#: double rounding amplified by the derivative nesting (measured <= ~1e-13); the brief's 1e-10.
+#: CasADi controller vs the SymPy/mpmath oracle (30 digits, rounded once): CasADi's double
+#: rounding amplified by the derivative nesting; the brief's 1e-10. Measured <= 1.2e-14.
 ORACLE_RTOL = 1e-10
 
-#: jet entry alpha_q^(p) vs Richardson central differences of alpha_q^(p-1) along the
-#: DOP853 dense output: interpolant error ~1e-13 amplified ~1/h_min = 400 by differencing,
-#: plus O(h^6) truncation (h = FD_STEP); measured <= ~1e-8, so 1e-6 leaves a 100x margin while a
-#: wrong term (gain, missing beta', wrong order) shows as >= 1e-3.
+#: jet entry alpha_q^(p) vs Richardson/Ridders central differences of alpha_q^(p-1) along the
+#: DOP853 dense output: dense-output error ~1e-13 (closed_loop.RTOL) times 1/(2 h_min) = 800
+#: times the alphas' state sensitivity, plus the extrapolated truncation error; measured
+#: <= 8e-9, so 1e-6 leaves > 100x margin while a wrong term (gain, missing beta', a jet off by
+#: 1e-4 relative) misses by >= 1e-4.
 ALPHA_DOT_RTOL = 1e-6
 
-#: the proof's closed-loop error equations (z_1 = S, z_2..z_n, theta_hat), same differencing
-#: budget as ALPHA_DOT_RTOL (z_q is a difference of states and alphas).
+#: the proof's closed-loop error equations (z_1 = S, z_2..z_n, theta_hat): the same
+#: differencing budget as ALPHA_DOT_RTOL (z_q is x_q minus an alpha). Measured <= 5e-9.
 ERROR_EQUATION_RTOL = 1e-6
 
-#: agents sharing an undirected edge compute its s, zeta, W, D from the same formula on the
-#: same numbers; only CSE/operation order may differ (a few ulp).
+#: agents sharing an undirected edge compute its s, zeta, W, D by the same formula from the same
+#: numbers; only CSE / operation order may differ (a few ulp). Measured 0 (bitwise equal).
 SHARED_EDGE_RTOL = 1e-13
 
-#: a deliberately wrong equation (sanity checks) must miss by at least this factor times the
-#: tolerance it is checked with, so the tolerance is far from vacuous.
+#: a deliberately wrong equation (test family 5) must miss by at least this factor times the
+#: tolerance it is checked with, so no tolerance is vacuous.
 MUTANT_FACTOR = 100.0
 
-#: agent-level relative errors are normed by max(||own||, SCALE_FLOOR * ||all agents||): an agent
-#: whose signal happens to be tiny is not judged by rounding noise relative to its own size.
+#: agent-level (edge-level) relative errors are normed by max(||own||, SCALE_FLOOR *
+#: max over agents (edges)): a signal that happens to be tiny at one agent is not judged by
+#: rounding noise relative to its own size.
 SCALE_FLOOR = 1e-3
 
 # ---------------------------------------------------------------------- numerical settings
-#: largest central-difference step (s) and Richardson levels (steps h, h/2, h/4 -> O(h^6)).
+#: largest central-difference step (s) and Richardson levels (steps h, h/2, ..., h/16; the
+#: table entry with the smallest error estimate is used, Ridders' method).
 FD_STEP = 1e-2
-FD_LEVELS = 3
+FD_LEVELS = 5
 #: closed-loop horizon (s) and the times at which derivatives are checked.
 HORIZON = 1.0
 CHECK_TIMES = (0.1, 0.45, 0.9)

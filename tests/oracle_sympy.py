@@ -115,7 +115,8 @@ class OracleAgent:
       ``adaptation_gain[r]`` = Gamma_r, ``edge_parameters[k_index]`` (dict of symbols)
 
     Timings: ``derive_seconds`` (symbolic derivation), ``lambdify_seconds`` (code generation for
-    the mpmath evaluator) and ``build_seconds`` = their sum.
+    the mpmath evaluator) and ``build_seconds`` = their sum (wall clock, ``time.perf_counter``);
+    ``build_cpu_seconds`` is the same span in process CPU time (less sensitive to machine load).
     """
 
     def __init__(
@@ -146,6 +147,7 @@ class OracleAgent:
         self._validate(gains, adaptation)
         self.nu = self.dim if regressor == "friction" else 0
 
+        cpu_start = time.process_time()
         start = time.perf_counter()
         self._derive(gains, k1, k2, adaptation)
         self.derive_seconds = time.perf_counter() - start
@@ -156,6 +158,7 @@ class OracleAgent:
             self._lambdify()
             self.lambdify_seconds = time.perf_counter() - start
         self.build_seconds = self.derive_seconds + self.lambdify_seconds
+        self.build_cpu_seconds = time.process_time() - cpu_start
 
     # ------------------------------------------------------------------ validation
     def _validate(self, gains: Sequence[float], adaptation: Sequence[float]) -> None:

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-
 from closed_loop import (
     ClosedLoop,
     inside_funnel_state,
@@ -25,6 +24,7 @@ from closed_loop import (
     richardson_derivative,
     stencil,
 )
+
 from codegen.backstepping import build_agent
 from codegen.scenario import Scenario
 
@@ -314,7 +314,7 @@ def error_equation_errors(loop: ClosedLoop, sol: Any, tol: Any, mutate: str | No
     return worst
 
 
-# ---------------------------------------------------------------------- 1. alpha-dot along a trajectory
+# ---------------------------------------------------------------- 1. alpha-dot along a trajectory
 @pytest.mark.parametrize("case", TRAJECTORY_CASES, ids=_case_id)
 def test_alpha_jet_matches_trajectory_derivative(case, simulated, tol, record_worst):
     loop, sol = simulated(*case)
@@ -432,6 +432,8 @@ def test_closed_loop_error_equations(case, simulated, tol, record_worst):
             for name in ("s", "zeta", "W", "D"):
                 values = [getattr(sig[i], name)[row] for i, row in rows]
                 for v in values[1:]:
+                    record_worst("4 shared undirected edge s/zeta/W/D",
+                                 relative_error(v, values[0]), _case_id(case))
                     np.testing.assert_allclose(v, values[0], rtol=tol.shared_edge, atol=0,
                                                err_msg=f"edge {k + 1} {name}")
     worst = error_equation_errors(loop, sol, tol)
@@ -475,7 +477,8 @@ def test_alpha_dot_without_explicit_time_term_is_detected(case, simulated, tol, 
 
 
 def test_alpha_dot_tolerance_detects_a_small_jet_error(simulated, tol, record_worst):
-    """A jet entry off by a relative 1e-4 fails test 1's tolerance by a wide margin."""
+    """A jet entry off by a relative MUTANT_FACTOR * ALPHA_DOT_RTOL (1e-4) is seen as such:
+    the differencing resolves relative errors far below ALPHA_DOT_RTOL."""
     loop, sol = simulated(*TRAJECTORY_CASES[9])  # n = 5
     smp = Samples(loop, sol, tol.check_times[1], tol.fd_step, tol.fd_levels)
     i = max(range(loop.N), key=lambda a: float(np.max(np.abs(smp.center[a].alpha[0][1]))))
@@ -483,9 +486,10 @@ def test_alpha_dot_tolerance_detects_a_small_jet_error(simulated, tol, record_wo
         fd = smp.derivative(lambda s, q=q: s[i].alpha[q - 1][0])
         ref = smp.center[i].alpha[q - 1][1]
         assert relative_error(fd, ref) <= tol.alpha_dot
-        err = relative_error(fd, ref * (1 + 1e-4))
+        bump = tol.mutant_factor * tol.alpha_dot
+        err = relative_error(fd, ref * (1 + bump))
         record_worst("5 mutant residual (jet x (1 + 1e-4))", err, f"alpha_{q}'")
-        assert err >= 0.5e-4
+        assert err >= 0.5 * bump
 
 
 def test_methods_tolerance_detects_a_tiny_gain_change(scenario_of, tol, record_worst):
@@ -518,10 +522,7 @@ def test_oracle_tolerance_detects_a_tiny_gain_change(oracle_module, scenario_of,
     assert err >= tol.mutant_factor * tol.oracle
 
 
-@pytest.mark.xfail(strict=True, reason="codegen/regressors.py _phi_friction evaluates "
-                   "tanh(k1 v) - tanh(k2 v) literally: catastrophic cancellation for k1 |v| >~ 5 "
-                   "(relative error 1.7e-4 at v = 1.5, 100% once tanh rounds to 1)")
-def test_friction_regressor_is_accurate_at_large_velocity(oracle_module):
+def test_friction_regressor_is_accurate_at_large_velocity():
     """phi = -diag(tanh(k1 v) - tanh(k2 v)) is well conditioned in v (condition ~2 k1 |v|), so a
     double evaluation should be accurate to ~1e-14 relative; mpmath is the reference."""
     import casadi as ca
@@ -534,6 +535,6 @@ def test_friction_regressor_is_accurate_at_large_velocity(oracle_module):
     v = np.array([0.3, 1.0, 1.5])
     got = np.diag(np.asarray(fn(np.vstack([np.zeros(3), v]))))
     with mpmath.workdps(50):
-        exact = np.array([float(-(mpmath.tanh(10 * mpmath.mpf(a)) - mpmath.tanh(100 * mpmath.mpf(a))))
+        exact = np.array([float(mpmath.tanh(100 * mpmath.mpf(a)) - mpmath.tanh(10 * mpmath.mpf(a)))
                           for a in v])
     assert np.max(np.abs(got - exact) / np.abs(exact)) <= 1e-12

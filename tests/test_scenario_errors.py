@@ -224,6 +224,8 @@ CASES = [
     Case("directed_disjoint_cycles", "graph.edges", "disjoint",
          graph([[1, 2], [2, 1], [3, 4], [4, 3]])),
     Case("undirected_disconnected", "graph.edges", "not connected",
+         graph([[1, 2], [2, 3], [3, 1]], directed=False)),
+    Case("undirected_too_few_edges", "graph.edges", "at least N - 1",
          graph([[1, 2], [3, 4]], directed=False)),
 ]
 BY_ID = {c.id: c for c in CASES}

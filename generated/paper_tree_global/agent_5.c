@@ -24,10 +24,23 @@ extern "C" {
 
 /* Add prefix to internal symbols */
 #define casadi_f0 CASADI_PREFIX(f0)
+#define casadi_fabs CASADI_PREFIX(fabs)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s2 CASADI_PREFIX(s2)
 #define casadi_s3 CASADI_PREFIX(s3)
+#define casadi_sign CASADI_PREFIX(sign)
+
+static casadi_real casadi_sign(casadi_real x) { return x<0 ? -1 : x>0 ? 1 : x;}
+
+static casadi_real casadi_fabs(casadi_real x) {
+/* Pre-c99 compatibility */
+#if __STDC_VERSION__ < 199901L
+  return x>0 ? x : -x;
+#else
+  return fabs(x);
+#endif
+}
 
 #ifndef casadi_inf
   #define casadi_inf INFINITY
@@ -43,40 +56,63 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   (void)iw;
   (void)w;
   (void)mem;
-  casadi_real a0, a1, a2, a3, a4, a5, a6;
-  a0=-5.;
-  a1=arg[1]? arg[1][2] : 0;
-  a2=(a0*a1);
-  a3=10.;
-  a4=(a3*a1);
-  a4=tanh(a4);
-  a5=100.;
-  a6=(a5*a1);
-  a6=tanh(a6);
-  a4=(a4-a6);
-  a6=arg[3]? arg[3][0] : 0;
-  a6=(a4*a6);
-  a2=(a2+a6);
-  if (res[0]!=0) res[0][0]=a2;
-  a2=arg[1]? arg[1][3] : 0;
-  a0=(a0*a2);
-  a3=(a3*a2);
-  a3=tanh(a3);
-  a5=(a5*a2);
-  a5=tanh(a5);
-  a3=(a3-a5);
-  a5=arg[3]? arg[3][1] : 0;
-  a5=(a3*a5);
-  a0=(a0+a5);
-  if (res[0]!=0) res[0][1]=a0;
-  a4=(a4*a1);
-  a4=(-a4);
-  if (res[1]!=0) res[1][0]=a4;
-  a3=(a3*a2);
-  a3=(-a3);
-  if (res[1]!=0) res[1][1]=a3;
-  a3=casadi_inf;
-  if (res[2]!=0) res[2][0]=a3;
+  casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  a00=-5.;
+  a01=arg[1]? arg[1][2] : 0;
+  a02=(a00*a01);
+  a03=casadi_sign(a01);
+  a04=2.;
+  a05=-2.;
+  a06=10.;
+  a07=casadi_fabs(a01);
+  a08=(a06*a07);
+  a08=(a05*a08);
+  a08=exp(a08);
+  a09=(a04*a08);
+  a10=1.;
+  a08=(a10+a08);
+  a09=(a09/a08);
+  a08=100.;
+  a07=(a08*a07);
+  a07=(a05*a07);
+  a07=exp(a07);
+  a11=(a04*a07);
+  a07=(a10+a07);
+  a11=(a11/a07);
+  a09=(a09-a11);
+  a03=(a03*a09);
+  a09=arg[3]? arg[3][0] : 0;
+  a09=(a03*a09);
+  a02=(a02-a09);
+  if (res[0]!=0) res[0][0]=a02;
+  a02=arg[1]? arg[1][3] : 0;
+  a00=(a00*a02);
+  a09=casadi_sign(a02);
+  a11=casadi_fabs(a02);
+  a06=(a06*a11);
+  a06=(a05*a06);
+  a06=exp(a06);
+  a07=(a04*a06);
+  a06=(a10+a06);
+  a07=(a07/a06);
+  a08=(a08*a11);
+  a05=(a05*a08);
+  a05=exp(a05);
+  a04=(a04*a05);
+  a10=(a10+a05);
+  a04=(a04/a10);
+  a07=(a07-a04);
+  a09=(a09*a07);
+  a07=arg[3]? arg[3][1] : 0;
+  a07=(a09*a07);
+  a00=(a00-a07);
+  if (res[0]!=0) res[0][1]=a00;
+  a03=(a03*a01);
+  if (res[1]!=0) res[1][0]=a03;
+  a09=(a09*a02);
+  if (res[1]!=0) res[1][1]=a09;
+  a09=casadi_inf;
+  if (res[2]!=0) res[2][0]=a09;
   return 0;
 }
 
