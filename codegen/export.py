@@ -118,10 +118,10 @@ def c_source(function: ca.Function, real: str, first_line: str) -> tuple[str, st
 
 def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
     code, header = c_source(ctrl.function, real, banner(scn))
-    return code, _header(scn, ctrl, header)
+    return code, _header(scn, ctrl, header, uses_work=bool(re.search(r"\bi?w\[", code)))
 
 
-def _header(scn: Scenario, ctrl: AgentController, casadi_header: str) -> str:
+def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, uses_work: bool) -> str:
     n, d, nu = scn.order, scn.dim, scn.nu
     i = ctrl.agent
     f = ctrl.function
@@ -138,11 +138,11 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str) -> str:
         f"int {fname}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
         "casadi_real* w, int mem);",
         "Inputs, arg[k] points to (order-major: x_{j,1} (d values), x_{j,2}, ..., x_{j,n}):",
-        "  arg[0] t          (1)        time since the mission started, s",
-        f"  arg[1] x          ({n * d:<4})     own state [x_{{{i},1}}; ...; x_{{{i},{n}}}]",
-        f"  arg[2] x_nbr      ({len(ctrl.neighbours) * n * d:<4})     neighbours' states, "
+        "  arg[0] t          (1)  time since the mission started, s",
+        f"  arg[1] x          ({n * d})  own state [x_{{{i},1}}; ...; x_{{{i},{n}}}], d = {d} each",
+        f"  arg[2] x_nbr      ({len(ctrl.neighbours) * n * d})  neighbours' states, "
         "each laid out like x, by ascending agent id",
-        f"  arg[3] theta_hat  ({nu:<4})     parameter estimate",
+        f"  arg[3] theta_hat  ({nu})  parameter estimate",
         "Outputs, res[k] points to (a null pointer skips that output):",
         f"  res[0] u              ({d})  control input, eq. (u)",
         f"  res[1] theta_hat_dot  ({nu})  adaptive law, eq. (adaptive)",
@@ -152,6 +152,8 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str) -> str:
         "Work arrays (no heap is used; the caller provides these, sizes also as macros):",
         f"  arg: {sizes['arg']} pointers, res: {sizes['res']} pointers, iw: {sizes['iw']} "
         f"casadi_int, w: {sizes['w']} casadi_real;  mem: pass 0.",
+        *([] if uses_work else ["  (CasADi's declared sizes: this code keeps its temporaries "
+                                "in stack locals and never touches iw or w)"]),
     ]
     doc = "\n".join(f" * {r}".rstrip() for r in rows)
     guard = f"EDGEFORM_{fname.upper()}_H"

@@ -5,10 +5,10 @@
  *
  * int agent_3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
  * Inputs, arg[k] points to (order-major: x_{j,1} (d values), x_{j,2}, ..., x_{j,n}):
- *   arg[0] t          (1)        time since the mission started, s
- *   arg[1] x          (4   )     own state [x_{3,1}; ...; x_{3,2}]
- *   arg[2] x_nbr      (8   )     neighbours' states, each laid out like x, by ascending agent id
- *   arg[3] theta_hat  (2   )     parameter estimate
+ *   arg[0] t          (1)  time since the mission started, s
+ *   arg[1] x          (4)  own state [x_{3,1}; ...; x_{3,2}], d = 2 each
+ *   arg[2] x_nbr      (8)  neighbours' states, each laid out like x, by ascending agent id
+ *   arg[3] theta_hat  (2)  parameter estimate
  * Outputs, res[k] points to (a null pointer skips that output):
  *   res[0] u              (2)  control input, eq. (u)
  *   res[1] theta_hat_dot  (2)  adaptive law, eq. (adaptive)
@@ -17,6 +17,7 @@
  *                               one is violated, NaN for NaN input, +inf with no edge
  * Work arrays (no heap is used; the caller provides these, sizes also as macros):
  *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 51 casadi_real;  mem: pass 0.
+ *   (CasADi's declared sizes: this code keeps its temporaries in stack locals and never touches iw or w)
  */
 #ifndef EDGEFORM_AGENT_3_H
 #define EDGEFORM_AGENT_3_H
