@@ -4,7 +4,6 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SCENARIOS := $(if $(SCENARIO),scenarios/$(SCENARIO).toml,$(wildcard scenarios/*.toml))
-PAPER := $(wildcard scenarios/paper_*.toml)
 
 .PHONY: all codegen sim test bench regen lint clean
 
@@ -19,17 +18,18 @@ $(STAMP): pyproject.toml
 codegen: $(STAMP)
 	$(PY) -m codegen $(SCENARIOS)
 
-sim: $(STAMP)
+sim: codegen
 	$(PY) -m sim $(SCENARIOS)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check codegen sim tests
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) -m bench
 
 regen: $(STAMP)
-	$(PY) -m codegen $(PAPER)
+	$(PY) -m codegen $(wildcard scenarios/*.toml)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check codegen sim tests bench

@@ -70,8 +70,8 @@ def design_report(scn: Scenario) -> DesignReport:
     which = "L_e^s" if g.kind == DIRECTED_TREE else "E_t^T E_t"
     tree = ("" if g.kind == DIRECTED_TREE else
             f" (spanning tree: edges {', '.join(str(k + 1) for k in g.tree_edges)})")
-    lines.append(f"  Lemma 1: {which} {'positive definite' if lemma_ok else 'NOT positive definite'},"
-                 f" eigenvalues in [{ev[0]:.6g}, {ev[-1]:.6g}]{tree}")
+    verdict = "positive definite" if lemma_ok else "NOT positive definite"
+    lines.append(f"  Lemma 1: {which} {verdict}, eigenvalues in [{ev[0]:.6g}, {ev[-1]:.6g}]{tree}")
     warnings = []
     if not lemma_ok:
         warnings.append(f"{scn.path}: graph.edges: {which} is not positive definite for this "

@@ -126,7 +126,7 @@ class SensingGraph:
 
     @cached_property
     def alpha_matrix(self) -> np.ndarray:
-        """The matrix M of alpha_1 = -c_1 M W z_1: E_odot (eq. alpha1) or E (eq. alpha1undirected)."""
+        """M of alpha_1 = -c_1 M W z_1: E_odot (eq. alpha1) or E (eq. alpha1undirected)."""
         return self.in_incidence if self.directed else self.incidence
 
     @cached_property

@@ -140,8 +140,3 @@ class EdgePerformance:
     def zeta_robust(self, ops: Any, e: Any, t: Any) -> Any:
         """zeta for the margin output: saturating P^{-1}, NaN in, NaN out."""
         return self.P.P_inv_robust(ops, e) / self.beta(ops, t)
-
-    def zeta_bounds(self, e: float) -> tuple[float, float]:
-        """Smallest feasible (delta_lower, delta_upper) for initial error e at t = 0, given beta0."""
-        eta = float(self.P.P_inv(NUMPY, e))
-        return -eta / self.beta0, eta / self.beta0

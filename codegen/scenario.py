@@ -87,7 +87,7 @@ class Scenario:
         return x
 
     def edge_errors(self, positions: np.ndarray) -> np.ndarray:
-        """e~_k = x_{i,1} - x_{j,1} - e^d_k for positions of shape (..., N, d); returns (..., m, d)."""
+        """e~_k = x_{i,1} - x_{j,1} - e^d_k for positions (..., N, d); returns (..., m, d)."""
         tails = [i - 1 for i, _ in self.edges]
         heads = [j - 1 for _, j in self.edges]
         return positions[..., tails, :] - positions[..., heads, :] - np.asarray(self.offsets)

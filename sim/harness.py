@@ -173,7 +173,7 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "    double *dx = dydt + i * EF_NX;",
         "    for (q = 0; q + 1 < EF_ORDER; ++q)",
         "      for (a = 0; a < EF_DIM; ++a) dx[q * EF_DIM + a] = x[(q + 1) * EF_DIM + a];",
-        f"    parg[0] = x; parg[1] = ef_theta + i * EF_NU; pres[0] = wplant;",
+        "    parg[0] = x; parg[1] = ef_theta + i * EF_NU; pres[0] = wplant;",
         f"    if ({PLANT}(parg, pres, 0, 0, 0)) return 1;",
         "    for (a = 0; a < EF_DIM; ++a)",
         "      dx[(EF_ORDER - 1) * EF_DIM + a] = u[i * EF_DIM + a] + wplant[a];",

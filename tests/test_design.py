@@ -21,7 +21,6 @@ import pytest
 from factory import scenario_dict, to_toml
 
 from codegen.design import design_report
-from codegen.errors import ScenarioError
 from codegen.graph import DIRECTED_CYCLE, DIRECTED_TREE, UNDIRECTED
 from codegen.performance import EdgePerformance
 from codegen.scenario import load, parse
@@ -216,7 +215,7 @@ def test_fixes_random_infeasible() -> None:
     assert min(seen.values()) >= 5, seen
 
 
-# Regression (fixed): codegen/scenario.py Scenario.feasibility_fixes: the beta0 threshold ignores the other
+# Regression: codegen/scenario.py Scenario.feasibility_fixes: the beta0 threshold ignores the other
 # edges' beta_inf. With per-edge beta0/beta_inf it can return a value that the parser rejects
 # for another edge (needs beta_inf < beta0), although the docstring says "any value above it
 # works".
@@ -324,7 +323,7 @@ def test_gain_condition_threshold_in_report() -> None:
     assert f"= {threshold:.6g};" in below.text
 
 
-# Regression (fixed): codegen/graph.py SensingGraph.gain_condition (seen through design.py): on a directed
+# Regression: codegen/graph.py SensingGraph.gain_condition (seen through design.py): on a directed
 # spanning tree where L_e^s is indefinite (an agent with >= 5 outgoing edges fed by another
 # edge, see tests/test_graph.py) the report prints a negative threshold, says "holds" and
 # "L_e^s positive definite, eigenvalues in [-0.118034, ...]".

@@ -229,7 +229,7 @@ def test_lemma1_random_trees_include_counterexamples() -> None:
     assert bad > 0
 
 
-# Regression (fixed): codegen/graph.py SensingGraph.gain_condition: where L_e^s is not positive definite it
+# Regression: codegen/graph.py SensingGraph.gain_condition: where L_e^s is not positive definite it
 # returns lambda_max/(4 c1 lambda_min) with lambda_min <= 0: a negative threshold (N7), or a
 # divide-by-zero RuntimeWarning and inf (N6); design_report then says "holds" for every c_2.
 # No c_2 satisfies the proof's condition there.

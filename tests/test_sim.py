@@ -36,9 +36,10 @@ def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("build")
 
 
-def simulate(scn: Scenario, build_root: Path, settings: Settings = Settings()) -> Result:
+def simulate(scn: Scenario, build_root: Path, settings: Settings | None = None) -> Result:
     # generated_root points nowhere: every test compiles a fresh export of its scenario
-    return run(scn, settings, generated_root=build_root / "none", build_root=build_root)
+    return run(scn, settings or Settings(), generated_root=build_root / "none",
+               build_root=build_root)
 
 
 def final_bound(scn: Scenario) -> float:
