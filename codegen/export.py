@@ -157,8 +157,11 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, uses_work:
     ]
     doc = "\n".join(f" * {r}".rstrip() for r in rows)
     guard = f"EDGEFORM_{fname.upper()}_H"
+    sizes_io = {"T": 1, "X": n * d, "X_NBR": len(ctrl.neighbours) * n * d, "THETA_HAT": nu,
+                "U": d, "THETA_HAT_DOT": nu, "MARGIN": 1}
+    macros = "".join(f"#define {fname}_N_{k} {v}\n" for k, v in sizes_io.items())
     return (f"/* {banner(scn)} */\n/*\n{doc}\n */\n#ifndef {guard}\n#define {guard}\n\n"
-            f"{casadi_header}\n#endif /* {guard} */\n")
+            f"/* input and output sizes */\n{macros}\n{casadi_header}\n#endif /* {guard} */\n")
 
 
 def _makefile(scn: Scenario, agents: list[str]) -> str:

@@ -38,8 +38,8 @@ def markdown(result: Result, figures: list[str]) -> str:
         "",
         "| check | result | detail |",
         "| --- | --- | --- |",
-        *[f"| {c['name']} | {'pass' if c['passed'] else 'FAIL'} | {c['detail']} |"
-          for c in s["checks"]],
+        *[f"| {c['name']} | {'pass' if c['passed'] else 'FAIL'} | "
+          f"{c['detail'].replace('|', chr(92) + '|')} |" for c in s["checks"]],
         "",
         "| quantity | value |",
         "| --- | --- |",
