@@ -93,10 +93,24 @@ class SympyRow:
 
 
 def count_ops(function: ca.Function) -> tuple[int, dict]:
+    """Scalar operations and their kinds; also how many distinct values the divisions divide
+    by (work-slot versions), i.e. how many reciprocals would replace them."""
     ids = [function.instruction_id(k) for k in range(function.n_instructions())]
     ops = [i for i in ids if i not in EXCLUDED]
     groups = {name: sum(1 for i in ops if i in members) for name, members in GROUPS.items()}
     groups["other (fabs, sign, ...)"] = len(ops) - sum(groups.values())
+    version: dict[int, int] = {}
+    denominators: set = set()
+    for k, op in enumerate(ids):
+        if op == ca.OP_DIV:
+            slot = function.instruction_input(k)[1]
+            denominators.add((slot, version.get(slot, 0)))
+        elif op == ca.OP_INV:
+            denominators.add(("inv", k))
+        if op != ca.OP_OUTPUT:
+            for slot in function.instruction_output(k):
+                version[slot] = version.get(slot, 0) + 1
+    groups["distinct denominators"] = len(denominators)
     return len(ops), groups
 
 

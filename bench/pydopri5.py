@@ -46,7 +46,11 @@ class PyStats:
 
 
 class Capped(Exception):
-    """The run exceeded its wall-time cap."""
+    """The run exceeded its wall-time cap; carries how far it got."""
+
+    def __init__(self, t: float, n_rhs: int, seconds: float) -> None:
+        super().__init__(f"t = {t:.4g} s after {n_rhs} rhs evaluations in {seconds:.1f} s")
+        self.t, self.n_rhs, self.seconds = t, n_rhs, seconds
 
 
 def integrate(rhs: Rhs, y0: np.ndarray, t0: float, tf: float, rtol: float, atol: float,
@@ -54,7 +58,8 @@ def integrate(rhs: Rhs, y0: np.ndarray, t0: float, tf: float, rtol: float, atol:
               ) -> tuple[list[float], list[np.ndarray], PyStats]:
     """Nodes t, states y and counters; ``rhs(t, y) -> (dydt, margin)``. Raises Capped."""
     st = PyStats(t_end=t0)
-    deadline = time.perf_counter() + cap_s
+    started = time.perf_counter()
+    deadline = started + cap_s
     ny = y0.size
     y0 = np.array(y0, dtype=float)
 
@@ -69,8 +74,12 @@ def integrate(rhs: Rhs, y0: np.ndarray, t0: float, tf: float, rtol: float, atol:
             return OUTSIDE, None
         return OK, k
 
+    def sum_sq(q: np.ndarray) -> float:
+        """sum of q_i^2 in index order, as the C loop adds (cumsum is sequential)."""
+        return float(np.cumsum(q * q)[-1])
+
     def rms(v: np.ndarray, w: np.ndarray) -> float:
-        return math.sqrt(float(np.sum((v / (atol + rtol * np.abs(w))) ** 2)) / ny)
+        return math.sqrt(sum_sq(v / (atol + rtol * np.abs(w))) / ny)
 
     ts, ys = [t0], [y0]
     K = np.empty((7, ny))
@@ -112,7 +121,7 @@ def integrate(rhs: Rhs, y0: np.ndarray, t0: float, tf: float, rtol: float, atol:
             break
         if time.perf_counter() > deadline:
             st.t_end = t
-            raise Capped(f"t = {t:.4g} s after {st.n_rhs} rhs evaluations")
+            raise Capped(t, st.n_rhs, time.perf_counter() - started)
         hmin = max(1e-12 * max(abs(t), 1.0), 10.0 * abs(math.nextafter(t, direction * math.inf)
                                                          - t))
         h = max(h, hmin)
@@ -156,9 +165,12 @@ def integrate(rhs: Rhs, y0: np.ndarray, t0: float, tf: float, rtol: float, atol:
                 rejected = barrier = True
                 h *= BARRIER_FACTOR
                 continue
-            err_vec = hs * (E @ K)
+            err_vec = E[0] * K[0]
+            for j in range(1, 7):
+                err_vec = err_vec + E[j] * K[j]  # j-order accumulation as in the C
+            err_vec = err_vec * hs
             scale = atol + rtol * np.maximum(np.abs(y), np.abs(y_new))
-            err = math.sqrt(float(np.sum((err_vec / scale) ** 2)) / ny)
+            err = math.sqrt(sum_sq(err_vec / scale) / ny)
             if err <= 1.0:
                 break
             st.n_rejected += 1

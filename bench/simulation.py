@@ -23,7 +23,7 @@ import ctypes
 import glob
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import casadi as ca
@@ -42,6 +42,21 @@ from .scenarios import ring
 
 
 @dataclass
+class PyRun:
+    """One Python-side integration: wall (median of runs), counters, agreement with the C."""
+
+    label: str
+    status: str = "ok"  # ok | cap | error
+    ms: float | None = None
+    runs: tuple = ()
+    rhs: int | None = None
+    steps: int | None = None
+    rejected: int | None = None
+    projected_ms: float | None = None  # capped: elapsed scaled to the harness's rhs count
+    max_state_diff: float | None = None  # |y(tf) - y_harness(tf)|_inf
+
+
+@dataclass
 class PaperRow:
     scenario: str
     status: str = "ok"
@@ -49,23 +64,20 @@ class PaperRow:
     order: int = 0
     build_s: float | None = None  # sim.harness.build, fresh (codegen + compile)
     codegen_s: float | None = None  # export.generate alone (in memory), for the split
-    harness_ms: float | None = None  # median wall of the integration
+    harness_ms: float | None = None  # median wall of the integration (Result.wall_time_s)
     harness_runs: tuple = ()
     harness_rhs: int | None = None
     harness_steps: int | None = None
+    harness_rejected: int | None = None
     passed: bool | None = None
-    python_ms: float | None = None
-    python_runs: tuple = ()
-    python_rhs: int | None = None
-    python_steps: int | None = None
-    python_status: str | None = None
-    max_state_diff: float | None = None  # |y_python(tf) - y_harness(tf)|_inf
+    python: dict = field(default_factory=dict)  # label -> PyRun
 
-    @property
-    def speedup(self) -> float | None:
-        if self.python_ms is None or not self.harness_ms:
+    def speedup(self, label: str) -> float | None:
+        r = self.python.get(label)
+        if r is None or not self.harness_ms:
             return None
-        return self.python_ms / self.harness_ms
+        ms = r.ms if r.ms is not None else r.projected_ms
+        return None if ms is None else ms / self.harness_ms
 
 
 @dataclass
@@ -82,30 +94,67 @@ class RingRow:
     min_node_margin: float | None = None
     final_error: float | None = None
     integration: str | None = None
-    python_ms: float | None = None
-    python_rhs: int | None = None
+    python: PyRun | None = None  # buffer baseline (small N only)
 
 
 class PythonBaseline:
-    """The closed loop's rhs in Python around the compiled agents (casadi.external)."""
+    """The closed loop's rhs in Python around the compiled agents (casadi.external).
 
-    def __init__(self, harness: Harness, folder: Path) -> None:
-        scn = harness.scenario
-        self.scn = scn
+    ``mode="call"``: ``f_i(t, x_i, x_nbr, theta_hat_i)`` and ``.full()`` of the results -- the
+    straightforward way. ``mode="buffer"``: the same externals evaluated through
+    ``Function.buffer()`` on preallocated numpy arrays (about 0.5 us per call instead of
+    about 60 us of argument conversion): the best a Python loop over agents can do with them.
+    """
+
+    def __init__(self, harness: Harness, folder: Path, mode: str = "call") -> None:
         import json
+        scn = harness.scenario
+        self.scn, self.mode = scn, mode
         manifest = json.loads((harness.source_dir / "manifest.json").read_text())
         folder.mkdir(parents=True, exist_ok=True)
         lib = folder / f"lib{scn.name}_agents.so"
-        sources = [harness.source_dir / a["source"] for a in manifest["agents"]]
-        compile_c(sources, lib, flags=["-std=c99", "-O2", "-fPIC", "-shared"], link=True)
+        if not lib.exists():
+            sources = [harness.source_dir / a["source"] for a in manifest["agents"]]
+            compile_c(sources, lib, flags=["-std=c99", "-O2", "-fPIC", "-shared"], link=True)
         self.lib = lib
         self.agents = [ca.external(a["function"], str(lib)) for a in manifest["agents"]]
         self.neighbours = [np.asarray(a["neighbours"], dtype=int) - 1 for a in manifest["agents"]]
         self.plant = plant_function(scn).map(scn.agents)
-        self.theta = np.asarray(scn.theta, dtype=float).T  # nu x N
+        self.theta = np.ascontiguousarray(np.asarray(scn.theta, dtype=float))  # N x nu
         self.nx = scn.order * scn.dim
+        N, d, nu, nx = scn.agents, scn.dim, scn.nu, self.nx
+        if mode == "buffer":
+            self._t = np.zeros(1)
+            self._u = np.zeros((N, d))
+            self._thd = np.zeros((N, max(nu, 1)))
+            self._m = np.zeros(N)
+            self._X = np.zeros((N, nx))
+            self._TH = np.zeros((N, max(nu, 1)))
+            self._W = np.zeros((N, d))
+            self._calls = []
+            self._keep = []
+            for i, f in enumerate(self.agents):
+                buf, ev = f.buffer()
+                xn = np.zeros((len(self.neighbours[i]), nx))
+                u, thd, m = np.zeros(d), np.zeros(max(nu, 1)), np.zeros(1)
+                x, th = np.zeros(nx), np.zeros(max(nu, 1))
+                for k, a in enumerate((self._t, x, xn, th)):
+                    buf.set_arg(k, memoryview(a))
+                for k, a in enumerate((u, thd, m)):
+                    buf.set_res(k, memoryview(a))
+                self._calls.append((ev, x, xn, th, u, thd, m))
+                self._keep.append(buf)
+            pbuf, self._plant_ev = self.plant.buffer()
+            # column-major (nx x N) / (nu x N) / (d x N) = row-major (N x nx) / ... in memory
+            pbuf.set_arg(0, memoryview(self._X))
+            pbuf.set_arg(1, memoryview(self.theta))
+            pbuf.set_res(0, memoryview(self._W))
+            self._keep.append(pbuf)
 
     def rhs(self, t: float, y: np.ndarray) -> tuple[np.ndarray, float]:
+        return self._rhs_buffer(t, y) if self.mode == "buffer" else self._rhs_call(t, y)
+
+    def _rhs_call(self, t: float, y: np.ndarray) -> tuple[np.ndarray, float]:
         scn, nx = self.scn, self.nx
         N, d, nu = scn.agents, scn.dim, scn.nu
         x = y[: N * nx].reshape(N, nx)
@@ -120,11 +169,54 @@ class PythonBaseline:
             m = float(mi)
             if m < margin or m != m:
                 margin = m
-        w = self.plant(x.T, self.theta).full().T  # N x d
+        w = self.plant(x.T, self.theta.T).full().T  # N x d
         dx = np.empty((N, nx))
         dx[:, : nx - d] = x[:, d:]
         dx[:, nx - d:] = u + w
         return np.concatenate([dx.ravel(), thd.ravel()]), margin
+
+    def _rhs_buffer(self, t: float, y: np.ndarray) -> tuple[np.ndarray, float]:
+        scn, nx = self.scn, self.nx
+        N, d, nu = scn.agents, scn.dim, scn.nu
+        X = self._X
+        X[:] = y[: N * nx].reshape(N, nx)
+        th = y[N * nx:].reshape(N, nu)
+        self._t[0] = t
+        u, thd, ms = self._u, self._thd, self._m
+        for i, (ev, x, xn, thi, ui, thdi, mi) in enumerate(self._calls):
+            x[:] = X[i]
+            np.take(X, self.neighbours[i], axis=0, out=xn)
+            thi[:nu] = th[i]
+            ev()
+            u[i] = ui
+            thd[i] = thdi
+            ms[i] = mi[0]
+        margin = float(np.nan if np.isnan(ms).any() else ms.min())
+        self._plant_ev()
+        dx = np.empty((N, nx))
+        dx[:, : nx - d] = X[:, d:]
+        dx[:, nx - d:] = u + self._W
+        return np.concatenate([dx.ravel(), thd[:, :nu].ravel()]), margin
+
+
+class HarnessRhs:
+    """The harness's own compiled rhs (``edgeform_rhs``) called through ctypes: drives the
+    Python DOPRI5 port to check that it steps exactly like the C integrator."""
+
+    def __init__(self, harness: Harness) -> None:
+        self.fn = harness.library.edgeform_rhs
+        self.dbl = ctypes.POINTER(ctypes.c_double)
+        self.fn.restype = ctypes.c_int
+        self.fn.argtypes = [ctypes.c_void_p, ctypes.c_double, self.dbl, self.dbl, self.dbl]
+        self.margin = ctypes.c_double(0.0)
+
+    def rhs(self, t: float, y: np.ndarray) -> tuple[np.ndarray, float]:
+        y = np.ascontiguousarray(y)
+        k = np.empty_like(y)
+        if self.fn(None, t, y.ctypes.data_as(self.dbl), k.ctypes.data_as(self.dbl),
+                   ctypes.byref(self.margin)):
+            raise RuntimeError("edgeform_rhs failed")
+        return k, self.margin.value
 
 
 def _fresh_build(scn: Scenario, root: Path) -> tuple[Harness, float, float]:
@@ -146,8 +238,43 @@ def paper_scenarios() -> list[Path]:
     return sorted(Path(p) for p in glob.glob(str(ROOT / "scenarios" / "paper_*.toml")))
 
 
+PYTHON_VARIANTS = {
+    "port": "Python DOPRI5 port + the harness's C rhs (ctypes): the stepping check",
+    "buffer": "Python rhs loop, casadi.external via Function.buffer()",
+    "call": "Python rhs loop, casadi.external plain call f(t, x, x_nbr, theta_hat)",
+}
+
+
+def _python_run(label: str, rhs, h: Harness, scn: Scenario, settings: Settings, runs: int,
+                cap_s: float, y_ref: np.ndarray, rhs_ref: int) -> PyRun:
+    r = PyRun(label)
+    walls = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        try:
+            _, ys, st = pydopri5.integrate(rhs, h.initial_state(), 0.0, scn.duration,
+                                           settings.rtol, settings.atol,
+                                           max_steps=settings.max_steps, cap_s=cap_s)
+        except pydopri5.Capped as exc:
+            r.status = "cap"
+            r.rhs = exc.n_rhs
+            r.projected_ms = exc.seconds * 1e3 * rhs_ref / max(exc.n_rhs, 1)
+            progress(f"table 2: {scn.name}: {label}: CAP HIT ({cap_s:g} s) at {exc}; "
+                     f"projected {r.projected_ms / 1e3:.0f} s for {rhs_ref} rhs")
+            return r
+        walls.append((time.perf_counter() - start) * 1e3)
+        r.status = st.status
+        r.rhs, r.steps, r.rejected = st.n_rhs, st.n_accepted, st.n_rejected
+        r.max_state_diff = float(np.max(np.abs(ys[-1] - y_ref)))
+        if sum(walls) > 0.25 * cap_s * 1e3:
+            break  # enough repetitions for a long run
+    r.runs, r.ms = tuple(walls), median(walls)
+    return r
+
+
 def run_paper(out: Path, runs: int, python_runs: int, python_cap_s: float,
-              files: list[Path] | None = None) -> list[PaperRow]:
+              files: list[Path] | None = None,
+              variants: tuple[str, ...] = ("port", "buffer", "call")) -> list[PaperRow]:
     rows = []
     settings = Settings()
     for path in files or paper_scenarios():
@@ -168,36 +295,24 @@ def run_paper(out: Path, runs: int, python_runs: int, python_cap_s: float,
             row.harness_ms = median(walls)
             row.harness_rhs = res.summary["rhs_evals"]
             row.harness_steps = res.summary["steps"]
+            row.harness_rejected = res.summary["rejected_steps"]
             row.passed = res.passed
-            y_harness = res.trajectory.y[-1]
+            y_ref = res.trajectory.y[-1]
             progress(f"table 2: {scn.name}: build {row.build_s:.2f} s, harness "
                      f"{row.harness_ms:.1f} ms (median of {runs}), {row.harness_rhs} rhs, "
                      f"checks {'passed' if res.passed else 'FAILED'}")
-            base = PythonBaseline(h, out / "sim" / scn.name / "python")
-            pwalls = []
-            for k in range(python_runs):
-                start = time.perf_counter()
-                try:
-                    ts, ys, st = pydopri5.integrate(base.rhs, h.initial_state(), 0.0,
-                                                    scn.duration, settings.rtol, settings.atol,
-                                                    max_steps=settings.max_steps,
-                                                    cap_s=python_cap_s)
-                except pydopri5.Capped as exc:
-                    row.python_status = f"cap ({python_cap_s:g} s hit at {exc})"
-                    progress(f"table 2: {scn.name}: Python baseline CAP HIT: {exc}")
-                    break
-                pwalls.append((time.perf_counter() - start) * 1e3)
-                row.python_status = st.status
-                row.python_rhs, row.python_steps = st.n_rhs, st.n_accepted
-                row.max_state_diff = float(np.max(np.abs(ys[-1] - y_harness)))
-                if k == 0 and pwalls[0] > 0.4 * python_cap_s * 1e3:
-                    break  # one long run is enough
-            if pwalls:
-                row.python_runs = tuple(pwalls)
-                row.python_ms = median(pwalls)
-                progress(f"table 2: {scn.name}: Python baseline {row.python_ms:.0f} ms "
-                         f"(median of {len(pwalls)}), {row.python_rhs} rhs, speedup "
-                         f"{row.speedup:.0f}x, |y_py - y_C|(tf) = {row.max_state_diff:.1e}")
+            for label in variants:
+                if label == "port":
+                    rhs = HarnessRhs(h).rhs
+                else:
+                    rhs = PythonBaseline(h, out / "sim" / scn.name / "python", label).rhs
+                pr = _python_run(label, rhs, h, scn, settings, python_runs, python_cap_s, y_ref,
+                                 row.harness_rhs)
+                row.python[label] = pr
+                if pr.ms is not None:
+                    progress(f"table 2: {scn.name}: {label}: {pr.ms:.0f} ms (median of "
+                             f"{len(pr.runs)}), {pr.rhs} rhs, {row.speedup(label):.1f}x the "
+                             f"harness time, |y - y_C|(tf) = {pr.max_state_diff:.1e}")
         except Exception as exc:  # noqa: BLE001
             row.status = f"error: {type(exc).__name__}: {exc}"[:300]
             progress(f"table 2: {scn.name}: {row.status}")
@@ -260,20 +375,13 @@ def run_rings(out: Path, sizes: list[int], runs: int, build_cap_s: float, durati
                      f"{row.codegen_s:.1f} s), integration {row.wall_ms:.1f} ms (median of "
                      f"{len(walls)}), {row.rhs} rhs, {row.steps} steps, {row.integration}")
             if N <= python_max_agents:
-                base = PythonBaseline(h, out / "sim" / scn.name / "python")
-                start = time.perf_counter()
-                try:
-                    _, _, pst = pydopri5.integrate(base.rhs, h.initial_state(), 0.0, scn.duration,
-                                                   settings.rtol, settings.atol,
-                                                   max_steps=settings.max_steps,
-                                                   cap_s=python_cap_s)
-                    row.python_ms = (time.perf_counter() - start) * 1e3
-                    row.python_rhs = pst.n_rhs
-                    progress(f"table 2: ring N={N}: Python baseline {row.python_ms:.0f} ms, "
-                             f"{row.python_rhs} rhs")
-                except pydopri5.Capped as exc:
-                    progress(f"table 2: ring N={N}: Python baseline CAP HIT ({python_cap_s:g} s):"
-                             f" {exc}")
+                base = PythonBaseline(h, out / "sim" / scn.name / "python", "buffer")
+                pr = _python_run("buffer", base.rhs, h, scn, settings, 1, python_cap_s,
+                                 traj.y[-1], row.rhs)
+                row.python = pr
+                if pr.ms is not None:
+                    progress(f"table 2: ring N={N}: Python baseline (buffer) {pr.ms:.0f} ms, "
+                             f"{pr.rhs} rhs, {pr.ms / row.wall_ms:.1f}x the harness time")
         except Exception as exc:  # noqa: BLE001
             row.status = f"error: {type(exc).__name__}: {exc}"[:300]
             progress(f"table 2: ring N={N}: {row.status}")
@@ -281,5 +389,6 @@ def run_rings(out: Path, sizes: list[int], runs: int, build_cap_s: float, durati
 
 
 def as_dict(paper: list[PaperRow], rings: list[RingRow]) -> dict:
-    return {"paper": [asdict(r) | {"speedup": r.speedup} for r in paper],
+    return {"paper": [asdict(r) | {"speedup": {k: r.speedup(k) for k in r.python}}
+                      for r in paper],
             "rings": [asdict(r) for r in rings], "cc": CC}

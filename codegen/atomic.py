@@ -20,15 +20,19 @@ def replace_directory(parent: Path, name: str) -> Iterator[Path]:
     parent.mkdir(parents=True, exist_ok=True)
     target = parent / name
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=parent))
+    old: Path | None = None
     try:
         yield tmp
         if target.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{name}.old.", dir=parent))
             target.rename(old / name)
-            tmp.rename(target)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(target)
+        tmp.rename(target)
     except BaseException:
+        if old is not None and (old / name).exists() and not target.exists():
+            (old / name).rename(target)  # put the previous output back
         shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
         raise
+    if old is not None:
+        shutil.rmtree(old)

@@ -100,8 +100,8 @@ def _codegen(function: ca.Function, real: str) -> tuple[str, str]:
     gen.add(function)
     with tempfile.TemporaryDirectory() as tmp:
         gen.generate(tmp + "/")
-        return (Path(tmp, function.name() + ".c").read_text(),
-                Path(tmp, function.name() + ".h").read_text())
+        return (Path(tmp, function.name() + ".c").read_text(encoding="utf-8"),
+                Path(tmp, function.name() + ".h").read_text(encoding="utf-8"))
 
 
 def c_source(function: ca.Function, real: str, first_line: str) -> tuple[str, str]:
@@ -283,6 +283,6 @@ def write(generated: GeneratedSet, out: Path) -> Written:
     """Write into out/<name>/ atomically: a temporary folder renamed into place."""
     with replace_directory(Path(out), generated.name) as tmp:
         for fname, text in sorted(generated.files.items()):
-            (tmp / fname).write_text(text)
+            (tmp / fname).write_bytes(text.encode("utf-8"))
     target = Path(out) / generated.name
     return Written(target, tuple(target / f for f in sorted(generated.files)))

@@ -47,11 +47,12 @@ class PerformanceFunction:
     def P_inv_robust(self, ops: Any, e: Any) -> Any:
         """P^{-1}(e) that stays exact in sign and saturates for huge or infinite e.
 
-        e/sqrt(1+e^2) returns 0 at e = 1e300 (e^2 overflows); this form returns 1. Used for
-        the ``margin`` output only, never differentiated.
+        e/sqrt(1+e^2) returns 0 at e = 1e300 (e^2 overflows); sign(e)/sqrt(1 + 1/e^2)
+        returns 1 there and at +-inf, 0 at 0, NaN at NaN, and is a few ulp accurate (no
+        cancellation). Used for the ``margin`` output only, never differentiated.
         """
         if self.name == "sqrt":
-            return ops.sign(e) * ops.sqrt(1 - 1 / (1 + e * e))
+            return ops.sign(e) / ops.sqrt(1 + 1 / (e * e))
         return ops.atan(e)
 
     def xi(self, ops: Any, e: Any) -> Any:

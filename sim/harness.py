@@ -205,12 +205,13 @@ def agent_sources(scn: Scenario, generated_root: Path, build_dir: Path) -> tuple
     folder = Path(generated_root) / scn.name
     mf = folder / "manifest.json"
     if mf.exists():
-        manifest = json.loads(mf.read_text())
+        manifest = json.loads(mf.read_text(encoding="utf-8"))
         if (manifest.get("scenario_sha256") == scn.sha256
                 and manifest.get("options", {}).get("real") == "double"):
             return folder, manifest
     written = export.write(export.generate(scn), build_dir / "generated")
-    return written.directory, json.loads((written.directory / "manifest.json").read_text())
+    manifest = json.loads((written.directory / "manifest.json").read_text(encoding="utf-8"))
+    return written.directory, manifest
 
 
 def build(scn: Scenario, generated_root: Path = Path("generated"),
@@ -234,7 +235,7 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
         for old in build_dir.glob("libclosed_loop_*.so"):
             old.unlink()
         for name, text in files.items():
-            (build_dir / name).write_text(text)
+            (build_dir / name).write_bytes(text.encode("utf-8"))
         build_shared_library(
             [*sources, build_dir / f"{PLANT}.c", build_dir / "closed_loop.c", CSRC / "dopri5.c"],
             lib, include_dirs=(folder, build_dir, CSRC))

@@ -68,6 +68,7 @@ def write(result: Result, out: Path) -> Path:
         figures = make_figures(result, tmp)
         rel = [p.name for p in figures]
         summary = dict(result.summary, figures=rel)
-        (tmp / "report.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
-        (tmp / "report.md").write_text(markdown(result, rel))
+        (tmp / "report.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n",
+                                         encoding="utf-8")
+        (tmp / "report.md").write_text(markdown(result, rel), encoding="utf-8")
     return Path(out) / result.scenario.name

@@ -646,11 +646,10 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a04=(a04-a03);
   a03=casadi_sign(a04);
   a04=casadi_sq(a04);
-  a04=(a05+a04);
   a04=(1./a04);
-  a04=(a05-a04);
+  a04=(a05+a04);
   a04=sqrt(a04);
-  a03=(a03*a04);
+  a03=(a03/a04);
   a03=(a03/a13);
   a04=(a03+a05);
   a03=(a05-a03);
@@ -660,11 +659,10 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a60=(a60-a04);
   a60=(a16*a60);
   a38=casadi_sign(a38);
-  a57=(a05+a57);
   a57=(1./a57);
-  a57=(a05-a57);
+  a57=(a05+a57);
   a57=sqrt(a57);
-  a38=(a38*a57);
+  a38=(a38/a57);
   a38=(a38/a13);
   a13=(a38+a05);
   a05=(a05-a38);

@@ -271,11 +271,10 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a02=(a02-a31);
   a31=casadi_sign(a02);
   a02=casadi_sq(a02);
-  a02=(a05+a02);
   a02=(1./a02);
-  a02=(a05-a02);
+  a02=(a05+a02);
   a02=sqrt(a02);
-  a31=(a31*a02);
+  a31=(a31/a02);
   a31=(a31/a09);
   a02=(a31+a13);
   a31=(a16-a31);
@@ -288,11 +287,10 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a04=(a04-a02);
   a02=casadi_sign(a04);
   a04=casadi_sq(a04);
-  a04=(a05+a04);
   a04=(1./a04);
-  a05=(a05-a04);
+  a05=(a05+a04);
   a05=sqrt(a05);
-  a02=(a02*a05);
+  a02=(a02/a05);
   a02=(a02/a09);
   a13=(a02+a13);
   a16=(a16-a02);

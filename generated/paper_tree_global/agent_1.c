@@ -272,11 +272,10 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a03=(a03-a29);
   a29=casadi_sign(a03);
   a03=casadi_sq(a03);
-  a03=(a06+a03);
   a03=(1./a03);
-  a03=(a06-a03);
+  a03=(a06+a03);
   a03=sqrt(a03);
-  a29=(a29*a03);
+  a29=(a29/a03);
   a29=(a29/a10);
   a03=(a29+a06);
   a29=(a06-a29);
@@ -289,11 +288,10 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a18=(a18-a03);
   a03=casadi_sign(a18);
   a18=casadi_sq(a18);
-  a18=(a06+a18);
   a18=(1./a18);
-  a18=(a06-a18);
+  a18=(a06+a18);
   a18=sqrt(a18);
-  a03=(a03*a18);
+  a03=(a03/a18);
   a03=(a03/a10);
   a10=(a03+a06);
   a06=(a06-a03);

@@ -1,0 +1,118 @@
+"""python -m bench [--quick] [--sections 1,2] ...: every benchmark table from one run.
+
+Prints progress lines and the tables; writes build/bench/results.md (markdown tables, targets
+and the machine description), results.txt (the same as text), results.json (every number,
+including the individual rounds) and alpha_dot.png (ns per call and scalar operations vs n).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict
+
+from . import alpha_dot, report, simulation
+from .common import OUT, elapsed, load_text, machine, progress
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
+    p.add_argument("--sections", default="1,2", help="which tables: 1, 2 or 1,2 (default)")
+    p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
+    p.add_argument("--cap", type=float, default=120.0,
+                   help="forward: cap on build + C gen + gcc of one n, s (120)")
+    p.add_argument("--sympy-cap", type=float, default=120.0,
+                   help="SymPy: cap on the build of one n, s (120)")
+    p.add_argument("--sympy-max", type=int, default=5, help="largest n of the SymPy baseline (5)")
+    p.add_argument("--no-sympy", action="store_true", help="skip the SymPy baseline")
+    p.add_argument("--runs", type=int, default=7, help="harness runs per scenario (7)")
+    p.add_argument("--python-cap", type=float, default=20.0,
+                   help="cap per Python-baseline integration, s (20)")
+    p.add_argument("--rings", default="5,50,500", help="ring sizes (5,50,500)")
+    p.add_argument("--ring-build-cap", type=float, default=300.0,
+                   help="ring: larger N are skipped once codegen + compile exceeds this, s (300)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    sections = {s.strip() for s in args.sections.split(",")}
+    if args.quick:
+        args.max_order, args.sympy_max = min(args.max_order, 4), min(args.sympy_max, 3)
+        args.cap, args.sympy_cap, args.python_cap = 30.0, 30.0, 5.0
+        args.runs = 3
+        args.rings = "5,50"
+    OUT.mkdir(parents=True, exist_ok=True)
+    start_load = load_text()
+    info = machine()
+    progress(f"edgeform bench -> {OUT}; load average {start_load}")
+    if float(start_load.split()[0]) > 1.5:
+        progress("note: the machine is busy (load > 1.5 on 2 cores); timings are inflated")
+    results: dict = {"machine": info, "load_start": start_load, "args": vars(args)}
+    tables: list[report.Table] = []
+    targets: list[report.Target] = []
+
+    if "1" in sections:
+        progress(f"table 1: orders 2..{args.max_order}, taylor then forward (cap {args.cap:g} s)"
+                 f", then SymPy n <= {args.sympy_max} (cap {args.sympy_cap:g} s per n)")
+        rows, sym = alpha_dot.run(OUT, range(2, args.max_order + 1), args.cap, args.sympy_cap,
+                                  args.sympy_max, rounds=7, round_seconds=0.05,
+                                  with_sympy=not args.no_sympy)
+        results["table1"] = alpha_dot.as_dict(rows, sym)
+        results["load_after_table1"] = load_text()
+        tables += report.table1(rows, sym)
+        targets += report.targets1(rows, sym, args.sympy_cap)
+        try:
+            report.plot(rows, sym, OUT / "alpha_dot.png")
+            progress(f"plot written: {OUT / 'alpha_dot.png'}")
+        except Exception as exc:  # noqa: BLE001
+            progress(f"plot failed: {type(exc).__name__}: {exc}")
+
+    if "2" in sections:
+        progress("table 2: paper scenarios (harness vs Python baselines)")
+        paper = simulation.run_paper(OUT, args.runs, python_runs=3,
+                                     python_cap_s=args.python_cap)
+        sizes = [int(v) for v in args.rings.split(",") if v.strip()]
+        progress(f"table 2: rings N = {', '.join(map(str, sizes))}")
+        rings = simulation.run_rings(OUT, sizes, runs=3, build_cap_s=args.ring_build_cap,
+                                     duration=5.0, python_max_agents=50,
+                                     python_cap_s=args.python_cap)
+        results["table2"] = simulation.as_dict(paper, rings)
+        tables += report.table2(paper, rings)
+        targets += report.targets2(paper)
+
+    end_load = load_text()
+    results["load_end"] = end_load
+    results["total_s"] = elapsed()
+    results["targets"] = [asdict(t) for t in targets]
+    info_lines = [f"{k}: {v}" for k, v in info.items()]
+    info_lines += [f"load average at start: {start_load}", f"load average at end: {end_load}",
+                   f"total bench time: {elapsed():.0f} s",
+                   f"date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"]
+
+    text = "\n\n".join([*(t.text() for t in tables), "Targets:\n" +
+                        "\n".join("  " + t.text() for t in targets),
+                        "Machine:\n" + "\n".join("  " + s for s in info_lines)])
+    print()
+    print(text)
+    md = ["# edgeform benchmarks", "",
+          "Produced by `make bench` (`python -m bench`) in one run.", ""]
+    for t in tables:
+        md += [t.markdown(), ""]
+    md += ["**Targets**", ""] + [f"- **{t.verdict}** {t.name}: {t.value}" for t in targets]
+    md += ["", "**Machine**", ""] + [f"- {s}" for s in info_lines]
+    if "1" in sections:
+        md += ["", "![alpha-dot cost vs order](alpha_dot.png)"]
+    (OUT / "results.md").write_text("\n".join(md) + "\n")
+    (OUT / "results.txt").write_text(text + "\n")
+    (OUT / "results.json").write_text(json.dumps(results, indent=1, default=str) + "\n")
+    progress(f"written: {OUT / 'results.md'}, results.txt, results.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
