@@ -98,7 +98,7 @@ WRITABLE = set("DdBbGgSsC")
 DEFINED = set("TtRrDdBbGgSsCWwVvi")
 IOTA = {"sqrt": 1.0, "tan": math.pi / 2}
 
-# Random scenarios: N = 2..5, n = 2..5, d = 1..3, every graph kind with both performance
+# Random scenarios: N = 2..5, n = 2..6, d = 1..3, every graph kind with both performance
 # functions, both regressors, asymmetric and global bounds; rand_n3_tree_none has a root with
 # empty x_nbr and nu = 0 (theta_hat and theta_hat_dot empty too).
 RANDOM_CASES: dict[str, dict[str, Any]] = {
@@ -118,10 +118,12 @@ RANDOM_CASES: dict[str, dict[str, Any]] = {
                               regressor="none", asymmetric=False),
     "rand_n4_undirected_tan": dict(agents=2, order=4, dim=2, kind="undirected",
                                    function="tan", regressor="friction", asymmetric=True),
+    "rand_n6_cycle_sqrt": dict(agents=3, order=6, dim=2, kind="cycle", function="sqrt",
+                               regressor="friction", asymmetric=True),
 }
-#: one random scenario per order n = 2..5 for the --alpha-dot forward comparison.
+#: one random scenario per order n = 2..6 for the --alpha-dot forward comparison.
 FORWARD_CASES = ("rand_n2_tree_sqrt", "rand_n3_cycle_tan", "rand_n4_undirected_sqrt",
-                 "rand_n5_tree_tan")
+                 "rand_n5_tree_tan", "rand_n6_cycle_sqrt")
 ALL_KEYS = (*PRESETS, *RANDOM_CASES)
 REALS = ("double", "float")
 
@@ -575,7 +577,7 @@ def test_random_cases_cover_the_brief() -> None:
     """The random scenarios span N, n, d, graph kinds x functions, a root with nu = 0."""
     scns = [scenario(k) for k in RANDOM_CASES]
     assert {s.agents for s in scns} == {2, 3, 4, 5}
-    assert {s.order for s in scns} == {2, 3, 4, 5}
+    assert {s.order for s in scns} == {2, 3, 4, 5, 6}
     assert {s.dim for s in scns} == {1, 2, 3}
     kinds = {(s.graph.kind, s.performance[0].function) for s in scns}
     assert len(kinds) == 6, kinds
