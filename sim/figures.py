@@ -120,6 +120,17 @@ def _per_agent(result: Result, values: np.ndarray, label: str, path: Path, title
             ax.plot(t[idx], values[idx, i, c], lw=1,
                     label=f"agent {i + 1}" if scn.agents <= 10 else None)
         ax.set_ylabel(f"{label}{_axis_name(c, cols)}" if cols <= 3 else f"{label}{c + 1}")
+        magnitude = np.abs(values[:, :, c])
+        peak = float(magnitude.max()) if magnitude.size else 0.0
+        later = magnitude[t > 0.1 * t[-1]]
+        typical = float(later.max()) if later.size else 0.0
+        if typical > 0 and peak > 20 * typical:  # an initial spike would flatten the rest
+            thresh = 10.0 ** np.ceil(np.log10(typical))
+            ax.set_yscale("symlog", linthresh=thresh, linscale=1.0)
+            decades = 10.0 ** np.arange(np.log10(thresh), np.ceil(np.log10(peak)) + 1)
+            ax.set_yticks(np.concatenate([-decades[::-1], [0.0], decades]))
+            ax.minorticks_off()
+            ax.set_ylabel(ax.get_ylabel() + " (symlog)")
         ax.grid(alpha=0.3)
     if scn.agents <= 10:
         axes[0, 0].legend(fontsize=7, ncol=min(scn.agents, 5))
