@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         progress(f"table 1: orders 2..{args.max_order}, taylor then forward (cap {args.cap:g} s)"
                  f", then SymPy n <= {args.sympy_max} (cap {args.sympy_cap:g} s per n)")
         rows, sym = alpha_dot.run(OUT, range(2, args.max_order + 1), args.cap, args.sympy_cap,
-                                  args.sympy_max, rounds=7, round_seconds=0.05,
+                                  args.sympy_max, rounds=15, round_seconds=0.02,
                                   with_sympy=not args.no_sympy)
         results["table1"] = alpha_dot.as_dict(rows, sym)
         results["load_after_table1"] = load_text()
@@ -90,7 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     results["total_s"] = elapsed()
     results["targets"] = [asdict(t) for t in targets]
     info_lines = [f"{k}: {v}" for k, v in info.items()]
-    info_lines += [f"load average at start: {start_load}", f"load average at end: {end_load}",
+    info_lines += [f"load average at start: {start_load}"]
+    if "load_after_table1" in results:
+        info_lines.append(f"load average after table 1: {results['load_after_table1']}")
+    info_lines += [f"load average at end: {end_load}",
                    f"total bench time: {elapsed():.0f} s",
                    f"date: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"]
 

@@ -13,7 +13,8 @@ Per (method, n):
   sign, ...: one assignment with an operator in the generated C);
 * C bytes: size of agent_1.c;
 * gcc: ``gcc -std=c99 -O2 -Wall -Wextra -Werror -pedantic -c agent_1.c`` (the export's CFLAGS);
-* ns/call: :mod:`bench.cdriver`, median of 7 rounds.
+* ns/call: :mod:`bench.cdriver`, median over the rounds of the thread CPU time per call
+  (the wall-clock median is kept in results.json).
 
 forward: once build + C gen + gcc exceeds the cap (gcc runs with the remaining time as a hard
 timeout) that n and every larger one are "cap". SymPy: n <= 5, each n in a subprocess killed
@@ -64,8 +65,10 @@ class Row:
     ops_groups: dict = field(default_factory=dict)
     c_bytes: int | None = None
     compile_s: float | None = None
-    ns: float | None = None
+    ns: float | None = None  # median thread CPU time per call
     ns_rounds: tuple = ()
+    ns_wall: float | None = None  # median wall time per call
+    wall_rounds: tuple = ()
     c_vs_casadi: float | None = None  # max |C - CasADi VM| over the outputs at the base input
     outputs: tuple = ()  # C outputs at the base input: u, theta_hat_dot, margin
 
@@ -81,8 +84,10 @@ class SympyRow:
     derive_s: float | None = None
     lambdify_s: float | None = None
     ops: int | None = None
-    ns: float | None = None
+    ns: float | None = None  # median thread CPU time per call
     ns_rounds: tuple = ()
+    ns_wall: float | None = None
+    wall_rounds: tuple = ()
     vs_c: float | None = None  # max |SymPy - C| of u, theta_hat_dot at the base input
 
     @property
@@ -173,6 +178,7 @@ def measure(method: str, n: int, folder: Path, cap_s: float, rounds: int,
                         inp["theta_hat"], (scn.dim, scn.nu, 1), rounds=rounds,
                         round_seconds=round_seconds)
     row.ns, row.ns_rounds = timing.ns, timing.ns_rounds
+    row.ns_wall, row.wall_rounds = timing.ns_wall, timing.wall_rounds
     reference = _casadi_outputs(f, inp)
     c_out = np.asarray(timing.base_outputs)
     row.c_vs_casadi = float(np.max(np.abs(c_out - reference)))
@@ -251,6 +257,8 @@ def measure_sympy(n: int, folder: Path, cap_s: float, rounds: int, round_seconds
             elif msg["stage"] == "timed":
                 row.ns_rounds = tuple(msg["ns_rounds"])
                 row.ns = median(list(row.ns_rounds))
+                row.wall_rounds = tuple(msg["wall_rounds"])
+                row.ns_wall = median(list(row.wall_rounds))
                 if c_reference is not None:
                     out = np.asarray(msg["outputs"])
                     row.vs_c = float(np.max(np.abs(out - c_reference[: len(out)])))

@@ -1,5 +1,10 @@
 """An in-process C timing loop around one generated agent function.
 
+Each round is timed with two clocks: CLOCK_THREAD_CPUTIME_ID (the CPU time of the timing
+thread: what the call costs, unaffected by other processes taking the core) and
+CLOCK_MONOTONIC (wall). The reported ns/call is the median over the rounds of the CPU-time
+figure; the wall figures are kept too (on an idle machine they agree).
+
 The driver calls ``agent_<i>(arg, res, iw, w, 0)`` of a separately compiled object (no LTO, so
 the call cannot be inlined or hoisted) in a tight loop. Every iteration changes t and x[0]
 by a few 1e-9 (inside the funnel) and adds u[0] to a sink that is printed at the end, so no
@@ -21,12 +26,17 @@ DRIVER_FLAGS = ["-std=c99", "-O2"]
 
 @dataclass(frozen=True)
 class CallTiming:
-    ns_rounds: tuple[float, ...]
+    ns_rounds: tuple[float, ...]  # thread CPU time per call, per round
+    wall_rounds: tuple[float, ...]  # wall time per call, per round
     base_outputs: tuple[float, ...]  # u, theta_hat_dot, margin at the base input
 
     @property
     def ns(self) -> float:
         return median(list(self.ns_rounds))
+
+    @property
+    def ns_wall(self) -> float:
+        return median(list(self.wall_rounds))
 
 
 def _array(name: str, values: list[float]) -> str:
@@ -47,10 +57,12 @@ def driver_source(fname: str, t0: float, x: list[float], x_nbr: list[float],
         f"#define NX {max(len(x), 1)}",
         f"#define NXN {max(len(x_nbr), 1)}",
         f"#define NTH {max(len(theta_hat), 1)}",
-        "static double now(void) {",
-        "  struct timespec ts; clock_gettime(CLOCK_MONOTONIC, &ts);",
+        "static double clock_s(clockid_t id) {",
+        "  struct timespec ts; clock_gettime(id, &ts);",
         "  return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;",
         "}",
+        "static double now(void) { return clock_s(CLOCK_MONOTONIC); }",
+        "static double cpu(void) { return clock_s(CLOCK_THREAD_CPUTIME_ID); }",
         f"static const casadi_real *arg[{fname}_SZ_ARG > 4 ? {fname}_SZ_ARG : 4];",
         f"static casadi_real *res[{fname}_SZ_RES > 3 ? {fname}_SZ_RES : 3];",
         f"static casadi_int iw[{fname}_SZ_IW > 0 ? {fname}_SZ_IW : 1];",
@@ -71,7 +83,7 @@ def driver_source(fname: str, t0: float, x: list[float], x_nbr: list[float],
         "int main(void) {",
         "  long iters = 16, k;",
         "  int r;",
-        "  double dt;",
+        "  double dt, dc;",
         "  for (k = 0; k < NX; ++k) x[k] = X0[k];",
         "  for (k = 0; k < NXN; ++k) xn[k] = XN0[k];",
         "  for (k = 0; k < NTH; ++k) th[k] = TH0[k];",
@@ -91,8 +103,9 @@ def driver_source(fname: str, t0: float, x: list[float], x_nbr: list[float],
         "  }",
         f"  iters = (long)((double)iters * {round_seconds!r} / dt) + 1;",
         f"  for (r = 0; r < {rounds}; ++r) {{",
-        "    dt = now(); if (loop(iters)) return 1; dt = now() - dt;",
-        '    printf("round %.6f %ld\\n", 1e9 * dt / (double)iters, iters);',
+        "    dc = cpu(); dt = now(); if (loop(iters)) return 1; dt = now() - dt; dc = cpu() - dc;",
+        '    printf("round %.6f %.6f %ld\\n", 1e9 * dc / (double)iters, 1e9 * dt / (double)iters,'
+        ' iters);',
         "  }",
         '  printf("sink %.17g\\n", sink);',
         "  return 0;",
@@ -103,7 +116,7 @@ def driver_source(fname: str, t0: float, x: list[float], x_nbr: list[float],
 
 def time_agent(folder: Path, fname: str, agent_object: Path, t0: float, x: list[float],
                x_nbr: list[float], theta_hat: list[float], n_out: tuple[int, int, int],
-               rounds: int = 7, round_seconds: float = 0.05, timeout: float = 120.0
+               rounds: int = 15, round_seconds: float = 0.02, timeout: float = 120.0
                ) -> CallTiming:
     """Compile the driver against ``agent_object`` (``fname.h`` in ``folder``), run it."""
     src = folder / "driver.c"
@@ -116,10 +129,12 @@ def time_agent(folder: Path, fname: str, agent_object: Path, t0: float, x: list[
         raise RuntimeError(f"{exe} failed ({proc.returncode}): {proc.stdout}{proc.stderr}")
     base: tuple[float, ...] = ()
     ns: list[float] = []
+    wall: list[float] = []
     for line in proc.stdout.splitlines():
         head, *rest = line.split()
         if head == "base":
             base = tuple(float(v) for v in rest)
         elif head == "round":
             ns.append(float(rest[0]))
-    return CallTiming(tuple(ns), base)
+            wall.append(float(rest[1]))
+    return CallTiming(tuple(ns), tuple(wall), base)

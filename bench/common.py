@@ -55,6 +55,21 @@ def _gcc_version() -> str:
         return "unknown"
 
 
+def code_version() -> str:
+    """HEAD and the files of codegen/ and sim/ that differ from it (what was measured)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                              capture_output=True, text=True, check=False).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "codegen", "sim"],
+                               cwd=ROOT, capture_output=True, text=True,
+                               check=False).stdout.split("\n")
+    except OSError:
+        return "unknown (no git)"
+    changed = [line[3:] for line in dirty if line.strip()]
+    return f"git {head or '?'}" + (f" + uncommitted changes in {', '.join(changed)}"
+                                   if changed else " (clean codegen/ and sim/)")
+
+
 def machine() -> dict[str, str]:
     """uname -a, CPU model, core count, gcc, casadi, python, load average (now)."""
     try:
@@ -66,6 +81,7 @@ def machine() -> dict[str, str]:
     import scipy
     import sympy
     return {
+        "code measured": code_version(),
         "uname -a": uname,
         "CPU": f"{_cpu_model()} ({os.cpu_count()} logical cores)",
         "gcc": _gcc_version(),

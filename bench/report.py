@@ -103,7 +103,9 @@ def table1(rows: list[Row], sym: list[SympyRow]) -> list[Table]:
         ".function minus OP_INPUT/OP_OUTPUT/OP_CONST (= assignments with an operator in the C); "
         "div: divisions (distinct denominators: reciprocals that could replace them); "
         "C: bytes of agent_1.c; gcc: gcc -std=c99 -O2 -Wall -Wextra -Werror -pedantic -c; "
-        "ns/call: in-process C loop, median of 7 rounds.",
+        "ns/call: in-process C loop (bench/cdriver.py), median over 15 rounds of the thread CPU "
+        "time per call (immune to other processes taking the core; wall medians in "
+        "results.json).",
         "forward is capped once build + C gen + gcc of one n exceeds the cap; larger n are not "
         "attempted.",
         *errors,
@@ -127,12 +129,12 @@ def table1(rows: list[Row], sym: list[SympyRow]) -> list[Table]:
                 "vs the taylor C",
                 ["n", "SymPy build [s]", "derive [s]", "lambdify [s]", "SymPy ops",
                  "SymPy us/call", "taylor build [s]", "taylor C ns/call", "SymPy/C per call",
-                 "max |SymPy - C|"], srows,
+                 "max abs(SymPy - C)"], srows,
                 ["SymPy runs in a subprocess killed at the cap (build = derivation + lambdify, "
                  "from process start); ops: sympy.count_ops after sympy.cse (lambdify's own "
                  "cse); us/call: Python call of the lambdified function with float arguments, "
-                 "median of 7 rounds.", "max |SymPy - C|: u and theta_hat_dot at the same "
-                 "input.", *sym_errors])
+                 "median over 15 rounds of the thread CPU time.",
+                 "max abs(SymPy - C): u and theta_hat_dot at the same input.", *sym_errors])
     return [t1a, t1b]
 
 
@@ -298,21 +300,16 @@ def plot(rows: list[Row], sym: list[SympyRow], path: Path) -> None:
                        [s.n for s in sym if s.status == "cap"])
     for name, (n_ns, ns, n_ops, ops, capped) in series.items():
         color, marker = styles[name]
-        label = name + (" (C)" if name != "SymPy" else " (lambdify, Python)")
+        cap = f"; cap from n={min(capped)}" if capped else ""
+        kind = "C" if name != "SymPy" else "lambdify, Python"
         if ns:
-            ax1.plot(n_ns, ns, marker=marker, color=color, label=label)
+            ax1.plot(n_ns, ns, marker=marker, color=color, label=f"{name} ({kind}{cap})")
         if ops:
-            ax2.plot(n_ops, ops, marker=marker, color=color, label=name)
-        if capped:
-            first = min(capped)
-            for ax, ys in ((ax1, ns), (ax2, ops)):
-                if ys:
-                    ax.annotate(f"{name}: cap from n={first}", xy=(first - 0.1, ys[-1]),
-                                color=color, fontsize=8, ha="left", va="bottom")
-    ax1.axhline(100, color="grey", lw=0.8, ls="--")
-    ax1.text(2, 110, "100 ns", color="grey", fontsize=8)
-    ax1.axhline(1500, color="grey", lw=0.8, ls=":")
-    ax1.text(2, 1650, "1.5 us", color="grey", fontsize=8)
+            ax2.plot(n_ops, ops, marker=marker, color=color, label=f"{name}{cap}")
+    for y, text, ls, x, ha in ((100, "100 ns", "--", 10.2, "right"),
+                               (1500, "1.5 us", ":", 1.8, "left")):
+        ax1.axhline(y, color="grey", lw=0.8, ls=ls)
+        ax1.text(x, y * 1.1, text, color="grey", fontsize=8, ha=ha)
     ax1.set_title("time per call of one agent's controller")
     ax1.set_ylabel("ns per call")
     ax2.set_title("scalar operations (after CSE)")
@@ -322,7 +319,9 @@ def plot(rows: list[Row], sym: list[SympyRow], path: Path) -> None:
         ax.set_xlabel("order n")
         ax.set_xticks(range(2, 11))
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left")
+        ax.set_xlim(1.7, 10.3)
+    ax1.legend(fontsize=8, loc="upper right")
+    ax2.legend(fontsize=8, loc="lower right")
     fig.suptitle("alpha-dot: taylor vs forward (CasADi, compiled C) vs SymPy baseline; "
                  "2-neighbour agent, d = 2", fontsize=10)
     fig.tight_layout()

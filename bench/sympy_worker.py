@@ -9,7 +9,7 @@ oracle, not a baseline), so it is built with ``evaluator=False`` and the baselin
 lambdify for scalar calls, which is what a researcher would use in a Python simulation.
 
 Prints one JSON object per line: ``derived`` (seconds), ``lambdified`` (seconds), ``timed``
-(ns per call per round, outputs at the base input).
+(thread CPU ns and wall ns per call per round, outputs at the base input).
 """
 
 from __future__ import annotations
@@ -87,13 +87,14 @@ def main(argv: list[str]) -> int:
             break
         iters *= 2
     iters = max(1, math.ceil(iters * spec["round_seconds"] / dt))
-    rounds = []
+    rounds, wall = [], []
     for _ in range(spec["rounds"]):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         for _ in range(iters):
             function(*values)
-        rounds.append(1e9 * (time.perf_counter() - t0) / iters)
-    emit(stage="timed", ns_rounds=rounds, iters=iters, outputs=base)
+        rounds.append(1e9 * (time.thread_time() - c0) / iters)
+        wall.append(1e9 * (time.perf_counter() - t0) / iters)
+    emit(stage="timed", ns_rounds=rounds, wall_rounds=wall, iters=iters, outputs=base)
     return 0
 
 

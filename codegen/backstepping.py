@@ -72,36 +72,42 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         """eq. (alpha1) / (alpha1undirected): -c_1 sum_k M_ik W_k s_k."""
         total = 0.0
         for k in used:
-            tr = scn.performance[k].transform(ops, edge_error(positions, k), time)
-            total = total + coefficient[k] * tr.W * tr.s
+            total = total + coefficient[k] * scn.performance[k].weighted_s(
+                ops, edge_error(positions, k), time)
         return -c[0] * total
 
     own = chains[0]
-    if used:
-        alpha = time_jet(method, alpha1, t, chains, n - 1)
-    else:
-        alpha = [ca.SX.zeros(d) for _ in range(n)]
-    alphas = [alpha]
-    zs: list[list[ca.SX]] = []  # zs[q-2] = jet of z_q
-    for q in range(2, n + 1):
-        length = n - q + 1  # derivatives of x_{i,q} the chain gives
-        z = [own[q - 1 + p] - alpha[p] for p in range(length)]  # eq. (zq)
-        zs.append(z)
-        if q == n:
-            break
-        nxt = [-c[q - 1] * z[p] + alpha[p + 1] for p in range(length)]  # eq. (alpha2)
-        if q >= 3:
-            nxt = [nxt[p] - zs[-2][p] for p in range(length)]  # eq. (alphaq)
-        alpha = nxt
-        alphas.append(alpha)
 
-    state = ca.reshape(x, d, n).T  # rows x_{i,1}..x_{i,n}
-    regressor = phi(scn.regressor, state, scn.parameters)  # nu x d
-    z_n = zs[-1][0]
-    u = -c[n - 1] * z_n + alpha[1] - ca.mtimes(regressor.T, theta_hat)  # eq. (u)
-    if n >= 3:
-        u = u - zs[-2][0]
-    theta_hat_dot = ca.DM(scn.adaptation) * ca.mtimes(regressor, z_n)  # eq. (adaptive)
+    def recursion(alpha: list) -> tuple[list, list, ca.SX, ca.SX]:
+        """alpha_2..alpha_{n-1} jets (eqs. alpha2, alphaq), z_2..z_n, u (eq. u) and the
+        adaptive law (eq. adaptive) from alpha_1's jet."""
+        alphas = [alpha]
+        zs: list[list[ca.SX]] = []  # zs[q-2] = jet of z_q
+        for q in range(2, n + 1):
+            length = n - q + 1  # derivatives of x_{i,q} the chain gives
+            z = [own[q - 1 + p] - alpha[p] for p in range(length)]  # eq. (zq)
+            zs.append(z)
+            if q == n:
+                break
+            nxt = [-c[q - 1] * z[p] + alpha[p + 1] for p in range(length)]  # eq. (alpha2)
+            if q >= 3:
+                nxt = [nxt[p] - zs[-2][p] for p in range(length)]  # eq. (alphaq)
+            alpha = nxt
+            alphas.append(alpha)
+        state = ca.reshape(x, d, n).T  # rows x_{i,1}..x_{i,n}
+        regressor = phi(scn.regressor, state, scn.parameters)  # nu x d
+        z_n = zs[-1][0]
+        u = -c[n - 1] * z_n + alpha[1] - ca.mtimes(regressor.T, theta_hat)  # eq. (u)
+        if n >= 3:
+            u = u - zs[-2][0]
+        theta_hat_dot = ca.DM(scn.adaptation) * ca.mtimes(regressor, z_n)  # eq. (adaptive)
+        return alphas, zs, u, theta_hat_dot
+
+    if used:
+        alpha1_jet = time_jet(method, alpha1, t, chains, n - 1)
+    else:
+        alpha1_jet = [ca.SX.zeros(d) for _ in range(n)]
+    alphas, zs, u, theta_hat_dot = recursion(alpha1_jet)
 
     margin = ca.SX(float("inf"))
     per_edge: dict[str, list[ca.SX]] = {"s": [], "zeta": [], "W": [], "D": []}
@@ -113,7 +119,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         per_edge["zeta"].append(tr.zeta)
         per_edge["W"].append(tr.W)
         per_edge["D"].append(-tr.J * perf.beta_dot(CASADI, t) * tr.zeta)  # D = J diag(-beta') zeta
-        zeta = perf.zeta_robust(CASADI, e, t)
+        zeta = perf.P.P_inv_saturating(tr.eta, e) * tr.inv_beta
         for a in range(d):
             pair = _nan_min(zeta[a] + perf.delta_lower, perf.delta_upper - zeta[a])
             margin = pair if margin.is_constant() else _nan_min(margin, pair)

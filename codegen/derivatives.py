@@ -21,7 +21,7 @@ from typing import Any
 
 import casadi as ca
 
-from .performance import CASADI
+from .performance import CASADI, casadi_inverse_cube, casadi_reciprocal
 
 METHODS = ("taylor", "forward")
 
@@ -56,7 +56,8 @@ class Series:
         return Series([-a for a in self.c])
 
     def __sub__(self, other: Any) -> Series:
-        return self + (-self._lift(other))
+        o = self._lift(other)
+        return Series([a - b for a, b in zip(self.c, o.c, strict=True)])
 
     def __rsub__(self, other: Any) -> Series:
         return self._lift(other) - self
@@ -64,6 +65,8 @@ class Series:
     def __mul__(self, other: Any) -> Series:
         if not isinstance(other, Series):
             return Series([a * other for a in self.c])
+        if other is self:
+            return Series(_square(self.c))
         a, b = self.c, other.c
         return Series([_dot(a[: p + 1], b[p::-1]) for p in range(len(a))])
 
@@ -73,9 +76,10 @@ class Series:
         if not isinstance(other, Series):
             return Series([a / other for a in self.c])
         a, b = self.c, other.c
+        inv = casadi_reciprocal(b[0])  # one division; every coefficient multiplies by it
         q: list[Any] = []
         for p in range(len(a)):
-            q.append((a[p] - _dot(b[1: p + 1], q[::-1])) / b[0])
+            q.append((a[p] - _dot(b[1: p + 1], q[::-1])) * inv)
         return Series(q)
 
     def __rtruediv__(self, other: Any) -> Series:
@@ -86,36 +90,84 @@ class Series:
         return [math.factorial(p) * c for p, c in enumerate(self.c)]
 
 
+def _is_zero(c: Any) -> bool:
+    return (c == 0.0) if isinstance(c, float) else bool(c.is_zero())
+
+
 def _dot(a: Sequence[Any], b: Sequence[Any]) -> Any:
-    total: Any = 0.0
-    for x, y in zip(a, b, strict=False):
-        total = total + x * y
+    """sum a_i b_i, added pairwise (short dependency chains in the generated C)."""
+    terms = [x * y for x, y in zip(a, b, strict=False)]
+    if not terms:
+        return 0.0
+    while len(terms) > 1:
+        terms = [terms[i] + terms[i + 1] if i + 1 < len(terms) else terms[i]
+                 for i in range(0, len(terms), 2)]
+    return terms[0]
+
+
+def _symmetric(a: Sequence[Any], p: int, start: int) -> Any:
+    """sum over i + j = p, start <= i, j of a_i a_j, each product formed once."""
+    pairs = _dot(a[start:(p + 1) // 2], a[p - start:p // 2:-1])
+    total = 2 * pairs if (p + 1) // 2 > start else 0.0
+    if p % 2 == 0 and p // 2 >= start:
+        total = total + a[p // 2] * a[p // 2]
     return total
+
+
+def _square(a: Sequence[Any]) -> list[Any]:
+    """Coefficients of a(tau)^2: about half the products of a general Cauchy product."""
+    return [_symmetric(a, p, 0) for p in range(len(a))]
 
 
 def _sqrt(s: Series) -> Series:
     r = [ca.sqrt(s.c[0])]
+    half_inv = 0.5 * casadi_reciprocal(r[0])  # shares 1/r_0 with a following reciprocal
     for p in range(1, len(s.c)):
-        r.append((s.c[p] - _dot(r[1:p], r[p - 1: 0: -1])) / (2 * r[0]))
+        r.append((s.c[p] - _symmetric(r, p, 1)) * half_inv)
     return Series(r)
 
 
 def _exp(s: Series) -> Series:
     e = [ca.exp(s.c[0])]
+    if all(_is_zero(c) for c in s.c[2:]):
+        # exp(a_0 + a_1 tau) (beta's exponent): e_p = e_{p-1} a_1 / p exactly
+        for p in range(1, len(s.c)):
+            e.append(e[-1] * (s.c[1] * (1.0 / p)))
+        return Series(e)
     for p in range(1, len(s.c)):
-        e.append(_dot([i * s.c[i] for i in range(1, p + 1)], e[p - 1:: -1]) / p)
+        e.append(_dot([i * s.c[i] for i in range(1, p + 1)], e[p - 1:: -1]) * (1.0 / p))
     return Series(e)
 
 
 def _atan(s: Series) -> Series:
-    h = 1 / (1 + s * s)  # d atan(a)/da along the series
+    h = _recip(1 + s * s)  # d atan(a)/da along the series
     f = [ca.atan(s.c[0])]
     for p in range(1, len(s.c)):
-        f.append(_dot([i * s.c[i] for i in range(1, p + 1)], h.c[p - 1:: -1]) / p)
+        f.append(_dot([i * s.c[i] for i in range(1, p + 1)], h.c[p - 1:: -1]) * (1.0 / p))
     return Series(f)
 
 
-SERIES = SimpleNamespace(name="taylor", sqrt=_sqrt, exp=_exp, atan=_atan)
+def _recip(s: Series) -> Series:
+    return 1.0 / s
+
+
+def _inverse_cube(s: Series) -> Series:
+    """a^-3 by the power recursion p a_0 b_p = sum_j ((rho + 1) j - p) a_j b_{p-j}, rho = -3:
+    one pass instead of a reciprocal, a square and a product."""
+    a = s.c
+    inv0, b0 = casadi_inverse_cube(a[0])
+    weighted = [j * a[j] for j in range(len(a))]  # j a_j
+    b = [b0]
+    for p in range(1, len(a)):
+        # sum_j (-2 j - p) a_j b_{p-j} = -2 sum_j j a_j b_{p-j} - p sum_j a_j b_{p-j}
+        s1 = _dot(weighted[1: p + 1], b[p - 1:: -1])
+        s2 = _dot(a[1: p + 1], b[p - 1:: -1])
+        b.append((-2.0 * s1 - p * s2) * (inv0 * (1.0 / p)))
+    return Series(b)
+
+
+SERIES = SimpleNamespace(name="taylor", sqrt=_sqrt, exp=_exp, atan=_atan, recip=_recip,
+                         inverse_cube=_inverse_cube)
 
 
 def _chain_variables(chains: Sequence[Sequence[ca.SX]]) -> tuple[ca.SX, ca.SX]:
@@ -139,7 +191,7 @@ def _taylor(f: JetFunction, t: ca.SX, chains: Sequence[Sequence[ca.SX]], order: 
             ) -> list[ca.SX]:
     zero = ca.SX.zeros(chains[0][0].shape)
     tau = Series([t, 1.0] + [0.0] * (order - 1))
-    positions = [Series([c[p] / math.factorial(p) if p < len(c) else zero
+    positions = [Series([c[p] * (1.0 / math.factorial(p)) if p < len(c) else zero
                          for p in range(order + 1)]) for c in chains]
     return f(SERIES, tau, positions).derivatives()
 

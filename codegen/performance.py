@@ -15,13 +15,28 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+
+def casadi_reciprocal(x: Any) -> Any:
+    """1/x as a value that products keep: CasADi rewrites a * (1/x) into a / x, which would
+    turn one shared division into one per use; 0.5 * (2/x) is the same number (power-of-two
+    scalings are exact) and stays a multiplication."""
+    return 0.5 * (2 / x)
+
+
+def casadi_inverse_cube(x: Any) -> tuple[Any, Any]:
+    """(1/x, 1/x^3) with one division."""
+    inv = casadi_reciprocal(x)
+    return inv, inv * inv * inv
+
+
 NUMPY = SimpleNamespace(
     name="numpy", sqrt=np.sqrt, atan=np.arctan, tan=np.tan, exp=np.exp, tanh=np.tanh,
-    fabs=np.abs, sign=np.sign,
+    fabs=np.abs, sign=np.sign, recip=lambda x: 1 / x, inverse_cube=lambda x: x ** -3.0,
 )
 CASADI = SimpleNamespace(
     name="casadi", sqrt=ca.sqrt, atan=ca.atan, tan=ca.tan, exp=ca.exp, tanh=ca.tanh,
-    fabs=ca.fabs, sign=ca.sign,
+    fabs=ca.fabs, sign=ca.sign, recip=casadi_reciprocal,
+    inverse_cube=lambda x: casadi_inverse_cube(x)[1],
 )
 
 
@@ -40,27 +55,40 @@ class PerformanceFunction:
 
     def P_inv(self, ops: Any, e: Any) -> Any:
         """eta = P^{-1}(e) (eq. zeta)."""
-        if self.name == "sqrt":
-            return e / ops.sqrt(1 + e * e)
-        return ops.atan(e)
-
-    def P_inv_robust(self, ops: Any, e: Any) -> Any:
-        """P^{-1}(e) that stays exact in sign and saturates for huge or infinite e.
-
-        e/sqrt(1+e^2) returns 0 at e = 1e300 (e^2 overflows); sign(e)/sqrt(1 + 1/e^2)
-        returns 1 there and at +-inf, 0 at 0, NaN at NaN, and is a few ulp accurate (no
-        cancellation). Used for the ``margin`` output only, never differentiated.
-        """
-        if self.name == "sqrt":
-            return ops.sign(e) / ops.sqrt(1 + 1 / (e * e))
-        return ops.atan(e)
+        return self.inverse_and_slope(ops, e)[0]
 
     def xi(self, ops: Any, e: Any) -> Any:
         """xi = d eta / d e~ (eq. ds)."""
+        return self.inverse_and_slope(ops, e)[1]
+
+    def inverse_and_slope(self, ops: Any, e: Any) -> tuple[Any, Any]:
+        """(eta, xi) sharing one reciprocal: sqrt: r = 1/sqrt(1+e^2), eta = e r, xi = r^3;
+        tan: r = 1/(1+e^2), eta = atan(e), xi = r."""
         if self.name == "sqrt":
-            one_plus = 1 + e * e
-            return 1 / (one_plus * ops.sqrt(one_plus))
-        return 1 / (1 + e * e)
+            r = ops.recip(ops.sqrt(1 + e * e))
+            return e * r, r * r * r
+        return ops.atan(e), ops.recip(1 + e * e)
+
+    def inverse_times_slope(self, ops: Any, e: Any) -> tuple[Any, Any]:
+        """(eta, eta xi) with the fewest series products: sqrt: r^2 = 1/(1+e^2), eta = e r,
+        eta xi = e r^4 = e (r^2)^2."""
+        if self.name == "sqrt":
+            r2 = ops.recip(1 + e * e)
+            return e * ops.sqrt(r2), e * (r2 * r2)
+        eta = ops.atan(e)
+        return eta, eta * ops.recip(1 + e * e)
+
+    def P_inv_saturating(self, eta: Any, e: Any) -> Any:
+        """eta of :meth:`inverse_and_slope`, corrected where it breaks down (CasADi only).
+
+        Beyond |e| ~ 1e154 (1e19 in float) e^2 overflows and e/sqrt(1+e^2) gives 0 (NaN at
+        +-inf); for |e| > 1e18 the exact value is sign(e) to double precision, and 1e18 is
+        inside the float range too. NaN stays NaN. For the ``margin`` output, which must stay
+        <= 0 outside the bounds whatever the input; never differentiated.
+        """
+        if self.name == "sqrt":
+            return ca.if_else(ca.fabs(e) < 1e18, eta, ca.sign(e))
+        return eta
 
 
 FUNCTIONS = {
@@ -125,19 +153,34 @@ class EdgePerformance:
                              self.P.P(NUMPY, np.minimum(self.delta_upper * beta, iota)))
         return lower, upper
 
-    def transform(self, ops: Any, e: Any, t: Any) -> SimpleNamespace:
-        """eta, zeta, s (eqs. s, zeta) and mu, xi, J, W (eq. ds) of edge error e at time t."""
-        beta = self.beta(ops, t)
+    def weighted_s(self, ops: Any, e: Any, t: Any) -> Any:
+        """W s of eq. (alpha1) in the form cheapest on Taylor series (one series division):
+        W s = eta xi / beta^2 (dl du + zeta^2) / q^3 with q = (dl + zeta)(du - zeta)
+        = dl du + (du - dl) zeta - zeta^2, since s = zeta / q, mu = (dl du + zeta^2) / q^2,
+        J = mu / beta and zeta = eta / beta."""
         dl, du = self.delta_lower, self.delta_upper
-        eta = self.P.P_inv(ops, e)
-        zeta = eta / beta
-        lo, hi = dl + zeta, du - zeta
-        s = zeta / (lo * hi)  # eq. (s)
-        mu = (dl * du + zeta * zeta) / (lo * lo * hi * hi)
-        xi = self.P.xi(ops, e)
-        J = mu / beta
-        return SimpleNamespace(beta=beta, eta=eta, zeta=zeta, s=s, mu=mu, xi=xi, J=J, W=J * xi)
+        inv_beta = ops.recip(self.beta(ops, t))
+        eta, eta_xi = self.P.inverse_times_slope(ops, e)
+        zeta = eta * inv_beta
+        zeta2 = zeta * zeta
+        q = dl * du + (du - dl) * zeta - zeta2
+        q2 = q * q
+        return (eta_xi * (inv_beta * inv_beta)) * (dl * du + zeta2) / (q2 * q)
 
-    def zeta_robust(self, ops: Any, e: Any, t: Any) -> Any:
-        """zeta for the margin output: saturating P^{-1}, NaN in, NaN out."""
-        return self.P.P_inv_robust(ops, e) / self.beta(ops, t)
+    def transform(self, ops: Any, e: Any, t: Any) -> SimpleNamespace:
+        """eta, zeta, s (eqs. s, zeta) and mu, xi, J, W (eq. ds) of edge error e at time t.
+
+        Written with one reciprocal of beta and one of (delta_lower + zeta)(delta_upper - zeta)
+        so that the generated code divides twice per edge and axis (plus once per beta).
+        """
+        beta = self.beta(ops, t)
+        inv_beta = ops.recip(beta)
+        dl, du = self.delta_lower, self.delta_upper
+        eta, xi = self.P.inverse_and_slope(ops, e)
+        zeta = eta * inv_beta
+        inv_q = ops.recip((dl + zeta) * (du - zeta))
+        s = zeta * inv_q  # eq. (s)
+        mu = (dl * du + zeta * zeta) * (inv_q * inv_q)
+        J = mu * inv_beta
+        return SimpleNamespace(beta=beta, inv_beta=inv_beta, eta=eta, zeta=zeta, s=s, mu=mu,
+                               xi=xi, J=J, W=J * xi)

@@ -309,6 +309,33 @@ def test_last_step_closes_the_loop(kind: str, order: int, regressor: str) -> Non
             assert theta_dot.shape == (0,)
 
 
+@pytest.mark.parametrize("order", [4, 5])
+def test_backstepping_chain_of_an_agent_without_edges(order: int) -> None:
+    """Root of a directed tree (alpha_1 = 0): cheap to build for n = 4, 5, so every step
+    z_q' = -c_q z_q - z_{q-1} + z_{q+1} (3 <= q <= n-1) and the last step are exercised."""
+    oracle = oracle_agent(1, [], [], order=order, dim=1, directed=True, gains=GAINS[:order],
+                          regressor="friction", adaptation=(0.7,))
+    traj = Trajectory((1,), order, 1, {1: [0.2]}, seed=3, scale=0.5)
+    theta_hat = np.array([0.4])
+
+    def evaluate(t: float):
+        return oracle.evaluate(t, traj.state(1, t), [], theta_hat)
+
+    for t in TIMES:
+        values = evaluate(t)
+        z = values.z[0]  # z_2 .. z_n
+        assert np.all(np.abs(z) > 1e-3)
+        dz = central_difference(lambda s: evaluate(s).z[0], t)
+        for q in range(2, order):
+            expected = -GAINS[q - 1] * z[q - 2] + z[q - 1] - (z[q - 3] if q >= 3 else 0.0)
+            assert dz[q - 2] == pytest.approx(expected, rel=1e-8, abs=1e-9)
+        v = traj.derivative(1, 0, 1, t)
+        phi_theta = -(math.tanh(10.0 * v) - math.tanh(100.0 * v)) * theta_hat[0]
+        xn_dot = traj.derivative(1, 0, order, t)
+        expected = -GAINS[order - 1] * z[-1] - z[-2] + (xn_dot - values.u[0] - phi_theta)
+        assert dz[-1] == pytest.approx(expected, rel=1e-8, abs=1e-9)
+
+
 # ----------------------------------------------------------------------------- misc
 
 
