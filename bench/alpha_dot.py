@@ -14,7 +14,9 @@ Per (method, n):
 * C bytes: size of agent_1.c;
 * gcc: ``gcc -std=c99 -O2 -Wall -Wextra -Werror -pedantic -c agent_1.c`` (the export's CFLAGS);
 * ns/call: :mod:`bench.cdriver`, median over the rounds of the thread CPU time per call
-  (the wall-clock median is kept in results.json).
+  (the wall-clock median is kept in results.json);
+* taylor only, diagnostic: ns/call of the same C compiled with ``-march=native
+  -ffp-contract=fast`` added (this CPU's instruction set, FMA contraction allowed).
 
 forward: once build + C gen + gcc exceeds the cap (gcc runs with the remaining time as a hard
 timeout) that n and every larger one are "cap". SymPy: n <= 5, each n in a subprocess killed
@@ -46,6 +48,7 @@ from .scenarios import pentagon_order
 AGENT = 1
 T0 = 0.1
 EXCLUDED = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST}
+NATIVE_FLAGS = ("-march=native", "-ffp-contract=fast")  # diagnostic column (taylor only)
 GROUPS = {
     "add/sub/mul/neg/sq": {ca.OP_ADD, ca.OP_SUB, ca.OP_MUL, ca.OP_NEG, ca.OP_SQ, ca.OP_TWICE},
     "div/inv": {ca.OP_DIV, ca.OP_INV},
@@ -71,6 +74,7 @@ class Row:
     wall_rounds: tuple = ()
     c_vs_casadi: float | None = None  # max |C - CasADi VM| over the outputs at the base input
     outputs: tuple = ()  # C outputs at the base input: u, theta_hat_dot, margin
+    ns_native: float | None = None  # diagnostic: compiled with NATIVE_FLAGS added
 
     @property
     def total_s(self) -> float:
@@ -138,7 +142,7 @@ def _casadi_outputs(function: ca.Function, inp: dict) -> np.ndarray:
 
 
 def measure(method: str, n: int, folder: Path, cap_s: float, rounds: int,
-            round_seconds: float) -> Row:
+            round_seconds: float, native: bool = False) -> Row:
     row = Row(method, n)
     scn = pentagon_order(n)
     start = time.perf_counter()
@@ -186,6 +190,14 @@ def measure(method: str, n: int, folder: Path, cap_s: float, rounds: int,
     margin = float(c_out[-1])
     if not margin > 0:
         row.status = f"error: base input outside the funnel (margin {margin:g})"
+    if native:  # diagnostic: the same C for this CPU, with FMA contraction allowed
+        obj = folder / f"{name}_native.o"
+        subprocess.run(["gcc", *export.CFLAGS.split(), *NATIVE_FLAGS, "-c", f"{name}.c", "-o",
+                        obj.name], cwd=folder, check=True, capture_output=True)
+        native_timing = time_agent(folder, name, obj, inp["t"], inp["x"], inp["x_nbr"],
+                                   inp["theta_hat"], (scn.dim, scn.nu, 1), rounds=rounds,
+                                   round_seconds=round_seconds)
+        row.ns_native = native_timing.ns
     return row
 
 
@@ -284,7 +296,8 @@ def run(out: Path, orders: range, cap_s: float, sympy_cap_s: float, sympy_max: i
                 progress(f"table 1: {method} n={n}: cap (a smaller n exceeded {cap_s:g} s)")
                 continue
             try:
-                row = measure(method, n, work / f"{method}_n{n}", cap_s, rounds, round_seconds)
+                row = measure(method, n, work / f"{method}_n{n}", cap_s, rounds, round_seconds,
+                              native=method == "taylor")
             except Exception as exc:  # noqa: BLE001 -- report and go on
                 row = Row(method, n, status=f"error: {type(exc).__name__}: {exc}"[:240])
             rows.append(row)

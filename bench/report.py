@@ -77,7 +77,7 @@ def table1(rows: list[Row], sym: list[SympyRow]) -> list[Table]:
     head = ["n"]
     for m in ("taylor", "forward"):
         head += [f"{m} build [ms]", f"{m} ops", f"{m} C [kB]", f"{m} gcc [s]", f"{m} ns/call"]
-    head += ["taylor div (distinct)", "fwd/taylor per call"]
+    head += ["taylor div (distinct)", "fwd/taylor per call", "taylor ns/call native+FMA"]
     out_rows = []
     for n in orders:
         cells = [str(n)]
@@ -96,6 +96,7 @@ def table1(rows: list[Row], sym: list[SympyRow]) -> list[Table]:
         cells.append(f"{g['div/inv']} ({g['distinct denominators']})" if g else "-")
         ratio = f.ns / t.ns if t and f and t.ns and f.ns else None
         cells.append(_f(ratio, ".1f") if ratio else ("cap" if f and f.status == "cap" else "-"))
+        cells.append(_ns(t.ns_native) if t else "-")
         out_rows.append(cells)
     errors = [f"{r.method} n={r.n}: {r.status}" for r in rows if r.status.startswith("error")]
     notes = [
@@ -108,6 +109,8 @@ def table1(rows: list[Row], sym: list[SympyRow]) -> list[Table]:
         "results.json).",
         "forward is capped once build + C gen + gcc of one n exceeds the cap; larger n are not "
         "attempted.",
+        "taylor ns/call native+FMA (diagnostic, not used by the targets): the same agent_1.c "
+        "compiled with -march=native -ffp-contract=fast added.",
         *errors,
     ]
     t1a = Table("Table 1a: one agent (2 neighbours, d = 2, sqrt, friction) vs order n: "

@@ -50,7 +50,10 @@ class Series:
         o = self._lift(other)
         return Series([a + b for a, b in zip(self.c, o.c, strict=True)])
 
-    __radd__ = __add__
+    def __radd__(self, other: Any) -> Series:
+        # other + self, operands in that order: the value-level expressions then match the
+        # plain CasADi ones exactly and CSE shares them
+        return self._lift(other) + self
 
     def __neg__(self) -> Series:
         return Series([-a for a in self.c])
@@ -70,7 +73,8 @@ class Series:
         a, b = self.c, other.c
         return Series([_dot(a[: p + 1], b[p::-1]) for p in range(len(a))])
 
-    __rmul__ = __mul__
+    def __rmul__(self, other: Any) -> Series:
+        return Series([other * a for a in self.c])  # scalar * series, in that order
 
     def __truediv__(self, other: Any) -> Series:
         if not isinstance(other, Series):

@@ -62,21 +62,20 @@ class PerformanceFunction:
         return self.inverse_and_slope(ops, e)[1]
 
     def inverse_and_slope(self, ops: Any, e: Any) -> tuple[Any, Any]:
-        """(eta, xi) sharing one reciprocal: sqrt: r = 1/sqrt(1+e^2), eta = e r, xi = r^3;
-        tan: r = 1/(1+e^2), eta = atan(e), xi = r."""
-        if self.name == "sqrt":
-            r = ops.recip(ops.sqrt(1 + e * e))
-            return e * r, r * r * r
-        return ops.atan(e), ops.recip(1 + e * e)
+        """(eta, xi) from one reciprocal: sqrt: r^2 = 1/(1+e^2), eta = e r, xi = r^3;
+        tan: eta = atan(e), xi = 1/(1+e^2)."""
+        eta, r2 = self._inverse_parts(ops, e)
+        return eta, (r2 * ops.sqrt(r2) if self.name == "sqrt" else r2)
 
     def inverse_times_slope(self, ops: Any, e: Any) -> tuple[Any, Any]:
-        """(eta, eta xi) with the fewest series products: sqrt: r^2 = 1/(1+e^2), eta = e r,
-        eta xi = e r^4 = e (r^2)^2."""
-        if self.name == "sqrt":
-            r2 = ops.recip(1 + e * e)
-            return e * ops.sqrt(r2), e * (r2 * r2)
-        eta = ops.atan(e)
-        return eta, eta * ops.recip(1 + e * e)
+        """(eta, eta xi) with the fewest series products: sqrt: eta xi = e r^4 = e (r^2)^2."""
+        eta, r2 = self._inverse_parts(ops, e)
+        return eta, (e * (r2 * r2) if self.name == "sqrt" else eta * r2)
+
+    def _inverse_parts(self, ops: Any, e: Any) -> tuple[Any, Any]:
+        """(eta, 1/(1+e^2)), written identically for every caller so that CSE shares them."""
+        r2 = ops.recip(1 + e * e)
+        return (e * ops.sqrt(r2) if self.name == "sqrt" else ops.atan(e)), r2
 
     def P_inv_saturating(self, eta: Any, e: Any) -> Any:
         """eta of :meth:`inverse_and_slope`, corrected where it breaks down (CasADi only).

@@ -16,7 +16,7 @@
  *                               delta_upper - zeta): > 0 inside every bound, <= 0 when
  *                               one is violated, NaN for NaN input, +inf with no edge
  * Work arrays (no heap is used; the caller provides these, sizes also as macros):
- *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 77 casadi_real;  mem: pass 0.
+ *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 75 casadi_real;  mem: pass 0.
  *   (CasADi's declared sizes: this code keeps its temporaries in stack locals and never touches iw or w)
  */
 #ifndef EDGEFORM_AGENT_2_H
