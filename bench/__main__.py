@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         progress(f"table 1: orders 2..{args.max_order}, taylor then forward (cap {args.cap:g} s)"
                  f", then SymPy n <= {args.sympy_max} (cap {args.sympy_cap:g} s per n)")
         rows, sym = alpha_dot.run(OUT, range(2, args.max_order + 1), args.cap, args.sympy_cap,
-                                  args.sympy_max, rounds=15, round_seconds=0.02,
+                                  args.sympy_max, rounds=3, round_seconds=0.02, passes=5,
                                   with_sympy=not args.no_sympy)
         results["table1"] = alpha_dot.as_dict(rows, sym)
         results["load_after_table1"] = load_text()

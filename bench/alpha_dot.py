@@ -13,8 +13,9 @@ Per (method, n):
   sign, ...: one assignment with an operator in the generated C);
 * C bytes: size of agent_1.c;
 * gcc: ``gcc -std=c99 -O2 -Wall -Wextra -Werror -pedantic -c agent_1.c`` (the export's CFLAGS);
-* ns/call: :mod:`bench.cdriver`, median over the rounds of the thread CPU time per call
-  (the wall-clock median is kept in results.json);
+* ns/call: :mod:`bench.cdriver`, all drivers run round-robin (5 passes of 3 rounds of
+  20 ms), median of each one's 15 pooled rounds of thread CPU time per call (the wall-clock
+  median is kept in results.json);
 * taylor only, diagnostic: ns/call of the same C compiled with ``-march=native
   -ffp-contract=fast`` added (this CPU's instruction set, FMA contraction allowed).
 
@@ -41,7 +42,7 @@ import numpy as np
 from codegen import export
 from codegen.backstepping import build_agent
 
-from .cdriver import time_agent
+from .cdriver import build_driver, time_interleaved
 from .common import ROOT, median, progress
 from .scenarios import pentagon_order
 
@@ -75,6 +76,9 @@ class Row:
     c_vs_casadi: float | None = None  # max |C - CasADi VM| over the outputs at the base input
     outputs: tuple = ()  # C outputs at the base input: u, theta_hat_dot, margin
     ns_native: float | None = None  # diagnostic: compiled with NATIVE_FLAGS added
+    exe: str = ""  # timing driver
+    exe_native: str = ""
+    reference: tuple = ()  # CasADi VM outputs at the base input
 
     @property
     def total_s(self) -> float:
@@ -178,27 +182,40 @@ def measure(method: str, n: int, folder: Path, cap_s: float, rounds: int,
         row.status = f"error: gcc: {proc.stderr.strip()[:200]}"
         return row
     inp = base_input(n, ctrl.neighbours)
-    timing = time_agent(folder, name, folder / f"{name}.o", inp["t"], inp["x"], inp["x_nbr"],
-                        inp["theta_hat"], (scn.dim, scn.nu, 1), rounds=rounds,
-                        round_seconds=round_seconds)
-    row.ns, row.ns_rounds = timing.ns, timing.ns_rounds
-    row.ns_wall, row.wall_rounds = timing.ns_wall, timing.wall_rounds
-    reference = _casadi_outputs(f, inp)
-    c_out = np.asarray(timing.base_outputs)
-    row.c_vs_casadi = float(np.max(np.abs(c_out - reference)))
-    row.outputs = tuple(float(v) for v in c_out)
-    margin = float(c_out[-1])
-    if not margin > 0:
-        row.status = f"error: base input outside the funnel (margin {margin:g})"
+    args = (inp["t"], inp["x"], inp["x_nbr"], inp["theta_hat"], (scn.dim, scn.nu, 1), rounds,
+            round_seconds)
+    row.exe = str(build_driver(folder, name, folder / f"{name}.o", *args))
+    row.reference = tuple(float(v) for v in _casadi_outputs(f, inp))
     if native:  # diagnostic: the same C for this CPU, with FMA contraction allowed
         obj = folder / f"{name}_native.o"
         subprocess.run(["gcc", *export.CFLAGS.split(), *NATIVE_FLAGS, "-c", f"{name}.c", "-o",
                         obj.name], cwd=folder, check=True, capture_output=True)
-        native_timing = time_agent(folder, name, obj, inp["t"], inp["x"], inp["x_nbr"],
-                                   inp["theta_hat"], (scn.dim, scn.nu, 1), rounds=rounds,
-                                   round_seconds=round_seconds)
-        row.ns_native = native_timing.ns
+        row.exe_native = str(build_driver(folder, name, obj, *args, exe_name="driver_native"))
     return row
+
+
+def time_rows(rows: list[Row], passes: int) -> None:
+    """Per-call timings of every compiled row (and its native variant), interleaved."""
+    exes: list[tuple[Row, str]] = []
+    for r in rows:
+        if r.status == "ok" and r.exe:
+            exes.append((r, "ns"))
+            if r.exe_native:
+                exes.append((r, "ns_native"))
+    timings = time_interleaved([Path(r.exe if kind == "ns" else r.exe_native)
+                                for r, kind in exes], passes)
+    for (r, kind), timing in zip(exes, timings, strict=True):
+        if kind == "ns_native":
+            r.ns_native = timing.ns
+            continue
+        r.ns, r.ns_rounds = timing.ns, timing.ns_rounds
+        r.ns_wall, r.wall_rounds = timing.ns_wall, timing.wall_rounds
+        c_out = np.asarray(timing.base_outputs)
+        r.c_vs_casadi = float(np.max(np.abs(c_out - np.asarray(r.reference))))
+        r.outputs = tuple(float(v) for v in c_out)
+        margin = float(c_out[-1])
+        if not margin > 0:
+            r.status = f"error: base input outside the funnel (margin {margin:g})"
 
 
 def _oracle_spec(n: int, rounds: int, round_seconds: float) -> dict:
@@ -284,8 +301,9 @@ def measure_sympy(n: int, folder: Path, cap_s: float, rounds: int, round_seconds
 
 
 def run(out: Path, orders: range, cap_s: float, sympy_cap_s: float, sympy_max: int,
-        rounds: int, round_seconds: float, with_sympy: bool = True
-        ) -> tuple[list[Row], list[SympyRow]]:
+        rounds: int, round_seconds: float, with_sympy: bool = True, passes: int = 5,
+        sympy_rounds: int = 15) -> tuple[list[Row], list[SympyRow]]:
+    """rounds: per driver invocation; passes: interleaved invocations (rounds x passes pooled)."""
     rows: list[Row] = []
     work = out / "alpha_dot"
     for method in ("taylor", "forward"):
@@ -310,8 +328,16 @@ def run(out: Path, orders: range, cap_s: float, sympy_cap_s: float, sympy_max: i
                 progress(f"table 1: {method} n={n}: {row.status}")
             else:
                 progress(f"table 1: {method} n={n}: build {row.build_s * 1e3:.0f} ms, "
-                         f"{row.ops} ops, C {row.c_bytes / 1e3:.0f} kB, gcc {row.compile_s:.2f} s, "
-                         f"{row.ns:.0f} ns/call (C vs CasADi {row.c_vs_casadi:.1e})")
+                         f"{row.ops} ops, C {row.c_bytes / 1e3:.0f} kB, gcc {row.compile_s:.2f} s")
+    n_exe = sum(1 + bool(r.exe_native) for r in rows if r.status == "ok")
+    progress(f"table 1: timing {n_exe} compiled drivers, {passes} interleaved passes of "
+             f"{rounds} rounds x {round_seconds * 1e3:.0f} ms each ...")
+    time_rows(rows, passes)
+    for r in rows:
+        if r.ns is not None:
+            native = f", native+FMA {r.ns_native:.0f} ns" if r.ns_native else ""
+            progress(f"table 1: {r.method} n={r.n}: {r.ns:.0f} ns/call (wall {r.ns_wall:.0f})"
+                     f"{native}; C vs CasADi VM {r.c_vs_casadi:.1e}")
     sym_rows: list[SympyRow] = []
     if not with_sympy:
         return rows, sym_rows
@@ -327,7 +353,7 @@ def run(out: Path, orders: range, cap_s: float, sympy_cap_s: float, sympy_max: i
         t = taylor.get(n)
         ref = np.asarray(t.outputs) if t is not None and t.outputs else None
         progress(f"table 1: sympy n={n}: deriving in a subprocess (cap {sympy_cap_s:g} s) ...")
-        row = measure_sympy(n, work, sympy_cap_s, rounds, max(round_seconds, 0.1), ref)
+        row = measure_sympy(n, work, sympy_cap_s, sympy_rounds, max(round_seconds, 0.1), ref)
         sym_rows.append(row)
         if row.status == "cap":
             capped = True

@@ -9,8 +9,9 @@ The driver calls ``agent_<i>(arg, res, iw, w, 0)`` of a separately compiled obje
 the call cannot be inlined or hoisted) in a tight loop. Every iteration changes t and x[0]
 by a few 1e-9 (inside the funnel) and adds u[0] to a sink that is printed at the end, so no
 iteration can be skipped. It calibrates the iteration count to ``round_seconds`` per round and
-prints the ns per call of every round; the caller takes the median. The quoted time therefore
-includes the loop's own work (two stores, one add: ~1 ns).
+prints the ns per call of every round. :func:`time_interleaved` runs all drivers round-robin
+(several passes of a few rounds each) and takes the median of each driver's pooled rounds.
+The quoted time includes the loop's own work (two stores, one add: ~1 ns).
 """
 
 from __future__ import annotations
@@ -114,15 +115,19 @@ def driver_source(fname: str, t0: float, x: list[float], x_nbr: list[float],
     ])
 
 
-def time_agent(folder: Path, fname: str, agent_object: Path, t0: float, x: list[float],
-               x_nbr: list[float], theta_hat: list[float], n_out: tuple[int, int, int],
-               rounds: int = 15, round_seconds: float = 0.02, timeout: float = 120.0
-               ) -> CallTiming:
-    """Compile the driver against ``agent_object`` (``fname.h`` in ``folder``), run it."""
-    src = folder / "driver.c"
+def build_driver(folder: Path, fname: str, agent_object: Path, t0: float, x: list[float],
+                 x_nbr: list[float], theta_hat: list[float], n_out: tuple[int, int, int],
+                 rounds: int, round_seconds: float, exe_name: str = "driver") -> Path:
+    """Compile the driver against ``agent_object`` (``fname.h`` in ``folder``)."""
+    src = folder / f"{exe_name}.c"
     src.write_text(driver_source(fname, t0, x, x_nbr, theta_hat, n_out, rounds, round_seconds))
-    exe = folder / "driver"
+    exe = folder / exe_name
     compile_c([src, agent_object], exe, flags=DRIVER_FLAGS, link=True, include=[folder])
+    return exe
+
+
+def run_driver(exe: Path, timeout: float = 120.0) -> CallTiming:
+    """One invocation: its rounds (calibrated afresh) and the base outputs."""
     proc = subprocess.run([str(exe)], capture_output=True, text=True, check=False,
                           timeout=timeout)
     if proc.returncode != 0:
@@ -138,3 +143,19 @@ def time_agent(folder: Path, fname: str, agent_object: Path, t0: float, x: list[
             ns.append(float(rest[0]))
             wall.append(float(rest[1]))
     return CallTiming(tuple(ns), tuple(wall), base)
+
+
+def time_interleaved(exes: list[Path], passes: int) -> list[CallTiming]:
+    """Run every driver once per pass, round-robin, and pool each driver's rounds: a slow
+    spell of the (shared, virtualised) machine then spreads over all variants instead of
+    inflating the few measured during it, which keeps the ratios between them honest."""
+    pooled: list[list[CallTiming]] = [[] for _ in exes]
+    for _ in range(passes):
+        for k, exe in enumerate(exes):
+            pooled[k].append(run_driver(exe))
+    out = []
+    for runs in pooled:
+        out.append(CallTiming(tuple(v for r in runs for v in r.ns_rounds),
+                              tuple(v for r in runs for v in r.wall_rounds),
+                              runs[0].base_outputs))
+    return out

@@ -104,7 +104,8 @@ def table1(rows: list[Row], sym: list[SympyRow]) -> list[Table]:
         ".function minus OP_INPUT/OP_OUTPUT/OP_CONST (= assignments with an operator in the C); "
         "div: divisions (distinct denominators: reciprocals that could replace them); "
         "C: bytes of agent_1.c; gcc: gcc -std=c99 -O2 -Wall -Wextra -Werror -pedantic -c; "
-        "ns/call: in-process C loop (bench/cdriver.py), median over 15 rounds of the thread CPU "
+        "ns/call: in-process C loop (bench/cdriver.py), all drivers round-robin, median over 15 "
+        "pooled rounds of the thread CPU "
         "time per call (immune to other processes taking the core; wall medians in "
         "results.json).",
         "forward is capped once build + C gen + gcc of one n exceeds the cap; larger n are not "
