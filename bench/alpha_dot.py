@@ -107,7 +107,10 @@ class SympyRow:
 
 def count_ops(function: ca.Function) -> tuple[int, dict]:
     """Scalar operations and their kinds; also how many distinct values the divisions divide
-    by (work-slot versions), i.e. how many reciprocals would replace them."""
+    by (work-slot versions), i.e. how many reciprocals would replace them. A function built
+    from mapped Taylor kernels (MX) is counted expanded: the operations one call executes."""
+    if not function.is_a("SXFunction"):
+        function = function.expand()
     ids = [function.instruction_id(k) for k in range(function.n_instructions())]
     ops = [i for i in ids if i not in EXCLUDED]
     groups = {name: sum(1 for i in ops if i in members) for name, members in GROUPS.items()}

@@ -8,14 +8,20 @@ alpha_{q-1}'s jet (eqs. alpha2, alphaq), so its jet follows by shifting.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
 
-from .derivatives import time_jet
-from .performance import CASADI
+from .derivatives import jet_kernel, time_jet
+from .performance import CASADI, EdgePerformance
 from .regressors import phi
 from .scenario import Scenario
+
+# Above this many scalar operations of straight-line alpha_1 jet code (about 45 kB of x86
+# code, more than a 32 kB instruction cache holds), taylor emits one Taylor kernel per
+# performance function, called in a loop over edges and axes, instead (see bench: n = 8).
+KERNEL_THRESHOLD_OPS = 3000
 
 INPUTS = ("t", "x", "x_nbr", "theta_hat")
 OUTPUTS = ("u", "theta_hat_dot", "margin")
@@ -43,6 +49,48 @@ class AgentController:
 def _nan_min(a: ca.SX, b: ca.SX) -> ca.SX:
     """min(a, b) that returns NaN when either is NaN (fmin would drop it)."""
     return 0.5 * (a + b - ca.fabs(a - b))
+
+
+def _edge_weighted_s(function: str):
+    """W s of one edge and axis with its bound's parameters as symbols (for jet_kernel)."""
+    def f(ops, tau, e, p):
+        return EdgePerformance(function, p[0], p[1], p[2], p[3], p[4]).weighted_s(ops, e, tau)
+    return f
+
+
+def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: dict,
+                       coefficient: dict, t: ca.MX, x: ca.MX, x_nbr: ca.MX
+                       ) -> tuple[ca.MX, int]:
+    """alpha_1's jet [alpha_1; alpha_1'; ...; alpha_1^(n-1)] (n*d) of eq. (alpha1) as MX,
+    -c_1 sum_k M_ik (W s)_k, each edge's (W s)_k jet (all d axes) from a Taylor kernel mapped
+    over the edges; also the straight-line operation count it replaces.
+
+    The normalised Taylor coefficients of e~_k along the chains are
+    (x_{tail,p+1} - x_{head,p+1}) / p!, minus e^d_k at p = 0."""
+    n, d = scn.order, scn.dim
+    states = [ca.reshape(x, d, n).T] + [ca.reshape(x_nbr[p * n * d:(p + 1) * n * d], d, n).T
+                                        for p in range(len(local) - 1)]  # n x d each
+    scale = ca.DM([1.0 / math.factorial(p) for p in range(n)])
+    jet = ca.MX(n, d)
+    straight_line_ops = 0
+    for fn in sorted({scn.performance[k].function for k in used}):
+        edges = [k for k in used if scn.performance[k].function == fn]
+        blocks, params = [], []
+        for k in edges:
+            tail, head = scn.edges[k]
+            perf = scn.performance[k]
+            offset = ca.DM.zeros(n, d)
+            offset[0, :] = ca.DM(scn.offsets[k]).T
+            blocks.append((states[local[tail]] - states[local[head]] - offset)
+                          * ca.repmat(scale, 1, d))
+            params.append([perf.delta_lower, perf.delta_upper, perf.beta0, perf.beta_inf,
+                           perf.decay])
+        kernel = jet_kernel(f"{fname}_jet_{fn}", _edge_weighted_s(fn), n - 1, d, 5)
+        straight_line_ops += kernel.n_instructions() * len(edges)
+        values = kernel.map(len(edges))(t, ca.horzcat(*blocks), ca.DM(params).T)
+        for e_idx, k in enumerate(edges):  # n x (d * edges): edge e_idx in columns e_idx*d..
+            jet = jet - scn.gains[0] * coefficient[k] * values[:, e_idx * d:(e_idx + 1) * d]
+    return ca.vec(jet.T), straight_line_ops
 
 
 def build_agent(scn: Scenario, agent: int, method: str = "taylor",
@@ -128,6 +176,17 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     inputs = [t, x, x_nbr, theta_hat]
     outputs = ca.cse([u, theta_hat_dot, margin])
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
+    if method == "taylor" and used:
+        mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
+        jet, straight_line_ops = _kernel_alpha1_jet(scn, fname, used, local, coefficient,
+                                                    *mx[:3])
+        if straight_line_ops > KERNEL_THRESHOLD_OPS:
+            # the rest of the design, one straight-line function of alpha_1's jet
+            jet_in = ca.SX.sym("alpha1_jet", n * d)
+            _, _, u_k, thd_k = recursion([jet_in[p * d:(p + 1) * d] for p in range(n)])
+            rest = ca.Function(f"{fname}_backstepping", [*inputs, jet_in],
+                               list(ca.cse([u_k, thd_k, margin])))
+            function = ca.Function(fname, mx, rest(*mx, jet), list(INPUTS), list(OUTPUTS))
 
     internal_names = ["alpha_jet", "z", *per_edge]
     internal_values = [

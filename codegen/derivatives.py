@@ -200,6 +200,26 @@ def _taylor(f: JetFunction, t: ca.SX, chains: Sequence[Sequence[ca.SX]], order: 
     return f(SERIES, tau, positions).derivatives()
 
 
+def jet_kernel(name: str, f: Callable[[Any, Any, Any, ca.SX], Any], order: int, width: int,
+               n_parameters: int) -> ca.Function:
+    """The Taylor jet of an elementwise function of time and of a signal of ``width``
+    components, as one small Function.
+
+    ``f(ops, t, signal, p)`` is evaluated once on series; the Function maps (t, the signal's
+    normalised Taylor coefficients as an (order+1) x width matrix, parameters p) to the
+    (order+1) x width matrix of [f, f', ..., f^(order)]. Mapped over edges, the generated code
+    holds this kernel once instead of once per edge.
+    """
+    t = ca.SX.sym("t")
+    coefficients = ca.SX.sym("c", order + 1, width)
+    p = ca.SX.sym("p", n_parameters)
+    tau = Series([t, 1.0] + [0.0] * (order - 1))
+    signal = Series([coefficients[i, :].T for i in range(order + 1)])
+    jet = f(SERIES, tau, signal, p).derivatives()
+    return ca.Function(name, [t, coefficients, p], [ca.cse(ca.horzcat(*jet).T)],
+                       ["t", "coefficients", "parameters"], ["jet"])
+
+
 def time_jet(method: str, f: JetFunction, t: ca.SX, chains: Sequence[Sequence[ca.SX]],
              order: int) -> list[ca.SX]:
     """[f, df/dt, ..., d^order f/dt^order] along the integrator chains.

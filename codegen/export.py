@@ -118,7 +118,8 @@ def c_source(function: ca.Function, real: str, first_line: str) -> tuple[str, st
 
 def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
     code, header = c_source(ctrl.function, real, banner(scn))
-    return code, _header(scn, ctrl, header, uses_work=bool(re.search(r"\bi?w\[", code)))
+    uses_work = bool(re.search(r"\b(?:i?w)\s*[\[+]", code))  # w[k] or w+k
+    return code, _header(scn, ctrl, header, uses_work=uses_work)
 
 
 def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, uses_work: bool) -> str:

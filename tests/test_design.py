@@ -22,7 +22,7 @@ from factory import scenario_dict, to_toml
 
 from codegen.design import design_report
 from codegen.graph import DIRECTED_CYCLE, DIRECTED_TREE, UNDIRECTED
-from codegen.performance import EdgePerformance
+from codegen.performance import NUMPY, EdgePerformance
 from codegen.scenario import load, parse
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -272,7 +272,7 @@ def test_constraint_kinds(function: str, dl: float, du: float, b0: float, kind: 
     np.testing.assert_allclose(hi_t, [P(function, du * b) for b in beta], rtol=1e-12)
     # zeta = P^{-1}(e)/beta0 lies inside (-delta_lower, delta_upper) for e inside the bound
     for e in (0.0, 0.5 * max(lo, -1e6), 0.5 * min(hi, 1e6)):
-        z = float(perf.transform(np, np.float64(e), 0.0).zeta)
+        z = float(perf.transform(NUMPY, np.float64(e), 0.0).zeta)
         assert -dl < z < du
 
 
