@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import tempfile
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -196,7 +197,8 @@ def build_shared_library(
     extra_flags: Iterable[str] = (),
     compiler: str | None = None,
 ) -> Path:
-    """Compile ``sources`` into the shared library ``out`` (``-O2 -fPIC -shared -std=c99``).
+    """Compile ``sources`` into the shared library ``out`` (``-O2 -fPIC -std=c99``), one
+    object per source on every core, then link them (``-shared``).
 
     The compiler is ``compiler``, else ``$CC``, else ``cc``/``gcc``; failures raise
     ``RuntimeError`` carrying the compiler's stderr.  ``out`` is replaced atomically.
@@ -204,23 +206,24 @@ def build_shared_library(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cc = _compiler(compiler)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    cmd = [cc, "-O2", "-fPIC", "-shared", "-std=c99"]
-    cmd += [f"-I{Path(d)}" for d in include_dirs]
-    cmd += list(extra_flags)
-    cmd += [str(Path(s)) for s in sources]
-    cmd += ["-o", str(tmp), "-lm"]
-    try:
+    flags = ["-O2", "-fPIC", "-std=c99", *(f"-I{Path(d)}" for d in include_dirs),
+             *extra_flags]
+
+    def run(cmd: list[str]) -> None:
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(
                 f"compilation failed (exit {proc.returncode}): {' '.join(cmd)}\n{proc.stderr}"
             )
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+    with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent) as tmp:
+        objects = [Path(tmp) / f"{k}_{Path(src).stem}.o" for k, src in enumerate(sources)]
+        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            list(pool.map(run, [[cc, *flags, "-c", str(src), "-o", str(obj)]
+                                for src, obj in zip(sources, objects, strict=True)]))
+        linked = Path(tmp) / out.name
+        run([cc, "-shared", *flags, *map(str, objects), "-o", str(linked), "-lm"])
+        os.replace(linked, out)
     return out
 
 
