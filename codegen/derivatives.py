@@ -21,7 +21,7 @@ from typing import Any
 
 import casadi as ca
 
-from .performance import CASADI, casadi_inverse_cube, casadi_reciprocal
+from .performance import CASADI, casadi_reciprocal
 
 METHODS = ("taylor", "forward")
 
@@ -155,23 +155,7 @@ def _recip(s: Series) -> Series:
     return 1.0 / s
 
 
-def _inverse_cube(s: Series) -> Series:
-    """a^-3 by the power recursion p a_0 b_p = sum_j ((rho + 1) j - p) a_j b_{p-j}, rho = -3:
-    one pass instead of a reciprocal, a square and a product."""
-    a = s.c
-    inv0, b0 = casadi_inverse_cube(a[0])
-    weighted = [j * a[j] for j in range(len(a))]  # j a_j
-    b = [b0]
-    for p in range(1, len(a)):
-        # sum_j (-2 j - p) a_j b_{p-j} = -2 sum_j j a_j b_{p-j} - p sum_j a_j b_{p-j}
-        s1 = _dot(weighted[1: p + 1], b[p - 1:: -1])
-        s2 = _dot(a[1: p + 1], b[p - 1:: -1])
-        b.append((-2.0 * s1 - p * s2) * (inv0 * (1.0 / p)))
-    return Series(b)
-
-
-SERIES = SimpleNamespace(name="taylor", sqrt=_sqrt, exp=_exp, atan=_atan, recip=_recip,
-                         inverse_cube=_inverse_cube)
+SERIES = SimpleNamespace(name="taylor", sqrt=_sqrt, exp=_exp, atan=_atan, recip=_recip)
 
 
 def _chain_variables(chains: Sequence[Sequence[ca.SX]]) -> tuple[ca.SX, ca.SX]:

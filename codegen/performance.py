@@ -23,20 +23,13 @@ def casadi_reciprocal(x: Any) -> Any:
     return 0.5 * (2 / x)
 
 
-def casadi_inverse_cube(x: Any) -> tuple[Any, Any]:
-    """(1/x, 1/x^3) with one division."""
-    inv = casadi_reciprocal(x)
-    return inv, inv * inv * inv
-
-
 NUMPY = SimpleNamespace(
     name="numpy", sqrt=np.sqrt, atan=np.arctan, tan=np.tan, exp=np.exp, tanh=np.tanh,
-    fabs=np.abs, sign=np.sign, recip=lambda x: 1 / x, inverse_cube=lambda x: x ** -3.0,
+    fabs=np.abs, sign=np.sign, recip=lambda x: 1 / x,
 )
 CASADI = SimpleNamespace(
     name="casadi", sqrt=ca.sqrt, atan=ca.atan, tan=ca.tan, exp=ca.exp, tanh=ca.tanh,
     fabs=ca.fabs, sign=ca.sign, recip=casadi_reciprocal,
-    inverse_cube=lambda x: casadi_inverse_cube(x)[1],
 )
 
 
@@ -56,10 +49,6 @@ class PerformanceFunction:
     def P_inv(self, ops: Any, e: Any) -> Any:
         """eta = P^{-1}(e) (eq. zeta)."""
         return self.inverse_and_slope(ops, e)[0]
-
-    def xi(self, ops: Any, e: Any) -> Any:
-        """xi = d eta / d e~ (eq. ds)."""
-        return self.inverse_and_slope(ops, e)[1]
 
     def inverse_and_slope(self, ops: Any, e: Any) -> tuple[Any, Any]:
         """(eta, xi) from one reciprocal: sqrt: r^2 = 1/(1+e^2), eta = e r, xi = r^3;
