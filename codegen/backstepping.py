@@ -20,7 +20,8 @@ from .scenario import Scenario
 
 # Above this many scalar operations of straight-line alpha_1 jet code (about 45 kB of x86
 # code, more than a 32 kB instruction cache holds), taylor emits one Taylor kernel per
-# performance function, called in a loop over edges and axes, instead (see bench: n = 8).
+# performance function, called in a loop over the edges (all d axes per call), instead
+# (see the README benchmarks: n = 8).
 KERNEL_THRESHOLD_OPS = 3000
 
 INPUTS = ("t", "x", "x_nbr", "theta_hat")
