@@ -32,8 +32,8 @@ import numpy as np
 from codegen import export
 from codegen.scenario import Scenario, load
 from sim.harness import Harness, build, plant_function
-from sim.integrate import Status, integrate
-from sim.simulate import Settings
+from sim.integrate import Status
+from sim.simulate import Settings, integrate_scenario
 from sim.simulate import run as sim_run
 
 from . import pydopri5
@@ -319,18 +319,6 @@ def run_paper(out: Path, runs: int, python_runs: int, python_cap_s: float,
     return rows
 
 
-def _integrate(h: Harness, scn: Scenario, settings: Settings):
-    """What sim.simulate.run does for the integration (same arguments), timed."""
-    enforce = ctypes.c_int(1)
-    start = time.perf_counter()
-    traj = integrate(h.library, "edgeform_rhs", ctypes.cast(ctypes.pointer(enforce),
-                                                            ctypes.c_void_p),
-                     h.initial_state(), 0.0, scn.duration, settings.rtol, settings.atol,
-                     max_steps=settings.max_steps, cap=4096,
-                     max_cap=max(4096, settings.memory_budget // (8 * 7 * h.ny)))
-    return traj, time.perf_counter() - start
-
-
 def run_rings(out: Path, sizes: list[int], runs: int, build_cap_s: float, duration: float,
               python_max_agents: int, python_cap_s: float) -> list[RingRow]:
     rows = []
@@ -352,7 +340,7 @@ def run_rings(out: Path, sizes: list[int], runs: int, build_cap_s: float, durati
                          f" > {build_cap_s:g} s; larger N not attempted")
             walls = []
             for _ in range(runs):
-                traj, wall = _integrate(h, scn, settings)
+                traj, wall = integrate_scenario(h, settings)
                 walls.append(wall * 1e3)
                 if wall > 5.0:
                     break

@@ -24,9 +24,8 @@ from codegen import export
 from codegen.regressors import phi
 from codegen.scenario import Scenario
 
-from .integrate import build_shared_library
+from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_library
 
-CSRC = Path(__file__).parent / "csrc"
 PLANT = "edgeform_plant"
 
 
@@ -55,9 +54,7 @@ class Harness:
 
     def positions(self, y: np.ndarray) -> np.ndarray:
         """x_{i,1} from states y of shape (..., ny): (..., N, d)."""
-        s = self.scenario
-        x = y[..., : s.agents * self.nx].reshape(*y.shape[:-1], s.agents, s.order, s.dim)
-        return x[..., 0, :]
+        return self.states(y)[..., 0, :]
 
     def states(self, y: np.ndarray) -> np.ndarray:
         """x of shape (..., N, n, d)."""
@@ -228,7 +225,7 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
     for name, text in sorted(files.items()):
         digest.update(name.encode() + text.encode())
     sources = [folder / a["source"] for a in manifest["agents"]]
-    for p in [*sources, CSRC / "dopri5.c", CSRC / "dopri5.h"]:
+    for p in [*sources, DOPRI5_SOURCE, DOPRI5_HEADER]:
         digest.update(p.read_bytes())
     lib = build_dir / f"libclosed_loop_{digest.hexdigest()[:16]}.so"
     if not lib.exists():
@@ -237,6 +234,6 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
         for name, text in files.items():
             (build_dir / name).write_bytes(text.encode("utf-8"))
         build_shared_library(
-            [*sources, build_dir / f"{PLANT}.c", build_dir / "closed_loop.c", CSRC / "dopri5.c"],
-            lib, include_dirs=(folder, build_dir, CSRC))
+            [*sources, build_dir / f"{PLANT}.c", build_dir / "closed_loop.c", DOPRI5_SOURCE],
+            lib, include_dirs=(folder, build_dir, CSRC_DIR))
     return Harness(scn, ctypes.CDLL(str(lib.resolve())), lib, folder)

@@ -86,10 +86,11 @@ def _where(scn: Scenario, errors: np.ndarray, lower: np.ndarray, upper: np.ndarr
                                 "axis": int(axis) + 1}
 
 
-def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
-        build_root: Path = Path("build"), harness: Harness | None = None) -> Result:
-    """Compile (if needed), integrate and verify one scenario."""
-    h = harness or build(scn, generated_root, build_root)
+def integrate_scenario(h: Harness, settings: Settings) -> tuple[Trajectory, float]:
+    """Integrate the closed loop over the scenario's duration; (trajectory, wall seconds).
+
+    The barrier test is off only for a forced run from an infeasible initial state."""
+    scn = h.scenario
     enforce = ctypes.c_int(0 if settings.force and scn.initial_violations() else 1)
     start = time.perf_counter()
     traj = integrate(h.library, "edgeform_rhs", ctypes.cast(ctypes.pointer(enforce),
@@ -97,7 +98,14 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                      h.initial_state(), 0.0, scn.duration, settings.rtol, settings.atol,
                      max_steps=settings.max_steps, cap=4096,
                      max_cap=max(4096, settings.memory_budget // (8 * 7 * h.ny)))
-    wall = time.perf_counter() - start
+    return traj, time.perf_counter() - start
+
+
+def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
+        build_root: Path = Path("build"), harness: Harness | None = None) -> Result:
+    """Compile (if needed), integrate and verify one scenario."""
+    h = harness or build(scn, generated_root, build_root)
+    traj, wall = integrate_scenario(h, settings)
 
     per_step = int(np.clip(MAX_DENSE_SAMPLES // max(traj.n_steps, 1), 1, DENSE_POINTS_PER_STEP))
     times, states = traj.sample(per_step)
