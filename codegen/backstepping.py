@@ -18,8 +18,8 @@ from .performance import CASADI, EdgePerformance
 from .regressors import phi
 from .scenario import Scenario
 
-# Above this many scalar operations of straight-line alpha_1 jet code (about 45 kB of x86
-# code, more than a 32 kB instruction cache holds), taylor emits one Taylor kernel per
+# Above this many instructions of the straight-line function (about 45 kB of x86 code, more
+# than a 32 kB instruction cache holds), taylor emits alpha_1's jet as one Taylor kernel per
 # performance function, called in a loop over the edges (all d axes per call), instead
 # (see the README benchmarks: n = 8).
 KERNEL_THRESHOLD_OPS = 3000
@@ -60,11 +60,10 @@ def _edge_weighted_s(function: str):
 
 
 def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: dict,
-                       coefficient: dict, t: ca.MX, x: ca.MX, x_nbr: ca.MX
-                       ) -> tuple[ca.MX, int]:
+                       coefficient: dict, t: ca.MX, x: ca.MX, x_nbr: ca.MX) -> ca.MX:
     """alpha_1's jet [alpha_1; alpha_1'; ...; alpha_1^(n-1)] (n*d) of eq. (alpha1) as MX,
     -c_1 sum_k M_ik (W s)_k, each edge's (W s)_k jet (all d axes) from a Taylor kernel mapped
-    over the edges; also the straight-line operation count it replaces.
+    over the edges.
 
     The normalised Taylor coefficients of e~_k along the chains are
     (x_{tail,p+1} - x_{head,p+1}) / p!, minus e^d_k at p = 0."""
@@ -73,7 +72,6 @@ def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: 
                                         for p in range(len(local) - 1)]  # n x d each
     scale = ca.DM([1.0 / math.factorial(p) for p in range(n)])
     jet = ca.MX(n, d)
-    straight_line_ops = 0
     for fn in sorted({scn.performance[k].function for k in used}):
         edges = [k for k in used if scn.performance[k].function == fn]
         blocks, params = [], []
@@ -87,11 +85,10 @@ def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: 
             params.append([perf.delta_lower, perf.delta_upper, perf.beta0, perf.beta_inf,
                            perf.decay])
         kernel = jet_kernel(f"{fname}_jet_{fn}", _edge_weighted_s(fn), n - 1, d, 5)
-        straight_line_ops += kernel.n_instructions() * len(edges)
         values = kernel.map(len(edges))(t, ca.horzcat(*blocks), ca.DM(params).T)
         for e_idx, k in enumerate(edges):  # n x (d * edges): edge e_idx in columns e_idx*d..
             jet = jet - scn.gains[0] * coefficient[k] * values[:, e_idx * d:(e_idx + 1) * d]
-    return ca.vec(jet.T), straight_line_ops
+    return ca.vec(jet.T)
 
 
 def build_agent(scn: Scenario, agent: int, method: str = "taylor",
@@ -177,17 +174,15 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     inputs = [t, x, x_nbr, theta_hat]
     outputs = ca.cse([u, theta_hat_dot, margin])
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
-    if method == "taylor" and used:
+    if method == "taylor" and used and function.n_instructions() > KERNEL_THRESHOLD_OPS:
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
-        jet, straight_line_ops = _kernel_alpha1_jet(scn, fname, used, local, coefficient,
-                                                    *mx[:3])
-        if straight_line_ops > KERNEL_THRESHOLD_OPS:
-            # the rest of the design, one straight-line function of alpha_1's jet
-            jet_in = ca.SX.sym("alpha1_jet", n * d)
-            _, _, u_k, thd_k = recursion([jet_in[p * d:(p + 1) * d] for p in range(n)])
-            rest = ca.Function(f"{fname}_backstepping", [*inputs, jet_in],
-                               list(ca.cse([u_k, thd_k, margin])))
-            function = ca.Function(fname, mx, rest(*mx, jet), list(INPUTS), list(OUTPUTS))
+        jet = _kernel_alpha1_jet(scn, fname, used, local, coefficient, *mx[:3])
+        # the rest of the design, one straight-line function of alpha_1's jet
+        jet_in = ca.SX.sym("alpha1_jet", n * d)
+        _, _, u_k, thd_k = recursion([jet_in[p * d:(p + 1) * d] for p in range(n)])
+        rest = ca.Function(f"{fname}_backstepping", [*inputs, jet_in],
+                           list(ca.cse([u_k, thd_k, margin])))
+        function = ca.Function(fname, mx, rest(*mx, jet), list(INPUTS), list(OUTPUTS))
 
     internal_names = ["alpha_jet", "z", *per_edge]
     internal_values = [
