@@ -26,9 +26,19 @@ def main(argv: list[str] | None = None) -> int:
                         help="time-derivative method for the virtual controls (default: taylor)")
     parser.add_argument("--real", choices=export.REALS, default="double",
                         help="C floating-point type (default: double)")
+    parser.add_argument("--prefix", default="",
+                        help="prepended to every C symbol (<prefix>agent_<i>), so that two "
+                             "scenarios link into one binary (default: none)")
+    parser.add_argument("--controller", choices=tuple(export.CONTROLLERS), default="edge",
+                        help="edge: the paper's controller (default); consensus: the "
+                             "consensus-error baseline, into OUT/<name>_consensus/")
     parser.add_argument("--check", action="store_true",
                         help="print the design report only; write nothing")
     args = parser.parse_args(argv)
+    try:
+        options = export.ExportOptions(args.alpha_dot, args.real, args.prefix, args.controller)
+    except ValueError as exc:
+        parser.error(str(exc))
     try:
         scenarios = [load(f) for f in args.files]
     except ScenarioError as exc:
@@ -53,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         print(f"codegen {scn.name}: {scn.agents} agents, n = {scn.order}, d = {scn.dim}, "
               f"alpha-dot {args.alpha_dot}, {args.real} ...", end="", flush=True)
-        generated = export.generate(scn, args.alpha_dot, args.real)
+        generated = export.generate(scn, options)
         written = export.write(generated, args.out)
         print(f" wrote {written.directory} ({len(written.files)} files) in "
               f"{time.perf_counter() - start:.2f} s")

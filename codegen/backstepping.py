@@ -195,6 +195,8 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     return AgentController(agent, nbrs, tuple(k + 1 for k in used), function, internals)
 
 
-def build_all(scn: Scenario, method: str = "taylor") -> tuple[AgentController, ...]:
-    """Every agent's controller, agent 1..N."""
-    return tuple(build_agent(scn, i, method) for i in range(1, scn.agents + 1))
+def build_all(scn: Scenario, method: str = "taylor", prefix: str = ""
+              ) -> tuple[AgentController, ...]:
+    """Every agent's controller, agent 1..N, named ``<prefix>agent_<i>``."""
+    return tuple(build_agent(scn, i, method, f"{prefix}agent_{i}")
+                 for i in range(1, scn.agents + 1))

@@ -9,10 +9,12 @@ throughout (literals and math functions included).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import tempfile
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -20,9 +22,15 @@ import casadi as ca
 from . import __version__
 from .atomic import replace_directory
 from .backstepping import INPUTS, OUTPUTS, AgentController, build_all
+from .derivatives import METHODS
 from .scenario import Scenario
 
 REALS = ("double", "float")
+#: the controller designs that export through this module: name -> build_all(scn, method)
+CONTROLLERS: dict[str, Callable[[Scenario, str], tuple[AgentController, ...]]] = {
+    "edge": build_all,
+}
+_PREFIX_PATTERN = re.compile(r"(?:[A-Za-z_][A-Za-z0-9_]*)?")
 CFLAGS = "-std=c99 -O2 -Wall -Wextra -Werror -pedantic"
 FLOAT_FUNCTIONS = ("sqrt", "atan", "exp", "tanh", "tan", "fabs", "fmin", "fmax", "pow", "sin",
                    "cos", "log")
@@ -33,12 +41,57 @@ _PREFIX_BLOCK = re.compile(r"/\* How to prefix internal symbols \*/.*?\n#endif\n
 
 
 @dataclass(frozen=True)
+class ExportOptions:
+    """Everything besides the scenario that the generated C depends on, validated once.
+
+    ``alpha_dot``: time-derivative method (:data:`codegen.derivatives.METHODS`); ``real``: the
+    C floating-point type; ``prefix``: prepended to every symbol (``<prefix>agent_<i>``), so
+    two scenarios link into one binary; ``controller``: the design (:data:`CONTROLLERS`).
+    """
+
+    alpha_dot: str = "taylor"
+    real: str = "double"
+    prefix: str = ""
+    controller: str = "edge"
+
+    def __post_init__(self) -> None:
+        if self.alpha_dot not in METHODS:
+            raise ValueError(f"alpha_dot must be one of {METHODS}, got {self.alpha_dot!r}")
+        if self.real not in REALS:
+            raise ValueError(f"real must be one of {REALS}, got {self.real!r}")
+        if not isinstance(self.prefix, str) or not _PREFIX_PATTERN.fullmatch(self.prefix):
+            raise ValueError(f"prefix must be a C identifier prefix, got {self.prefix!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {tuple(CONTROLLERS)}, "
+                             f"got {self.controller!r}")
+
+    def folder(self, scn: Scenario) -> str:
+        """The output folder's name: <name>, or <name>_<controller> for a baseline design."""
+        return scn.name if self.controller == "edge" else f"{scn.name}_{self.controller}"
+
+
+def controller_identity(scn: Scenario, options: ExportOptions) -> dict:
+    """What the agent C depends on, as plain data: the scenario content that enters the
+    controller, the export options, and the generator's and CasADi's versions."""
+    return {"generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
+            "options": asdict(options), "controller": scn.controller_content()}
+
+
+def controller_key(scn: Scenario, options: ExportOptions) -> str:
+    """The reuse key of generated C: SHA-256 of :func:`controller_identity`."""
+    text = json.dumps(controller_identity(scn, options), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
 class GeneratedSet:
     """The files of one scenario's C export, by file name (text), plus the controllers."""
 
-    name: str
+    name: str  # the output folder's name
     files: dict[str, str]
     controllers: tuple[AgentController, ...]
+    options: ExportOptions
+    key: str  # controller_key of the set
 
 
 @dataclass(frozen=True)
@@ -196,7 +249,7 @@ def _firmware_example(scn: Scenario, ctrls: tuple[AgentController, ...], real: s
              "/* One control step of every agent at t = 0 from the scenario's initial state,",
              " * the way a robot's firmware calls its controller: static buffers, no heap. */",
              "#include <stdio.h>"]
-    lines += [f'#include "agent_{c.agent}.h"' for c in ctrls]
+    lines += [f'#include "{c.function.name()}.h"' for c in ctrls]
     lines.append("")
     lines.append(f"static casadi_real state[{scn.agents}][{n * d}] = {{")
     for i in range(scn.agents):
@@ -213,16 +266,17 @@ def _firmware_example(scn: Scenario, ctrls: tuple[AgentController, ...], real: s
     lines.append("  int k;")
     for c in ctrls:
         a = c.agent
+        fn = c.function.name()
         p = f"a{a}_"
         nbr = len(c.neighbours) * n * d
         lines += [
             f"  {{ /* agent {a} */",
             f"    static casadi_real t = 0, x_nbr[{max(nbr, 1)}], u[{d}], "
             f"thd[{max(nu, 1)}], margin;",
-            f"    static const casadi_real* {p}arg[agent_{a}_SZ_ARG > 4 ? agent_{a}_SZ_ARG : 4];",
-            f"    static casadi_real* {p}res[agent_{a}_SZ_RES > 3 ? agent_{a}_SZ_RES : 3];",
-            f"    static casadi_int {p}iw[agent_{a}_SZ_IW > 0 ? agent_{a}_SZ_IW : 1];",
-            f"    static casadi_real {p}w[agent_{a}_SZ_W > 0 ? agent_{a}_SZ_W : 1];",
+            f"    static const casadi_real* {p}arg[{fn}_SZ_ARG > 4 ? {fn}_SZ_ARG : 4];",
+            f"    static casadi_real* {p}res[{fn}_SZ_RES > 3 ? {fn}_SZ_RES : 3];",
+            f"    static casadi_int {p}iw[{fn}_SZ_IW > 0 ? {fn}_SZ_IW : 1];",
+            f"    static casadi_real {p}w[{fn}_SZ_W > 0 ? {fn}_SZ_W : 1];",
         ]
         for p_idx, j in enumerate(c.neighbours):
             lines.append(f"    for (k = 0; k < {n * d}; ++k) x_nbr[{p_idx * n * d} + k] = "
@@ -231,7 +285,7 @@ def _firmware_example(scn: Scenario, ctrls: tuple[AgentController, ...], real: s
             f"    {p}arg[0] = &t; {p}arg[1] = state[{a - 1}]; {p}arg[2] = x_nbr; "
             f"{p}arg[3] = theta_hat[{a - 1}];",
             f"    {p}res[0] = u; {p}res[1] = thd; {p}res[2] = &margin;",
-            f"    if (agent_{a}({p}arg, {p}res, {p}iw, {p}w, 0)) return 1;",
+            f"    if ({fn}({p}arg, {p}res, {p}iw, {p}w, 0)) return 1;",
             f'    printf("agent {a} u");',
             f'    for (k = 0; k < {d}; ++k) printf(" {fmt}", (double)u[k]);',
             f'    printf(" margin {fmt}\\n", (double)margin);',
@@ -241,9 +295,14 @@ def _firmware_example(scn: Scenario, ctrls: tuple[AgentController, ...], real: s
     return "\n".join(lines)
 
 
-def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], method: str, real: str
-             ) -> dict:
-    """Agent ids, neighbour order, input/output names and sizes, parameters, versions."""
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], options: ExportOptions,
+             sources: dict[str, str]) -> dict:
+    """Agent ids, neighbour order, input/output names and sizes, parameters, versions, the
+    reuse key and the SHA-256 of every agent file (``sources``: file name -> text)."""
     agents = []
     for c in ctrls:
         f = c.function
@@ -255,29 +314,34 @@ def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], method: str, rea
             "work": {"sz_arg": int(f.sz_arg()), "sz_res": int(f.sz_res()),
                      "sz_iw": int(f.sz_iw()), "sz_w": int(f.sz_w())},
             "instructions": int(f.n_instructions()),
+            "sha256": {name: _sha256(sources[name]) for name in (f"{f.name()}.c",
+                                                                  f"{f.name()}.h")},
         })
     return {
         "generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
         "scenario": scn.name, "scenario_sha256": scn.sha256,
-        "options": {"alpha_dot": method, "real": real},
+        "controller_sha256": controller_key(scn, options),
+        "options": {"alpha_dot": options.alpha_dot, "real": options.real,
+                    "prefix": options.prefix, "controller": options.controller},
         "system": {"agents": scn.agents, "order": scn.order, "dim": scn.dim, "nu": scn.nu,
                    "graph": scn.graph.kind},
         "agents": agents, "parameters": scn.canonical(),
     }
 
 
-def generate(scn: Scenario, method: str = "taylor", real: str = "double") -> GeneratedSet:
+def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSet:
     """Every file of generated/<name>/, in memory."""
-    if real not in REALS:
-        raise ValueError(f"real must be one of {REALS}")
-    ctrls = build_all(scn, method)
+    options = options or ExportOptions()
+    ctrls = CONTROLLERS[options.controller](scn, options.alpha_dot, options.prefix)
     files: dict[str, str] = {}
     for c in ctrls:
-        files[f"agent_{c.agent}.c"], files[f"agent_{c.agent}.h"] = _source(scn, c, real)
-    files["manifest.json"] = json.dumps(manifest(scn, ctrls, method, real), indent=2) + "\n"
-    files["Makefile"] = _makefile(scn, [f"agent_{c.agent}" for c in ctrls])
-    files["firmware_example.c"] = _firmware_example(scn, ctrls, real)
-    return GeneratedSet(scn.name, files, ctrls)
+        name = c.function.name()
+        files[f"{name}.c"], files[f"{name}.h"] = _source(scn, c, options.real)
+    files["manifest.json"] = json.dumps(manifest(scn, ctrls, options, files), indent=2,
+                                        allow_nan=False) + "\n"
+    files["Makefile"] = _makefile(scn, [c.function.name() for c in ctrls])
+    files["firmware_example.c"] = _firmware_example(scn, ctrls, options.real)
+    return GeneratedSet(options.folder(scn), files, ctrls, options, controller_key(scn, options))
 
 
 def write(generated: GeneratedSet, out: Path) -> Written:

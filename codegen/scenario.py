@@ -65,7 +65,6 @@ class Scenario:
     initial_velocities: tuple[tuple[float, ...], ...]
     initial_theta_hat: tuple[tuple[float, ...], ...]
     duration: float
-    sha256: str
 
     @cached_property
     def graph(self) -> SensingGraph:
@@ -131,10 +130,27 @@ class Scenario:
             fixes["beta0"] = beta0
         return fixes
 
+    @property
+    def sha256(self) -> str:
+        """SHA-256 of :meth:`canonical`: the whole validated content (not the file's text, so
+        comments and formatting do not count, and ``dataclasses.replace`` changes it)."""
+        text = json.dumps(self.canonical(), sort_keys=True, allow_nan=False)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def controller_content(self) -> dict[str, Any]:
+        """The part of :meth:`canonical` that enters the controllers (and so their C): not the
+        true theta, the initial state, the duration or the deployment, which are run-time
+        data of a simulation."""
+        c = self.canonical()
+        keep = ("name", "agents", "order", "dim", "directed", "edges", "offsets", "performance",
+                "gains", "regressor", "regressor_parameters")
+        return {k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
+
     def canonical(self) -> dict[str, Any]:
         """The scenario's content as plain data (for the manifest)."""
         return {
-            "name": self.name, "agents": self.agents, "order": self.order, "dim": self.dim,
+            "name": self.name, "description": self.description, "agents": self.agents,
+            "order": self.order, "dim": self.dim,
             "directed": self.directed, "edges": [list(e) for e in self.edges],
             "offsets": [list(o) for o in self.offsets],
             "performance": [dict(zip(PERFORMANCE_KEYS, (p.function, p.delta_lower, p.delta_upper,
@@ -320,13 +336,12 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     r.table(simulation, "simulation.", {"duration": True})
     duration = r.positive(simulation["duration"], "simulation.duration")
 
-    canonical = json.dumps(data, sort_keys=True, default=str).encode()
     return Scenario(
         path=file, name=name, description=description, agents=N, order=n, dim=d,
         directed=directed, edges=edges, offsets=offsets, performance=performance, gains=gains,
         adaptation=adaptation, regressor=reg_name, regressor_parameters=reg_params, theta=theta,
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
-        duration=duration, sha256=hashlib.sha256(canonical).hexdigest(),
+        duration=duration,
     )
 
 

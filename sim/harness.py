@@ -206,7 +206,7 @@ def agent_sources(scn: Scenario, generated_root: Path, build_dir: Path) -> tuple
         if (manifest.get("scenario_sha256") == scn.sha256
                 and manifest.get("options", {}).get("real") == "double"):
             return folder, manifest
-    written = export.write(export.generate(scn), build_dir / "generated")
+    written = export.write(export.generate(scn, export.ExportOptions()), build_dir / "generated")
     manifest = json.loads((written.directory / "manifest.json").read_text(encoding="utf-8"))
     return written.directory, manifest
 

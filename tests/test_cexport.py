@@ -24,6 +24,7 @@ import builtins
 import ctypes
 import difflib
 import fnmatch
+import hashlib
 import importlib.metadata
 import io
 import json
@@ -241,7 +242,7 @@ class Built:
 def _build(root: Path, key: str, real: str, method: str) -> Built:
     scn = scenario(key)
     start = time.perf_counter()
-    gen = export.generate(scn, method, real)
+    gen = export.generate(scn, export.ExportOptions(method, real))
     written = export.write(gen, root / f"{key}-{real}-{method}")
     d = written.directory
     flags = [*export.CFLAGS.split(), "-fPIC", *(FLOAT_STRICT if real == "float" else [])]
@@ -858,9 +859,12 @@ def test_manifest(built: Callable[..., Built], key: str, real: str) -> None:
     assert man["generator"] == f"edgeform {codegen.__version__}"
     assert man["casadi_version"] == ca.__version__
     assert man["scenario"] == scn.name
-    assert man["options"] == {"alpha_dot": "taylor", "real": real}
+    assert man["options"] == {"alpha_dot": "taylor", "real": real, "prefix": "",
+                              "controller": "edge"}
     assert re.fullmatch(r"[0-9a-f]{64}", man["scenario_sha256"])
     assert man["scenario_sha256"] == scn.sha256
+    assert man["controller_sha256"] == export.controller_key(scn, export.ExportOptions(
+        "taylor", real))
     assert [a["id"] for a in man["agents"]] == list(range(1, scn.agents + 1))
     for entry in man["agents"]:
         i = entry["id"]
@@ -880,6 +884,9 @@ def test_manifest(built: Callable[..., Built], key: str, real: str) -> None:
         assert entry["work"]["sz_arg"] == work["ARG"] and entry["work"]["sz_res"] == work["RES"]
         assert entry["work"]["sz_iw"] >= work["IW"] and entry["work"]["sz_w"] >= work["W"]
         assert f.n_in() == 4 and f.n_out() == 3
+        for name, digest in entry["sha256"].items():
+            text = (b.directory / name).read_text(encoding="utf-8")
+            assert hashlib.sha256(text.encode()).hexdigest() == digest, name
     assert_same(man["parameters"], expected_parameters(raw), "parameters")
     # the hash is a function of the scenario's content: same data, same hash; any change, new
     changed = json.loads(json.dumps(raw))
@@ -1068,10 +1075,10 @@ def test_driver_detects_faulty_agents(tmp_path: Path, fault: str) -> None:
 ])
 def test_generate_is_deterministic(key: str, method: str, real: str) -> None:
     raw, scn = scenario_entry(key)
-    first = export.generate(scn, method, real)
+    first = export.generate(scn, export.ExportOptions(method, real))
     again = parse(json.loads(json.dumps(raw)), "<again>") if key in RANDOM_CASES else load(
         SCENARIO_DIR / f"{key}.toml")
-    second = export.generate(again, method, real)
+    second = export.generate(again, export.ExportOptions(method, real))
     assert first.files.keys() == second.files.keys()
     for name in first.files:
         assert first.files[name].encode() == second.files[name].encode(), name
@@ -1133,7 +1140,7 @@ def only_entries(parent: Path) -> list[str]:
 def test_failing_write_keeps_previous_output(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                              exc: BaseException) -> None:
     scn = scenario("paper_tree_global")
-    export.write(export.generate(scn, "taylor", "float"), tmp_path)
+    export.write(export.generate(scn, export.ExportOptions("taylor", "float")), tmp_path)
     before = tree(tmp_path / scn.name)
     new = export.generate(scn)
     with monkeypatch.context() as m:
@@ -1180,7 +1187,7 @@ def test_cli_bad_input_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixt
 def test_failing_final_rename_keeps_previous_output(tmp_path: Path,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     scn = scenario("paper_tree_global")
-    export.write(export.generate(scn, "taylor", "float"), tmp_path)
+    export.write(export.generate(scn, export.ExportOptions("taylor", "float")), tmp_path)
     before = tree(tmp_path / scn.name)
     real_rename = Path.rename
     calls = {"n": 0}
@@ -1255,7 +1262,7 @@ def test_forward_matches_taylor_c(built: Callable[..., Built], key: str) -> None
     its C equals the taylor C (and its own CasADi function) at random inputs to 1e-12."""
     fwd, tay = built(key, "double", "forward"), built(key, "double", "taylor")
     man = json.loads((fwd.directory / "manifest.json").read_text(encoding="utf-8"))
-    assert man["options"] == {"alpha_dot": "forward", "real": "double"}
+    assert man["options"]["alpha_dot"] == "forward" and man["options"]["real"] == "double"
     require_ok(run_all([[CC, *STRICT, "-c", src, "-o", os.devnull] for src in fwd.sources()]),
                f"strict compile of {key} (forward)")
     differs = 0.0
@@ -1274,10 +1281,11 @@ def test_cli_options_reach_the_output(tmp_path: Path) -> None:
     toml = write_scenario(scenario_entry("rand_n3_cycle_tan")[0], tmp_path / "s.toml")
     assert cli_main([str(toml), "--out", str(tmp_path / "out"), "--alpha-dot", "forward",
                      "--real", "float"]) == 0
-    gen = export.generate(load(toml), "forward", "float")
+    gen = export.generate(load(toml), export.ExportOptions("forward", "float"))
     assert tree(tmp_path / "out" / gen.name) == {k: v.encode() for k, v in gen.files.items()}
     man = json.loads(gen.files["manifest.json"])
-    assert man["options"] == {"alpha_dot": "forward", "real": "float"}
+    assert man["options"] == {"alpha_dot": "forward", "real": "float", "prefix": "",
+                              "controller": "edge"}
 
 
 # ====================================================================== margin accuracy
