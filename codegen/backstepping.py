@@ -52,6 +52,16 @@ def _nan_min(a: ca.SX, b: ca.SX) -> ca.SX:
     return 0.5 * (a + b - ca.fabs(a - b))
 
 
+def guarded_margin(margin: ca.SX, t: ca.SX, outputs: list[ca.SX]) -> ca.SX:
+    """The margin output, NaN where it must not read as "inside": t outside the controller's
+    domain (t < 0 or NaN: beta(t) is defined for t >= 0) or any other output not finite (the
+    sum of their magnitudes is NaN or inf; 0.5 s < s is false for both). A firmware that
+    stops on ``!(margin > 0)`` then stops on a NaN input anywhere, not only in positions."""
+    magnitude = ca.sum1(ca.fabs(ca.vertcat(*outputs))) if outputs else ca.SX(0)
+    finite = ca.logic_or(0.5 * magnitude < magnitude, magnitude == 0)
+    return ca.if_else(ca.logic_and(t >= 0, finite), margin, ca.SX(float("nan")))
+
+
 def _edge_weighted_s(function: str):
     """W s of one edge and axis with its bound's parameters as symbols (for jet_kernel)."""
     def f(ops, tau, e, p):
@@ -172,7 +182,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
 
     fname = name or f"agent_{agent}"
     inputs = [t, x, x_nbr, theta_hat]
-    outputs = ca.cse([u, theta_hat_dot, margin])
+    outputs = ca.cse([u, theta_hat_dot, guarded_margin(margin, t, [u, theta_hat_dot])])
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
     if method == "taylor" and used and function.n_instructions() > KERNEL_THRESHOLD_OPS:
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
@@ -181,7 +191,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         jet_in = ca.SX.sym("alpha1_jet", n * d)
         _, _, u_k, thd_k = recursion([jet_in[p * d:(p + 1) * d] for p in range(n)])
         rest = ca.Function(f"{fname}_backstepping", [*inputs, jet_in],
-                           list(ca.cse([u_k, thd_k, margin])))
+                           list(ca.cse([u_k, thd_k, guarded_margin(margin, t, [u_k, thd_k])])))
         function = ca.Function(fname, mx, rest(*mx, jet), list(INPUTS), list(OUTPUTS))
 
     internal_names = ["alpha_jet", "z", *per_edge]

@@ -202,7 +202,9 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, uses_work:
         f"  res[1] theta_hat_dot  ({nu})  adaptive law, eq. (adaptive)",
         "  res[2] margin         (1)  min over used edges and axes of min(zeta + delta_lower,",
         "                              delta_upper - zeta): > 0 inside every bound, <= 0 when",
-        "                              one is violated, NaN for NaN input, +inf with no edge",
+        "                              one is violated, +inf with no edge; NaN when t < 0 or",
+        "                              NaN (outside the controller's domain) or when u or",
+        "                              theta_hat_dot is not finite: stop unless margin > 0",
         "Work arrays (no heap is used; the caller provides these, sizes also as macros):",
         f"  arg: {sizes['arg']} pointers, res: {sizes['res']} pointers, iw: {sizes['iw']} "
         f"casadi_int, w: {sizes['w']} casadi_real;  mem: pass 0.",

@@ -939,15 +939,21 @@ def hostile_inputs(scn: Scenario, ctrl: AgentController, rng: np.random.Generato
     return Inputs.from_rows(np.vstack(parts), f)
 
 
-def expected_margin(scn: Scenario, ctrl: AgentController, inp: Inputs, slack: float
-                    ) -> list[str | None]:
-    """Per row: "inf" (no edge), "nan" (NaN time or position), "nonpos" (an edge error outside
+def expected_margin(scn: Scenario, ctrl: AgentController, inp: Inputs, slack: float,
+                    outputs: np.ndarray, real: str) -> list[str | None]:
+    """Per row: "nan" (t NaN or < 0, a NaN position, or u / theta_hat_dot of the C not finite:
+    the margin must not read as inside), "inf" (no edge), "nonpos" (an edge error outside
     (P(-delta_lower beta(t)), P(delta_upper beta(t))), clearly: zeta beyond by slack), "pos"
-    (every edge clearly inside), None (within slack of a bound: not asserted)."""
+    (every edge clearly inside), None (within slack of a bound, or outputs so large that the
+    sum of their magnitudes may overflow in ``real``: not asserted)."""
+    with np.errstate(all="ignore"):
+        magnitude = np.sum(np.abs(outputs), axis=1) if outputs.size else np.zeros(len(inp))
+    huge = 0.5 * float(np.finfo(np.float32 if real == "float" else np.float64).max)
+    nan = np.isnan(inp.t) | (inp.t < 0) | ~np.isfinite(magnitude)
+    unsure = np.isfinite(magnitude) & (magnitude > huge)
     if not ctrl.edges:
-        return ["inf"] * len(inp)
+        return ["nan" if nan[s] else None if unsure[s] else "inf" for s in range(len(inp))]
     errors = edge_errors(inp, scn, ctrl)
-    nan = np.isnan(inp.t).copy()
     outside = np.zeros(len(inp), bool)
     inside = np.ones(len(inp), bool)
     with np.errstate(all="ignore"):
@@ -961,8 +967,8 @@ def expected_margin(scn: Scenario, ctrl: AgentController, inp: Inputs, slack: fl
             outside |= (out & clear).any(axis=1)
             inside &= ((zeta > -p.delta_lower + slack) & (zeta < p.delta_upper - slack)
                        & ~out).all(axis=1)
-    return ["nan" if nan[s] else "nonpos" if outside[s] else "pos" if inside[s] else None
-            for s in range(len(inp))]
+    return ["nan" if nan[s] else None if unsure[s] else "nonpos" if outside[s]
+            else "pos" if inside[s] else None for s in range(len(inp))]
 
 
 def parse_hex(token: str) -> float:
@@ -1001,7 +1007,8 @@ def test_sanitizers_hostile_inputs(built: Callable[..., Built], key: str, which:
         "status 0 and the same results with other work-array garbage / skipped outputs")
     margin = table[:, 0]
     c = [table[:, 1:1 + f.nnz_out(0)], table[:, 1 + f.nnz_out(0):], table[:, :1]]
-    rules = expected_margin(scn, ctrl, inp, 1e-9 if real == "double" else 1e-4)
+    rules = expected_margin(scn, ctrl, inp, 1e-9 if real == "double" else 1e-4,
+                            np.hstack([c[0], c[1]]), real)
     counts: dict[str | None, int] = {}
     for s, rule in enumerate(rules):
         counts[rule] = counts.get(rule, 0) + 1
@@ -1014,8 +1021,9 @@ def test_sanitizers_hostile_inputs(built: Callable[..., Built], key: str, which:
             assert m <= 0, f"row {s} {row}: an edge is outside its bound, margin {m}"
         elif rule == "pos":
             assert m > 0, f"row {s} {row}: every edge inside, margin {m}"
+    assert counts.get("nan", 0) > 0, counts
     if ctrl.edges:
-        assert counts.get("nan", 0) > 0 and counts.get("nonpos", 0) >= 40, counts
+        assert counts.get("nonpos", 0) >= 40, counts
         assert counts.get("pos", 0) >= 40, counts
     _NOTES.append(f"sanitizer run {key} agent {i} ({real}): {len(inp)} inputs, rules {counts}")
     if real == "double":  # hostile or not, the C is the CasADi function

@@ -24,13 +24,27 @@ extern "C" {
 
 /* Add prefix to internal symbols */
 #define casadi_f0 CASADI_PREFIX(f0)
+#define casadi_fabs CASADI_PREFIX(fabs)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
 #define casadi_s2 CASADI_PREFIX(s2)
 #define casadi_s3 CASADI_PREFIX(s3)
 
+static casadi_real casadi_fabs(casadi_real x) {
+/* Pre-c99 compatibility */
+#if __STDC_VERSION__ < 199901L
+  return x>0 ? x : -x;
+#else
+  return fabs(x);
+#endif
+}
+
 #ifndef casadi_inf
   #define casadi_inf INFINITY
+#endif
+
+#ifndef casadi_nan
+  #define casadi_nan NAN
 #endif
 
 static const casadi_int casadi_s0[3] = {1, 1, 1};
@@ -43,7 +57,7 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   (void)iw;
   (void)w;
   (void)mem;
-  casadi_real a0, a1, a2, a3, a4, a5, a6;
+  casadi_real a0, a1, a2, a3, a4, a5, a6, a7;
   a0=-4.;
   a1=arg[1]? arg[1][6] : 0;
   a2=arg[1]? arg[1][4] : 0;
@@ -64,27 +78,44 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a5=(a5+a6);
   a5=(a5-a4);
   if (res[0]!=0) res[0][0]=a5;
-  a5=arg[1]? arg[1][7] : 0;
-  a4=arg[1]? arg[1][5] : 0;
-  a6=arg[1]? arg[1][3] : 0;
-  a2=(a0*a6);
-  a2=(a4-a2);
+  a4=arg[1]? arg[1][7] : 0;
+  a6=arg[1]? arg[1][5] : 0;
+  a2=arg[1]? arg[1][3] : 0;
   a1=(a0*a2);
-  a3=(a0*a4);
-  a1=(a1+a3);
-  a1=(a1-a6);
-  a1=(a5-a1);
-  a1=(a0*a1);
-  a3=(a5-a3);
+  a1=(a6-a1);
+  a3=(a0*a1);
+  a7=(a0*a6);
+  a3=(a3+a7);
+  a3=(a3-a2);
+  a3=(a4-a3);
   a3=(a0*a3);
-  a0=(a0*a5);
-  a3=(a3+a0);
-  a3=(a3-a4);
-  a1=(a1+a3);
-  a1=(a1-a2);
-  if (res[0]!=0) res[0][1]=a1;
-  a1=casadi_inf;
-  if (res[2]!=0) res[2][0]=a1;
+  a7=(a4-a7);
+  a7=(a0*a7);
+  a0=(a0*a4);
+  a7=(a7+a0);
+  a7=(a7-a6);
+  a3=(a3+a7);
+  a3=(a3-a1);
+  if (res[0]!=0) res[0][1]=a3;
+  a1=0.;
+  a7=arg[0]? arg[0][0] : 0;
+  a7=(a1<=a7);
+  a6=5.0000000000000000e-01;
+  a5=casadi_fabs(a5);
+  a3=casadi_fabs(a3);
+  a5=(a5+a3);
+  a6=(a6*a5);
+  a6=(a6<a5);
+  a5=(a5==a1);
+  a6=(a6||a5);
+  a7=(a7&&a6);
+  a6=casadi_inf;
+  a6=(a7?a6:0);
+  a7=(!a7);
+  a5=casadi_nan;
+  a7=(a7?a5:0);
+  a6=(a6+a7);
+  if (res[2]!=0) res[2][0]=a6;
   return 0;
 }
 

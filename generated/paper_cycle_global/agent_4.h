@@ -14,9 +14,11 @@
  *   res[1] theta_hat_dot  (2)  adaptive law, eq. (adaptive)
  *   res[2] margin         (1)  min over used edges and axes of min(zeta + delta_lower,
  *                               delta_upper - zeta): > 0 inside every bound, <= 0 when
- *                               one is violated, NaN for NaN input, +inf with no edge
+ *                               one is violated, +inf with no edge; NaN when t < 0 or
+ *                               NaN (outside the controller's domain) or when u or
+ *                               theta_hat_dot is not finite: stop unless margin > 0
  * Work arrays (no heap is used; the caller provides these, sizes also as macros):
- *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 33 casadi_real;  mem: pass 0.
+ *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 35 casadi_real;  mem: pass 0.
  *   (CasADi's declared sizes: this code keeps its temporaries in stack locals and never touches iw or w)
  */
 #ifndef EDGEFORM_AGENT_4_H

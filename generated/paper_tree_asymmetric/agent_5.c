@@ -46,6 +46,10 @@ static casadi_real casadi_fabs(casadi_real x) {
   #define casadi_inf INFINITY
 #endif
 
+#ifndef casadi_nan
+  #define casadi_nan NAN
+#endif
+
 static const casadi_int casadi_s0[3] = {1, 1, 1};
 static const casadi_int casadi_s1[3] = {4, 1, 1};
 static const casadi_int casadi_s2[3] = {0, 1, 1};
@@ -57,6 +61,7 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   (void)w;
   (void)mem;
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+  casadi_real a12;
   a00=-5.;
   a01=arg[1]? arg[1][2] : 0;
   a02=(a00*a01);
@@ -85,34 +90,55 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   a09=(a03*a09);
   a02=(a02-a09);
   if (res[0]!=0) res[0][0]=a02;
-  a02=arg[1]? arg[1][3] : 0;
-  a00=(a00*a02);
-  a09=casadi_sign(a02);
-  a11=casadi_fabs(a02);
-  a06=(a06*a11);
+  a09=arg[1]? arg[1][3] : 0;
+  a00=(a00*a09);
+  a11=casadi_sign(a09);
+  a07=casadi_fabs(a09);
+  a06=(a06*a07);
   a06=(a05*a06);
   a06=exp(a06);
-  a07=(a04*a06);
+  a12=(a04*a06);
   a06=(a10+a06);
-  a07=(a07/a06);
-  a08=(a08*a11);
+  a12=(a12/a06);
+  a08=(a08*a07);
   a05=(a05*a08);
   a05=exp(a05);
   a04=(a04*a05);
   a10=(a10+a05);
   a04=(a04/a10);
-  a07=(a07-a04);
-  a09=(a09*a07);
-  a07=arg[3]? arg[3][1] : 0;
-  a07=(a09*a07);
-  a00=(a00-a07);
+  a12=(a12-a04);
+  a11=(a11*a12);
+  a12=arg[3]? arg[3][1] : 0;
+  a12=(a11*a12);
+  a00=(a00-a12);
   if (res[0]!=0) res[0][1]=a00;
   a03=(a03*a01);
   if (res[1]!=0) res[1][0]=a03;
-  a09=(a09*a02);
-  if (res[1]!=0) res[1][1]=a09;
-  a09=casadi_inf;
-  if (res[2]!=0) res[2][0]=a09;
+  a11=(a11*a09);
+  if (res[1]!=0) res[1][1]=a11;
+  a09=0.;
+  a01=arg[0]? arg[0][0] : 0;
+  a01=(a09<=a01);
+  a12=5.0000000000000000e-01;
+  a02=casadi_fabs(a02);
+  a00=casadi_fabs(a00);
+  a02=(a02+a00);
+  a03=casadi_fabs(a03);
+  a02=(a02+a03);
+  a11=casadi_fabs(a11);
+  a02=(a02+a11);
+  a12=(a12*a02);
+  a12=(a12<a02);
+  a02=(a02==a09);
+  a12=(a12||a02);
+  a01=(a01&&a12);
+  a12=casadi_inf;
+  a12=(a01?a12:0);
+  a01=(!a01);
+  a02=casadi_nan;
+  a01=(a01?a02:0);
+  a12=(a12+a01);
+  if (res[2]!=0) res[2][0]=a12;
   return 0;
 }
 
