@@ -19,7 +19,7 @@ codegen: $(STAMP)
 	$(PY) -m codegen $(SCENARIOS)
 
 sim: codegen
-	$(PY) -m sim $(SCENARIOS)
+	$(PY) -m sim --skip-infeasible $(SCENARIOS)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check codegen sim tests

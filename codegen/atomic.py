@@ -1,38 +1,224 @@
-"""Atomic replacement of an output folder: write into a temporary sibling, then rename."""
+"""Output folders that never lose a user's file: checked before any work, written into a
+temporary sibling, swapped into place atomically under a lock.
+
+``OUT/<name>/`` is replaced only when everything in it is a file that edgeform itself writes
+there (the :class:`OutputKind`'s patterns: a manifest and generated C, a report and its figures,
+a campaign's tables); anything else in it, or an ``OUT`` that is a file, lies under a file or
+cannot be written, is an :class:`~codegen.errors.ScenarioError` naming the folder (exit 2),
+raised by :func:`check_output` before the expensive work starts.
+
+Concurrency: the final swap runs under an exclusive ``flock`` of ``OUT`` itself, and uses
+Linux's ``renameat2(RENAME_EXCHANGE)`` where available, so the target is never absent and two
+processes replacing the same folder both succeed (the last one wins, whole). Temporary
+folders are named ``.<name>.tmp-<pid>-<random>``; those of processes that no longer run (a
+SIGKILL, a power cut) are removed by the next writer into the same ``OUT``.
+"""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
+import fcntl
+import fnmatch
+import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+
+from .errors import ScenarioError
+
+_TEMP = re.compile(r"^\..+\.(?:tmp|old)-(\d+)-[A-Za-z0-9_]+$")
+
+
+@dataclass(frozen=True)
+class OutputKind:
+    """What edgeform writes into one kind of output folder: file name patterns (fnmatch),
+    folder name patterns (whose content must match ``folder_files``), and the patterns of
+    other commands' files that a replacement carries over (e.g. firmware.json survives a new
+    simulation report)."""
+
+    name: str
+    files: tuple[str, ...]
+    folders: tuple[str, ...] = ()
+    folder_files: tuple[str, ...] = ()
+    carry: tuple[str, ...] = ()
+
+
+GENERATED = OutputKind("generated C", files=(
+    "manifest.json", "Makefile", "firmware_example.c", "*agent_*.c", "*agent_*.h", "*.o",
+    "lib*.a", "lib*.so", "example", "*.su", "*.map", "*.elf"))
+RESULTS = OutputKind("simulation results", files=(
+    "report.json", "report.md", "*.png", "*.gif", "timeseries.npz", "rate.json",
+    "firmware.json", "firmware.md", "comparison.json", "comparison.md"),
+    carry=("rate.json", "rate.png", "firmware.json", "firmware.md", "comparison.json",
+           "comparison.md", "comparison_*.png"))
+CAMPAIGN = OutputKind("campaign results", files=(
+    "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json"),
+    folders=("worst",), folder_files=("*.toml",))
+
+
+def _foreign(folder: Path, kind: OutputKind) -> str | None:
+    """The first entry of folder that ``kind`` does not account for, or None."""
+    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+        if entry.is_dir(follow_symlinks=False):
+            if not any(fnmatch.fnmatchcase(entry.name, p) for p in kind.folders):
+                return entry.name + "/"
+            for sub in os.scandir(entry.path):
+                if not (sub.is_file(follow_symlinks=False)
+                        and any(fnmatch.fnmatchcase(sub.name, p) for p in kind.folder_files)):
+                    return f"{entry.name}/{sub.name}"
+        elif not (entry.is_file(follow_symlinks=False)
+                  and any(fnmatch.fnmatchcase(entry.name, p) for p in kind.files)):
+            return entry.name
+    return None
+
+
+def _fail(path: Path, message: str) -> ScenarioError:
+    return ScenarioError(str(path), "--out", message)
+
+
+def check_output(parent: Path, name: str, kind: OutputKind) -> Path:
+    """Refuse, before any work, an output that could not be written or would replace
+    something that is not edgeform's own output; returns parent/name."""
+    parent = Path(parent)
+    target = parent / name
+    probe = parent
+    while not probe.exists():
+        if probe.is_symlink():
+            raise _fail(parent, f"{probe} is a dangling symbolic link")
+        probe = probe.parent
+    if not probe.is_dir():
+        where = "is a file" if probe == parent else f"lies under {probe}, which is a file"
+        raise _fail(parent, f"{where}; --out must name a folder")
+    try:  # the truth about writability (os.access says yes to root for a read-only folder)
+        os.rmdir(tempfile.mkdtemp(prefix=f".edgeform-probe-{os.getpid()}-", dir=probe))
+    except OSError as exc:
+        raise _fail(parent, f"cannot write into {probe}: {exc.strerror}") from None
+    if target.is_symlink() or (target.exists() and not target.is_dir()):
+        raise _fail(target, "exists and is not a folder edgeform wrote; it is left alone "
+                            "(remove it or choose another --out)")
+    if target.is_dir():
+        foreign = _foreign(target, kind)
+        if foreign is not None:
+            raise _fail(target, f"holds {foreign!r}, which is not {kind.name} edgeform "
+                                "writes; the folder is left alone (move that file, or "
+                                "choose another --out)")
+    return target
 
 
 @contextmanager
-def replace_directory(parent: Path, name: str) -> Iterator[Path]:
-    """Yield a temporary folder that replaces parent/name when the block succeeds.
+def _locked(folder: Path) -> Iterator[None]:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
-    On any exception the temporary folder is removed and a previous parent/name stays as it
-    was, so a failure never leaves partial output behind.
+
+def _libc_exchange() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name, use_errno=True)
+        libc.renameat2  # noqa: B018
+    except (OSError, AttributeError, TypeError):
+        return None
+    return libc
+
+
+_LIBC = _libc_exchange()
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths atomically; False where the system cannot."""
+    if _LIBC is None:
+        return False
+    rc = _LIBC.renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    if ctypes.get_errno() in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()), str(b))
+
+
+def remove_stale_temporaries(parent: Path) -> None:
+    """Remove temporary folders left in parent by processes that no longer run."""
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return
+    for entry in entries:
+        match = _TEMP.match(entry.name)
+        if not match or int(match.group(1)) == os.getpid():
+            continue
+        try:
+            os.kill(int(match.group(1)), 0)
+        except ProcessLookupError:
+            shutil.rmtree(entry.path, ignore_errors=True)
+        except PermissionError:
+            pass  # alive, another user's
+
+
+def _temporary(parent: Path, name: str, what: str) -> Path:
+    return Path(tempfile.mkdtemp(prefix=f".{name}.{what}-{os.getpid()}-", dir=parent))
+
+
+@contextmanager
+def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> Iterator[Path]:
+    """Yield a temporary folder that replaces parent/name, whole, when the block succeeds.
+
+    On any exception (a signal turned into one included) the temporary folder is removed
+    and a previous parent/name stays as it was. The previous folder must hold only ``kind``'s
+    files (checked again under the lock); files of ``kind.carry`` that the new folder does
+    not write are carried over.
     """
     parent = Path(parent)
+    check_output(parent, name, kind)
     parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(parent)
     target = parent / name
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=parent))
-    old: Path | None = None
+    tmp = _temporary(parent, name, "tmp")
     try:
         yield tmp
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{name}.old.", dir=parent))
-            target.rename(old / name)
-        tmp.rename(target)
-    except BaseException:
-        if old is not None and (old / name).exists() and not target.exists():
-            (old / name).rename(target)  # put the previous output back
+        with _locked(parent):
+            if target.exists():
+                check_output(parent, name, kind)
+                for entry in os.scandir(target):
+                    keep = any(fnmatch.fnmatchcase(entry.name, p) for p in kind.carry)
+                    if keep and entry.is_file() and not (tmp / entry.name).exists():
+                        shutil.copy2(entry.path, tmp / entry.name)
+                if _exchange(tmp, target):
+                    return  # tmp now holds the previous folder: removed below
+                old = _temporary(parent, name, "old")
+                os.rename(target, old / name)
+                try:
+                    os.rename(tmp, target)
+                except BaseException:
+                    os.rename(old / name, target)  # put the previous output back
+                    raise
+                finally:
+                    shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.rename(tmp, target)
+    finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+
+
+def write_file(path: Path, data: bytes) -> None:
+    """Replace one file atomically (a temporary sibling, then os.replace)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
         raise
-    if old is not None:
-        shutil.rmtree(old)

@@ -120,14 +120,15 @@ class EdgePerformance:
 
     @property
     def kind(self) -> str:
-        """The paper's constraint cases (section III-A): global, one-sided or asymmetric."""
+        """The paper's constraint cases (section III-A): global, one-sided, or two-sided
+        ("asymmetric" when delta_lower != delta_upper, "symmetric" when they are equal)."""
         if self.lower_is_global and self.upper_is_global:
             return "global"
         if self.upper_is_global:
             return "lower one-sided"
         if self.lower_is_global:
             return "upper one-sided"
-        return "asymmetric"
+        return "symmetric" if self.delta_lower == self.delta_upper else "asymmetric"
 
     def bounds(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """(lower(t), upper(t)) in position units; +-inf where a bound is global at t = 0."""

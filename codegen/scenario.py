@@ -6,17 +6,22 @@ Every rule of SPEC sections 1 and 5 is checked here, once; errors name the file,
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
+import os
 import re
+import stat
 import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import networkx as nx
 import numpy as np
+import tomli_w
 
 from .errors import ScenarioError
 from .graph import GraphError, SensingGraph
@@ -28,7 +33,21 @@ PERFORMANCE_KEYS = ("function", "delta_lower", "delta_upper", "beta0", "beta_inf
 SECTIONS = {
     "name": True, "description": False, "system": True, "graph": True, "formation": True,
     "performance": True, "control": True, "model": True, "initial": True, "simulation": True,
+    "deployment": False,
 }
+REALS = ("double", "float")
+DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
+
+# Sizes edgeform can build: each limit says why (the loader refuses larger inputs).
+MAX_NAME = 64  # output folders, temporary folders and library names stay under 255 bytes
+MAX_AGENTS = 1000  # one C function per agent is generated and compiled; dense N x m matrices
+MAX_EDGES = 4000  # the design report analyses the m x m edge Laplacian densely
+MAX_ORDER = 20  # the Taylor coefficients carry 1/p!, p < n: 1/19! ~ 8e-18 still fits a float
+MAX_FILE_BYTES = 4 << 20  # a scenario is a small text file; larger input is refused unread
+MAX_DURATION = 1e6  # seconds of simulated time
+MAX_RATE = 1e6  # Hz
+MAX_SAMPLES = 10**8  # duration * rate of a sampled run
+MAX_DELAY = 10**5  # samples of delay (the C keeps delay + 1 past states per agent)
 
 
 @dataclass(frozen=True)
@@ -40,6 +59,26 @@ class Violation:
     error: float
     lower: float
     upper: float
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """How the firmware runs the controller (SPEC section 1, ``[deployment]``): sampled at
+    ``rate`` Hz with a zero-order hold, in ``real`` precision, with Gaussian measurement noise
+    of std ``noise[q-1]`` on every measured x_{j,q}, neighbours' states ``delay`` samples
+    late, per-axis saturation ``u_max`` (None: none) and the noise stream ``seed``."""
+
+    rate: float
+    real: str = "double"
+    noise: tuple[float, ...] = ()
+    delay: int = 0
+    u_max: float | None = None
+    seed: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        """The settings as the report writes them (section 4's ``deployment``)."""
+        return {"rate": self.rate, "real": self.real, "noise": list(self.noise),
+                "delay": self.delay, "u_max": self.u_max, "seed": self.seed}
 
 
 @dataclass(frozen=True)
@@ -65,6 +104,7 @@ class Scenario:
     initial_velocities: tuple[tuple[float, ...], ...]
     initial_theta_hat: tuple[tuple[float, ...], ...]
     duration: float
+    deployment: Deployment | None = None
 
     @cached_property
     def graph(self) -> SensingGraph:
@@ -163,11 +203,63 @@ class Scenario:
             "initial_velocities": [list(v) for v in self.initial_velocities],
             "initial_theta_hat": [list(t) for t in self.initial_theta_hat],
             "duration": self.duration,
+            "deployment": self.deployment.as_dict() if self.deployment else None,
         }
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario as a TOML-shaped dict that :func:`parse` reads back to an equal
+        Scenario (formation as offsets, every per-edge bound that differs from edge 1's as an
+        override, per-agent lists)."""
+        first = self.performance[0]
+        fields = dict(zip(PERFORMANCE_KEYS, (first.function, first.delta_lower, first.delta_upper,
+                                             first.beta0, first.beta_inf, first.decay),
+                          strict=True))
+        overrides = []
+        for k, p in enumerate(self.performance, start=1):
+            values = dict(zip(PERFORMANCE_KEYS, (p.function, p.delta_lower, p.delta_upper,
+                                                 p.beta0, p.beta_inf, p.decay), strict=True))
+            changed = {key: v for key, v in values.items() if v != fields[key]}
+            if changed:
+                overrides.append({"edge": k, **changed})
+        data: dict[str, Any] = {
+            "name": self.name,
+            "description": self.description,
+            "system": {"agents": self.agents, "order": self.order, "dim": self.dim},
+            "graph": {"directed": self.directed, "edges": [list(e) for e in self.edges]},
+            "formation": {"offsets": [list(o) for o in self.offsets]},
+            "performance": fields | ({"edges": overrides} if overrides else {}),
+            "control": {"gains": list(self.gains)}
+            | ({"adaptation": list(self.adaptation)} if self.nu else {}),
+            "model": {"regressor": self.regressor, **dict(self.regressor_parameters)}
+            | ({"theta": [list(t) for t in self.theta]} if self.nu else {}),
+            "initial": {"positions": [list(p) for p in self.initial_positions],
+                        "velocities": [list(v) for v in self.initial_velocities]}
+            | ({"theta_hat": [list(t) for t in self.initial_theta_hat]} if self.nu else {}),
+            "simulation": {"duration": self.duration},
+        }
+        if self.deployment is not None:
+            dep = self.deployment
+            data["deployment"] = {"rate": dep.rate, "real": dep.real, "noise": list(dep.noise),
+                                  "delay": dep.delay, "seed": dep.seed} \
+                | ({"u_max": dep.u_max} if dep.u_max is not None else {})
+        return data
+
+    def to_toml(self) -> str:
+        """:meth:`to_dict` as TOML text (floats written exactly, as Python's repr)."""
+        return tomli_w.dumps(self.to_dict())
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with ``changes`` applied to its fields, validated like a loaded file (the
+        checked counterpart of ``dataclasses.replace``; ScenarioError names the field)."""
+        changed = dataclasses.replace(self, **changes)
+        return parse(changed.to_dict(), self.path)
 
 
 class _Reader:
-    """Type and range checks that raise ScenarioError with the file and a dotted key."""
+    """Type and range checks that raise ScenarioError with the file and a dotted key.
+
+    Every list index in a key counts from 1, like agents, edges, axes and gains c_1..c_n:
+    ``initial.positions[3][2]`` is agent 3's second coordinate."""
 
     def __init__(self, file: str) -> None:
         self.file = file
@@ -191,11 +283,14 @@ class _Reader:
             raise self.fail(key, f"must be a table ([{key}]), got {type(value).__name__}")
         return value
 
-    def integer(self, value: Any, key: str, minimum: int) -> int:
+    def integer(self, value: Any, key: str, minimum: int, maximum: int | None = None,
+                why: str = "") -> int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(key, f"must be an integer >= {minimum}, got {value!r}")
         if value < minimum:
             raise self.fail(key, f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.fail(key, f"must be <= {maximum}{why}, got {value}")
         return value
 
     def real(self, value: Any, key: str) -> float:
@@ -210,10 +305,13 @@ class _Reader:
             raise self.fail(key, f"must be a finite number, got {value}")
         return value
 
-    def positive(self, value: Any, key: str) -> float:
+    def positive(self, value: Any, key: str, maximum: float | None = None, why: str = ""
+                 ) -> float:
         value = self.real(value, key)
         if value <= 0:
             raise self.fail(key, f"must be > 0, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.fail(key, f"must be <= {maximum:g}{why}, got {value:g}")
         return value
 
     def vector(self, value: Any, key: str, length: int, what: str) -> tuple[float, ...]:
@@ -221,7 +319,7 @@ class _Reader:
             raise self.fail(key, f"must be a list of {length} numbers ({what}), got {value!r}")
         if len(value) != length:
             raise self.fail(key, f"must have {length} entries ({what}), got {len(value)}")
-        return tuple(self.real(v, f"{key}[{i}]") for i, v in enumerate(value))
+        return tuple(self.real(v, f"{key}[{i}]") for i, v in enumerate(value, start=1))
 
     def matrix(self, value: Any, key: str, rows: int, cols: int, what: str
                ) -> tuple[tuple[float, ...], ...]:
@@ -229,23 +327,42 @@ class _Reader:
             got = len(value) if isinstance(value, list) else repr(value)
             raise self.fail(key, f"must be a list of {rows} rows ({what}), got {got}")
         return tuple(self.vector(r, f"{key}[{i}]", cols, f"{cols} per row")
-                     for i, r in enumerate(value))
+                     for i, r in enumerate(value, start=1))
+
+
+def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:
+    """The TOML document of a small regular file; ScenarioError (key ``file``) for anything
+    else: missing, unreadable, not a regular file (a FIFO or device is never opened, so it
+    cannot block), larger than :data:`MAX_FILE_BYTES`, not UTF-8, not TOML, nested too deep."""
+    file = str(path)
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise ScenarioError(file, "file", f"cannot read: {exc.strerror}") from None
+    if not stat.S_ISREG(info.st_mode):
+        kind = ("a directory" if stat.S_ISDIR(info.st_mode) else "a FIFO"
+                if stat.S_ISFIFO(info.st_mode) else "a device or socket")
+        raise ScenarioError(file, "file", f"is {kind}, not a regular file; a {what} file is "
+                                          "a TOML text file")
+    if info.st_size > MAX_FILE_BYTES:
+        raise ScenarioError(file, "file", f"is {info.st_size} bytes; a {what} file is at most "
+                                          f"{MAX_FILE_BYTES} bytes of TOML")
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(file, "file", f"cannot read: {exc.strerror}") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError(file, "file", f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(file, "file", "not valid TOML here: nested too deeply") from None
 
 
 def load(path: str | Path) -> Scenario:
     """Read and validate one scenario file; ScenarioError on any bad input."""
-    path = Path(path)
-    file = str(path)
-    r = _Reader(file)
-    try:
-        raw_bytes = path.read_bytes()
-    except OSError as exc:
-        raise ScenarioError(file, "file", f"cannot read: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(raw_bytes.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(file, "file", f"not valid TOML: {exc}") from None
-    return parse(data, file, r)
+    return parse(read_toml(path), str(path))
 
 
 def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario:
@@ -256,14 +373,20 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     name = data["name"]
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
         raise r.fail("name", f"must match [a-z][a-z0-9_]*, got {name!r}")
+    if len(name) > MAX_NAME:
+        raise r.fail("name", f"must be at most {MAX_NAME} characters (it names folders and "
+                             f"libraries), got {len(name)}")
     description = data.get("description", "")
     if not isinstance(description, str):
         raise r.fail("description", f"must be a string, got {description!r}")
 
     system = r.section(data, "system")
     r.table(system, "system.", {"agents": True, "order": True, "dim": True})
-    N = r.integer(system["agents"], "system.agents", 2)
-    n = r.integer(system["order"], "system.order", 2)
+    N = r.integer(system["agents"], "system.agents", 2, MAX_AGENTS,
+                  " (edgeform compiles one C function per agent)")
+    n = r.integer(system["order"], "system.order", 2, MAX_ORDER,
+                  " (the Taylor coefficients carry 1/(n-1)!, which must stay representable "
+                  "in single precision)")
     d = r.integer(system["dim"], "system.dim", 1)
 
     graph_t = r.section(data, "graph")
@@ -277,6 +400,9 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     except GraphError as exc:
         raise r.fail("graph.edges", str(exc)) from None
     m = len(edges)
+    if m * max(N, m) * d > 4 * 10**8:
+        raise r.fail("graph.edges", f"{m} edges of {N} agents in {d} dimensions are too many "
+                                    "for the dense graph analysis (m * max(N, m) * d <= 4e8)")
 
     formation = r.section(data, "formation")
     r.table(formation, "formation.", {"positions": False, "offsets": False})
@@ -286,20 +412,19 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     if "positions" in formation:
         p = np.array(r.matrix(formation["positions"], "formation.positions", N, d,
                               f"{N} agents"))
-        offsets = tuple(tuple(float(v) for v in p[i - 1] - p[j - 1]) for i, j in edges)
+        with np.errstate(over="ignore", invalid="ignore"):
+            rows = [p[i - 1] - p[j - 1] for i, j in edges]
+        for k, row in enumerate(rows, start=1):
+            if not np.all(np.isfinite(row)):
+                i, j = edges[k - 1]
+                raise r.fail("formation.positions", f"p_{i} - p_{j} (edge {k}) overflows; "
+                                                    "positions must differ by a finite number")
+        offsets = tuple(tuple(float(v) for v in row) for row in rows)
     else:
         offsets = r.matrix(formation["offsets"], "formation.offsets", m, d, f"{m} edges")
+        _check_reachable(r, edges, offsets)
 
     performance = _performance(r, r.section(data, "performance"), m)
-
-    control = r.section(data, "control")
-    r.table(control, "control.", {"gains": True, "adaptation": True})
-    gains_raw = control["gains"]
-    if not isinstance(gains_raw, list) or len(gains_raw) != n:
-        got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
-        raise r.fail("control.gains", f"must be a list of exactly n = {n} gains c_1..c_n > 0, "
-                                      f"got {got}")
-    gains = tuple(r.positive(g, f"control.gains[{i}]") for i, g in enumerate(gains_raw))
 
     model = r.section(data, "model")
     reg_name = model.get("regressor")
@@ -316,14 +441,26 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
                        for k, v in reg.parameters.items())
     theta = _per_agent(r, model.get("theta", []), "model.theta", N, nu)
 
-    adaptation_raw = control["adaptation"]
-    if isinstance(adaptation_raw, list):
-        adaptation = r.vector(adaptation_raw, "control.adaptation", nu, f"nu = {nu} entries")
-        for i, g in enumerate(adaptation):
-            if g <= 0:
-                raise r.fail(f"control.adaptation[{i}]", f"must be > 0, got {g}")
-    else:
-        adaptation = (r.positive(adaptation_raw, "control.adaptation"),) * nu
+    control = r.section(data, "control")
+    # Gamma is optional (and ignored) when the regressor has no parameters
+    r.table(control, "control.", {"gains": True, "adaptation": nu > 0})
+    gains_raw = control["gains"]
+    if not isinstance(gains_raw, list) or len(gains_raw) != n:
+        got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
+        raise r.fail("control.gains", f"must be a list of exactly n = {n} gains c_1..c_n > 0, "
+                                      f"got {got}")
+    gains = tuple(r.positive(g, f"control.gains[{i}]") for i, g in enumerate(gains_raw, 1))
+    adaptation: tuple[float, ...] = ()
+    if nu:
+        adaptation_raw = control["adaptation"]
+        if isinstance(adaptation_raw, list):
+            adaptation = r.vector(adaptation_raw, "control.adaptation", nu,
+                                  f"nu = {nu} entries")
+            for i, g in enumerate(adaptation, start=1):
+                if g <= 0:
+                    raise r.fail(f"control.adaptation[{i}]", f"must be > 0, got {g}")
+        else:
+            adaptation = (r.positive(adaptation_raw, "control.adaptation"),) * nu
 
     initial = r.section(data, "initial")
     r.table(initial, "initial.", {"positions": True, "velocities": False, "theta_hat": False})
@@ -334,15 +471,78 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
 
     simulation = r.section(data, "simulation")
     r.table(simulation, "simulation.", {"duration": True})
-    duration = r.positive(simulation["duration"], "simulation.duration")
+    duration = r.positive(simulation["duration"], "simulation.duration", MAX_DURATION,
+                          " s of simulated time")
+
+    deployment = None
+    if "deployment" in data:
+        table = r.section(data, "deployment")
+        r.table(table, "deployment.", {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]})
+        deployment = deployment_from(r, {k: (v, f"deployment.{k}") for k, v in table.items()},
+                                     n, duration)
 
     return Scenario(
         path=file, name=name, description=description, agents=N, order=n, dim=d,
         directed=directed, edges=edges, offsets=offsets, performance=performance, gains=gains,
         adaptation=adaptation, regressor=reg_name, regressor_parameters=reg_params, theta=theta,
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
-        duration=duration,
+        duration=duration, deployment=deployment,
     )
+
+
+def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, duration: float
+                    ) -> Deployment:
+    """A validated Deployment from (value, key) pairs: the key is where the value was written
+    (``deployment.rate`` in the file, ``--rate`` on the command line)."""
+    value = {k: v for k, (v, _) in raw.items()}
+    where = {k: key for k, (_, key) in raw.items()}
+    if "rate" not in raw:
+        raise r.fail("--rate", "a sampled run needs a sample rate: give --rate HZ or a "
+                               "[deployment] table with rate")
+    rate = r.positive(value["rate"], where["rate"], MAX_RATE, " Hz")
+    if duration * rate > MAX_SAMPLES:
+        raise r.fail(where["rate"], f"{rate:g} Hz over {duration:g} s is {duration * rate:.3g} "
+                                    f"samples; at most {MAX_SAMPLES:.0e} per run")
+    real = value.get("real", "double")
+    if real not in REALS:
+        raise r.fail(where.get("real", "real"), f"must be one of {', '.join(REALS)}, "
+                                                f"got {real!r}")
+    noise = (r.vector(value["noise"], where["noise"], order,
+                      f"one std >= 0 per order q = 1..n = {order}")
+             if "noise" in value else (0.0,) * order)
+    for q, sigma in enumerate(noise, start=1):
+        if sigma < 0:
+            raise r.fail(f"{where['noise']}[{q}]", f"must be >= 0 (a standard deviation), "
+                                                   f"got {sigma}")
+    delay = r.integer(value.get("delay", 0), where.get("delay", "delay"), 0, MAX_DELAY,
+                      " samples")
+    u_max = (r.positive(value["u_max"], where["u_max"]) if value.get("u_max") is not None
+             else None)
+    seed = r.integer(value.get("seed", 0), where.get("seed", "seed"), 0, 2**64 - 1)
+    return Deployment(rate, real, noise, delay, u_max, seed)
+
+
+def with_deployment(scn: Scenario, flags: dict[str, Any], continuous: bool = False
+                    ) -> Scenario:
+    """``scn`` with its ``[deployment]`` table overridden by command-line ``flags`` (keys of
+    :data:`DEPLOYMENT_KEYS`, values as given; None: not given), or with no deployment at all
+    when ``continuous``. Errors name the flag (``--u-max``) or the file's key."""
+    r = _Reader(scn.path)
+    given = {k: v for k, v in flags.items() if v is not None}
+    if continuous:
+        if given:
+            flag = "--" + next(iter(given)).replace("_", "-")
+            raise r.fail(flag, "applies to sampled runs; --continuous ignores [deployment]")
+        return dataclasses.replace(scn, deployment=None)
+    if not given:
+        return scn
+    raw: dict[str, tuple[Any, str]] = {}
+    if scn.deployment is not None:
+        raw = {k: (v, f"deployment.{k}") for k, v in scn.deployment.as_dict().items()
+               if v is not None}
+        raw["noise"] = (list(scn.deployment.noise), "deployment.noise")
+    raw |= {k: (v, "--" + k.replace("_", "-")) for k, v in given.items()}
+    return dataclasses.replace(scn, deployment=deployment_from(r, raw, scn.order, scn.duration))
 
 
 def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int], ...]:
@@ -351,10 +551,13 @@ def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int
     if len(raw) < N - 1:
         raise r.fail("graph.edges", f"{len(raw)} edges cannot connect {N} agents; Assumption 1 "
                                     f"needs at least N - 1 = {N - 1} edges")
+    if len(raw) > MAX_EDGES:
+        raise r.fail("graph.edges", f"{len(raw)} edges; at most {MAX_EDGES} (the design report "
+                                    "analyses the m x m edge Laplacian densely)")
     edges: list[tuple[int, int]] = []
     seen: dict[Any, int] = {}
     for k, e in enumerate(raw, start=1):
-        key = f"graph.edges[{k - 1}] (edge {k})"
+        key = f"graph.edges[{k}]"
         if (not isinstance(e, list) or len(e) != 2
                 or any(isinstance(v, bool) or not isinstance(v, int) for v in e)):
             raise r.fail(key, f"must be a pair [i, j] of agent numbers, got {e!r}")
@@ -374,6 +577,48 @@ def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int
     return tuple(edges)
 
 
+def _check_reachable(r: _Reader, edges: tuple[tuple[int, int], ...],
+                     offsets: tuple[tuple[float, ...], ...]) -> None:
+    """Offsets e^d_k must come from positions (e^d = E^T p), i.e. sum to zero around every
+    cycle of the graph. Otherwise no formation meets them and every controller drives the
+    agents apart. Positions are propagated along a spanning tree (p_i - p_j = e^d_k); an edge
+    that closes a cycle and disagrees names that cycle."""
+    d = len(offsets[0])
+    tree = nx.Graph()
+    position: dict[int, np.ndarray] = {}
+    parent: dict[int, tuple[int, int]] = {}  # agent -> (previous agent, 0-based edge)
+    adjacency: dict[int, list[tuple[int, int, float]]] = {}
+    for k, (i, j) in enumerate(edges):
+        adjacency.setdefault(i, []).append((j, k, -1.0))  # p_j = p_i - e^d_k
+        adjacency.setdefault(j, []).append((i, k, 1.0))  # p_i = p_j + e^d_k
+    root = edges[0][0]
+    position[root] = np.zeros(d)
+    queue, tree_edges = [root], set()
+    while queue:
+        a = queue.pop()
+        for b, k, sign in adjacency[a]:
+            if b not in position:
+                position[b] = position[a] + sign * np.asarray(offsets[k])
+                parent[b] = (a, k)
+                tree_edges.add(k)
+                tree.add_edge(a, b)
+                queue.append(b)
+    for k, (i, j) in enumerate(edges):
+        if k in tree_edges:
+            continue
+        residual = position[i] - position[j] - np.asarray(offsets[k])
+        scale = max(1.0, float(np.max(np.abs(np.asarray(offsets))) * len(edges)))
+        if np.max(np.abs(residual)) > 1e-9 * scale:
+            path = nx.shortest_path(tree, j, i)
+            cycle = " -> ".join(map(str, [i, *path]))
+            raise r.fail("formation.offsets", f"the offsets do not close around the cycle "
+                                              f"{cycle} (edge {k + 1} and the edges back): "
+                                              f"they miss by {[float(v) for v in residual]}; "
+                                              "no formation has these relative positions (give "
+                                              "formation.positions, or offsets that sum to zero "
+                                              "around every cycle)")
+
+
 def _performance(r: _Reader, table: dict, m: int) -> tuple[EdgePerformance, ...]:
     """Per-edge bounds: the defaults, then [[performance.edges]] overrides; each value is
     checked under the key it was written at."""
@@ -386,7 +631,7 @@ def _performance(r: _Reader, table: dict, m: int) -> tuple[EdgePerformance, ...]
     if not isinstance(overrides, list):
         raise r.fail("performance.edges", "must be an array of tables ([[performance.edges]])")
     overridden: set[int] = set()
-    for idx, o in enumerate(overrides):
+    for idx, o in enumerate(overrides, start=1):
         key = f"performance.edges[{idx}]"
         if not isinstance(o, dict):
             raise r.fail(key, "must be a table with edge = k and keys to override")

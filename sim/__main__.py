@@ -1,104 +1,261 @@
-"""python -m sim FILE.toml... [--out DIR] [--force]: verified closed-loop simulation with the
-compiled C controllers in the loop (SPEC sections 3-4).
+"""python -m sim: verified closed-loop simulation with the compiled C controllers in the loop.
 
-Exit codes for one file: 0 every check passed; 2 bad input or infeasible initial state
-(nothing written); 3 a verification check failed (report written). With several files a
-summary table follows; an infeasible scenario is refused and listed, the exit code is 2 if
-any file is invalid, else 3 if any run failed a check, else 0.
+Continuous time by default; sampled as a robot's firmware runs it (zero-order hold, float32,
+noise, delay, saturation) with --rate or a [deployment] table; --find-rate searches the
+smallest safe sample rate. Exit codes: 0 every check passed; 2 bad input (every bad file of a
+batch is reported, and nothing is written); 3 a run failed a check (its report is written).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
-from codegen.design import fixes_text
+from codegen import export
+from codegen.atomic import RESULTS, check_output, write_file
+from codegen.cli import Parser, integer, number, print_errors, run_main
 from codegen.errors import ScenarioError
-from codegen.scenario import Scenario, load
+from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
 
-from .simulate import Settings
+from .simulate import Settings, infeasible_message
+
+PROJECT = Path(__file__).resolve().parent.parent
 
 
-def infeasible_message(scn: Scenario) -> str:
-    """The one error line for an infeasible initial state: every violation and the fix."""
-    parts = [f"edge {v.edge} axis {v.axis}: e~(0) = {v.error:.6g} not in ({v.lower:.6g}, "
-             f"{v.upper:.6g})" for v in scn.initial_violations()]
-    return (f"{scn.path}: initial.positions: the initial state violates the initial constraint "
-            f"P(-delta_lower beta0) < e~_k(0) < P(delta_upper beta0) on {len(parts)} edge/axis "
-            f"pair(s): {'; '.join(parts)}; {fixes_text(scn)} (or run with --force)")
+def project_folder(name: str) -> Path:
+    """The project's own generated/, results/ or build/ when edgeform runs from its checkout,
+    else the folder of that name in the working directory."""
+    return PROJECT / name if (PROJECT / "pyproject.toml").is_file() else Path(name)
+
+
+def _noise(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--noise must be comma-separated numbers S1,..,Sn "
+                                         f"(one std per order), got {text!r}") from None
+
+
+def parser() -> Parser:
+    p = Parser(prog="python -m sim", description=__doc__.split("\n\n")[0],
+               epilog="Exit codes: 0 every check passed; 2 bad input, nothing written; 3 a "
+                      "verification check failed, report written. See README.md and "
+                      "SPEC sections 3-5.")
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
+    out = p.add_argument_group("folders")
+    out.add_argument("--out", type=Path, default=None,
+                     help="parent folder; writes OUT/<name>/ (default: the project's results/)")
+    out.add_argument("--generated", type=Path, default=None,
+                     help="generated C to use when it is current for the scenario; given "
+                          "explicitly, it must be (default: the project's generated/, else a "
+                          "fresh export)")
+    out.add_argument("--build", type=Path, default=None,
+                     help="cache of exported C and compiled closed-loop libraries, keyed by "
+                          "content (default: the project's build/)")
+    dep = p.add_argument_group("deployment (sampled runs; flags override the file's "
+                               "[deployment] table)")
+    dep.add_argument("--rate", type=number("--rate"), metavar="HZ",
+                     help="sample rate in Hz: each agent samples, computes u and holds it")
+    dep.add_argument("--real", choices=REALS, help="precision of the controllers in the loop")
+    dep.add_argument("--noise", type=_noise, metavar="S1,..,Sn",
+                     help="std of Gaussian noise on every measured x_{j,q}, one per order q")
+    dep.add_argument("--delay", type=integer("--delay"), metavar="K",
+                     help="neighbours' states arrive K samples late")
+    dep.add_argument("--u-max", type=number("--u-max"), metavar="U",
+                     help="per-axis saturation |u| <= U")
+    dep.add_argument("--seed", type=integer("--seed"), metavar="S", help="noise stream")
+    dep.add_argument("--continuous", action="store_true",
+                     help="continuous time even if the file has a [deployment] table")
+    dep.add_argument("--find-rate", action="store_true",
+                     help="search the smallest rate in 10 Hz..100 kHz at which every check "
+                          "passes; writes OUT/<name>/rate.json and rate.png")
+    ver = p.add_argument_group("verification")
+    ver.add_argument("--controller", choices=tuple(export.CONTROLLERS), default="edge",
+                     help="edge: the paper's controller (default); consensus: the "
+                          "consensus-error baseline")
+    ver.add_argument("--skip-infeasible", action="store_true",
+                     help="in a batch, list files whose initial state is infeasible as "
+                          "refused and run the others (default: any bad file stops the batch "
+                          "with exit 2 before anything runs)")
+    ver.add_argument("--force", action="store_true",
+                     help="simulate even if the initial state violates the initial "
+                          "constraint, and go on past a left bound (exit 3)")
+    ver.add_argument("--rtol", type=number("--rtol", minimum=1e-14, maximum=0.1),
+                     default=Settings.rtol, help=f"relative tolerance (default {Settings.rtol:g})")
+    ver.add_argument("--atol", type=number("--atol", minimum=1e-300),
+                     default=Settings.atol, help=f"absolute tolerance (default {Settings.atol:g})")
+    ver.add_argument("--max-steps", type=integer("--max-steps", 1), default=Settings.max_steps,
+                     help="integrator step attempts before a run is given up as undecided "
+                          f"(default {Settings.max_steps})")
+    ver.add_argument("--bound-limit", type=number("--bound-limit"), default=None, metavar="L",
+                     help="also fail boundedness when |x|, |u| or |theta_hat| reaches L "
+                          "(default: no absolute limit; boundedness means finite and not "
+                          "growing)")
+    return p
 
 
 def _row(cells: list[str], widths: list[int]) -> str:
     return "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()
 
 
-def summary_table(rows: list[list[str]]) -> str:
-    head = ["scenario", "feasible", "passed", "min margin", "final error", "max |u|", "wall [ms]"]
+def table(head: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
-    rule = ["-" * w for w in widths]
-    return "\n".join(_row(r, widths) for r in [head, rule, *rows])
+    return "\n".join(_row(r, widths) for r in [head, ["-" * w for w in widths], *rows])
+
+
+def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioError]]:
+    """Every file loaded, deployment flags applied, names, starts and outputs checked; all
+    errors collected (a batch reports every bad file). With --skip-infeasible an infeasible
+    start is printed and listed as refused instead."""
+    flags = {k: getattr(args, k) for k in DEPLOYMENT_KEYS}
+    if args.find_rate:
+        if flags["rate"] is not None:
+            return [], [ScenarioError("command line", "--rate", "--find-rate searches the rate; "
+                                                               "leave out --rate")]
+        flags["rate"] = 1.0  # validated now, replaced by every rate the search tries
+    scenarios: list[Scenario] = []
+    errors: list[ScenarioError] = []
+    for f in args.files:
+        try:
+            scn = with_deployment(load(f), flags, args.continuous)
+            if scn.initial_violations() and not args.force:
+                refusal = ScenarioError(scn.path, "initial.positions", infeasible_message(scn))
+                if not args.skip_infeasible:
+                    raise refusal
+                print_errors([refusal])
+                args.refused.append(scn.name)
+                continue
+            scenarios.append(scn)
+        except ScenarioError as exc:
+            errors.append(exc)
+    names = [s.name for s in scenarios]
+    for scn in scenarios:
+        if names.count(scn.name) > 1 and scn is scenarios[names.index(scn.name)]:
+            errors.append(ScenarioError(scn.path, "name", f"{scn.name!r} is used by more than "
+                                                          "one of the given files; each names "
+                                                          "its own results folder"))
+    for scn in scenarios:
+        try:
+            check_output(args.out, scn.name, RESULTS)
+        except ScenarioError as exc:
+            errors.append(exc)
+    return scenarios, errors
+
+
+def _simulate(scn: Scenario, args: argparse.Namespace, settings: Settings, harness) -> int:
+    from . import report
+    from .simulate import run
+
+    result = run(scn, settings, harness=harness)
+    s = result.summary
+    print(f"  {s['wall_time_s'] * 1e3:.1f} ms, {s['rhs_evals']} rhs; writing report and "
+          "figures ...", end="", flush=True)
+    folder = report.write(result, args.out)
+    print(f" {folder}  {'PASSED' if result.passed else 'FAILED'} ({s['outcome']})")
+    for c in result.checks:
+        print(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.detail}")
+    args.rows.append([scn.name, "yes" if s["feasible"] else "no (forced)",
+                      "yes" if result.passed else "NO", f"{s['min_margin']:.4g}",
+                      f"{s['min_normalized_margin']:.3g}", f"{s['final_max_abs_error']:.3g}",
+                      f"{s['max_abs_u']:.4g}", f"{s['wall_time_s'] * 1e3:.1f}"])
+    return 0 if result.passed else 3
+
+
+def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harness) -> int:
+    import matplotlib.pyplot as plt
+
+    from .rate import find_rate, rate_figure
+
+    assert scn.deployment is not None
+    print(f"  searching the smallest safe rate in 10 Hz..100 kHz ({scn.deployment.real}, "
+          f"noise {list(scn.deployment.noise)}, delay {scn.deployment.delay}, u_max "
+          f"{scn.deployment.u_max}):")
+
+    def progress(t) -> None:
+        where = t.failed_check or {}
+        detail = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                           for k, v in where.items())
+        print(f"    {t.rate_hz:>10.5g} Hz  {'passed' if t.passed else 'FAILED':7}  min "
+              f"normalized margin {t.min_normalized_margin:8.4f}  max |u| {t.max_abs_u:9.4g}"
+              f"  {detail}  ({t.wall_time_s * 1e3:.0f} ms)", flush=True)
+
+    search = find_rate(scn, scn.deployment, settings, harness, progress)
+    folder = Path(args.out) / scn.name
+    check_output(args.out, scn.name, RESULTS)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_file(folder / "rate.json", (json.dumps(search.as_dict(scn.deployment), indent=2,
+                                                 allow_nan=False) + "\n").encode())
+    fig = rate_figure(search)
+    fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
+    plt.close(fig)
+    (folder / ".rate.png.tmp").replace(folder / "rate.png")
+    tried = sorted(search.tried, key=lambda t: t.rate_hz)
+    print(table(["rate [Hz]", "passed", "min margin", "min normalized", "max |u|",
+                 "failed check"],
+                [[f"{t.rate_hz:.5g}", "yes" if t.passed else "no", f"{t.min_margin:.4g}",
+                  f"{t.min_normalized_margin:.4g}", f"{t.max_abs_u:.4g}",
+                  (t.failed_check or {}).get("name", "-")] for t in tried]))
+    if search.min_rate_hz is None:
+        print(f"  no rate up to 100 kHz passes every check; wrote {folder / 'rate.json'}")
+        return 3
+    print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz (bracket {search.bracket[0]} .. "
+          f"{search.bracket[1]} Hz); wrote {folder / 'rate.json'} and rate.png")
+    if search.non_monotone:
+        print(f"  warning: pass/fail is not monotone in the rate here: "
+              f"{', '.join(f'{r:g} Hz' for r in search.non_monotone)} failed above the found "
+              "rate", file=sys.stderr)
+        return 3
+    args.rows.append([scn.name, f"{search.min_rate_hz:.4g}", f"{search.bracket[0]}",
+                      f"{len(search.tried)}"])
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sim", description=__doc__.split("\n")[0])
-    parser.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
-    parser.add_argument("--out", type=Path, default=Path("results"),
-                        help="parent folder; writes OUT/<name>/ (default: results)")
-    parser.add_argument("--force", action="store_true",
-                        help="simulate even if the initial state violates the initial constraint")
-    parser.add_argument("--rtol", type=float, default=Settings.rtol)
-    parser.add_argument("--atol", type=float, default=Settings.atol)
-    parser.add_argument("--generated", type=Path, default=Path("generated"),
-                        help="where to look for current generated C (default: generated)")
-    parser.add_argument("--build", type=Path, default=Path("build"),
-                        help="folder for compiled libraries (default: build)")
-    args = parser.parse_args(argv)
-    if not (args.rtol > 0 and args.atol > 0):
-        parser.error("--rtol and --atol must be > 0")
-    try:
-        scenarios = [load(f) for f in args.files]
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    args = parser().parse_args(argv)
+    explicit_generated = args.generated is not None
+    args.refused = []
+    args.out = args.out or project_folder("results")
+    args.generated = args.generated or project_folder("generated")
+    args.build = args.build or project_folder("build")
+    scenarios, errors = prepare(args)
+    if errors:
+        print_errors(errors)
         return 2
-    from . import report  # after validation: matplotlib is slow to import
     from .harness import build
-    from .simulate import run
 
-    settings = Settings(rtol=args.rtol, atol=args.atol, force=args.force)
-    many = len(scenarios) > 1
-    codes, rows = [], []
+    settings = Settings(rtol=args.rtol, atol=args.atol, force=args.force,
+                        max_steps=args.max_steps, bound_limit=args.bound_limit)
+    options = export.ExportOptions(controller=args.controller)
+    codes = []
+    args.rows = []
     for scn in scenarios:
-        if scn.initial_violations() and not args.force:
-            print(f"error: {infeasible_message(scn)}", file=sys.stderr)
-            codes.append(2)
-            rows.append([scn.name, "no", "refused", "-", "-", "-", "-"])
-            continue
+        real = scn.deployment.real if scn.deployment is not None else "double"
+        opts = export.ExportOptions(options.alpha_dot, real, options.prefix, options.controller)
         start = time.perf_counter()
-        print(f"sim {scn.name}: compiling {scn.agents} controllers ...", end="", flush=True)
-        harness = build(scn, args.generated, args.build)
-        print(f" {time.perf_counter() - start:.2f} s; integrating {scn.duration:g} s ...",
-              end="", flush=True)
-        result = run(scn, settings, harness=harness)
-        print(f" {result.wall_time_s * 1e3:.1f} ms, {result.summary['rhs_evals']} rhs; "
-              "writing figures ...", end="", flush=True)
-        folder = report.write(result, args.out)
-        s = result.summary
-        print(f" {folder}  {'PASSED' if result.passed else 'FAILED'}")
-        for c in result.checks:
-            print(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.detail}")
-        codes.append(0 if result.passed else 3)
-        rows.append([scn.name, "yes" if s["feasible"] else "no (forced)",
-                     "yes" if result.passed else "NO", f"{s['min_margin']:.4g}",
-                     f"{s['final_max_abs_error']:.3g}", f"{s['max_abs_u']:.4g}",
-                     f"{s['wall_time_s'] * 1e3:.1f}"])
-    if not many:
-        return codes[0]
-    print()
-    print(summary_table(rows))
+        mode = ("continuous time" if scn.deployment is None else
+                f"sampled at {scn.deployment.rate:g} Hz ({real})" if not args.find_rate else
+                f"sampled ({real})")
+        print(f"sim {scn.name}: {mode}; compiling {scn.agents} controllers ...", end="",
+              flush=True)
+        harness = build(scn, args.generated, args.build, opts, explicit_generated)
+        print(f" {time.perf_counter() - start:.2f} s ({harness.note})", flush=True)
+        run_one = _find_rate if args.find_rate else _simulate
+        codes.append(run_one(scn, args, settings, harness))
+    if len(scenarios) + len(args.refused) > 1 and (args.rows or args.refused):
+        print()
+        if args.find_rate:
+            rows = args.rows + [[n, "refused", "-", "-"] for n in args.refused]
+            print(table(["scenario", "min rate [Hz]", "highest failing [Hz]", "runs"],
+                        sorted(rows)))
+        else:
+            rows = args.rows + [[n, "no", "refused", *["-"] * 5] for n in args.refused]
+            print(table(["scenario", "feasible", "passed", "min margin", "min normalized",
+                         "final error", "max |u|", "wall [ms]"], sorted(rows)))
     return 3 if 3 in codes else 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -1,10 +1,13 @@
-"""Figures like the paper's Figs. 2 and 3: trajectories and desired shape, edge errors inside
-their shaded prescribed bounds, control inputs, parameter estimates, and a formation GIF."""
+"""Figures like the paper's Figs. 2 and 3, from a run's :class:`~sim.timeseries.TimeSeries`:
+trajectories over the desired shape, edge errors inside their shaded prescribed bounds,
+control inputs, parameter estimates against the true theta, each agent's normalized margin,
+and a formation GIF. Each ``*_figure`` function returns the matplotlib Figure (the tests read
+its artists); :func:`make_figures` saves them all."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -12,118 +15,169 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
-if TYPE_CHECKING:
-    from .simulate import Result
+from .timeseries import TimeSeries  # noqa: E402
 
 MAX_EDGE_PANELS = 12
 MAX_AGENT_LINES = 20
+MAX_LEGEND = 10
 GIF_FRAMES = 60
 AXES = "xyz"
+BOUND_LIMIT_FACTOR = 3.0  # y range: the bounds where finite, else this times the largest error
 
 
 def _axis_name(a: int, d: int) -> str:
     return AXES[a] if d <= 3 else f"axis {a + 1}"
 
 
-def desired_shape(result: Result) -> np.ndarray:
+def agent_colours(count: int) -> list:
+    """One colour per agent, the same in every figure and the GIF."""
+    cmap = plt.get_cmap("tab10" if count <= 10 else "tab20")
+    return [cmap(i % cmap.N) for i in range(count)]
+
+
+def desired_shape(series: TimeSeries) -> np.ndarray:
     """Desired positions p (N, d) with E^T p = e^d, centred on the final centroid."""
-    scn = result.scenario
-    E = scn.graph.incidence
-    offsets = np.asarray(scn.offsets)
-    p, *_ = np.linalg.lstsq(E.T, offsets, rcond=None)
-    final = result.harness.positions(result.states[-1])
-    return p - p.mean(axis=0) + final.mean(axis=0)
+    scn = series.scenario
+    p, *_ = np.linalg.lstsq(scn.graph.incidence.T, np.asarray(scn.offsets), rcond=None)
+    return p - p.mean(axis=0) + series.positions[-1].mean(axis=0)
 
 
 def _decimate(n: int, limit: int = 4000) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, limit)).astype(int))
 
 
-def trajectories(result: Result, path: Path) -> Path:
-    scn = result.scenario
-    pos = result.harness.positions(result.states)  # (T, N, d)
-    idx = _decimate(len(result.times))
-    fig, ax = plt.subplots(figsize=(6, 5.5))
-    shape = desired_shape(result)
+def _legend(ax, count: int, **kwargs) -> None:
+    if count <= MAX_LEGEND and ax.get_legend_handles_labels()[0]:
+        ax.legend(**({"fontsize": 7} | kwargs))
+
+
+def trajectories_figure(series: TimeSeries) -> Figure:
+    """1-D: position against time; 2-D: the x-y plane; 3-D: the three coordinate planes.
+    Start (circle) and end (square) markers and the desired shape (stars, dashed edges)."""
+    scn = series.scenario
+    pos = series.positions
+    idx = _decimate(len(series.t))
+    colours = agent_colours(scn.agents)
+    labelled = scn.agents <= MAX_LEGEND
     if scn.dim == 1:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
         for i in range(scn.agents):
-            ax.plot(result.times[idx], pos[idx, i, 0], lw=1)
+            ax.plot(series.t[idx], pos[idx, i, 0], lw=1.1, color=colours[i],
+                    label=f"agent {i + 1}" if labelled else None)
+        ax.plot(series.t[0], pos[0, :, 0], "o", color="0.3", ms=4, ls="none", label="start")
+        ax.plot(np.full(scn.agents, series.t[-1]), pos[-1, :, 0], "s", color="0.3", ms=4,
+                ls="none", label="end")
         ax.set_xlabel("t [s]")
-        ax.set_ylabel("x")
-    else:
+        ax.set_ylabel("x_{i,1}")
+        ax.set_title(f"{scn.name}: positions against time")
+        ax.grid(alpha=0.3)
+        _legend(ax, scn.agents + 2, loc="best")
+        fig.tight_layout()
+        return fig
+    planes = [(0, 1)] if scn.dim == 2 else [(0, 1), (0, 2), (1, 2)]
+    fig, axes = plt.subplots(1, len(planes), figsize=(5.5 * len(planes), 5.2), squeeze=False)
+    shape = desired_shape(series)
+    for col, (a, b) in enumerate(planes):
+        ax = axes[0, col]
         for i in range(scn.agents):
-            line, = ax.plot(pos[idx, i, 0], pos[idx, i, 1], lw=1,
-                            label=f"agent {i + 1}" if scn.agents <= 10 else None)
-            ax.plot(*pos[0, i, :2], "o", color=line.get_color(), ms=5)
-            ax.plot(*pos[-1, i, :2], "s", color=line.get_color(), ms=5)
-        for a, b in scn.edges:
-            ax.plot(*np.array([shape[a - 1, :2], shape[b - 1, :2]]).T, "k--", lw=0.8)
-        ax.plot(shape[:, 0], shape[:, 1], "k*", ms=8, label="desired shape")
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
+            ax.plot(pos[idx, i, a], pos[idx, i, b], lw=1, color=colours[i],
+                    label=f"agent {i + 1}" if labelled and col == 0 else None)
+        ax.plot(pos[0, :, a], pos[0, :, b], "o", color="0.3", ms=5, ls="none",
+                label="start" if col == 0 else None)
+        ax.plot(pos[-1, :, a], pos[-1, :, b], "s", color="0.3", ms=5, ls="none",
+                label="end" if col == 0 else None)
+        for i, j in scn.edges:
+            ax.plot(*np.array([shape[i - 1, [a, b]], shape[j - 1, [a, b]]]).T, "k--", lw=0.8)
+        ax.plot(shape[:, a], shape[:, b], "k*", ms=8, ls="none",
+                label="desired shape" if col == 0 else None)
+        ax.set_xlabel(AXES[a] if scn.dim <= 3 else f"axis {a + 1}")
+        ax.set_ylabel(AXES[b] if scn.dim <= 3 else f"axis {b + 1}")
         ax.set_aspect("equal", adjustable="datalim")
-        if scn.dim > 2:
-            ax.set_title("(projection on the x-y plane)", fontsize=9)
-    ax.set_title(f"{scn.name}: trajectories (o start, s end)")
-    if scn.agents <= 10:
-        ax.legend(fontsize=7, loc="best")
-    ax.grid(alpha=0.3)
+        ax.grid(alpha=0.3)
+        if len(planes) > 1:
+            ax.set_title(f"{AXES[a]}-{AXES[b]} projection", fontsize=9)
+    _legend(axes[0, 0], scn.agents + 3, loc="best")
+    title = "trajectories" + (" (three projections of the 3-D motion)" if scn.dim == 3 else
+                              " (first two coordinates)" if scn.dim > 3 else "")
+    fig.suptitle(f"{scn.name}: {title}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return fig
 
 
-def edge_errors(result: Result, path: Path) -> Path:
-    """Each edge error per axis inside its shaded prescribed bounds."""
-    scn = result.scenario
-    t = result.times
+def _edge_span(series: TimeSeries, k: int) -> tuple[float, float]:
+    """y range of edge k's panels: the initial bounds where finite (never cut off), the
+    error's own range, and a little room."""
+    lo0, hi0 = float(series.lower[0, k]), float(series.upper[0, k])
+    err = series.errors[:, k]
+    finite = np.abs(err[np.isfinite(err)])
+    big = float(finite.max()) if finite.size else 1.0
+    bottom = lo0 if np.isfinite(lo0) else -BOUND_LIMIT_FACTOR * max(big, 1e-3)
+    top = hi0 if np.isfinite(hi0) else BOUND_LIMIT_FACTOR * max(big, 1e-3)
+    bottom = min(bottom, float(np.nanmin(err)) if err.size else bottom)
+    top = max(top, float(np.nanmax(err)) if err.size else top)
+    pad = 0.06 * (top - bottom)
+    return bottom - pad, top + pad
+
+
+def edge_errors_figure(series: TimeSeries) -> Figure:
+    """Each edge error per axis inside its shaded prescribed bounds (upper red, lower blue)."""
+    scn = series.scenario
+    t = series.t
     idx = _decimate(len(t))
     m, d = scn.graph.m, scn.dim
     shown = list(range(min(m, MAX_EDGE_PANELS)))
-    fig, axes = plt.subplots(len(shown), d, figsize=(4.2 * d, 1.9 * len(shown)), squeeze=False,
-                             sharex=True)
+    fig, axes = plt.subplots(len(shown), d, figsize=(4.4 * d, 1.9 * len(shown) + 0.8),
+                             squeeze=False, sharex=True)
     for row, k in enumerate(shown):
-        lo, hi = result.lower[idx, k], result.upper[idx, k]
-        finite = np.abs(result.errors[:, k]).max()
-        span = max(3 * finite, 1e-3)
+        bottom, top = _edge_span(series, k)
+        lo = np.clip(series.lower[idx, k], bottom, top)
+        hi = np.clip(series.upper[idx, k], bottom, top)
         for a in range(d):
             ax = axes[row, a]
-            ax.fill_between(t[idx], np.maximum(lo, -span), np.minimum(hi, span), color="tab:blue",
-                            alpha=0.15, lw=0)
-            ax.plot(t[idx], np.maximum(lo, -span), "b--", lw=0.8)
-            ax.plot(t[idx], np.minimum(hi, span), "r--", lw=0.8)
-            ax.plot(t[idx], result.errors[idx, k, a], "k", lw=1.1)
-            ax.set_ylim(-span, span)
+            ax.fill_between(t[idx], lo, hi, color="tab:blue", alpha=0.15, lw=0)
+            ax.plot(t[idx], lo, "b--", lw=0.8, label="lower bound")
+            ax.plot(t[idx], hi, "r--", lw=0.8, label="upper bound")
+            ax.plot(t[idx], series.errors[idx, k, a], "k", lw=1.1, label="e~")
+            ax.set_ylim(bottom, top)
             ax.set_ylabel(f"e~{k + 1},{_axis_name(a, d)}", fontsize=8)
+            ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
     for a in range(d):
         axes[-1, a].set_xlabel("t [s]")
+    axes[0, -1].legend(fontsize=6, loc="upper right")
     more = f" (first {len(shown)} of {m} edges)" if m > len(shown) else ""
     fig.suptitle(f"{scn.name}: edge errors and prescribed bounds{more}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return fig
 
 
-def _per_agent(result: Result, values: np.ndarray, label: str, path: Path, title: str) -> Path:
-    scn = result.scenario
-    t = result.times
-    idx = _decimate(len(t))
+def _per_agent(series: TimeSeries, values: np.ndarray, label: str, title: str,
+               stairs: bool = False, reference: np.ndarray | None = None) -> Figure:
+    """One panel per component, one line per agent; ``reference`` (N, components): dashed
+    true values; the legend sits outside the panels so that it hides no curve."""
+    scn = series.scenario
+    t = series.t
+    idx = _decimate(len(t), 20_000 if stairs else 4000)
     cols = values.shape[-1]
-    fig, axes = plt.subplots(cols, 1, figsize=(7, 2.2 * cols), squeeze=False, sharex=True)
+    colours = agent_colours(scn.agents)
+    fig, axes = plt.subplots(cols, 1, figsize=(8.2, 2.2 * cols + 0.6), squeeze=False,
+                             sharex=True)
     for c in range(cols):
         ax = axes[c, 0]
         for i in range(min(scn.agents, MAX_AGENT_LINES)):
-            ax.plot(t[idx], values[idx, i, c], lw=1,
-                    label=f"agent {i + 1}" if scn.agents <= 10 else None)
+            ax.plot(t[idx], values[idx, i, c], lw=1, color=colours[i],
+                    drawstyle="steps-post" if stairs else "default",
+                    label=f"agent {i + 1}" if scn.agents <= MAX_LEGEND else None)
+            if reference is not None:
+                ax.axhline(reference[i, c], color=colours[i], ls="--", lw=0.9,
+                           label=("true theta" if i == 0 else None))
         ax.set_ylabel(f"{label}{_axis_name(c, cols)}" if cols <= 3 else f"{label}{c + 1}")
         magnitude = np.abs(values[:, :, c])
-        peak = float(magnitude.max()) if magnitude.size else 0.0
+        peak = float(np.nanmax(magnitude)) if magnitude.size else 0.0
         later = magnitude[t > 0.1 * t[-1]]
-        typical = float(later.max()) if later.size else 0.0
+        typical = float(np.nanmax(later)) if later.size else 0.0
         if typical > 0 and peak > 20 * typical:  # an initial spike would flatten the rest
             thresh = 10.0 ** np.ceil(np.log10(typical))
             ax.set_yscale("symlog", linthresh=thresh, linscale=1.0)
@@ -132,34 +186,92 @@ def _per_agent(result: Result, values: np.ndarray, label: str, path: Path, title
             ax.minorticks_off()
             ax.set_ylabel(ax.get_ylabel() + " (symlog)")
         ax.grid(alpha=0.3)
-    if scn.agents <= 10:
-        axes[0, 0].legend(fontsize=7, ncol=min(scn.agents, 5))
+    if axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, 0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(f"{scn.name}: {title}", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return fig
+
+
+def controls_figure(series: TimeSeries) -> Figure:
+    """u of every agent (stairs in a sampled run: the value held between samples)."""
+    what = "control inputs" + (" (held between samples)" if series.sampled else "")
+    return _per_agent(series, series.u, "u", what, stairs=series.sampled)
+
+
+def theta_hat_figure(series: TimeSeries) -> Figure:
+    """theta_hat of every agent, the true theta dashed in the same colour."""
+    true = np.asarray(series.scenario.theta, dtype=float)
+    return _per_agent(series, series.theta_hat, "theta_hat",
+                      "parameter estimates (dashed: true theta)", reference=true)
+
+
+def agent_margins(series: TimeSeries) -> np.ndarray:
+    """(T, N): each agent's smallest normalized margin over the edges it uses (NaN for an
+    agent that uses none): 0 on a bound, 0.5 in the middle of the funnel."""
+    scn = series.scenario
+    out = np.full((len(series.t), scn.agents), np.nan)
+    for i in range(1, scn.agents + 1):
+        used = list(scn.graph.used_edges(i))
+        if used:
+            out[:, i - 1] = np.min(series.normalized[:, used, :], axis=(1, 2))
+    return out
+
+
+def margin_figure(series: TimeSeries) -> Figure:
+    """Each agent's normalized margin over time: how close the transient came to a bound."""
+    scn = series.scenario
+    margins = agent_margins(series)
+    idx = _decimate(len(series.t))
+    colours = agent_colours(scn.agents)
+    fig, ax = plt.subplots(figsize=(8.2, 3.6))
+    for i in range(min(scn.agents, MAX_AGENT_LINES)):
+        if np.all(np.isnan(margins[:, i])):
+            continue
+        ax.plot(series.t[idx], margins[idx, i], lw=1.1, color=colours[i],
+                label=f"agent {i + 1}" if scn.agents <= MAX_LEGEND else None)
+    ax.axhline(0.0, color="r", lw=1.0, label="bound")
+    ax.axhline(0.5, color="0.5", lw=0.8, ls=":", label="middle of the funnel")
+    ax.set_ylim(min(-0.02, float(np.nanmin(margins)) - 0.02) if np.isfinite(
+        np.nanmin(margins)) else -0.02, 0.55)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("normalized margin")
+    ax.set_title(f"{scn.name}: smallest normalized margin of each agent's edges\n"
+                 "min(zeta + delta_lower, delta_upper - zeta) / (delta_lower + delta_upper)",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
-def animation(result: Result, path: Path) -> Path:
-    """The formation over time: agents, sensing edges and the desired shape."""
-    scn = result.scenario
-    pos = result.harness.positions(result.states)
-    frames = np.unique(np.searchsorted(result.times,
-                                       np.linspace(0, result.times[-1], GIF_FRAMES)))
-    frames = np.clip(frames, 0, len(result.times) - 1)
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    xy = pos[..., :2] if scn.dim >= 2 else np.stack([pos[..., 0], np.zeros_like(pos[..., 0])], -1)
-    lo, hi = xy.reshape(-1, 2).min(0), xy.reshape(-1, 2).max(0)
-    pad = 0.1 * max(float((hi - lo).max()), 1e-3)
+def animation(series: TimeSeries, path: Path) -> Path:
+    """The formation over time: agents (labelled, in the trajectory plot's colours), sensing
+    edges and the desired shape."""
+    scn = series.scenario
+    pos = series.positions
+    frames = np.unique(np.searchsorted(series.t, np.linspace(0, series.t[-1], GIF_FRAMES)))
+    frames = np.clip(frames, 0, len(series.t) - 1)
+    fig, ax = plt.subplots(figsize=(4.8, 4.8))
+    xy = pos[..., :2] if scn.dim >= 2 else np.stack([pos[..., 0], np.zeros_like(pos[..., 0])],
+                                                    -1)
+    finite = xy.reshape(-1, 2)[np.all(np.isfinite(xy.reshape(-1, 2)), axis=1)]
+    lo, hi = (finite.min(0), finite.max(0)) if finite.size else (np.zeros(2), np.ones(2))
+    pad = 0.12 * max(float((hi - lo).max()), 1e-3)
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y" if scn.dim >= 2 else "")
     ax.grid(alpha=0.3)
+    colours = agent_colours(scn.agents)
     edge_lines = [ax.plot([], [], "k-", lw=0.8)[0] for _ in scn.edges]
-    dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], c=np.arange(scn.agents), cmap="tab10", s=30,
-                      zorder=3)
+    dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], c=colours, s=36, zorder=3)
+    labels = [ax.annotate(str(i + 1), xy[0, i], xytext=(4, 4), textcoords="offset points",
+                          fontsize=8, color=colours[i]) for i in range(scn.agents)
+              ] if scn.agents <= 30 else []
     title = ax.set_title("")
 
     def draw(f: int):
@@ -167,8 +279,10 @@ def animation(result: Result, path: Path) -> Path:
         for line, (a, b) in zip(edge_lines, scn.edges, strict=True):
             line.set_data([p[a - 1, 0], p[b - 1, 0]], [p[a - 1, 1], p[b - 1, 1]])
         dots.set_offsets(p)
-        title.set_text(f"{scn.name}  t = {result.times[f]:.2f} s")
-        return [*edge_lines, dots, title]
+        for i, text in enumerate(labels):
+            text.xy = p[i]
+        title.set_text(f"{scn.name}  t = {series.t[f]:.2f} s")
+        return [*edge_lines, dots, *labels, title]
 
     anim = FuncAnimation(fig, draw, frames=frames, blit=False)
     anim.save(path, writer=PillowWriter(fps=12))
@@ -176,14 +290,26 @@ def animation(result: Result, path: Path) -> Path:
     return path
 
 
-def make_figures(result: Result, folder: Path) -> list[Path]:
+FIGURES: dict[str, Callable[[TimeSeries], Figure]] = {
+    "trajectories.png": trajectories_figure,
+    "edge_errors.png": edge_errors_figure,
+    "controls.png": controls_figure,
+    "theta_hat.png": theta_hat_figure,
+    "margins.png": margin_figure,
+}
+
+
+def make_figures(series: TimeSeries, folder: Path, gif: bool = True) -> list[Path]:
     """Every figure of one run, written into folder; returns their paths."""
     folder = Path(folder)
-    out = [trajectories(result, folder / "trajectories.png"),
-           edge_errors(result, folder / "edge_errors.png"),
-           _per_agent(result, result.u, "u", folder / "controls.png", "control inputs")]
-    if result.scenario.nu:
-        out.append(_per_agent(result, result.harness.theta_hat(result.states), "theta_hat",
-                              folder / "theta_hat.png", "parameter estimates"))
-    out.append(animation(result, folder / "formation.gif"))
+    out = []
+    for name, build in FIGURES.items():
+        if name == "theta_hat.png" and not series.scenario.nu:
+            continue
+        fig = build(series)
+        fig.savefig(folder / name, dpi=110)
+        plt.close(fig)
+        out.append(folder / name)
+    if gif:
+        out.append(animation(series, folder / "formation.gif"))
     return out

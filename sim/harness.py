@@ -1,12 +1,22 @@
-"""The closed loop in C: every agent's compiled controller wired to the plant.
+"""The closed-loop library: a scenario's compiled agents wired to the plant, built once per
+controller set and reused for every run.
 
-One right-hand-side evaluation is one foreign call (``edgeform_rhs``): it gathers each
-agent's neighbour states, calls agent_<i>, and applies the plant
-x_{i,q}' = x_{i,q+1}, x_{i,n}' = u_i + phi_i^T theta_i (true theta), theta_hat_i' = its law.
-The controllers are only the generated C of ``generated/<name>/``; nothing of them is
-re-implemented here.
+One generated file (``closed_loop.c``) describes the controller set as an ``ef_model`` (sizes,
+neighbour lists, the agents as one call with the precision conversion at the boundary, the
+plant's uncertain term, the edges' bounds); the fixed ``sim/csrc/loop.c`` runs it: the
+continuous right-hand side (one foreign call per evaluation), the sampled-data loop (one
+foreign call per run) and the true-state bound check. The controllers are only the generated
+C of ``generated/<name>/`` (or a fresh export); nothing of them is re-implemented here.
 
-State layout y: [x_1 (n*d, order-major); ...; x_N; theta_hat_1 (nu); ...; theta_hat_N].
+Compile once, run many: initial state, true theta, theta_hat(0), duration and deployment
+settings are run-time arguments, never constants in the C. The reuse key of the agent C is
+:func:`codegen.export.controller_key` (the controller content, the export options, the
+edgeform and CasADi versions), checked in full; the library's folder is named by the SHA-256
+of every source it is compiled from. Both are written into a temporary folder and renamed
+into place, so concurrent runs never see (or leave) a half-written build.
+
+State layout y of the continuous loop: [x_1 (n*d, order-major); ...; x_N; theta_hat_1 (nu);
+...; theta_hat_N].
 """
 
 from __future__ import annotations
@@ -14,6 +24,9 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import json
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,22 +34,37 @@ import casadi as ca
 import numpy as np
 
 from codegen import export
+from codegen.errors import ScenarioError
 from codegen.regressors import phi
 from codegen.scenario import Scenario
 
 from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_library
 
 PLANT = "edgeform_plant"
+LOOP_SOURCE = CSRC_DIR / "loop.c"
+LOOP_HEADER = CSRC_DIR / "loop.h"
+LIBRARY = "libclosed_loop.so"
+KEY_CHARS = 20  # hex digits of a key in a folder name (80 bits)
+
+
+class GeneratedError(ScenarioError):
+    """A generated/ folder that cannot be used: damaged, or for another controller."""
 
 
 @dataclass(frozen=True)
 class Harness:
-    """A loaded closed-loop library and the layout of its state vector."""
+    """A loaded closed-loop library: its controller set, sizes and where it came from.
 
-    scenario: Scenario
+    Any scenario whose controller content matches ``key`` runs on it (:meth:`accepts`);
+    the scenario of a run supplies the run-time data."""
+
+    scenario: Scenario  # the scenario it was built for (its controller content)
+    options: export.ExportOptions
+    key: str  # controller_key of the agent C
     library: ctypes.CDLL
     path: Path
     source_dir: Path  # where the agent C came from
+    note: str = ""  # why that C was used (current generated/, or a fresh export)
 
     @property
     def nx(self) -> int:
@@ -47,10 +75,19 @@ class Harness:
         s = self.scenario
         return s.agents * (self.nx + s.nu)
 
-    def initial_state(self) -> np.ndarray:
-        s = self.scenario
+    def accepts(self, scn: Scenario) -> bool:
+        """Whether scn's controllers are the ones compiled here."""
+        return export.controller_key(scn, self.options) == self.key
+
+    def initial_state(self, scn: Scenario | None = None) -> np.ndarray:
+        s = scn or self.scenario
         return np.concatenate([s.initial_state().reshape(-1),
                                np.asarray(s.initial_theta_hat, dtype=float).reshape(-1)])
+
+    def theta(self, scn: Scenario | None = None) -> np.ndarray:
+        """The true theta of scn (run-time data of the plant), flat."""
+        s = scn or self.scenario
+        return np.ascontiguousarray(np.asarray(s.theta, dtype=float).reshape(-1))
 
     def positions(self, y: np.ndarray) -> np.ndarray:
         """x_{i,1} from states y of shape (..., ny): (..., N, d)."""
@@ -83,6 +120,24 @@ class Harness:
             raise RuntimeError(f"edgeform_controls failed with status {status}")
         return u, margin
 
+    def edge_margins(self, t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The true-state bound check at points (t, y) (y: any layout starting with x):
+        (gap, normalized) of shape (len(t), m, d) -- gap = min(e~ - lower, upper - e~) in
+        position units, normalized = min(zeta + delta_lower, delta_upper - zeta) /
+        (delta_lower + delta_upper); NaN errors give -inf."""
+        s = self.scenario
+        t = np.ascontiguousarray(t, dtype=float)
+        y = np.ascontiguousarray(y, dtype=float)
+        gap = np.empty((len(t), s.graph.m, s.dim))
+        norm = np.empty_like(gap)
+        dbl = ctypes.POINTER(ctypes.c_double)
+        fn = self.library.edgeform_edge_margins
+        fn.restype = None
+        fn.argtypes = [ctypes.c_long, dbl, dbl, ctypes.c_long, dbl, dbl]
+        fn(len(t), t.ctypes.data_as(dbl), y.ctypes.data_as(dbl), y.shape[-1],
+           gap.ctypes.data_as(dbl), norm.ctypes.data_as(dbl))
+        return gap, norm
+
 
 def plant_function(scn: Scenario) -> ca.Function:
     """phi_i(x_i)^T theta_i for one agent: the plant's uncertain term (not the controller)."""
@@ -98,142 +153,253 @@ def _array(name: str, ctype: str, values: list) -> str:
     return f"static const {ctype} {name}[{max(len(values), 1)}] = {{{body or '0'}}};"
 
 
+def sizes_header(scn: Scenario, manifest: dict) -> str:
+    """ef_sizes.h: the largest buffers loop.c keeps on the stack."""
+    max_nbr = max(len(a["neighbours"]) for a in manifest["agents"])
+    nx = scn.order * scn.dim
+    return "\n".join([
+        f"/* {export.banner(scn)} (closed-loop buffer sizes) */",
+        "#ifndef EF_SIZES_H", "#define EF_SIZES_H",
+        f"#define EF_MAX_NBR_X {max(max_nbr * nx, 1)}",
+        f"#define EF_MAX_U {scn.agents * scn.dim}",
+        f"#define EF_MAX_THD {max(scn.agents * scn.nu, 1)}",
+        f"#define EF_MAX_AGENTS {scn.agents}",
+        f"#define EF_MAX_DIM {scn.dim}",
+        "#endif", ""])
+
+
 def closed_loop_source(scn: Scenario, manifest: dict) -> str:
-    """C of edgeform_rhs / edgeform_controls for this scenario's agents."""
+    """C of the ef_model of this controller set (see sim/csrc/loop.h)."""
     n, d, nu, N = scn.order, scn.dim, scn.nu, scn.agents
     nx = n * d
     agents = manifest["agents"]
+    single = manifest["options"]["real"] == "float"
     max_nbr = max(len(a["neighbours"]) for a in agents)
     work = {k: max(max(a["work"][k] for a in agents), 1) for k in ("sz_arg", "sz_res", "sz_iw",
                                                                      "sz_w")}
-    lines = [
-        f"/* {export.banner(scn)} (closed-loop harness) */",
-        "#include <math.h>",
-        "#include <string.h>",
-        *[f'#include "{a["header"]}"' for a in agents],
-        f'#include "{PLANT}.h"',
-        "",
-        f"#define EF_N {N}",
-        f"#define EF_ORDER {n}",
-        f"#define EF_DIM {d}",
-        f"#define EF_NX {nx}",
-        f"#define EF_NU {nu}",
-        f"#define EF_NY {N * (nx + nu)}",
-        _array("ef_theta", "double", [v for row in scn.theta for v in row]),
-        "",
-        "typedef int (*ef_agent_fn)(const casadi_real**, casadi_real**, casadi_int*, "
-        "casadi_real*, int);",
-        "static const ef_agent_fn ef_agents[EF_N] = {"
-        + ", ".join(a["function"] for a in agents) + "};",
-    ]
     offsets, flat = [], []
     for a in agents:
         offsets.append(len(flat))
         flat += [j - 1 for j in a["neighbours"]]
     offsets.append(len(flat))
-    lines += [
+    functions = {"sqrt": 0, "tan": 1}
+    bounds = [v for p in scn.performance
+              for v in (p.delta_lower, p.delta_upper, p.beta0, p.beta_inf, p.decay)]
+    lines = [
+        f"/* {export.banner(scn)} (closed-loop harness) */",
+        "#include <string.h>",
+        *[f'#include "{a["header"]}"' for a in agents],
+        '#include "loop.h"',
+        "",
+        "/* the plant's uncertain term, generated in double (its header is not included: it",
+        "   would define casadi_real, which the agents' headers set to their precision) */",
+        f"int {PLANT}(const double **arg, double **res, long long int *iw, double *w, int mem);",
+        "",
+        f"#define EF_N {N}",
+        f"#define EF_NX {nx}",
+        f"#define EF_NU {max(nu, 1)}",
+        f"#define EF_DIM {d}",
+        "typedef int (*ef_agent_fn)(const casadi_real**, casadi_real**, casadi_int*, "
+        "casadi_real*, int);",
+        "static const ef_agent_fn ef_agents[EF_N] = {"
+        + ", ".join(a["function"] for a in agents) + "};",
         _array("ef_nbr_start", "int", offsets),
         _array("ef_nbr", "int", flat),
+        _array("ef_edge_tail", "int", [i - 1 for i, _ in scn.edges]),
+        _array("ef_edge_head", "int", [j - 1 for _, j in scn.edges]),
+        _array("ef_edge_function", "int", [functions[p.function] for p in scn.performance]),
+        _array("ef_edge_offset", "double", [v for row in scn.offsets for v in row]),
+        _array("ef_edge_bound", "double", bounds),
         "",
-        "/* u (N*d), margin (N) of every agent at (t, y); returns nonzero on failure. */",
-        "static int ef_step(double t, const double *y, double *u, double *thd, double *margin) {",
-        f"  double x_nbr[{max(max_nbr * nx, 1)}];",
+        "/* agent i in its own precision, double at the interface */",
+        "static int ef_agent(int i, double t, const double *x, const double *x_nbr,",
+        "                    const double *theta_hat, double *u, double *thd, double *margin) {",
+        f"  casadi_real a_t = (casadi_real)t, a_x[EF_NX], a_nbr[{max(max_nbr * nx, 1)}], "
+        "a_th[EF_NU];",
+        "  casadi_real r_u[EF_DIM], r_thd[EF_NU], r_m;",
         f"  const casadi_real *arg[{work['sz_arg']}];",
         f"  casadi_real *res[{work['sz_res']}];",
         f"  casadi_int iw[{work['sz_iw']}];",
         f"  casadi_real w[{work['sz_w']}];",
-        "  int i, p;",
-        "  for (i = 0; i < EF_N; ++i) {",
-        "    for (p = ef_nbr_start[i]; p < ef_nbr_start[i + 1]; ++p)",
-        "      memcpy(x_nbr + (p - ef_nbr_start[i]) * EF_NX, y + ef_nbr[p] * EF_NX,",
-        "             EF_NX * sizeof(double));",
-        "    arg[0] = &t; arg[1] = y + i * EF_NX; arg[2] = x_nbr;",
-        "    arg[3] = y + EF_N * EF_NX + i * EF_NU;",
-        "    res[0] = u + i * EF_DIM; res[1] = thd + i * EF_NU; res[2] = margin + i;",
-        "    if (ef_agents[i](arg, res, iw, w, 0)) return 1;",
-        "  }",
+        "  const int nn = (ef_nbr_start[i + 1] - ef_nbr_start[i]) * EF_NX;",
+        "  int k;",
+        "  for (k = 0; k < EF_NX; ++k) a_x[k] = (casadi_real)x[k];",
+        "  for (k = 0; k < nn; ++k) a_nbr[k] = (casadi_real)x_nbr[k];",
+        f"  for (k = 0; k < {nu}; ++k) a_th[k] = (casadi_real)theta_hat[k];",
+        "  arg[0] = &a_t; arg[1] = a_x; arg[2] = a_nbr; arg[3] = a_th;",
+        "  res[0] = r_u; res[1] = r_thd; res[2] = &r_m;",
+        "  if (ef_agents[i](arg, res, iw, w, 0)) return 1;",
+        "  for (k = 0; k < EF_DIM; ++k) u[k] = (double)r_u[k];",
+        f"  for (k = 0; k < {nu}; ++k) thd[k] = (double)r_thd[k];",
+        "  *margin = (double)r_m;",
         "  return 0;",
         "}",
         "",
-        "int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin) {",
-        f"  double u[{N * d}], thd[{max(N * nu, 1)}], m[EF_N], wplant[EF_DIM], mm;",
-        "  const casadi_real *parg[2];",
-        "  casadi_real *pres[1];",
-        "  int i, q, a;",
-        "  (void)ctx;",
-        "  if (ef_step(t, y, u, thd, m)) return 1;",
-        "  mm = m[0];",
-        "  for (i = 1; i < EF_N; ++i) if (m[i] < mm || m[i] != m[i]) mm = m[i];",
-        "  *margin = mm;",
-        "  for (i = 0; i < EF_N; ++i) {",
-        "    const double *x = y + i * EF_NX;",
-        "    double *dx = dydt + i * EF_NX;",
-        "    for (q = 0; q + 1 < EF_ORDER; ++q)",
-        "      for (a = 0; a < EF_DIM; ++a) dx[q * EF_DIM + a] = x[(q + 1) * EF_DIM + a];",
-        "    parg[0] = x; parg[1] = ef_theta + i * EF_NU; pres[0] = wplant;",
-        f"    if ({PLANT}(parg, pres, 0, 0, 0)) return 1;",
-        "    for (a = 0; a < EF_DIM; ++a)",
-        "      dx[(EF_ORDER - 1) * EF_DIM + a] = u[i * EF_DIM + a] + wplant[a];",
-        "  }",
-        "  for (i = 0; i < EF_N * EF_NU; ++i) dydt[EF_N * EF_NX + i] = thd[i];",
-        "  return 0;",
+        "static int ef_plant(int i, const double *x, const double *theta, double *w) {",
+        "  const double *arg[2];",
+        "  double *res[1];",
+        "  (void)i;",
+        "  arg[0] = x; arg[1] = theta; res[0] = w;",
+        f"  return {PLANT}(arg, res, 0, 0, 0);",
         "}",
         "",
-        "/* Batch evaluation for the verifier: u and margin at count (t, y) points. */",
-        "int edgeform_controls(long count, const double *t, const double *y, double *u,",
-        "                      double *margin) {",
-        f"  double thd[{max(N * nu, 1)}];",
-        "  long k;",
-        "  for (k = 0; k < count; ++k)",
-        "    if (ef_step(t[k], y + k * EF_NY, u + k * EF_N * EF_DIM, thd, margin + k * EF_N))",
-        "      return 1;",
-        "  return 0;",
-        "}",
+        "static const ef_model ef_the_model = {",
+        f"  {N}, {n}, {d}, {nu}, {scn.graph.m}, {int(single)}, {max_nbr}, ef_agent, ef_plant,",
+        "  ef_nbr_start, ef_nbr, ef_edge_tail, ef_edge_head, ef_edge_function, ef_edge_offset,",
+        "  ef_edge_bound};",
         "",
-        "int edgeform_ny(void) { return EF_NY; }",
+        "const ef_model *edgeform_model(void) { return &ef_the_model; }",
         "",
     ]
     return "\n".join(lines)
 
 
-def agent_sources(scn: Scenario, generated_root: Path, build_dir: Path) -> tuple[Path, dict]:
-    """The scenario's generated C: generated/<name>/ when it is current (same scenario hash,
-    double precision), else a fresh export into the build folder. Returns (folder, manifest)."""
-    folder = Path(generated_root) / scn.name
-    mf = folder / "manifest.json"
-    if mf.exists():
-        manifest = json.loads(mf.read_text(encoding="utf-8"))
-        if (manifest.get("scenario_sha256") == scn.sha256
-                and manifest.get("options", {}).get("real") == "double"):
-            return folder, manifest
-    written = export.write(export.generate(scn, export.ExportOptions()), build_dir / "generated")
-    manifest = json.loads((written.directory / "manifest.json").read_text(encoding="utf-8"))
-    return written.directory, manifest
+# ---------------------------------------------------------------------- agent sources
+def _read_manifest(folder: Path) -> dict:
+    path = folder / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("agents"), list):
+            raise ValueError("no agent list")
+        return manifest
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise GeneratedError(str(path), "file", f"damaged ({exc}); run make regen, or delete "
+                                                "the folder") from None
+
+
+def _verify(folder: Path, manifest: dict) -> None:
+    """Every agent file the manifest lists exists with the SHA-256 it records."""
+    for agent in manifest["agents"]:
+        digests = agent.get("sha256") if isinstance(agent, dict) else None
+        if not isinstance(digests, dict) or not digests:
+            raise GeneratedError(str(folder / "manifest.json"), "file",
+                                 "lists no file hashes (written by an older edgeform); run "
+                                 "make regen")
+        for name, digest in digests.items():
+            path = folder / name
+            try:
+                actual = hashlib.sha256(path.read_bytes()).hexdigest()
+            except OSError as exc:
+                raise GeneratedError(str(path), "file", f"cannot read ({exc.strerror}); the "
+                                                        "generated C is damaged: run make "
+                                                        "regen") from None
+            if actual != digest:
+                raise GeneratedError(str(path), "file", "differs from its manifest (edited or "
+                                                        "damaged); run make regen")
+
+
+def _difference(scn: Scenario, options: export.ExportOptions, manifest: dict) -> str:
+    """What makes a manifest's controller differ from the one wanted, in a few words."""
+    want = export.controller_identity(scn, options)
+    have_options = manifest.get("options", {})
+    for k, v in want["options"].items():
+        if have_options.get(k, "edge" if k == "controller" else "") != v:
+            return f"it holds {k} = {have_options.get(k)!r} C, this run needs {v!r}"
+    params = manifest.get("parameters", {})
+    for k, v in want["controller"].items():
+        if params.get(k) != v:
+            return f"its {k} differ from the scenario's"
+    if manifest.get("generator") != want["generator"]:
+        return f"it was generated by {manifest.get('generator')}, this is {want['generator']}"
+    if manifest.get("casadi_version") != want["casadi_version"]:
+        return f"it was generated with CasADi {manifest.get('casadi_version')}"
+    return "its controller hash differs"
+
+
+def agent_sources(scn: Scenario, options: export.ExportOptions, generated_root: Path,
+                  build_root: Path, explicit: bool = False) -> tuple[Path, dict, str]:
+    """(folder, manifest, note) of the agent C to run: ``generated_root/<folder>`` when its
+    reuse key equals this controller's (and every file matches its recorded hash), else a
+    fresh export into ``build_root/<folder>/c-<key>`` (made once per key, atomically).
+
+    A damaged generated folder is a :class:`GeneratedError`; so is an ``explicit`` one (the
+    user's ``--generated``) that holds another controller, instead of being replaced silently
+    (one that holds no C for this scenario is not an error: a fresh export runs).
+    """
+    key = export.controller_key(scn, options)
+    folder = Path(generated_root) / options.folder(scn)
+    if (folder / "manifest.json").exists():
+        manifest = _read_manifest(folder)
+        if manifest.get("controller_sha256") == key:
+            _verify(folder, manifest)
+            return folder, manifest, f"generated C of {folder} (current)"
+        if explicit:
+            flags = "" if options.real == "double" else f" --real {options.real}"
+            raise GeneratedError(str(folder), "--generated", f"does not hold this run's "
+                                 f"controller: {_difference(scn, options, manifest)}; "
+                                 f"regenerate it (python -m codegen {scn.path} --out "
+                                 f"{generated_root}{flags}) or leave out --generated")
+        note = f"{folder} is for another controller ({_difference(scn, options, manifest)})"
+    else:
+        note = f"no {folder}"
+    cache = Path(build_root) / options.folder(scn) / f"c-{key[:KEY_CHARS]}"
+    if not (cache / "manifest.json").exists():
+        generated = export.generate(scn, options)
+        _publish(cache, lambda tmp: [(tmp / f).write_bytes(t.encode("utf-8"))
+                                     for f, t in generated.files.items()])
+    manifest = _read_manifest(cache)
+    if manifest.get("controller_sha256") != key:
+        raise GeneratedError(str(cache), "--build", "holds another controller under this "
+                                                    "controller's key; delete the build folder")
+    _verify(cache, manifest)
+    return cache, manifest, f"fresh C in {cache} ({note})"
+
+
+def _publish(target: Path, fill) -> None:
+    """Create the immutable folder target once: fill a temporary sibling, rename it into
+    place; if another process got there first, keep theirs."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-{os.getpid()}-",
+                                dir=target.parent))
+    try:
+        fill(tmp)
+        try:
+            os.rename(tmp, target)
+        except OSError:
+            if not target.is_dir():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------- the library
+def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, bytes]:
+    """Every source of the closed-loop library by file name (agent C from folder)."""
+    code, _header = export.c_source(plant_function(scn), "double",
+                                    f"{export.banner(scn)} (plant model, simulation only)")
+    files = {f"{PLANT}.c": code.encode(), "closed_loop.c": closed_loop_source(scn,
+                                                                              manifest).encode(),
+             "ef_sizes.h": sizes_header(scn, manifest).encode()}
+    for a in manifest["agents"]:
+        for name in (a["source"], a["header"]):
+            files[name] = (folder / name).read_bytes()
+    for p in (LOOP_SOURCE, LOOP_HEADER, DOPRI5_SOURCE, DOPRI5_HEADER):
+        files[p.name] = p.read_bytes()
+    return files
 
 
 def build(scn: Scenario, generated_root: Path = Path("generated"),
-          build_root: Path = Path("build")) -> Harness:
-    """Compile the scenario's agents, the plant and the integrator into one shared library."""
-    build_dir = Path(build_root) / scn.name
-    build_dir.mkdir(parents=True, exist_ok=True)
-    folder, manifest = agent_sources(scn, generated_root, build_dir)
-    code, header = export.c_source(plant_function(scn), "double",
-                                   f"{export.banner(scn)} (plant model, simulation only)")
-    files = {f"{PLANT}.c": code, f"{PLANT}.h": header,
-             "closed_loop.c": closed_loop_source(scn, manifest)}
+          build_root: Path = Path("build"), options: export.ExportOptions | None = None,
+          explicit_generated: bool = False) -> Harness:
+    """The closed-loop library of scn's controllers, compiled once per distinct source set
+    (``build_root/<folder>/lib-<sha256 of the sources>/``) and loaded."""
+    options = options or export.ExportOptions()
+    folder, manifest, note = agent_sources(scn, options, generated_root, build_root,
+                                           explicit_generated)
+    files = library_sources(scn, manifest, folder)
     digest = hashlib.sha256()
-    for name, text in sorted(files.items()):
-        digest.update(name.encode() + text.encode())
-    sources = [folder / a["source"] for a in manifest["agents"]]
-    for p in [*sources, DOPRI5_SOURCE, DOPRI5_HEADER]:
-        digest.update(p.read_bytes())
-    lib = build_dir / f"libclosed_loop_{digest.hexdigest()[:16]}.so"
+    for name, data in sorted(files.items()):
+        digest.update(f"{name}\0{len(data)}\0".encode() + data)
+    lib_dir = Path(build_root) / options.folder(scn) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"
+    lib = lib_dir / LIBRARY
     if not lib.exists():
-        for old in build_dir.glob("libclosed_loop_*.so"):
-            old.unlink()
-        for name, text in files.items():
-            (build_dir / name).write_bytes(text.encode("utf-8"))
-        build_shared_library(
-            [*sources, build_dir / f"{PLANT}.c", build_dir / "closed_loop.c", DOPRI5_SOURCE],
-            lib, include_dirs=(folder, build_dir, CSRC_DIR))
-    return Harness(scn, ctypes.CDLL(str(lib.resolve())), lib, folder)
+        def fill(tmp: Path) -> None:
+            for name, data in files.items():
+                (tmp / name).write_bytes(data)
+            sources = [tmp / a["source"] for a in manifest["agents"]]
+            build_shared_library([*sources, tmp / f"{PLANT}.c", tmp / "closed_loop.c",
+                                  tmp / "loop.c", tmp / "dopri5.c"], tmp / LIBRARY,
+                                 include_dirs=(tmp,))
+        _publish(lib_dir, fill)
+    return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),
+                   lib, folder, note)

@@ -51,6 +51,7 @@ class Status(enum.IntEnum):
     RHS_ERROR = 4
     BUFFER_FULL = 5
     STEP_UNDERFLOW = 6
+    CANCELLED = 7
 
 
 class _Options(ctypes.Structure):
@@ -61,6 +62,7 @@ class _Options(ctypes.Structure):
         ("hmax", ctypes.c_double),
         ("hmin", ctypes.c_double),
         ("max_steps", ctypes.c_long),
+        ("cancel", ctypes.c_void_p),
     ]
 
 
@@ -247,11 +249,14 @@ def integrate(
     max_steps: int = 0,
     cap: int = 1024,
     max_cap: int = 1 << 22,
+    cancel: ctypes.c_int | None = None,
 ) -> Trajectory:
     """Integrate with ``ef_integrate`` from ``lib`` using the C rhs exported as ``rhs_symbol``.
 
     ``ctx`` goes verbatim to the rhs.  A full buffer reruns from ``t0`` with ``cap`` x4 up to
-    ``max_cap`` points, then returns the truncated run (``Status.BUFFER_FULL``).
+    ``max_cap`` points, then returns the truncated run (``Status.BUFFER_FULL``). ``cancel``:
+    a ctypes int polled before every step attempt; set nonzero (from another thread) it ends
+    the run with ``Status.CANCELLED``.
     """
     y0_arr = np.ascontiguousarray(np.asarray(y0, dtype=np.float64).ravel())
     ny = int(y0_arr.size)
@@ -263,7 +268,9 @@ def integrate(
     work_size = int(_WORK_SIZE_PROTO(("ef_work_size", lib))(ny))
     rhs_ptr = ctypes.cast(lib[rhs_symbol], ctypes.c_void_p)
     ctx_ptr = ctx if isinstance(ctx, ctypes.c_void_p) else ctypes.c_void_p(ctx)
-    opts = _Options(float(rtol), float(atol), float(h0), float(hmax), float(hmin), int(max_steps))
+    opts = _Options(float(rtol), float(atol), float(h0), float(hmax), float(hmin), int(max_steps),
+                    ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p) if cancel is not None
+                    else None)
     work = np.empty(work_size, dtype=np.float64)
     size = min(int(cap), int(max_cap))
     while True:
@@ -309,3 +316,32 @@ def integrate(
         dense=dense[: n_out - 1].copy(),
         stats=stats,
     )
+
+
+def run_cancellable(call: Any, cancel: ctypes.c_int, poll_s: float = 0.05) -> Any:
+    """Run ``call()`` (a long foreign call that polls ``cancel``) in a worker thread, so
+    that a signal reaches the main thread within ``poll_s``: any exception raised there
+    (KeyboardInterrupt from SIGINT, or a handler's exception for SIGTERM) sets ``cancel``,
+    waits for the C code to stop at its next step, and propagates."""
+    import threading
+
+    box: dict[str, Any] = {}
+
+    def work() -> None:
+        try:
+            box["value"] = call()
+        except BaseException as exc:  # re-raised in the caller's thread
+            box["error"] = exc
+
+    thread = threading.Thread(target=work, name="edgeform-integration", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(poll_s)
+    except BaseException:
+        cancel.value = 1
+        thread.join()
+        raise
+    if "error" in box:
+        raise box["error"]
+    return box["value"]

@@ -1,40 +1,40 @@
-"""results/<name>/: report.json (SPEC section 4), report.md and the figures, written atomically."""
+"""results/<name>/: report.json (SPEC section 4), report.md, timeseries.npz and the figures,
+written into a temporary folder and swapped into place (:mod:`codegen.atomic`)."""
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
-from codegen.atomic import replace_directory
+from codegen.atomic import RESULTS, replace_directory
 
 from .figures import make_figures
 from .simulate import Result
+from .timeseries import TimeSeries, json_safe
 
 
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value
+def _fmt(value, spec: str) -> str:
+    return format(value, spec) if isinstance(value, int | float) else str(value)
 
 
-def markdown(result: Result, figures: list[str]) -> str:
-    s = result.summary
-    scn = result.scenario
+def markdown(series: TimeSeries, figures: list[str]) -> str:
+    s = series.summary
+    scn = series.scenario
+    dep = s.get("deployment")
+    mode = ("continuous time" if dep is None else
+            f"sampled at {dep['rate']:g} Hz, {dep['real']}, noise {dep['noise']}, delay "
+            f"{dep['delay']}, u_max {dep['u_max']}, seed {dep['seed']}")
     lines = [
         f"# {scn.name}",
         "",
         scn.description,
         "",
         f"{scn.graph.kind}, N = {scn.agents}, n = {scn.order}, d = {scn.dim}, "
-        f"{scn.graph.m} edges, duration {scn.duration:g} s.",
+        f"{scn.graph.m} edges, duration {scn.duration:g} s; {mode}; controller "
+        f"{s['controller']} (sha256 {s['controller_sha256'][:16]}...).",
         "",
-        f"**{'PASSED' if s['passed'] else 'FAILED'}**" + (" (forced run from an infeasible "
-                                                          "initial state)" if s["forced"] else ""),
+        f"**{'PASSED' if s['passed'] else 'FAILED'}** ({s['outcome']})"
+        + (" (forced run from an infeasible initial state)" if s["forced"] else ""),
         "",
         "| check | result | detail |",
         "| --- | --- | --- |",
@@ -44,9 +44,11 @@ def markdown(result: Result, figures: list[str]) -> str:
         "| quantity | value |",
         "| --- | --- |",
         f"| feasible initial state | {s['feasible']} |",
-        f"| min margin (position units) | {s['min_margin']:.6g} |",
-        f"| final max abs error | {s['final_max_abs_error']:.3g} |",
-        f"| max abs u | {s['max_abs_u']:.4g} |",
+        f"| min margin (position units) | {_fmt(s['min_margin'], '.6g')} |",
+        f"| min normalized margin | {_fmt(s['min_normalized_margin'], '.4g')} |",
+        f"| final max abs error | {_fmt(s['final_max_abs_error'], '.3g')} |",
+        f"| max abs u | {_fmt(s['max_abs_u'], '.4g')} |",
+        f"| saturated fraction | {_fmt(s['saturated_fraction'], '.3g')} |",
         f"| integration wall time | {s['wall_time_s'] * 1e3:.1f} ms |",
         f"| rhs evaluations | {s['rhs_evals']} |",
         f"| accepted / rejected steps | {s['steps']} / {s['rejected_steps']} |",
@@ -62,13 +64,19 @@ def markdown(result: Result, figures: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_series(series: TimeSeries, folder: Path, gif: bool = True) -> list[str]:
+    """Figures, report.json, report.md and timeseries.npz of one run into folder."""
+    figures = [p.name for p in make_figures(series, folder, gif=gif)]
+    summary = dict(series.summary, figures=figures)
+    (folder / "report.json").write_text(json.dumps(json_safe(summary), indent=2,
+                                                   allow_nan=False) + "\n", encoding="utf-8")
+    (folder / "report.md").write_text(markdown(series, figures), encoding="utf-8")
+    series.save(folder / "timeseries.npz")
+    return figures
+
+
 def write(result: Result, out: Path) -> Path:
-    """Write results/<name>/ into a temporary folder, then rename it into place."""
-    with replace_directory(Path(out), result.scenario.name) as tmp:
-        figures = make_figures(result, tmp)
-        rel = [p.name for p in figures]
-        summary = dict(result.summary, figures=rel)
-        (tmp / "report.json").write_text(json.dumps(_json_safe(summary), indent=2) + "\n",
-                                         encoding="utf-8")
-        (tmp / "report.md").write_text(markdown(result, rel), encoding="utf-8")
+    """Write results/<name>/ into a temporary folder, then swap it into place."""
+    with replace_directory(Path(out), result.scenario.name, RESULTS) as tmp:
+        write_series(result.series(), tmp)
     return Path(out) / result.scenario.name

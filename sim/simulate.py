@@ -1,33 +1,54 @@
-"""Closed-loop simulation with the compiled controllers, and its verification on dense output.
+"""One verified closed-loop run with the compiled controllers, continuous or sampled.
 
-Checks (all must hold for ``passed``):
+:func:`run` composes: the closed-loop library (:mod:`sim.harness`), the integration
+(continuous: :mod:`sim.integrate`; sampled: :mod:`sim.sampled`), and the checks below on the
+result. All must hold for ``passed``:
 
-* ``integration``: the integrator reached the final time (a barrier escape names the time,
-  edge and axis);
-* ``bounds``: every edge and axis strictly inside P(-delta_lower beta(t)) < e~ < P(delta_upper
-  beta(t)) at every dense-output sample (min_margin > 0);
-* ``convergence``: max |e~_k| at t = duration below a tolerance (default: 10% of the tightest
-  final bound, P(min(delta) beta_inf));
-* ``boundedness``: x, u and theta_hat finite and below a limit (default 1e6) over the run.
+* ``integration``: the run reached its duration (a stop names the time, edge and axis);
+* ``bounds``: every edge and axis strictly inside P(-delta_lower beta(t)) < e~ <
+  P(delta_upper beta(t)) at every checked dense-output point (8 per integrator step; in a
+  sampled run inside every sample interval, on the true state);
+* ``measured_margin`` (sampled runs): every agent's own margin, computed by its C from its
+  noisy, late measurements, stayed > 0 at every sample -- the firmware's stop cue never fired;
+* ``convergence``: max |e~| at the end below ``convergence_fraction`` of the tightest final
+  bound P(min(delta) beta_inf), plus, with measurement noise, the floor that noise sets (four
+  standard deviations of a measured relative position, 4 sqrt(2) noise[0]);
+* ``boundedness``: states, u and theta_hat finite and not growing (over the last quarter of
+  the run no velocity-or-higher state, u or theta_hat exceeds ``growth_factor`` times its
+  maximum over the first three quarters); an absolute limit only when one is given
+  (``bound_limit``).
+
+A run's ``outcome`` is ``passed``, ``failed`` (a funnel left, divergence, no convergence) or
+``undecided`` (the integrator gave up: step budget, step-size collapse; nothing failed
+before).
 """
 
 from __future__ import annotations
 
 import ctypes
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from codegen.errors import ScenarioError
 from codegen.performance import NUMPY
 from codegen.scenario import Scenario
 
 from .harness import Harness, build
-from .integrate import Status, Trajectory, integrate
+from .integrate import Status, Trajectory, integrate, run_cancellable
+from .sampled import RunStatus, SampledRun, run_sampled
+from .timeseries import TimeSeries
 
 DENSE_POINTS_PER_STEP = 8  # dense-output samples per accepted step for the bound checks
 MAX_DENSE_SAMPLES = 400_000  # fewer points per step beyond this (very stiff runs)
+HEAD_FRACTION = 0.75  # boundedness: the last quarter is compared with the first three
+
+
+class InfeasibleStart(ScenarioError):
+    """The initial state violates the initial constraint (the paper's Lemma precondition)."""
 
 
 @dataclass(frozen=True)
@@ -37,10 +58,12 @@ class Settings:
     rtol: float = 1e-8
     atol: float = 1e-10
     convergence_fraction: float = 0.1
-    bound_limit: float = 1e6
+    bound_limit: float | None = None  # absolute limit on |x|, |u|, |theta_hat|; None: none
+    growth_factor: float = 2.0
     force: bool = False
     max_steps: int = 2_000_000  # step attempts before giving up (a stiff run ends, not hangs)
     memory_budget: int = 1 << 30  # bytes for stored nodes and dense output
+    points_per_step: int = DENSE_POINTS_PER_STEP
 
 
 @dataclass(frozen=True)
@@ -50,140 +73,343 @@ class Check:
     detail: str
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Result:
-    """Everything the report and the figures need."""
+    """Everything the report and the figures need: the time series (a dense grid for a
+    continuous run, the recorded samples of a sampled one), the checks and the summary."""
 
     scenario: Scenario
     harness: Harness
     settings: Settings
-    trajectory: Trajectory
-    times: np.ndarray  # dense grid
+    times: np.ndarray  # (T,)
     states: np.ndarray  # (T, ny)
     errors: np.ndarray  # e~ (T, m, d)
     lower: np.ndarray  # (T, m)
     upper: np.ndarray  # (T, m)
-    u: np.ndarray  # (T, N, d)
-    agent_margin: np.ndarray  # (T, N) zeta-margins from the C
+    u: np.ndarray  # (T, N, d); sampled: the value held from times[k]
+    agent_margin: np.ndarray  # (T, N) the C's margins (sampled: from the measurements)
+    normalized: np.ndarray  # (T, m, d) min(zeta + dl, du - zeta) / (dl + du)
     checks: tuple[Check, ...]
     wall_time_s: float
     summary: dict = field(default_factory=dict)
+    trajectory: Trajectory | None = None
+    sampled: SampledRun | None = None
 
     @property
     def passed(self) -> bool:
         return all(c.passed for c in self.checks)
 
+    @property
+    def outcome(self) -> str:
+        return self.summary["outcome"]
 
-def _where(scn: Scenario, errors: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-           times: np.ndarray) -> tuple[float, dict]:
-    """min over time, edges, axes of min(e~ - lower, upper - e~), and where it occurs."""
-    with np.errstate(invalid="ignore"):
-        gap = np.minimum(errors - lower[..., None], upper[..., None] - errors)
-    gap = np.where(np.isnan(gap), -np.inf, gap)
-    k = int(np.argmin(gap))
-    ti, edge, axis = np.unravel_index(k, gap.shape)
-    return float(gap.flat[k]), {"t": float(times[ti]), "edge": int(edge) + 1,
-                                "axis": int(axis) + 1}
+    def check(self, name: str) -> Check:
+        return next(c for c in self.checks if c.name == name)
+
+    def series(self) -> TimeSeries:
+        """The time series as the figures and timeseries.npz take it."""
+        h = self.harness
+        return TimeSeries(self.scenario, self.summary, self.times, h.states(self.states),
+                          h.theta_hat(self.states), self.u, self.errors, self.lower, self.upper,
+                          self.agent_margin, self.normalized)
 
 
-def integrate_scenario(h: Harness, settings: Settings) -> tuple[Trajectory, float]:
-    """Integrate the closed loop over the scenario's duration; (trajectory, wall seconds).
+def infeasible_message(scn: Scenario) -> str:
+    """Every initial violation and the smallest single fix, in one line."""
+    from codegen.design import fixes_text
+    parts = [f"edge {v.edge} axis {v.axis}: e~(0) = {v.error:.6g} not in ({v.lower:.6g}, "
+             f"{v.upper:.6g})" for v in scn.initial_violations()]
+    return (f"the initial state violates the initial constraint P(-delta_lower beta0) < e~_k(0) "
+            f"< P(delta_upper beta0) on {len(parts)} edge/axis pair(s): {'; '.join(parts)}; "
+            f"{fixes_text(scn)} (or run with --force)")
 
-    The barrier test is off only for a forced run from an infeasible initial state."""
-    scn = h.scenario
-    enforce = ctypes.c_int(0 if settings.force and scn.initial_violations() else 1)
+
+def _where(values: np.ndarray, times: np.ndarray) -> tuple[float, dict]:
+    """min over (time, edge, axis) of values (T, m, d), NaN as -inf, and where."""
+    v = np.where(np.isnan(values), -np.inf, values)
+    k = int(np.argmin(v))
+    ti, edge, axis = np.unravel_index(k, v.shape)
+    return float(v.flat[k]), {"t": float(times[ti]), "edge": int(edge) + 1,
+                              "axis": int(axis) + 1}
+
+
+def final_bound(scn: Scenario) -> float:
+    """The tightest prescribed bound at t -> infinity, P(min(delta) beta_inf)."""
+    return min(float(min(p.P.P(NUMPY, p.delta_lower * p.beta_inf),
+                         p.P.P(NUMPY, p.delta_upper * p.beta_inf))) for p in scn.performance)
+
+
+def convergence_tolerance(scn: Scenario, settings: Settings) -> float:
+    """The convergence check's tolerance on max |e~| at the end (module docstring)."""
+    noise = scn.deployment.noise[0] if scn.deployment is not None else 0.0
+    return settings.convergence_fraction * final_bound(scn) + 4 * math.sqrt(2) * noise
+
+
+class _Context(ctypes.Structure):
+    """ef_context of loop.h."""
+
+    _fields_ = [("theta", ctypes.c_void_p), ("enforce", ctypes.c_int),
+                ("u_held", ctypes.c_void_p)]
+
+
+def integrate_scenario(h: Harness, settings: Settings, scn: Scenario | None = None
+                       ) -> tuple[Trajectory, float]:
+    """Integrate the continuous closed loop of scn (default: the harness's own) over its
+    duration; (trajectory, wall seconds). The barrier test is off only for a forced run."""
+    scn = scn or h.scenario
+    theta = h.theta(scn)
+    ctx = _Context(ctypes.c_void_p(theta.ctypes.data), 0 if settings.force else 1, None)
+    cancel = ctypes.c_int(0)
     start = time.perf_counter()
-    traj = integrate(h.library, "edgeform_rhs", ctypes.cast(ctypes.pointer(enforce),
-                                                            ctypes.c_void_p),
-                     h.initial_state(), 0.0, scn.duration, settings.rtol, settings.atol,
-                     max_steps=settings.max_steps, cap=4096,
-                     max_cap=max(4096, settings.memory_budget // (8 * 7 * h.ny)))
+    traj = run_cancellable(lambda: integrate(
+        h.library, "edgeform_rhs", ctypes.cast(ctypes.pointer(ctx), ctypes.c_void_p),
+        h.initial_state(scn), 0.0, scn.duration, settings.rtol, settings.atol,
+        max_steps=settings.max_steps, cap=4096,
+        max_cap=max(4096, settings.memory_budget // (8 * 7 * h.ny)), cancel=cancel), cancel)
+    if traj.stats.status == Status.CANCELLED:
+        raise KeyboardInterrupt
     return traj, time.perf_counter() - start
 
 
 def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
-        build_root: Path = Path("build"), harness: Harness | None = None) -> Result:
-    """Compile (if needed), integrate and verify one scenario."""
+        build_root: Path = Path("build"), harness: Harness | None = None, record: bool = True
+        ) -> Result:
+    """Compile (if needed), run and verify one scenario: sampled when it has a deployment,
+    else continuous. Refuses an infeasible initial state (:class:`InfeasibleStart`) unless
+    ``settings.force``, as the command line does. ``record=False`` (sampled runs) keeps only
+    the first and last sample in the time series; the checks still see every point."""
+    if scn.initial_violations() and not settings.force:
+        raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
     h = harness or build(scn, generated_root, build_root)
-    traj, wall = integrate_scenario(h, settings)
+    if not h.accepts(scn):
+        raise ValueError(f"the harness was built for other controllers than {scn.name}'s")
+    if scn.deployment is not None:
+        return _run_sampled(scn, settings, h, record)
+    return _run_continuous(scn, settings, h)
 
-    per_step = int(np.clip(MAX_DENSE_SAMPLES // max(traj.n_steps, 1), 1, DENSE_POINTS_PER_STEP))
-    times, states = traj.sample(per_step)
-    errors = scn.edge_errors(h.positions(states))
+
+def _bounds(scn: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     lower = np.empty((len(times), scn.graph.m))
     upper = np.empty_like(lower)
     for k, perf in enumerate(scn.performance):
         lower[:, k], upper[:, k] = perf.bounds(times)
+    return lower, upper
+
+
+def _growth(values: list[np.ndarray], times: np.ndarray, duration: float) -> tuple[float, float]:
+    """(max over the first three quarters, max over the last quarter) of |values| (T, ...)."""
+    head = times < HEAD_FRACTION * duration
+    h = t = 0.0
+    for v in values:
+        a = np.abs(v.reshape(len(times), -1)) if v.size else np.zeros((len(times), 1))
+        h = max(h, float(np.max(a[head], initial=0.0)))
+        t = max(t, float(np.max(a[~head], initial=0.0)))
+    return h, t
+
+
+def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
+    traj, wall = integrate_scenario(h, settings, scn)
+    per_step = int(np.clip(MAX_DENSE_SAMPLES // max(traj.n_steps, 1), 1,
+                           settings.points_per_step))
+    times, states = traj.sample(per_step)
     with np.errstate(all="ignore"):
         u, agent_margin = h.controls(times, states)
-
-    checks = []
+    gap, norm = h.edge_margins(times, states)
     st = traj.stats
-    if st.status == Status.OK:
-        checks.append(Check("integration", True,
-                            f"reached t = {st.t_end:g} s in {st.n_accepted} steps "
-                            f"({st.n_rejected} rejected, {st.n_rejected_barrier} at the "
-                            "barrier)"))
-    else:
-        _, last = _where(scn, errors[-1:], lower[-1:], upper[-1:], times[-1:])
-        closest = f"edge {last['edge']} axis {last['axis']}"
-        detail = f"stopped at t = {st.t_fail:.6g} s: {st.status.name.lower()}"
-        if st.status == Status.BARRIER:
-            detail += (f"; {closest} leaves its prescribed bound (every smaller step left the "
-                       "funnel)")
-        elif st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
-            detail += (f" after {st.n_accepted} steps (mean step "
-                       f"{st.t_end / max(st.n_accepted, 1):.2g} s): the closed loop is stiff, "
-                       f"{closest} being closest to its bound; widen the funnel or raise the "
-                       "limits")
-        checks.append(Check("integration", False, detail))
+    x = h.states(states)
+    head, tail = _growth([x[:, :, 1:], u, h.theta_hat(states)], times, scn.duration)
+    facts = {
+        "status": {Status.OK: "ok", Status.BARRIER: "left_funnel",
+                   Status.NONFINITE: "nonfinite"}.get(st.status, st.status.name.lower()),
+        "gave_up": st.status in (Status.MAX_STEPS, Status.BUFFER_FULL, Status.STEP_UNDERFLOW),
+        "t_end": float(st.t_end), "t_fail": float(st.t_fail),
+        "max_abs_u": float(np.max(np.abs(u))) if u.size else 0.0,
+        "max_abs_x": float(np.max(np.abs(x))) if x.size else 0.0,
+        "max_abs_theta_hat": float(np.max(np.abs(h.theta_hat(states)))) if scn.nu else 0.0,
+        "head_max": head, "tail_max": tail,
+        "rhs_evals": int(st.n_rhs), "steps": int(st.n_accepted),
+        "rejected_steps": int(st.n_rejected), "barrier_rejections": int(st.n_rejected_barrier),
+        "saturated_fraction": 0.0, "points": len(times),
+        "integration_detail": (f"reached t = {st.t_end:g} s in {st.n_accepted} steps "
+                               f"({st.n_rejected} rejected, {st.n_rejected_barrier} at the "
+                               "barrier)"),
+    }
+    outside = ~((gap > 0) & (norm > 0))
+    if outside.any():
+        ti, edge, axis = np.unravel_index(int(np.argmax(outside)), outside.shape)
+        facts["violation"] = {"t": float(times[ti]), "edge": int(edge) + 1,
+                              "axis": int(axis) + 1}
+    if st.status == Status.BARRIER:
+        facts["stop_detail"] = "leaves its prescribed bound (every smaller step left the funnel)"
+    elif st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
+        facts["stop_detail"] = (f"after {st.n_accepted} steps (mean step "
+                                f"{st.t_end / max(st.n_accepted, 1):.2g} s): the step budget ran "
+                                "out, the closed loop is stiff here; widen the funnel or raise "
+                                "--max-steps")
+    elif st.status == Status.STEP_UNDERFLOW:
+        facts["stop_detail"] = _underflow_detail(settings)
+    elif st.status == Status.NONFINITE:
+        facts["stop_detail"] = "a state became non-finite: the closed loop diverged"
+    return _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, wall, facts,
+                   trajectory=traj)
 
-    min_margin, at = _where(scn, errors, lower, upper, times)
-    inside = min_margin > 0 and bool(np.all(agent_margin > 0))
+
+def _underflow_detail(settings: Settings) -> str:
+    if settings.rtol < 1e-12 or settings.atol < 1e-14:
+        return (f"the step size collapsed: rtol = {settings.rtol:g}, atol = {settings.atol:g} "
+                "ask for more accuracy than double precision gives; loosen them")
+    return ("the step size collapsed below 1e-12 s: the error test could not be met (a stiff "
+            "or non-smooth closed loop)")
+
+
+def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) -> Result:
+    dep = scn.deployment
+    assert dep is not None
+    start = time.perf_counter()
+    sr = run_sampled(h, scn, dep, rtol=settings.rtol, atol=settings.atol,
+                     enforce=not settings.force, max_steps=settings.max_steps,
+                     points_per_step=settings.points_per_step, record=record)
+    wall = time.perf_counter() - start
+    s = sr.stats
+    times, states = sr.t, sr.y
+    gap, norm = h.edge_margins(times, states)
+    status = {RunStatus.OK: "ok", RunStatus.LEFT_FUNNEL: "left_funnel",
+              RunStatus.NONFINITE: "nonfinite", RunStatus.MAX_STEPS: "max_steps",
+              RunStatus.UNDERFLOW: "step_underflow"}[sr.status]
+    facts = {
+        "status": status, "gave_up": sr.status in (RunStatus.MAX_STEPS, RunStatus.UNDERFLOW),
+        "t_end": float(s["t_end"]), "t_fail": float(s["t_end"]),
+        "max_abs_u": float(s["max_abs_u"]), "max_abs_x": float(s["max_abs_x"]),
+        "max_abs_theta_hat": float(s["max_abs_theta_hat"]),
+        "head_max": float(s["head_max"]), "tail_max": float(s["tail_max"]),
+        "rhs_evals": int(s["n_rhs"]), "steps": int(s["n_steps"] - s["n_rejected"]),
+        "rejected_steps": int(s["n_rejected"]), "barrier_rejections": 0,
+        "saturated_fraction": s["saturated"] / max(s["agent_samples"], 1),
+        "points": int(s["checked_points"]), "samples": int(s["samples"]),
+        "stop_cues": int(s["stop_cues"]), "record_stride": sr.stride,
+        "min_measured_margin": float(s["min_measured_margin"]),
+        "min_measured_at": {"t": float(s["min_measured_t"]),
+                            "agent": int(s["min_measured_agent"])},
+        "run_min": (float(s["min_gap"]), {"t": s["min_gap_t"], "edge": s["min_gap_edge"],
+                                          "axis": s["min_gap_axis"]},
+                    float(s["min_norm"]), {"t": s["min_norm_t"], "edge": s["min_norm_edge"],
+                                           "axis": s["min_norm_axis"]}),
+        "violation": (None if math.isnan(s["violation_t"]) else
+                      {"t": s["violation_t"], "edge": s["violation_edge"],
+                       "axis": s["violation_axis"]}),
+        "integration_detail": (f"reached t = {s['t_end']:g} s: {s['samples']} samples at "
+                               f"{dep.rate:g} Hz, {s['n_steps']} plant steps "
+                               f"({s['n_rejected']} rejected)"),
+    }
+    if sr.status == RunStatus.LEFT_FUNNEL:
+        facts["stop_detail"] = "leaves its prescribed bound (true state, between two samples)"
+    elif sr.status == RunStatus.NONFINITE:
+        facts["stop_detail"] = "a state or control became non-finite: the closed loop diverged"
+    elif sr.status == RunStatus.MAX_STEPS:
+        facts["stop_detail"] = ("the plant's step budget ran out; raise --max-steps")
+    elif sr.status == RunStatus.UNDERFLOW:
+        facts["stop_detail"] = _underflow_detail(settings)
+    return _finish(scn, settings, h, times, states, sr.u, sr.margin, gap, norm, wall, facts,
+                   sampled=sr)
+
+
+def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
+            states: np.ndarray, u: np.ndarray, agent_margin: np.ndarray, gap: np.ndarray,
+            norm: np.ndarray, wall: float, facts: dict, trajectory: Trajectory | None = None,
+            sampled: SampledRun | None = None) -> Result:
+    """The checks and the summary (SPEC section 4) from one run's facts."""
+    errors = scn.edge_errors(h.positions(states))
+    lower, upper = _bounds(scn, times)
+    min_margin, at = _where(gap, times)
+    min_norm, norm_at = _where(norm, times)
+    if "run_min" in facts:  # the sampled loop saw every checked point, not only the records
+        run_gap, run_at, run_norm, run_norm_at = facts["run_min"]
+        if run_gap < min_margin:
+            min_margin, at = run_gap, run_at
+        if run_norm < min_norm:
+            min_norm, norm_at = run_norm, run_norm_at
+    ok = facts["status"] == "ok"
+    checks = []
+    if ok:
+        checks.append(Check("integration", True, facts["integration_detail"]))
+    else:
+        where = facts.get("violation") or _where(gap[-1:], times[-1:])[1]
+        checks.append(Check("integration", False,
+                            f"stopped at t = {facts['t_fail']:.6g} s: {facts['status']}; edge "
+                            f"{where['edge']} axis {where['axis']} "
+                            + facts.get("stop_detail", "")))
+    violation = facts.get("violation")
+    inside = min_margin > 0 and min_norm > 0 and violation is None
+    if sampled is None:  # the C's own margins agree with the check on the true state
+        inside = inside and bool(np.all(agent_margin > 0))
+    first = (f"; first left at t = {violation['t']:.6g} s on edge {violation['edge']} axis "
+             f"{violation['axis']}" if violation else "")
     checks.append(Check("bounds", inside,
                         f"min margin {min_margin:.6g} at t = {at['t']:.4g} s, edge {at['edge']} "
-                        f"axis {at['axis']} ({len(times)} dense samples)"))
-
-    final = float(np.max(np.abs(errors[-1])))
+                        f"axis {at['axis']}; min normalized margin {min_norm:.4g} "
+                        f"({facts['points']} checked points{first})"))
+    if sampled is not None:
+        cues = facts["stop_cues"]
+        mm = facts["min_measured_at"]
+        checks.append(Check("measured_margin", cues == 0,
+                            f"every agent's own margin > 0 at all {facts['samples']} samples "
+                            f"(min {facts['min_measured_margin']:.4g} at t = {mm['t']:.4g} s, "
+                            f"agent {mm['agent']})" if cues == 0 else
+                            f"{cues} agent-samples with margin <= 0 (the firmware's stop cue): "
+                            f"first-smallest {facts['min_measured_margin']:.4g} at t = "
+                            f"{mm['t']:.4g} s, agent {mm['agent']}"))
+    final = float(np.max(np.abs(errors[-1]))) if errors.size else 0.0
     k_final, a_final = np.unravel_index(int(np.argmax(np.abs(errors[-1]))), errors[-1].shape)
-    tol = settings.convergence_fraction * min(
-        float(min(p.P.P(NUMPY, p.delta_lower * p.beta_inf),
-                  p.P.P(NUMPY, p.delta_upper * p.beta_inf)))
-        for p in scn.performance)
-    converged = st.status == Status.OK and final < tol
+    tol = convergence_tolerance(scn, settings)
+    converged = ok and final < tol
     checks.append(Check("convergence", converged,
                         f"max |e~| = {final:.3g} at t = {times[-1]:g} s (edge {k_final + 1} axis "
                         f"{a_final + 1}; initial {float(np.max(np.abs(errors[0]))):.3g}); "
                         f"tolerance {tol:.3g}"))
-
-    x_abs = float(np.max(np.abs(h.states(states)))) if states.size else 0.0
-    u_abs = float(np.max(np.abs(u))) if u.size else 0.0
-    th_abs = float(np.max(np.abs(h.theta_hat(states)))) if scn.nu else 0.0
-    finite = all(np.isfinite(v) for v in (x_abs, u_abs, th_abs))
-    bounded = finite and max(x_abs, u_abs, th_abs) < settings.bound_limit
-    checks.append(Check("boundedness", bounded,
-                        f"max |x| = {x_abs:.4g}, max |u| = {u_abs:.4g}, max |theta_hat| = "
-                        f"{th_abs:.4g} (limit {settings.bound_limit:g})"))
-
+    peaks = (facts["max_abs_x"], facts["max_abs_u"], facts["max_abs_theta_hat"])
+    finite = all(math.isfinite(v) for v in peaks) and facts["status"] != "nonfinite"
+    growing = facts["tail_max"] > settings.growth_factor * max(facts["head_max"], 1e-300)
+    limit_ok = settings.bound_limit is None or max(peaks) < settings.bound_limit
+    limit = (f", limit {settings.bound_limit:g}" if settings.bound_limit is not None else "")
+    checks.append(Check("boundedness", finite and not growing and limit_ok,
+                        f"max |x| = {peaks[0]:.4g}, max |u| = {peaks[1]:.4g}, max |theta_hat| = "
+                        f"{peaks[2]:.4g}{limit}; last-quarter peak {facts['tail_max']:.3g} vs "
+                        f"{facts['head_max']:.3g} before"
+                        + (" (growing)" if growing else "")
+                        + ("" if finite else " (non-finite)")))
+    passed = all(c.passed for c in checks)
+    failed_for_sure = (not inside or facts["status"] in ("left_funnel", "nonfinite")
+                       or (ok and not passed))
+    outcome = "passed" if passed else ("failed" if failed_for_sure or not facts["gave_up"]
+                                       else "undecided")
+    dep = scn.deployment
     summary = {
         "scenario": scn.name,
         "feasible": not scn.initial_violations(),
         "violations": [vars(v) for v in scn.initial_violations()],
-        "passed": all(c.passed for c in checks),
+        "passed": passed,
+        "outcome": outcome,
+        "controller": h.options.controller,
+        "controller_sha256": h.key,
+        "deployment": dep.as_dict() if dep is not None else None,
         "min_margin": min_margin,
         "min_margin_at": at,
+        "min_normalized_margin": min_norm,
+        "min_normalized_margin_at": norm_at,
+        "first_violation": violation,
         "final_max_abs_error": final,
-        "max_abs_u": u_abs,
-        "max_abs_x": x_abs,
-        "max_abs_theta_hat": th_abs,
+        "max_abs_u": facts["max_abs_u"],
+        "max_abs_x": facts["max_abs_x"],
+        "max_abs_theta_hat": facts["max_abs_theta_hat"],
+        "saturated_fraction": facts["saturated_fraction"],
         "theta_hat_final": h.theta_hat(states[-1]).tolist(),
         "wall_time_s": wall,
-        "rhs_evals": int(st.n_rhs),
-        "steps": int(st.n_accepted),
-        "rejected_steps": int(st.n_rejected),
-        "barrier_rejections": int(st.n_rejected_barrier),
-        "integration_status": st.status.name.lower(),
-        "t_end": float(st.t_end),
+        "rhs_evals": facts["rhs_evals"],
+        "steps": facts["steps"],
+        "rejected_steps": facts["rejected_steps"],
+        "barrier_rejections": facts["barrier_rejections"],
+        "integration_status": facts["status"],
+        "t_end": facts["t_end"],
         "duration": scn.duration,
         "rtol": settings.rtol,
         "atol": settings.atol,
@@ -191,5 +417,8 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
         "checks": [vars(c) for c in checks],
         "controllers": str(h.source_dir),
     }
-    return Result(scn, h, settings, traj, times, states, errors, lower, upper, u, agent_margin,
-                  tuple(checks), wall, summary)
+    if sampled is not None:
+        summary |= {k: facts[k] for k in ("samples", "stop_cues", "min_measured_margin",
+                                          "min_measured_at", "record_stride")}
+    return Result(scn, h, settings, times, states, errors, lower, upper, u, agent_margin, norm,
+                  tuple(checks), wall, summary, trajectory, sampled)

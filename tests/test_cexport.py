@@ -1194,19 +1194,24 @@ def test_cli_bad_input_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixt
 
 def test_failing_final_rename_keeps_previous_output(tmp_path: Path,
                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The two-rename fallback (where renameat2's exchange is unavailable): an interrupt
+    between moving the previous folder aside and moving the new one in puts the previous back."""
+    import codegen.atomic as atomic
+
     scn = scenario("paper_tree_global")
     export.write(export.generate(scn, export.ExportOptions("taylor", "float")), tmp_path)
     before = tree(tmp_path / scn.name)
-    real_rename = Path.rename
+    real_rename = os.rename
     calls = {"n": 0}
 
-    def rename(self: Path, target: Any) -> Any:
+    def rename(src: Any, dst: Any) -> Any:
         calls["n"] += 1
         if calls["n"] == 2:  # target -> .old succeeded; now tmp -> target
             raise KeyboardInterrupt
-        return real_rename(self, target)
+        return real_rename(src, dst)
     with monkeypatch.context() as m:
-        m.setattr(Path, "rename", rename)
+        m.setattr(atomic, "_LIBC", None)
+        m.setattr(atomic.os, "rename", rename)
         with pytest.raises(KeyboardInterrupt):
             export.write(export.generate(scn), tmp_path)
     assert only_entries(tmp_path) == [scn.name]

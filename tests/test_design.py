@@ -239,8 +239,8 @@ CONSTRAINT_CASES = [
     (0.4, 1.0, 1.0, "lower one-sided", False, True),
     (1.0, 0.6, 1.0, "upper one-sided", True, False),
     (0.3, 0.8, 0.8, "asymmetric", False, False),
-    (1.0, 1.0, 0.9, "asymmetric", False, False),  # 0 < delta beta0 < iota on both sides
-    (0.5, 0.5, 1.0, "asymmetric", False, False),
+    (1.0, 1.0, 0.9, "symmetric", False, False),  # 0 < delta beta0 < iota on both sides
+    (0.5, 0.5, 1.0, "symmetric", False, False),  # delta_lower = delta_upper: not asymmetric
 ]
 
 

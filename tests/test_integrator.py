@@ -157,7 +157,8 @@ int main(void)
 {
     double A[10] = {3.0, -0.1, 2.0, 0.0, -2.0, -0.1, 0.0, 0.5, 0.0, -0.7};
     double y0[3] = {1.0, 0.0, 2.0}, z0[1] = {0.0}, one[1] = {1.0};
-    ef_options opt = {1e-8, 1e-8, 0.0, 0.0, 0.0, 0};
+    ef_options opt = {1e-8, 1e-8, 0.0, 0.0, 0.0, 0, NULL};
+    static volatile int stop = 1;
     ef_stats st;
     long cnt = 0;
     int bad = 0;
@@ -176,6 +177,11 @@ int main(void)
     opt.max_steps = 5;
     if (ef_integrate(rhs_linear, A, 3, 0.0, 10.0, y0, &opt, CAP, t_out, y_out, dense, work, &st)
         != EF_STATUS_MAX_STEPS || st.n_steps != 5) bad |= 64;
+    opt.max_steps = 0;
+    opt.cancel = &stop; /* a cancel request (SIGINT) stops before the first step */
+    if (ef_integrate(rhs_linear, A, 3, 0.0, 10.0, y0, &opt, CAP, t_out, y_out, dense, work, &st)
+        != EF_STATUS_CANCELLED || st.n_steps != 0) bad |= 256;
+    opt.cancel = NULL;
     if (ef_integrate(rhs_linear, A, 0, 0.0, 1.0, y0, &opt, CAP, t_out, y_out, dense, work, &st)
         != EF_STATUS_INVALID) bad |= 128;
     printf("bad=%d\n", bad);

@@ -100,9 +100,10 @@ def test_too_small_gains_fail_with_exit_3_and_the_edge_named(tmp_path: Path) -> 
     assert f"edge {k + 1} axis {a + 1}" in failed[0].detail
 
 
-def test_escape_ends_the_run_naming_time_edge_and_axis(tmp_path: Path) -> None:
-    """Forced from outside its initial bounds, the paper's printed tree case fails at t = 0 on
-    the worst violating edge (edge 3, axis 1: e~ = -0.6 below -0.2472), exit 3, report written."""
+def test_forced_run_integrates_past_the_bounds_and_exits_3(tmp_path: Path) -> None:
+    """--force simulates (issue 12): from outside its initial bounds, the paper's printed tree
+    case integrates over its whole duration, the report records where the bounds were left
+    (at t = 0, on one of the violating edge/axis pairs) and the run exits 3."""
     out = tmp_path / "results"
     proc = subprocess.run(
         [sys.executable, "-m", "sim", str(SCENARIOS / "paper_tree_asymmetric.toml"), "--force",
@@ -110,12 +111,18 @@ def test_escape_ends_the_run_naming_time_edge_and_axis(tmp_path: Path) -> None:
          str(tmp_path / "none")], capture_output=True, text=True, cwd=tmp_path, check=False)
     assert proc.returncode == 3, proc.stderr
     report = json.loads((out / "paper_tree_asymmetric" / "report.json").read_text())
-    assert not report["passed"] and not report["feasible"]
+    assert not report["passed"] and not report["feasible"] and report["forced"]
+    assert report["outcome"] == "failed"
+    assert report["t_end"] == report["duration"] == 10.0  # not stopped at t = 0
+    assert report["rhs_evals"] > 1000
     assert report["min_margin"] < 0
-    assert report["min_margin_at"] == {"t": 0.0, "edge": 3, "axis": 1}
+    violations = {(v["edge"], v["axis"]) for v in report["violations"]}
+    assert violations == {(2, 1), (3, 1), (3, 2)}
+    first = report["first_violation"]
+    assert first["t"] == 0.0 and (first["edge"], first["axis"]) in violations
     bounds = next(c for c in report["checks"] if c["name"] == "bounds")
-    assert not bounds["passed"] and "edge 3 axis 1" in bounds["detail"]
-    assert {(v["edge"], v["axis"]) for v in report["violations"]} == {(2, 1), (3, 1), (3, 2)}
+    assert not bounds["passed"] and f"first left at t = 0 s on edge {first['edge']}" in \
+        bounds["detail"]
 
 
 def test_stiff_run_stops_with_a_named_edge_instead_of_hanging(tmp_path: Path) -> None:
@@ -188,12 +195,21 @@ def test_cli_refuses_an_infeasible_start_listing_every_violation(tmp_path: Path)
 
 
 def test_cli_batch_prints_a_summary_table(tmp_path: Path) -> None:
+    """A batch with an infeasible file behaves like that file alone: exit 2 and nothing
+    written (issue 12); with --skip-infeasible it is listed as refused and the rest runs."""
     files = [SCENARIOS / "paper_tree_global.toml", SCENARIOS / "paper_tree_asymmetric.toml"]
-    proc = subprocess.run([sys.executable, "-m", "sim", *map(str, files), "--out",
-                           str(tmp_path / "r"), "--build", str(tmp_path / "b")],
-                          capture_output=True, text=True, cwd=tmp_path, check=False)
+    argv = [sys.executable, "-m", "sim", *map(str, files), "--out", str(tmp_path / "r"),
+            "--build", str(tmp_path / "b")]
+    refused = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, check=False)
+    assert refused.returncode == 2, refused.stderr
+    assert refused.stderr.count("error: ") == 1 and "paper_tree_asymmetric" in refused.stderr
+    assert not (tmp_path / "r").exists()
+    proc = subprocess.run([*argv, "--skip-infeasible"], capture_output=True, text=True,
+                          cwd=tmp_path, check=False)
     assert proc.returncode == 0, proc.stderr
     table = proc.stdout[proc.stdout.index("scenario "):]
-    for col in ("feasible", "passed", "min margin", "final error", "max |u|", "wall [ms]"):
+    for col in ("feasible", "passed", "min margin", "min normalized", "final error", "max |u|",
+                "wall [ms]"):
         assert col in table
     assert "paper_tree_asymmetric" in table and "refused" in table
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["paper_tree_global"]

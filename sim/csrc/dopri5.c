@@ -230,6 +230,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
 {
     double rtol = 1e-3, atol = 1e-6, h_user = 0.0, hmax = (double)INFINITY, hmin_user = 0.0;
     long max_steps = 0, n_out;
+    const volatile int *cancel = NULL;
     double dir, t, h;
     double *K, *ytmp, *ynew;
     size_t n;
@@ -250,6 +251,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         hmax = opt->hmax > 0.0 ? opt->hmax : (double)INFINITY;
         hmin_user = opt->hmin;
         max_steps = opt->max_steps;
+        cancel = opt->cancel;
     }
     if (f == NULL || ny < 1 || y0 == NULL || cap < 1 || t_out == NULL || y_out == NULL ||
         dense_out == NULL || work == NULL || !isfinite(t0) || !isfinite(tf) ||
@@ -331,6 +333,10 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
             }
             if (max_steps > 0 && stats->n_steps >= max_steps) {
                 status = EF_STATUS_MAX_STEPS;
+                goto done;
+            }
+            if (cancel != NULL && *cancel) {
+                status = EF_STATUS_CANCELLED;
                 goto done;
             }
             t_new = t + dir * h;

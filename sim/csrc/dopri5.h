@@ -52,6 +52,8 @@ typedef struct {
     double hmax;    /* maximum |step|; 0: unbounded */
     double hmin;    /* minimum |step|; 0: 1e-12 * max(1, |t|).  Never below 10 ulp(t). */
     long max_steps; /* maximum number of step attempts (accepted + rejected); <= 0: no limit */
+    const volatile int *cancel; /* NULL, or polled before every step attempt: nonzero stops
+                                   the integration with EF_STATUS_CANCELLED */
 } ef_options;
 
 typedef struct {
@@ -76,7 +78,8 @@ enum {
                                     stages are barrier rejections, never accepted) */
     EF_STATUS_RHS_ERROR = 4,     /* rhs returned nonzero */
     EF_STATUS_BUFFER_FULL = 5,   /* cap points stored before reaching tf */
-    EF_STATUS_STEP_UNDERFLOW = 6 /* step fell below hmin from error-test rejections only */
+    EF_STATUS_STEP_UNDERFLOW = 6, /* step fell below hmin from error-test rejections only */
+    EF_STATUS_CANCELLED = 7       /* *opt->cancel became nonzero (e.g. SIGINT) */
 };
 
 /* Number of doubles ef_integrate needs in `work`: 9*ny (7 stages + 2 state vectors). */

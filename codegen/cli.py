@@ -1,0 +1,99 @@
+"""What every edgeform command line shares: one-line errors (exit 2), signals that leave
+nothing half-done (SIGINT: exit 130; SIGTERM, SIGHUP: 128 + the signal), no warnings or
+tracebacks for the user's input."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from typing import NoReturn
+
+import numpy as np
+
+from .errors import ScenarioError
+
+
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived; raised in the main thread so that every temporary folder
+    is cleaned up on the way out (like KeyboardInterrupt for SIGINT)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with SPEC section 5's error format: one line on stderr, exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def number(kind: str, *, positive: bool = True, maximum: float | None = None,
+           minimum: float | None = None) -> Callable[[str], float]:
+    """An argparse type: a finite float (> 0 when positive, within [minimum, maximum])."""
+    def convert(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{kind} must be a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{kind} must be a finite number, got {text}")
+        if positive and value <= 0:
+            raise argparse.ArgumentTypeError(f"{kind} must be > 0, got {text}")
+        if minimum is not None and value < minimum:
+            raise argparse.ArgumentTypeError(f"{kind} must be >= {minimum:g}, got {text}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"{kind} must be <= {maximum:g}, got {text}")
+        return value
+    return convert
+
+
+def integer(kind: str, minimum: int = 0) -> Callable[[str], int]:
+    """An argparse type: an integer >= minimum."""
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{kind} must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{kind} must be >= {minimum}, got {text}")
+        return value
+    return convert
+
+
+def print_errors(errors: Sequence[ScenarioError]) -> None:
+    for exc in errors:
+        print(f"error: {exc}", file=sys.stderr)
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated(signum)
+
+
+def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
+    """Run a command's main with the shared guards: ScenarioError -> one line, exit 2;
+    SIGINT -> one line, exit 130; SIGTERM/SIGHUP -> one line, exit 128 + signal number;
+    RuntimeWarnings (overflow in a user's extreme numbers) never printed."""
+    previous = {s: signal.signal(s, _raise_terminated) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return main(argv)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: nothing half-written was left behind", file=sys.stderr)
+        return 130
+    except Terminated as exc:
+        name = signal.Signals(exc.signum).name
+        print(f"terminated by {name}: nothing half-written was left behind", file=sys.stderr)
+        return 128 + exc.signum
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

@@ -1,0 +1,645 @@
+/*
+ * loop.c - the closed loop around a scenario's compiled agents (see loop.h).
+ *
+ * Noise generator: the counter-th standard normal of stream `seed` is Box-Muller on two
+ * outputs of splitmix64 (Steele, Lea & Flood 2014), taken directly at their position in the
+ * sequence: out(s, c) = mix(s + (c + 1) * 0x9e3779b97f4a7c15) with mix the splitmix64
+ * finalizer, u1 = ((out(s, 2c) >> 11) + 0.5) 2^-53 in (0, 1), u2 = (out(s, 2c + 1) >> 11)
+ * 2^-53, z = sqrt(-2 ln u1) cos(2 pi u2). The integer stream is exact on every machine; the
+ * transform uses libm's log, sqrt and cos (as the controllers and the plant use exp and
+ * tanh), so runs are bit-for-bit reproducible with the same C library. A measurement's
+ * counter is fixed by (sample k, measuring agent i, slot p: 0 own state, 1.. neighbours in
+ * x_nbr order, component c): ((k N + i)(max_neighbours + 1) + p) n d + c, so the noise of one
+ * measurement never depends on the order of evaluation or on other settings.
+ */
+#include "loop.h"
+
+#include <math.h>
+#include <string.h>
+
+#include "ef_sizes.h" /* generated: EF_MAX_* stack buffer sizes of this controller set */
+
+#define EF_PI 3.14159265358979323846
+#define EF_INTERVAL_CAP 64 /* integrator points per call between two samples */
+
+/* ------------------------------------------------------------------ noise */
+static uint64_t ef_splitmix(uint64_t seed, uint64_t counter)
+{
+    uint64_t z = seed + (counter + 1u) * UINT64_C(0x9e3779b97f4a7c15);
+    z = (z ^ (z >> 30)) * UINT64_C(0xbf58476d1ce4e5b9);
+    z = (z ^ (z >> 27)) * UINT64_C(0x94d049bb133111eb);
+    return z ^ (z >> 31);
+}
+
+double edgeform_normal(uint64_t seed, uint64_t counter)
+{
+    const double scale = 1.0 / 9007199254740992.0; /* 2^-53 */
+    double u1 = ((double)(ef_splitmix(seed, 2u * counter) >> 11) + 0.5) * scale;
+    double u2 = (double)(ef_splitmix(seed, 2u * counter + 1u) >> 11) * scale;
+    return sqrt(-2.0 * log(u1)) * cos(2.0 * EF_PI * u2);
+}
+
+void edgeform_normals(uint64_t seed, uint64_t start, long count, double *out)
+{
+    long k;
+    for (k = 0; k < count; ++k) {
+        out[k] = edgeform_normal(seed, start + (uint64_t)k);
+    }
+}
+
+/* ------------------------------------------------------------------ bounds */
+static double ef_iota(int fn)
+{
+    return fn == 0 ? 1.0 : EF_PI / 2.0;
+}
+
+static double ef_P(int fn, double y)
+{
+    return fn == 0 ? y / sqrt(1.0 - y * y) : tan(y);
+}
+
+/* P^-1, saturating where e^2 would overflow (the C controllers' margin does the same) */
+static double ef_P_inv(int fn, double e)
+{
+    if (fn == 0) {
+        if (fabs(e) >= 1e18) {
+            return e > 0 ? 1.0 : -1.0;
+        }
+        return e / sqrt(1.0 + e * e);
+    }
+    return atan(e);
+}
+
+/* gap and normalized margin of every edge and axis at (t, x). beta(t) and the bounds are
+   computed once for a run of consecutive edges with the same bound (the usual case). */
+static void ef_margins_at(const ef_model *m, double t, const double *x, double *gap,
+                          double *norm)
+{
+    const int nx = m->order * m->dim, d = m->dim;
+    const double *prev = NULL;
+    double beta = 0.0, lower = 0.0, upper = 0.0;
+    int k, a, prev_fn = -1;
+    for (k = 0; k < m->edges; ++k) {
+        const int fn = m->edge_function[k];
+        const double *b = m->edge_bound + 5 * k;
+        const double dl = b[0], du = b[1];
+        const double *xi = x + m->edge_tail[k] * nx, *xj = x + m->edge_head[k] * nx;
+        if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
+            beta = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+            lower = dl * beta >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * beta);
+            upper = du * beta >= ef_iota(fn) ? INFINITY : ef_P(fn, du * beta);
+            prev = b;
+            prev_fn = fn;
+        }
+        for (a = 0; a < d; ++a) {
+            const double e = xi[a] - xj[a] - m->edge_offset[k * d + a];
+            const double zeta = ef_P_inv(fn, e) / beta;
+            double g = e - lower < upper - e ? e - lower : upper - e;
+            double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
+            if (g != g || e != e) {
+                g = -INFINITY;
+            }
+            if (z != z) {
+                z = -INFINITY;
+            }
+            if (gap != NULL) {
+                gap[k * d + a] = g;
+            }
+            if (norm != NULL) {
+                norm[k * d + a] = z / (dl + du);
+            }
+        }
+    }
+}
+
+void edgeform_edge_margins(long count, const double *t, const double *y, long stride,
+                           double *gap, double *norm)
+{
+    const ef_model *m = edgeform_model();
+    const long md = (long)m->edges * m->dim;
+    long k;
+    for (k = 0; k < count; ++k) {
+        ef_margins_at(m, t[k], y + k * stride, gap != NULL ? gap + k * md : NULL,
+                      norm != NULL ? norm + k * md : NULL);
+    }
+}
+
+/* ------------------------------------------------------------------ continuous time */
+static int ef_all_agents(const ef_model *m, double t, const double *x, const double *theta_hat,
+                         double *u, double *thd, double *margin)
+{
+    const int nx = m->order * m->dim;
+    double x_nbr[EF_MAX_NBR_X];
+    int i, p;
+    for (i = 0; i < m->agents; ++i) {
+        for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
+            memcpy(x_nbr + (p - m->nbr_start[i]) * nx, x + m->nbr[p] * nx,
+                   (size_t)nx * sizeof(double));
+        }
+        if (m->agent(i, t, x + i * nx, x_nbr, theta_hat + i * m->nu, u + i * m->dim,
+                     thd + i * m->nu, margin + i)) {
+            return 1;
+        }
+    }
+    return 0;
+}
+
+int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin)
+{
+    const ef_model *m = edgeform_model();
+    const ef_context *c = (const ef_context *)ctx;
+    const int nx = m->order * m->dim, d = m->dim, n = m->order;
+    const double *theta_hat = y + m->agents * nx;
+    double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS], w[EF_MAX_DIM], mm;
+    int i, q, a;
+    if (ef_all_agents(m, t, y, theta_hat, u, thd, am)) {
+        return 1;
+    }
+    mm = am[0];
+    for (i = 1; i < m->agents; ++i) {
+        if (am[i] < mm || am[i] != am[i]) {
+            mm = am[i];
+        }
+    }
+    *margin = c->enforce ? mm : 1.0;
+    for (i = 0; i < m->agents; ++i) {
+        const double *x = y + i * nx;
+        double *dx = dydt + i * nx;
+        for (q = 0; q + 1 < n; ++q) {
+            for (a = 0; a < d; ++a) {
+                dx[q * d + a] = x[(q + 1) * d + a];
+            }
+        }
+        if (m->plant(i, x, c->theta + i * m->nu, w)) {
+            return 1;
+        }
+        for (a = 0; a < d; ++a) {
+            dx[(n - 1) * d + a] = u[i * d + a] + w[a];
+        }
+    }
+    for (i = 0; i < m->agents * m->nu; ++i) {
+        dydt[m->agents * nx + i] = thd[i];
+    }
+    return 0;
+}
+
+int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, double *margin)
+{
+    const ef_model *m = edgeform_model();
+    const ef_context *c = (const ef_context *)ctx;
+    const int nx = m->order * m->dim, d = m->dim, n = m->order;
+    double w[EF_MAX_DIM];
+    int i, q, a;
+    (void)t;
+    *margin = 1.0;
+    for (i = 0; i < m->agents; ++i) {
+        const double *x = y + i * nx;
+        double *dx = dydt + i * nx;
+        for (q = 0; q + 1 < n; ++q) {
+            for (a = 0; a < d; ++a) {
+                dx[q * d + a] = x[(q + 1) * d + a];
+            }
+        }
+        if (m->plant(i, x, c->theta + i * m->nu, w)) {
+            return 1;
+        }
+        for (a = 0; a < d; ++a) {
+            dx[(n - 1) * d + a] = c->u_held[i * d + a] + w[a];
+        }
+    }
+    return 0;
+}
+
+int edgeform_controls(long count, const double *t, const double *y, double *u, double *margin)
+{
+    const ef_model *m = edgeform_model();
+    const long ny = (long)m->agents * (m->order * m->dim + m->nu);
+    double thd[EF_MAX_THD];
+    long k;
+    for (k = 0; k < count; ++k) {
+        if (ef_all_agents(m, t[k], y + k * ny, y + k * ny + (long)m->agents * m->order * m->dim,
+                          u + k * m->agents * m->dim, thd, margin + k * m->agents)) {
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ sampled loop */
+long edgeform_sampled_work_size(const ef_sampled_options *opt)
+{
+    const ef_model *m = edgeform_model();
+    const long nxs = (long)m->agents * m->order * m->dim;
+    const long md = (long)m->edges * m->dim;
+    const long cap = EF_INTERVAL_CAP;
+    return nxs * (opt->delay + 2) + 2 * nxs + 2 * md + cap * (1 + 6 * nxs) + 9 * nxs;
+}
+
+typedef struct {
+    const ef_model *m;
+    ef_sampled_stats *st;
+    double *gap, *norm, *point; /* scratch: [m*d], [m*d], [N*n*d] */
+    double head_end;            /* 0.75 T */
+    int enforce;
+} ef_checker;
+
+/* margins of every edge and axis at (t, x) into c->gap / c->norm; 1 if all are > 0 */
+static int ef_inside(ef_checker *c, double t, const double *x)
+{
+    const long md = (long)c->m->edges * c->m->dim;
+    long k;
+    ef_margins_at(c->m, t, x, c->gap, c->norm);
+    for (k = 0; k < md; ++k) {
+        if (!(c->gap[k] > 0.0) || !(c->norm[k] > 0.0)) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* fold the margins last computed by ef_inside at time t into the run's minima */
+static void ef_track_margins(ef_checker *c, double t)
+{
+    const ef_model *m = c->m;
+    ef_sampled_stats *st = c->st;
+    const long md = (long)m->edges * m->dim;
+    long k;
+    st->checked_points += 1;
+    for (k = 0; k < md; ++k) {
+        if (c->gap[k] < st->min_gap) {
+            st->min_gap = c->gap[k];
+            st->min_gap_t = t;
+            st->min_gap_edge = (int)(k / m->dim) + 1;
+            st->min_gap_axis = (int)(k % m->dim) + 1;
+        }
+        if (c->norm[k] < st->min_norm) {
+            st->min_norm = c->norm[k];
+            st->min_norm_t = t;
+            st->min_norm_edge = (int)(k / m->dim) + 1;
+            st->min_norm_axis = (int)(k % m->dim) + 1;
+        }
+    }
+}
+
+/* the first edge and axis whose margins last computed are not > 0 */
+static void ef_note_violation(ef_checker *c, double t)
+{
+    const ef_model *m = c->m;
+    const long md = (long)m->edges * m->dim;
+    long k;
+    for (k = 0; k < md; ++k) {
+        if (!(c->gap[k] > 0.0) || !(c->norm[k] > 0.0)) {
+            c->st->violation_t = t;
+            c->st->violation_edge = (int)(k / m->dim) + 1;
+            c->st->violation_axis = (int)(k % m->dim) + 1;
+            return;
+        }
+    }
+}
+
+/* positions-only evaluation of one step's dense output at theta into c->point */
+static void ef_dense_point(const ef_checker *c, const double *dense, double theta, long nxs)
+{
+    const ef_model *m = c->m;
+    const int nx = m->order * m->dim;
+    int i, a;
+    for (i = 0; i < m->agents; ++i) {
+        for (a = 0; a < m->dim; ++a) {
+            const long j = (long)i * nx + a;
+            c->point[j] = dense[j] + theta * (dense[nxs + j] + theta * (dense[2 * nxs + j]
+                          + theta * (dense[3 * nxs + j] + theta * dense[4 * nxs + j])));
+        }
+    }
+}
+
+/* Check points_per_step points inside every accepted step of one integrator call. The first
+ * violation of the run is located by bisection on the dense output (its time, edge and axis
+ * go into the stats); an enforced run stops there, leaving the positions at the crossing in
+ * c->point and returning 1. */
+static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const double *y_out,
+                          const double *dense, long nxs, int points, double *t_stop)
+{
+    long s;
+    int j, it;
+    for (s = 0; s < n_acc; ++s) {
+        const double t0 = t_out[s], h = t_out[s + 1] - t_out[s];
+        const double *ds = dense + s * 5 * nxs;
+        for (j = 1; j <= points; ++j) {
+            const double theta = (double)j / points;
+            const double t = j == points ? t_out[s + 1] : t0 + theta * h;
+            if (j == points) {
+                memcpy(c->point, y_out + (s + 1) * nxs, (size_t)nxs * sizeof(double));
+            } else {
+                ef_dense_point(c, ds, theta, nxs);
+            }
+            if (ef_inside(c, t, c->point) || c->st->violation_t == c->st->violation_t) {
+                ef_track_margins(c, t);
+                continue;
+            }
+            {   /* the first violation: bisect ((j-1)/points, j/points] to the crossing */
+                double lo = (double)(j - 1) / points, hi = theta;
+                for (it = 0; it < 40; ++it) {
+                    const double mid = 0.5 * (lo + hi);
+                    ef_dense_point(c, ds, mid, nxs);
+                    if (ef_inside(c, t0 + mid * h, c->point)) {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                ef_dense_point(c, ds, hi, nxs);
+                ef_inside(c, t0 + hi * h, c->point);
+                ef_track_margins(c, t0 + hi * h);
+                ef_note_violation(c, t0 + hi * h);
+                if (c->enforce) {
+                    *t_stop = t0 + hi * h;
+                    return 1;
+                }
+                if (j == points) {
+                    memcpy(c->point, y_out + (s + 1) * nxs, (size_t)nxs * sizeof(double));
+                } else {
+                    ef_dense_point(c, ds, theta, nxs);
+                }
+                ef_inside(c, t, c->point);
+                ef_track_margins(c, t);
+            }
+        }
+    }
+    return 0;
+}
+
+static void ef_track(double v, double *max_all, double *head, double *tail, int in_head)
+{
+    const double a = fabs(v);
+    if (!(a <= *max_all)) {
+        *max_all = a;
+    }
+    if (in_head) {
+        if (!(a <= *head)) {
+            *head = a;
+        }
+    } else if (!(a <= *tail)) {
+        *tail = a;
+    }
+}
+
+static int ef_finite(const double *v, long count)
+{
+    long k;
+    for (k = 0; k < count; ++k) {
+        if (!isfinite(v[k])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const double *theta,
+                     double *rec_t, double *rec_y, double *rec_u, double *rec_margin,
+                     double *work, long work_size, ef_sampled_stats *st)
+{
+    const ef_model *m = edgeform_model();
+    const int N = m->agents, n = m->order, d = m->dim, nu = m->nu, nx = n * d;
+    const long nxs = (long)N * nx, nth = (long)N * nu, ny = nxs + nth;
+    const long md = (long)m->edges * d, slots = opt->delay + 1;
+    const long cap = EF_INTERVAL_CAP;
+    const double interval = 1.0 / opt->rate, T = opt->duration;
+    const int saturate = opt->u_max > 0.0 && isfinite(opt->u_max);
+    const long K = (long)ceil(T * opt->rate - 1e-9);
+    double *x, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
+    double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
+    double theta_hat[EF_MAX_THD];
+    double h_next = 0.0, t_stop = 0.0;
+    ef_context ctx;
+    ef_options io;
+    ef_checker chk;
+    long k, r = 0, c;
+    int i, a, p, status = EF_RUN_OK, stopped = 0;
+
+    memset(st, 0, sizeof(*st));
+    st->min_measured_margin = st->min_gap = st->min_norm = INFINITY;
+    st->violation_t = NAN;
+    if (opt->rate <= 0.0 || !(T > 0.0) || opt->delay < 0 || opt->record_stride < 1 ||
+        opt->points_per_step < 1 || work_size < edgeform_sampled_work_size(opt) ||
+        nth > EF_MAX_THD || (long)N * d > EF_MAX_U) {
+        st->status = EF_RUN_ERROR;
+        return st->status;
+    }
+    x = work;
+    hist = x + nxs;
+    meas = hist + slots * nxs;
+    nbr = meas + nxs;
+    gapbuf = nbr + nxs;
+    normbuf = gapbuf + md;
+    t_out = normbuf + md;
+    y_out = t_out + cap;
+    dense = y_out + cap * nxs;
+    dwork = dense + cap * 5 * nxs;
+
+    memcpy(x, y0, (size_t)nxs * sizeof(double));
+    memcpy(theta_hat, y0 + nxs, (size_t)nth * sizeof(double));
+    ctx.theta = theta;
+    ctx.enforce = 0;
+    ctx.u_held = u;
+    io.rtol = opt->rtol;
+    io.atol = opt->atol;
+    io.hmax = 0.0;
+    io.hmin = 0.0;
+    io.cancel = opt->cancel;
+    chk.m = m;
+    chk.st = st;
+    chk.gap = gapbuf;
+    chk.norm = normbuf;
+    chk.point = meas; /* scratch: meas is free while checking */
+    chk.head_end = 0.75 * T;
+    chk.enforce = opt->enforce;
+
+    if (!ef_inside(&chk, 0.0, x)) {
+        ef_note_violation(&chk, 0.0);
+        if (opt->enforce) {
+            status = EF_RUN_LEFT_FUNNEL;
+            stopped = 1;
+            t_stop = 0.0;
+        }
+    }
+    ef_track_margins(&chk, 0.0);
+    for (k = 0; k < K && !stopped; ++k) {
+        const double tk = (double)k * interval;
+        const double tk1 = k + 1 < K ? (double)(k + 1) * interval : T;
+        const long src = (k > opt->delay ? k - opt->delay : 0) % slots;
+        const int in_head = tk < chk.head_end;
+        t_stop = tk;
+        if (opt->cancel != NULL && *opt->cancel) {
+            status = EF_RUN_CANCELLED;
+            break;
+        }
+        memcpy(hist + (k % slots) * nxs, x, (size_t)nxs * sizeof(double));
+        /* measure, compute, saturate */
+        for (i = 0; i < N; ++i) {
+            const uint64_t base = ((uint64_t)k * (uint64_t)N + (uint64_t)i)
+                                  * (uint64_t)(m->max_neighbours + 1);
+            for (c = 0; c < nx; ++c) {
+                const double s = opt->noise[c / d];
+                meas[c] = x[i * nx + c]
+                          + (s > 0.0 ? s * edgeform_normal(opt->seed, base * (uint64_t)nx
+                                                           + (uint64_t)c) : 0.0);
+            }
+            for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
+                const int slot = p - m->nbr_start[i] + 1;
+                const double *xj = hist + src * nxs + (long)m->nbr[p] * nx;
+                for (c = 0; c < nx; ++c) {
+                    const double s = opt->noise[c / d];
+                    nbr[(slot - 1) * nx + c] = xj[c]
+                        + (s > 0.0 ? s * edgeform_normal(opt->seed, (base + (uint64_t)slot)
+                                                         * (uint64_t)nx + (uint64_t)c) : 0.0);
+                }
+            }
+            if (m->agent(i, tk, meas, nbr, theta_hat + i * nu, u + i * d, thd + i * nu,
+                         am + i)) {
+                status = EF_RUN_ERROR;
+                stopped = 1;
+                break;
+            }
+            if (!(am[i] > 0.0)) {
+                st->stop_cues += 1;
+            }
+            if (!(am[i] >= st->min_measured_margin)) {
+                st->min_measured_margin = am[i] != am[i] ? -INFINITY : am[i];
+                st->min_measured_t = tk;
+                st->min_measured_agent = i + 1;
+            }
+            if (saturate) {
+                int clipped = 0;
+                for (a = 0; a < d; ++a) {
+                    double *v = u + i * d + a;
+                    if (*v > opt->u_max) {
+                        *v = opt->u_max;
+                        clipped = 1;
+                    } else if (*v < -opt->u_max) {
+                        *v = -opt->u_max;
+                        clipped = 1;
+                    }
+                }
+                st->saturated += clipped;
+            }
+        }
+        if (stopped) {
+            break;
+        }
+        st->samples += 1;
+        st->agent_samples += N;
+        if (k % opt->record_stride == 0) {
+            if (r >= opt->record_cap) {
+                status = EF_RUN_BUFFER;
+                break;
+            }
+            rec_t[r] = tk;
+            memcpy(rec_y + r * ny, x, (size_t)nxs * sizeof(double));
+            memcpy(rec_y + r * ny + nxs, theta_hat, (size_t)nth * sizeof(double));
+            memcpy(rec_u + r * N * d, u, (size_t)(N * d) * sizeof(double));
+            memcpy(rec_margin + r * N, am, (size_t)N * sizeof(double));
+            r += 1;
+        }
+        for (c = 0; c < (long)N * d; ++c) {
+            ef_track(u[c], &st->max_abs_u, &st->head_max, &st->tail_max, in_head);
+        }
+        for (c = 0; c < nth; ++c) {
+            ef_track(theta_hat[c], &st->max_abs_theta_hat, &st->head_max, &st->tail_max,
+                     in_head);
+        }
+        for (c = 0; c < nxs; ++c) {
+            double dummy = 0.0;
+            ef_track(x[c], &st->max_abs_x, c % nx >= d ? &st->head_max : &dummy,
+                     c % nx >= d ? &st->tail_max : &dummy, in_head);
+        }
+        if (!ef_finite(u, (long)N * d) || !ef_finite(theta_hat, nth)) {
+            status = EF_RUN_NONFINITE;
+            t_stop = tk;
+            break;
+        }
+        /* the estimate, as the firmware integrates it (in the controller's precision) */
+        for (c = 0; c < nth; ++c) {
+            const double next = theta_hat[c] + thd[c] * interval;
+            theta_hat[c] = m->single ? (double)(float)next : next;
+        }
+        /* the plant with u held over [t_k, t_{k+1}], bounds checked on dense output */
+        {
+            double t = tk;
+            while (t < tk1 && !stopped) {
+                ef_stats is;
+                int rc;
+                /* the first step of an interval: twice the largest step of the previous
+                   one (the held u jumps at every sample), at most what is left */
+                io.h0 = h_next > 0.0 && 2.0 * h_next < tk1 - t ? 2.0 * h_next
+                        : (k > 0 ? tk1 - t : 0.0);
+                io.max_steps = opt->max_steps > 0 ? opt->max_steps - st->n_steps : 0;
+                if (opt->max_steps > 0 && io.max_steps <= 0) {
+                    status = EF_RUN_MAX_STEPS;
+                    stopped = 1;
+                    t_stop = t;
+                    break;
+                }
+                rc = ef_integrate(edgeform_plant_rhs, &ctx, (int)nxs, t, tk1, x, &io, cap,
+                                  t_out, y_out, dense, dwork, &is);
+                st->n_rhs += is.n_rhs;
+                st->n_steps += is.n_steps;
+                st->n_rejected += is.n_rejected;
+                if (is.n_accepted > 0) {
+                    long j;
+                    h_next = 0.0;
+                    for (j = 0; j < is.n_accepted; ++j) {
+                        const double step = t_out[j + 1] - t_out[j];
+                        h_next = step > h_next ? step : h_next;
+                    }
+                    if (ef_check_steps(&chk, is.n_accepted, t_out, y_out, dense, nxs,
+                                       opt->points_per_step, &t_stop)) {
+                        /* the state where the bound was left: positions at the crossing,
+                           higher orders from the step's start (only positions are bisected) */
+                        status = EF_RUN_LEFT_FUNNEL;
+                        stopped = 1;
+                        for (i = 0; i < N; ++i) {
+                            memcpy(x + (long)i * nx, chk.point + (long)i * nx,
+                                   (size_t)d * sizeof(double));
+                        }
+                        break;
+                    }
+                    memcpy(x, y_out + is.n_accepted * nxs, (size_t)nxs * sizeof(double));
+                }
+                t = is.t_end;
+                if (rc == EF_STATUS_OK || rc == EF_STATUS_BUFFER_FULL) {
+                    continue;
+                }
+                stopped = 1;
+                t_stop = t;
+                status = rc == EF_STATUS_NONFINITE ? EF_RUN_NONFINITE
+                         : rc == EF_STATUS_MAX_STEPS ? EF_RUN_MAX_STEPS
+                         : rc == EF_STATUS_STEP_UNDERFLOW ? EF_RUN_UNDERFLOW
+                         : rc == EF_STATUS_CANCELLED ? EF_RUN_CANCELLED : EF_RUN_ERROR;
+            }
+        }
+    }
+    st->t_end = status == EF_RUN_OK ? T : t_stop;
+    /* the end point: the state at T (or where the run stopped) */
+    if (r < opt->record_cap && status != EF_RUN_BUFFER) {
+        rec_t[r] = st->t_end;
+        memcpy(rec_y + r * ny, x, (size_t)nxs * sizeof(double));
+        memcpy(rec_y + r * ny + nxs, theta_hat, (size_t)nth * sizeof(double));
+        memcpy(rec_u + r * N * d, u, (size_t)(N * d) * sizeof(double));
+        memcpy(rec_margin + r * N, am, (size_t)N * sizeof(double));
+        r += 1;
+    }
+    st->recorded = r;
+    st->final_max_abs_error = -1.0;
+    for (c = 0; c < md; ++c) {
+        const int kk = (int)(c / d), aa = (int)(c % d);
+        const double e = x[m->edge_tail[kk] * nx + aa] - x[m->edge_head[kk] * nx + aa]
+                         - m->edge_offset[c];
+        if (!(fabs(e) <= st->final_max_abs_error)) {
+            st->final_max_abs_error = e != e ? INFINITY : fabs(e);
+            st->final_edge = kk + 1;
+            st->final_axis = aa + 1;
+        }
+    }
+    st->status = status;
+    return status;
+}

@@ -1,0 +1,143 @@
+/*
+ * loop.h - the closed loop around a scenario's compiled agents: the continuous-time
+ * right-hand side, the sampled-data loop a robot's firmware runs, the true-state bound
+ * check, and the counter-based noise generator.
+ *
+ * A generated file (sim/harness.py: closed_loop.c) describes one controller set as an
+ * ef_model (sizes, graph, the agents as one call, the plant's uncertain term, the edges'
+ * bounds) and returns it from edgeform_model(); everything that may differ between runs of
+ * that controller set (initial state, true theta, duration, deployment settings) is run-time
+ * data passed to the functions below, so one compiled library serves any number of runs.
+ *
+ * No heap, no global mutable state: callers own every buffer.
+ */
+#ifndef EF_LOOP_H
+#define EF_LOOP_H
+
+#include <stdint.h>
+
+#include "dopri5.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* Agent i (0-based) at (t, x, x_nbr, theta_hat), in double at the interface; the agent's own
+ * precision (double or float) inside. Returns nonzero on failure. */
+typedef int (*ef_agent_call)(int i, double t, const double *x, const double *x_nbr,
+                             const double *theta_hat, double *u, double *theta_hat_dot,
+                             double *margin);
+/* phi_i(x_i)^T theta_i of agent i: the plant's uncertain acceleration (d values). */
+typedef int (*ef_plant_call)(int i, const double *x, const double *theta, double *w);
+
+typedef struct {
+    int agents, order, dim, nu, edges;
+    int single;                /* 1: the agents compute in float */
+    int max_neighbours;
+    ef_agent_call agent;
+    ef_plant_call plant;
+    const int *nbr_start;      /* [agents + 1] */
+    const int *nbr;            /* neighbour ids (0-based), ascending per agent */
+    const int *edge_tail;      /* [edges] 0-based initial node i of edge [i, j] */
+    const int *edge_head;      /* [edges] terminal node j */
+    const int *edge_function;  /* [edges] 0: sqrt P(y) = y / sqrt(1 - y^2); 1: tan */
+    const double *edge_offset; /* [edges * dim] e^d_k */
+    const double *edge_bound;  /* [edges * 5] delta_lower, delta_upper, beta0, beta_inf, decay */
+} ef_model;
+
+const ef_model *edgeform_model(void);
+
+/* Run-time data shared by the right-hand sides (the ctx argument of ef_integrate). */
+typedef struct {
+    const double *theta;       /* [agents * nu] true theta_i, for the plant only */
+    int enforce;               /* 1: margin <= 0 stops (barrier); 0: a forced run goes on */
+    const double *u_held;      /* [agents * dim] zero-order-hold control (sampled loop) */
+} ef_context;
+
+/* Continuous time: y = [x_1..x_N (order-major, n*d each); theta_hat_1..theta_hat_N]. The
+ * margin is the smallest agent margin (or 1 when ctx->enforce is 0). */
+int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin);
+
+/* The plant alone with u held: y = [x_1..x_N]; margin is always 1 (the sampled loop checks
+ * the bounds on dense output). */
+int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, double *margin);
+
+/* u (count * N * d) and margin (count * N) of every agent at count points (t[k], y[k]) of the
+ * continuous layout; returns nonzero on failure. */
+int edgeform_controls(long count, const double *t, const double *y, double *u, double *margin);
+
+/* The true-state bound check at count points (t[k], x[k]) of positions-first layout (stride
+ * values per point, the first N*n*d are x): per point, edge and axis (count * m * d values)
+ *   gap[k]  = min(e~ - lower(t), upper(t) - e~)   (position units; +inf where both bounds are
+ *             global at t = 0 and have not narrowed yet)
+ *   norm[k] = min(zeta + delta_lower, delta_upper - zeta) / (delta_lower + delta_upper)
+ * with zeta = P^-1(e~) / beta(t). Either output may be NULL. */
+void edgeform_edge_margins(long count, const double *t, const double *y, long stride,
+                           double *gap, double *norm);
+
+/* The counter-th standard normal of the stream seed (see loop.c), and count of them. */
+double edgeform_normal(uint64_t seed, uint64_t counter);
+void edgeform_normals(uint64_t seed, uint64_t start, long count, double *out);
+
+typedef struct {
+    double rate;          /* Hz */
+    double duration;      /* s */
+    double rtol, atol;    /* plant integration between samples */
+    const double *noise;  /* [order] std of the noise on each measured x_{j,q} */
+    long delay;           /* neighbours' states arrive this many samples late */
+    double u_max;         /* per-axis saturation; <= 0 or inf: none */
+    uint64_t seed;
+    int enforce;          /* 1: the run stops where a bound is first left */
+    long max_steps;       /* integrator step attempts over the whole run; <= 0: no limit */
+    int points_per_step;  /* dense-output points checked per integrator step (>= 1) */
+    long record_stride;   /* record every record_stride-th sample (>= 1) */
+    long record_cap;      /* capacity of the record buffers */
+    const volatile int *cancel; /* nonzero: stop (SIGINT) */
+} ef_sampled_options;
+
+enum {
+    EF_RUN_OK = 0,          /* reached the duration */
+    EF_RUN_LEFT_FUNNEL = 1, /* a true edge error left its bound (enforced runs stop there) */
+    EF_RUN_NONFINITE = 2,   /* a state or a control became non-finite: divergence */
+    EF_RUN_MAX_STEPS = 3,   /* the step budget ran out (undecided) */
+    EF_RUN_UNDERFLOW = 4,   /* the integrator's step size collapsed (undecided) */
+    EF_RUN_CANCELLED = 5,
+    EF_RUN_ERROR = 6,       /* an agent or plant call failed, or bad arguments */
+    EF_RUN_BUFFER = 7       /* the record buffers were too small (caller error) */
+};
+
+typedef struct {
+    int status;
+    long samples;          /* control samples taken */
+    long agent_samples;    /* samples * agents */
+    long saturated;        /* agent-samples in which u_max clipped an axis */
+    long stop_cues;        /* agent-samples whose own (measured) margin was not > 0 */
+    double min_measured_margin, min_measured_t; int min_measured_agent;
+    double min_gap, min_gap_t; int min_gap_edge, min_gap_axis;       /* 1-based */
+    double min_norm, min_norm_t; int min_norm_edge, min_norm_axis;   /* 1-based */
+    double violation_t; int violation_edge, violation_axis;          /* NaN / 0: none */
+    double max_abs_u, max_abs_x, max_abs_theta_hat;
+    double head_max, tail_max; /* max |x_{i,q>=2}|, |u|, |theta_hat| before / after 0.75 T */
+    double final_max_abs_error; int final_edge, final_axis;
+    double t_end;
+    long n_rhs, n_steps, n_rejected, checked_points, recorded;
+} ef_sampled_stats;
+
+/* doubles of work edgeform_sampled needs */
+long edgeform_sampled_work_size(const ef_sampled_options *opt);
+
+/*
+ * The sampled-data loop (SPEC section 1, [deployment]). y0 = [x(0) (N*n*d); theta_hat(0)
+ * (N*nu)]; theta = true theta (N*nu). Records (every record_stride-th sample, plus the end):
+ *   rec_t[r], rec_y[r * ny] (true x and theta_hat), rec_u[r * N*d] (u applied from rec_t[r]),
+ *   rec_margin[r * N] (each agent's own margin from its measurements).
+ */
+int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const double *theta,
+                     double *rec_t, double *rec_y, double *rec_u, double *rec_margin,
+                     double *work, long work_size, ef_sampled_stats *stats);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* EF_LOOP_H */

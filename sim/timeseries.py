@@ -1,0 +1,84 @@
+"""The time series of one run, as the figures draw them and as ``timeseries.npz`` keeps them.
+
+``results/<name>/timeseries.npz`` holds the arrays below plus the scenario (as TOML text) and
+the report's summary (as JSON), so ``python -m sim.plot results/<name>`` redraws every figure
+without simulating again.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from codegen.errors import ScenarioError
+from codegen.scenario import Scenario, parse
+
+ARRAYS = ("t", "x", "theta_hat", "u", "errors", "lower", "upper", "agent_margin", "normalized")
+
+
+@dataclass(frozen=True, eq=False)
+class TimeSeries:
+    """One run: t (T,), x (T, N, n, d), theta_hat (T, N, nu), u (T, N, d) (sampled: held from
+    t[k] to t[k+1]), errors e~ (T, m, d), lower / upper bounds (T, m), agent_margin (T, N)
+    (the C's margins), normalized margins (T, m, d)."""
+
+    scenario: Scenario
+    summary: dict
+    t: np.ndarray
+    x: np.ndarray
+    theta_hat: np.ndarray
+    u: np.ndarray
+    errors: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    agent_margin: np.ndarray
+    normalized: np.ndarray
+
+    @property
+    def sampled(self) -> bool:
+        return self.summary.get("deployment") is not None
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.x[:, :, 0, :]
+
+    def save(self, path: Path) -> None:
+        """Write the npz (compressed)."""
+        buffer = io.BytesIO()
+        np.savez_compressed(
+            buffer, **{k: getattr(self, k) for k in ARRAYS},
+            scenario=np.array(self.scenario.to_toml()),
+            summary=np.array(json.dumps(json_safe(self.summary))))
+        Path(path).write_bytes(buffer.getvalue())
+
+    @classmethod
+    def load(cls, path: Path) -> TimeSeries:
+        """Read a saved npz; ScenarioError naming the file when it is not one."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in ARRAYS}
+                text, summary = str(data["scenario"]), json.loads(str(data["summary"]))
+        except (OSError, KeyError, ValueError) as exc:
+            raise ScenarioError(str(path), "file", f"not a timeseries.npz of edgeform "
+                                                   f"({exc})") from None
+        scn = parse(tomllib.loads(text), str(path))
+        return cls(scn, summary, **arrays)
+
+
+def json_safe(value):
+    """JSON without NaN or infinities (RFC 8259): NaN -> null, +-inf -> "inf" / "-inf"."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None if np.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.floating | np.integer):
+        return json_safe(value.item())
+    return value
+
