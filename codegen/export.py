@@ -19,7 +19,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from . import __version__
+from . import __version__, consensus
 from .atomic import replace_directory
 from .backstepping import INPUTS, OUTPUTS, AgentController, build_all
 from .derivatives import METHODS
@@ -29,6 +29,7 @@ REALS = ("double", "float")
 #: the controller designs that export through this module: name -> build_all(scn, method)
 CONTROLLERS: dict[str, Callable[[Scenario, str], tuple[AgentController, ...]]] = {
     "edge": build_all,
+    "consensus": consensus.build_all,
 }
 _PREFIX_PATTERN = re.compile(r"(?:[A-Za-z_][A-Za-z0-9_]*)?")
 CFLAGS = "-std=c99 -O2 -Wall -Wextra -Werror -pedantic"

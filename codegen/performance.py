@@ -172,3 +172,15 @@ class EdgePerformance:
         J = mu * inv_beta
         return SimpleNamespace(beta=beta, inv_beta=inv_beta, eta=eta, zeta=zeta, s=s, mu=mu,
                                xi=xi, J=J, W=J * xi)
+
+    def T(self, ops: Any, e: Any, t: Any) -> Any:
+        """The error transformation e -> s (eqs. zeta, s) as one map, the T of the
+        low-complexity consensus baseline (:mod:`codegen.consensus`): increasing in e, 0 at
+        e = 0, +-inf at the bounds P(-delta_lower beta(t)) and P(delta_upper beta(t))."""
+        return self.transform(ops, e, t).s
+
+    def global_funnel(self) -> EdgePerformance:
+        """The same function, beta_inf and decay with delta_lower = delta_upper = 1 and
+        beta0 = iota: at t = 0 the bound is the whole real line, so it contains every finite
+        value (the paper's global case, section III-A)."""
+        return EdgePerformance(self.function, 1.0, 1.0, self.P.iota, self.beta_inf, self.decay)
