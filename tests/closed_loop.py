@@ -1,7 +1,8 @@
 """A closed-loop simulator for the controller-math tests (not the product's harness).
 
 Every agent's controller is the symbolic CasADi Function of :func:`codegen.backstepping.
-build_agent`; they are called on SX symbols, so the whole multi-agent closed loop
+build_agent` (or of another design's ``build_all``, e.g. :func:`codegen.consensus.build_all`);
+they are called on SX symbols, so the whole multi-agent closed loop
 
     x_{i,q}' = x_{i,q+1} (q < n),   x_{i,n}' = u_i + phi_i(xbar_i)^T theta_i,
     theta_hat_i' = theta_hat_dot_i
@@ -19,13 +20,15 @@ x_i order-major like the controller's input x: [x_{i,1} (d); x_{i,2} (d); ...; x
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from codegen.backstepping import AgentController, build_agent
+from codegen import backstepping
+from codegen.backstepping import AgentController
 from codegen.regressors import phi
 from codegen.scenario import Scenario
 
@@ -33,8 +36,6 @@ from codegen.scenario import Scenario
 #: floor, so dense-output errors (~1e-12 relative) are negligible next to the differencing errors
 RTOL = 1e-13
 ATOL = 1e-13
-
-INTERNAL_NAMES = ("alpha_jet", "z", "s", "zeta", "W", "D")
 
 
 @dataclass(frozen=True)
@@ -54,15 +55,18 @@ class AgentSignals:
 
 
 class ClosedLoop:
-    """The scenario's N agents in closed loop with their CasADi controllers."""
+    """The scenario's N agents in closed loop with their CasADi controllers, built by
+    ``build_all(scn, method)`` (default: the paper's edge controller). :meth:`split` reads the
+    edge controller's internals; :meth:`named` reads any design's by name."""
 
-    def __init__(self, scn: Scenario, method: str = "taylor") -> None:
+    def __init__(self, scn: Scenario, method: str = "taylor",
+                 build_all: Callable[[Scenario, str], tuple[AgentController, ...]]
+                 = backstepping.build_all) -> None:
         self.scn = scn
         self.method = method
         n, d, nu, N = scn.order, scn.dim, scn.nu, scn.agents
         self.n, self.d, self.nu, self.N = n, d, nu, N
-        self.controllers: tuple[AgentController, ...] = tuple(
-            build_agent(scn, i, method) for i in range(1, N + 1))
+        self.controllers: tuple[AgentController, ...] = tuple(build_all(scn, method))
         self.ny = N * n * d + N * nu
 
         t = ca.SX.sym("t")
@@ -85,7 +89,7 @@ class ClosedLoop:
             accel = u + ca.mtimes(regressor.T, theta) if nu else u
             xdot.append(ca.vertcat(xs[i][d:], accel))
             hatdot.append(theta_hat_dot)
-            parts = dict(zip(INTERNAL_NAMES, internals, strict=True))
+            parts = dict(zip(ctrl.internals.name_out(), internals, strict=True))
             parts |= {"u": u, "theta_hat_dot": theta_hat_dot, "margin": margin,
                       "phi": ca.vec(regressor)}
             layout = {}
@@ -174,6 +178,11 @@ class ClosedLoop:
                 u=get("u"), theta_hat_dot=get("theta_hat_dot"), margin=float(get("margin")[0]),
                 phi=get("phi").reshape(d, self.nu).T))  # ca.vec is column-major
         return out
+
+    def named(self, signals: np.ndarray, agent: int, key: str) -> np.ndarray:
+        """Rows of signal ``key`` (an internal's name, or u, theta_hat_dot, margin, phi) of
+        agent ``agent`` (1-based) in a :meth:`signal_vector` result (n_signals, K)."""
+        return np.asarray(signals)[self.layout[agent - 1][key]]
 
     def signals_at(self, t: float, y: np.ndarray) -> list[AgentSignals]:
         """Every agent's signals at one closed-loop state."""
