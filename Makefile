@@ -4,6 +4,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SCENARIOS := $(if $(SCENARIO),scenarios/$(SCENARIO).toml,$(wildcard scenarios/*.toml))
+# the consensus-error baseline (--controller consensus) is generated for the paper's presets
+PAPER := $(filter scenarios/paper_%,$(SCENARIOS))
 
 .PHONY: all codegen sim test bench regen lint clean
 
@@ -17,6 +19,7 @@ $(STAMP): pyproject.toml
 
 codegen: $(STAMP)
 	$(PY) -m codegen $(SCENARIOS)
+	$(if $(PAPER),$(PY) -m codegen $(PAPER) --controller consensus)
 
 sim: codegen
 	$(PY) -m sim $(SCENARIOS)
@@ -30,6 +33,7 @@ bench: $(STAMP)
 
 regen: $(STAMP)
 	$(PY) -m codegen $(wildcard scenarios/*.toml)
+	$(PY) -m codegen $(wildcard scenarios/paper_*.toml) --controller consensus
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check codegen sim tests bench

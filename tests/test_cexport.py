@@ -82,7 +82,8 @@ ROOT = TESTS.parent
 SCENARIO_DIR = ROOT / "scenarios"
 GENERATED = ROOT / "generated"
 DRIVER = TESTS / "c" / "agent_driver.c"
-#: the shipped scenarios (`make regen` regenerates all of them); PAPER: the paper's presets.
+#: the shipped scenarios (`make regen` regenerates all of them); PAPER: the paper's presets
+#: (`make regen` also writes their consensus baseline, generated/<name>_consensus/).
 PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 PAPER = [p for p in PRESETS if p.startswith("paper_")]
 CC = "gcc"
@@ -1219,10 +1220,12 @@ def regenerated(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Every shipped scenario through the CLI, as `make regen` does, into tmp."""
     out = tmp_path_factory.mktemp("regen")
     assert cli_main([*(str(SCENARIO_DIR / f"{p}.toml") for p in PRESETS), "--out", str(out)]) == 0
+    assert cli_main([*(str(SCENARIO_DIR / f"{p}.toml") for p in PAPER), "--out", str(out),
+                     "--controller", "consensus"]) == 0
     return out
 
 
-@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize("preset", [*PRESETS, *(f"{p}_consensus" for p in PAPER)])
 def test_golden_files(regenerated: Path, preset: str) -> None:
     fresh, committed = tree(regenerated / preset), tree(GENERATED / preset)
     hint = f"generated/{preset}/ is out of date: run `make regen`"
