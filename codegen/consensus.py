@@ -35,8 +35,11 @@ recursion from xi_2 = x_{i,2} holds its velocity (and higher states) at zero ins
 xi funnels, as the edge controller's root holds them from its z-terms. Its margin is +inf.
 
 ``margin`` measures the consensus funnels only (not the xi funnels), as SPEC section 2 does
-for the edges: min over axes of min(zeta_1 + delta_lower, delta_upper - zeta_1), NaN under
-the same conditions as the edge controller's (:func:`codegen.backstepping.guarded_margin`).
+for the edges: min over axes of min(zeta_1 + delta_lower, delta_upper - zeta_1) (+inf without
+edges), and NaN when t < 0 or NaN or when any input or output is not finite (or so large that
+the sum of their magnitudes overflows; :func:`codegen.backstepping.guarded_margin`). Inputs
+count because theta_hat and the neighbours' higher states do not enter the baseline's u: a
+NaN there stops the firmware as it does with the edge controller, which uses them.
 """
 
 from __future__ import annotations
@@ -154,7 +157,10 @@ def build_agent(scn: Scenario, agent: int, name: str | None = None) -> AgentCont
 
     fname = name or f"agent_{agent}"
     inputs = [t, x, x_nbr, theta_hat]
-    outputs = ca.cse([u, theta_hat_dot, guarded_margin(margin, t, [u, theta_hat_dot])])
+    # every input counts, not only the outputs: theta_hat and the neighbours' higher states
+    # do not enter u here, but a firmware fed a NaN there should stop as with the edge design
+    guarded = guarded_margin(margin, t, [u, theta_hat_dot, x, x_nbr, theta_hat])
+    outputs = ca.cse([u, theta_hat_dot, guarded])
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
     internals = ca.Function(f"{fname}_internals", inputs,
                             [eps, zeta_eps, ca.vertcat(*xis), ca.vertcat(*zetas),

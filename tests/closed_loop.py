@@ -19,8 +19,8 @@ x_i order-major like the controller's input x: [x_{i,1} (d); x_{i,2} (d); ...; x
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
