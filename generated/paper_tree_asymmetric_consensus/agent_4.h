@@ -18,7 +18,7 @@
  *                               NaN (outside the controller's domain) or when u or
  *                               theta_hat_dot is not finite: stop unless margin > 0
  * Work arrays (no heap is used; the caller provides these, sizes also as macros):
- *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 18 casadi_real;  mem: pass 0.
+ *   arg: 4 pointers, res: 3 pointers, iw: 0 casadi_int, w: 23 casadi_real;  mem: pass 0.
  *   (CasADi's declared sizes: this code keeps its temporaries in stack locals and never touches iw or w)
  */
 #ifndef EDGEFORM_AGENT_4_H
