@@ -176,8 +176,3 @@ def build_all(scn: Scenario, method: str = "taylor", prefix: str = ""
     del method
     return tuple(build_agent(scn, i, f"{prefix}agent_{i}") for i in range(1, scn.agents + 1))
 
-
-def consensus_bounds(scn: Scenario, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-    """(lower(t), upper(t)) of the consensus funnel in position units (numpy)."""
-    return consensus_performance(scn).bounds(t)
-

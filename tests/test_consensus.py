@@ -40,6 +40,7 @@ from scipy.integrate import solve_ivp
 from test_cexport import (
     C_DOUBLE_RTOL,
     CC,
+    DEFINED,
     FLOAT_COND_FACTOR,
     FLOAT_STRICT,
     HEAP,
@@ -388,7 +389,7 @@ def test_objects_clean(built: Callable[..., Built], key: str, real: str) -> None
         assert ("T", name) in symbols
         assert not {s for _, s in nm(obj, "-u")} & HEAP, f"{obj.name} uses the heap"
         assert not [s for t, s in symbols if t in WRITABLE], f"{obj.name}: writable globals"
-        foreign = [s for t, s in symbols if t in set("TtRrDdBbGgSsCWwVvi")
+        foreign = [s for t, s in symbols if t in DEFINED
                    and not s.startswith(".L") and s != name and not s.startswith(name + "_")]
         assert not foreign, f"{obj.name} defines {foreign}"
 
