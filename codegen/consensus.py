@@ -26,9 +26,11 @@ The funnels, a rule a user can read off the scenario:
   At t = 0 it is the whole real line, so it contains xi_q(0) for EVERY initial state: the C
   needs no initial state (its reuse key is the controller content only) and nothing about
   these funnels has to be checked before a run; after that it shrinks like the consensus
-  funnel to |xi_q| < P(beta_inf). Low-complexity PPC keeps each xi_q in its funnel for any
-  gains k_q > 0 once every funnel contains its initial value, so the only initial constraint
-  left is the consensus funnel's (:func:`initial_violations`, as the edge controller's).
+  funnel to |xi_q| < P(beta_inf). In low-complexity PPC's theory (stated for a leader-pinned
+  graph) any gains k_q > 0 keep every xi_q in its funnel once each funnel contains its initial
+  value, so the only initial constraint left is the consensus funnel's
+  (:func:`initial_violations`, as the edge controller's); tests/test_consensus.py checks the
+  closed loops of the presets against exactly that.
 
 A directed tree's root uses no edge: it has no consensus error, alpha_1 = 0, and the same
 recursion from xi_2 = x_{i,2} holds its velocity (and higher states) at zero inside the
