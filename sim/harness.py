@@ -145,7 +145,8 @@ def plant_function(scn: Scenario) -> ca.Function:
     theta = ca.SX.sym("theta", scn.nu)
     w = ca.mtimes(phi(scn.regressor, ca.reshape(x, scn.dim, scn.order).T, scn.parameters).T,
                   theta)
-    return ca.Function(PLANT, [x, theta], [w], ["x", "theta"], ["w"])
+    # dense: a structurally zero output (no regressor) must still be written as zeros
+    return ca.Function(PLANT, [x, theta], [ca.densify(w)], ["x", "theta"], ["w"])
 
 
 def _array(name: str, ctype: str, values: list) -> str:
@@ -239,6 +240,7 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "  const double *arg[2];",
         "  double *res[1];",
         "  (void)i;",
+        "  memset(w, 0, EF_DIM * sizeof(double));",
         "  arg[0] = x; arg[1] = theta; res[0] = w;",
         f"  return {PLANT}(arg, res, 0, 0, 0);",
         "}",

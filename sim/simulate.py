@@ -13,10 +13,11 @@ result. All must hold for ``passed``:
 * ``convergence``: max |e~| at the end below ``convergence_fraction`` of the tightest final
   bound P(min(delta) beta_inf), plus, with measurement noise, the floor that noise sets (four
   standard deviations of a measured relative position, 4 sqrt(2) noise[0]);
-* ``boundedness``: states, u and theta_hat finite and not growing (over the last quarter of
-  the run no velocity-or-higher state, u or theta_hat exceeds ``growth_factor`` times its
-  maximum over the first three quarters); an absolute limit only when one is given
-  (``bound_limit``).
+* ``boundedness``: states, u and theta_hat finite, and the states not growing: over the last
+  quarter of the run no velocity-or-higher state or theta_hat exceeds ``growth_factor`` times
+  the largest over the first three quarters. u is reported, not judged (with measurement
+  noise it follows the noise through a gain that grows as the funnel narrows); an absolute
+  limit on |x|, |u| and |theta_hat| applies only when one is given (``bound_limit``).
 
 A run's ``outcome`` is ``passed``, ``failed`` (a funnel left, divergence, no convergence) or
 ``undecided`` (the integrator gave up: step budget, step-size collapse; nothing failed
@@ -217,7 +218,7 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
     gap, norm = h.edge_margins(times, states)
     st = traj.stats
     x = h.states(states)
-    head, tail = _growth([x[:, :, 1:], u, h.theta_hat(states)], times, scn.duration)
+    head, tail = _growth([x[:, :, 1:], h.theta_hat(states)], times, scn.duration)
     facts = {
         "status": {Status.OK: "ok", Status.BARRIER: "left_funnel",
                    Status.NONFINITE: "nonfinite"}.get(st.status, st.status.name.lower()),

@@ -541,7 +541,10 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             r += 1;
         }
         for (c = 0; c < (long)N * d; ++c) {
-            ef_track(u[c], &st->max_abs_u, &st->head_max, &st->tail_max, in_head);
+            const double a = fabs(u[c]);
+            if (!(a <= st->max_abs_u)) {
+                st->max_abs_u = a;
+            }
         }
         for (c = 0; c < nth; ++c) {
             ef_track(theta_hat[c], &st->max_abs_theta_hat, &st->head_max, &st->tail_max,
