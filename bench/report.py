@@ -331,3 +331,47 @@ def plot(rows: list[Row], sym: list[SympyRow], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def table3(loop, rates) -> list[Table]:
+    """The sampled-data loop: C vs the tests' Python loop, and --find-rate per preset."""
+    tables = []
+    if loop is not None:
+        ratio = (f"{loop.python_s * 1e3 / loop.c_ms:.0f}x" if loop.python_s else "-")
+        tables.append(Table(
+            "Table 3a: sampled loop, one run (DOPRI5 between samples, rtol 1e-8, atol 1e-10)",
+            ["scenario", "rate [Hz]", "samples", "plant rhs", "C loop [ms]",
+             "C loop, every sample recorded [ms]", "Python loop [s]", "Python / C",
+             "max |x_C - x_Py|"],
+            [[loop.scenario, f"{loop.rate_hz:g}", str(loop.samples), str(loop.rhs),
+              f"{loop.c_ms:.1f}", f"{loop.c_record_ms:.1f}", _f(loop.python_s, ".1f"), ratio,
+              _f(loop.max_state_diff, ".1e")]],
+            ["C loop: sim.sampled.run_sampled, median of the runs (record=False, as "
+             "--find-rate and campaigns run it); Python loop: tests.test_sampled.PythonLoop "
+             "(casadi.external per agent, scipy DOP853 between samples), one run"]))
+    if rates:
+        tables.append(Table(
+            "Table 3b: --find-rate on the paper presets (double, no noise)",
+            ["scenario", "min rate [Hz]", "highest failing [Hz]", "runs", "search [s]"],
+            [[r.scenario, _f(r.min_rate_hz, ".4g"), _f(r.bracket[0] if r.bracket else None,
+                                                        ".4g"), str(r.runs), f"{r.seconds:.2f}"]
+             for r in rates],
+            ["sim.rate.find_rate: 10 Hz, then 1 kHz, 10 kHz, 100 kHz until one passes, geometric "
+             "bisection to a 5% bracket, then 1.5x and 2x the found rate"]))
+    return tables
+
+
+def targets3(loop, rates) -> list[Target]:
+    out = []
+    if loop is not None:
+        out.append(Target("sampled run of paper_tree_global at 1 kHz over 10 s <= 20 ms",
+                          _pf(loop.c_ms <= 20.0), f"{loop.c_ms:.1f} ms"))
+        if loop.python_s:
+            ratio = loop.python_s * 1e3 / loop.c_ms
+            out.append(Target("sampled C loop >= 20x faster than the Python loop of the tests",
+                              _pf(ratio >= 20), f"{ratio:.0f}x"))
+    if rates:
+        worst = max(rates, key=lambda r: r.seconds)
+        out.append(Target("--find-rate on every paper preset <= 5 s", _pf(worst.seconds <= 5.0),
+                          f"max {worst.seconds:.2f} s ({worst.scenario})"))
+    return out

@@ -204,17 +204,21 @@ class HarnessRhs:
     Python DOPRI5 port to check that it steps exactly like the C integrator."""
 
     def __init__(self, harness: Harness) -> None:
+        from sim.simulate import _Context
+
         self.fn = harness.library.edgeform_rhs
         self.dbl = ctypes.POINTER(ctypes.c_double)
         self.fn.restype = ctypes.c_int
         self.fn.argtypes = [ctypes.c_void_p, ctypes.c_double, self.dbl, self.dbl, self.dbl]
         self.margin = ctypes.c_double(0.0)
+        self.theta = harness.theta()
+        self.ctx = _Context(ctypes.c_void_p(self.theta.ctypes.data), 1, None)
 
     def rhs(self, t: float, y: np.ndarray) -> tuple[np.ndarray, float]:
         y = np.ascontiguousarray(y)
         k = np.empty_like(y)
-        if self.fn(None, t, y.ctypes.data_as(self.dbl), k.ctypes.data_as(self.dbl),
-                   ctypes.byref(self.margin)):
+        if self.fn(ctypes.byref(self.ctx), t, y.ctypes.data_as(self.dbl),
+                   k.ctypes.data_as(self.dbl), ctypes.byref(self.margin)):
             raise RuntimeError("edgeform_rhs failed")
         return k, self.margin.value
 

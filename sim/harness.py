@@ -41,6 +41,7 @@ from codegen.scenario import Scenario
 from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_library
 
 PLANT = "edgeform_plant"
+PLANT_BLOCK = "edgeform_plant_block"
 LOOP_SOURCE = CSRC_DIR / "loop.c"
 LOOP_HEADER = CSRC_DIR / "loop.h"
 LIBRARY = "libclosed_loop.so"
@@ -149,6 +150,21 @@ def plant_function(scn: Scenario) -> ca.Function:
     return ca.Function(PLANT, [x, theta], [ca.densify(w)], ["x", "theta"], ["w"])
 
 
+def plant_block_function(scn: Scenario) -> ca.Function:
+    """phi_i^T theta_i of every agent in one call, from the sampled loop's positions-first
+    state y = [x_{1..N,1}; ...; x_{1..N,n}] (one foreign call per plant right-hand side)."""
+    N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    y = ca.SX.sym("y", N * n * d)
+    theta = ca.SX.sym("theta", max(N * nu, 1))
+    w = []
+    for i in range(N):
+        state = ca.vertcat(*[y[q * N * d + i * d:q * N * d + (i + 1) * d].T for q in range(n)])
+        w.append(ca.mtimes(phi(scn.regressor, state, scn.parameters).T,
+                           theta[i * nu:(i + 1) * nu]) if nu else ca.SX.zeros(d))
+    return ca.Function(PLANT_BLOCK, [y, theta], [ca.densify(ca.cse(ca.vertcat(*w)))],
+                       ["y", "theta"], ["w"])
+
+
 def _array(name: str, ctype: str, values: list) -> str:
     body = ", ".join(repr(float(v)) if ctype == "double" else str(int(v)) for v in values)
     return f"static const {ctype} {name}[{max(len(values), 1)}] = {{{body or '0'}}};"
@@ -166,12 +182,14 @@ def sizes_header(scn: Scenario, manifest: dict) -> str:
         f"#define EF_MAX_THD {max(scn.agents * scn.nu, 1)}",
         f"#define EF_MAX_AGENTS {scn.agents}",
         f"#define EF_MAX_DIM {scn.dim}",
+        f"#define EF_MAX_NX {nx}",
         "#endif", ""])
 
 
 def closed_loop_source(scn: Scenario, manifest: dict) -> str:
     """C of the ef_model of this controller set (see sim/csrc/loop.h)."""
     n, d, nu, N = scn.order, scn.dim, scn.nu, scn.agents
+    block = plant_block_function(scn)
     nx = n * d
     agents = manifest["agents"]
     single = manifest["options"]["real"] == "float"
@@ -195,6 +213,8 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "/* the plant's uncertain term, generated in double (its header is not included: it",
         "   would define casadi_real, which the agents' headers set to their precision) */",
         f"int {PLANT}(const double **arg, double **res, long long int *iw, double *w, int mem);",
+        f"int {PLANT_BLOCK}(const double **arg, double **res, long long int *iw, double *w,",
+        "                  int mem);",
         "",
         f"#define EF_N {N}",
         f"#define EF_NX {nx}",
@@ -245,8 +265,18 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         f"  return {PLANT}(arg, res, 0, 0, 0);",
         "}",
         "",
+        "static int ef_plant_all(const double *y, const double *theta, double *w) {",
+        "  const double *arg[2];",
+        "  double *res[1];",
+        f"  long long int iw[{max(int(block.sz_iw()), 1)}];",
+        f"  double wk[{max(int(block.sz_w()), 1)}];",
+        "  arg[0] = y; arg[1] = theta; res[0] = w;",
+        f"  return {PLANT_BLOCK}(arg, res, iw, wk, 0);",
+        "}",
+        "",
         "static const ef_model ef_the_model = {",
         f"  {N}, {n}, {d}, {nu}, {scn.graph.m}, {int(single)}, {max_nbr}, ef_agent, ef_plant,",
+        "  ef_plant_all,",
         "  ef_nbr_start, ef_nbr, ef_edge_tail, ef_edge_head, ef_edge_function, ef_edge_offset,",
         "  ef_edge_bound};",
         "",
@@ -367,10 +397,11 @@ def _publish(target: Path, fill) -> None:
 # ---------------------------------------------------------------------- the library
 def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, bytes]:
     """Every source of the closed-loop library by file name (agent C from folder)."""
-    code, _header = export.c_source(plant_function(scn), "double",
-                                    f"{export.banner(scn)} (plant model, simulation only)")
-    files = {f"{PLANT}.c": code.encode(), "closed_loop.c": closed_loop_source(scn,
-                                                                              manifest).encode(),
+    banner = f"{export.banner(scn)} (plant model, simulation only)"
+    code, _header = export.c_source(plant_function(scn), "double", banner)
+    block, _header = export.c_source(plant_block_function(scn), "double", banner)
+    files = {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
+             "closed_loop.c": closed_loop_source(scn, manifest).encode(),
              "ef_sizes.h": sizes_header(scn, manifest).encode()}
     for a in manifest["agents"]:
         for name in (a["source"], a["header"]):
@@ -399,8 +430,9 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
             for name, data in files.items():
                 (tmp / name).write_bytes(data)
             sources = [tmp / a["source"] for a in manifest["agents"]]
-            build_shared_library([*sources, tmp / f"{PLANT}.c", tmp / "closed_loop.c",
-                                  tmp / "loop.c", tmp / "dopri5.c"], tmp / LIBRARY,
+            build_shared_library([*sources, tmp / f"{PLANT}.c", tmp / f"{PLANT_BLOCK}.c",
+                                  tmp / "closed_loop.c", tmp / "loop.c", tmp / "dopri5.c"],
+                                 tmp / LIBRARY,
                                  include_dirs=(tmp,))
         _publish(lib_dir, fill)
     return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),

@@ -52,15 +52,16 @@ static const double ef_p[EF_NSTAGES][4] = {
 /* Result of one stage evaluation. */
 enum { EF_EVAL_OK = 0, EF_EVAL_OUTSIDE = 1, EF_EVAL_NONFINITE = 2, EF_EVAL_RHS_ERROR = -1 };
 
+/* 1 if every v[i] is finite: v * 0 is 0 for a finite v and NaN for +-inf or NaN, so one
+   branch-free sum decides (IEEE arithmetic; no -ffast-math) */
 static int ef_all_finite(int ny, const double *v)
 {
+    double probe = 0.0;
     int i;
     for (i = 0; i < ny; ++i) {
-        if (!isfinite(v[i])) {
-            return 0;
-        }
+        probe += v[i] * 0.0;
     }
-    return 1;
+    return probe == 0.0;
 }
 
 /* Evaluate k = f(t, y) with the finiteness and barrier checks. */
@@ -203,11 +204,12 @@ static double ef_error_norm(int ny, double h, const double *K, const double *y,
     return sqrt(sum / (double)ny);
 }
 
-static void ef_dense_coeffs(int ny, double h, const double *K, const double *y, double *c)
+static void ef_dense_coeffs(int ny, int count, double h, const double *K, const double *y,
+                            double *c)
 {
     const size_t n = (size_t)ny;
     int i, j, k;
-    for (i = 0; i < ny; ++i) {
+    for (i = 0; i < count; ++i) {
         c[i] = y[i];
         for (k = 0; k < 4; ++k) {
             double acc = 0.0;
@@ -231,6 +233,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
     double rtol = 1e-3, atol = 1e-6, h_user = 0.0, hmax = (double)INFINITY, hmin_user = 0.0;
     long max_steps = 0, n_out;
     const volatile int *cancel = NULL;
+    int dense = 0;
     double dir, t, h;
     double *K, *ytmp, *ynew;
     size_t n;
@@ -252,6 +255,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         hmin_user = opt->hmin;
         max_steps = opt->max_steps;
         cancel = opt->cancel;
+        dense = opt->dense_components;
     }
     if (f == NULL || ny < 1 || y0 == NULL || cap < 1 || t_out == NULL || y_out == NULL ||
         dense_out == NULL || work == NULL || !isfinite(t0) || !isfinite(tf) ||
@@ -374,7 +378,8 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         }
 
         /* Accept: dense coefficients for [t, t_new], then the new node. */
-        ef_dense_coeffs(ny, hs, K, y, dense_out + (size_t)(n_out - 1) * 5u * n);
+        ef_dense_coeffs(ny, dense > 0 && dense < ny ? dense : ny, hs, K, y,
+                        dense_out + (size_t)(n_out - 1) * 5u * n);
         t_out[n_out] = t_new;
         for (i = 0; i < ny; ++i) {
             y_out[(size_t)n_out * n + (size_t)i] = ynew[i];

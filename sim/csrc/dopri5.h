@@ -54,6 +54,8 @@ typedef struct {
     long max_steps; /* maximum number of step attempts (accepted + rejected); <= 0: no limit */
     const volatile int *cancel; /* NULL, or polled before every step attempt: nonzero stops
                                    the integration with EF_STATUS_CANCELLED */
+    int dense_components;       /* 0: dense output of every component; k > 0: of the first
+                                   k only (the other dense_out entries are left unwritten) */
 } ef_options;
 
 typedef struct {

@@ -70,22 +70,25 @@ static double ef_P_inv(int fn, double e)
     return atan(e);
 }
 
-/* gap and normalized margin of every edge and axis at (t, x). beta(t) and the bounds are
-   computed once for a run of consecutive edges with the same bound (the usual case). */
-static void ef_margins_at(const ef_model *m, double t, const double *x, double *gap,
-                          double *norm)
+/* gap and normalized margin of every edge and axis at (t, x) (agent i's position at
+   x + i * stride). beta(t) and the bounds are computed once for a run of consecutive edges
+   with the same bound (the usual case). */
+static void ef_margins_at(const ef_model *m, double t, const double *x, long stride,
+                          double *gap, double *norm)
 {
-    const int nx = m->order * m->dim, d = m->dim;
+    const int d = m->dim;
     const double *prev = NULL;
-    double beta = 0.0, lower = 0.0, upper = 0.0;
+    double inv_beta = 0.0, lower = 0.0, upper = 0.0, inv_width = 0.0;
     int k, a, prev_fn = -1;
     for (k = 0; k < m->edges; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
         const double dl = b[0], du = b[1];
-        const double *xi = x + m->edge_tail[k] * nx, *xj = x + m->edge_head[k] * nx;
+        const double *xi = x + m->edge_tail[k] * stride, *xj = x + m->edge_head[k] * stride;
         if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            beta = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+            const double beta = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+            inv_beta = 1.0 / beta;
+            inv_width = 1.0 / (dl + du);
             lower = dl * beta >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * beta);
             upper = du * beta >= ef_iota(fn) ? INFINITY : ef_P(fn, du * beta);
             prev = b;
@@ -93,7 +96,7 @@ static void ef_margins_at(const ef_model *m, double t, const double *x, double *
         }
         for (a = 0; a < d; ++a) {
             const double e = xi[a] - xj[a] - m->edge_offset[k * d + a];
-            const double zeta = ef_P_inv(fn, e) / beta;
+            const double zeta = ef_P_inv(fn, e) * inv_beta;
             double g = e - lower < upper - e ? e - lower : upper - e;
             double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
             if (g != g || e != e) {
@@ -106,7 +109,7 @@ static void ef_margins_at(const ef_model *m, double t, const double *x, double *
                 gap[k * d + a] = g;
             }
             if (norm != NULL) {
-                norm[k * d + a] = z / (dl + du);
+                norm[k * d + a] = z * inv_width;
             }
         }
     }
@@ -119,8 +122,8 @@ void edgeform_edge_margins(long count, const double *t, const double *y, long st
     const long md = (long)m->edges * m->dim;
     long k;
     for (k = 0; k < count; ++k) {
-        ef_margins_at(m, t[k], y + k * stride, gap != NULL ? gap + k * md : NULL,
-                      norm != NULL ? norm + k * md : NULL);
+        ef_margins_at(m, t[k], y + k * stride, (long)m->order * m->dim,
+                      gap != NULL ? gap + k * md : NULL, norm != NULL ? norm + k * md : NULL);
     }
 }
 
@@ -187,27 +190,44 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
 {
     const ef_model *m = edgeform_model();
     const ef_context *c = (const ef_context *)ctx;
-    const int nx = m->order * m->dim, d = m->dim, n = m->order;
-    double w[EF_MAX_DIM];
-    int i, q, a;
+    const int n = m->order;
+    const long block = (long)m->agents * m->dim;
+    long k;
     (void)t;
     *margin = 1.0;
-    for (i = 0; i < m->agents; ++i) {
-        const double *x = y + i * nx;
-        double *dx = dydt + i * nx;
-        for (q = 0; q + 1 < n; ++q) {
-            for (a = 0; a < d; ++a) {
-                dx[q * d + a] = x[(q + 1) * d + a];
-            }
-        }
-        if (m->plant(i, x, c->theta + i * m->nu, w)) {
-            return 1;
-        }
-        for (a = 0; a < d; ++a) {
-            dx[(n - 1) * d + a] = c->u_held[i * d + a] + w[a];
-        }
+    memcpy(dydt, y + block, (size_t)((n - 1) * block) * sizeof(double));
+    if (m->plant_all(y, c->theta, dydt + (n - 1) * block)) {
+        return 1;
+    }
+    for (k = 0; k < block; ++k) {
+        dydt[(n - 1) * block + k] += c->u_held[k];
     }
     return 0;
+}
+
+/* agent-major x (x_i = [x_{i,1}; ...; x_{i,n}]) <-> positions-first y (the plant's layout) */
+static void ef_to_plant(const ef_model *m, const double *x, double *y)
+{
+    const int d = m->dim, n = m->order, nx = n * d;
+    const long block = (long)m->agents * d;
+    int i, q;
+    for (i = 0; i < m->agents; ++i) {
+        for (q = 0; q < n; ++q) {
+            memcpy(y + q * block + i * d, x + i * nx + q * d, (size_t)d * sizeof(double));
+        }
+    }
+}
+
+static void ef_from_plant(const ef_model *m, const double *y, double *x)
+{
+    const int d = m->dim, n = m->order, nx = n * d;
+    const long block = (long)m->agents * d;
+    int i, q;
+    for (i = 0; i < m->agents; ++i) {
+        for (q = 0; q < n; ++q) {
+            memcpy(x + i * nx + q * d, y + q * block + i * d, (size_t)d * sizeof(double));
+        }
+    }
 }
 
 int edgeform_controls(long count, const double *t, const double *y, double *u, double *margin)
@@ -232,7 +252,7 @@ long edgeform_sampled_work_size(const ef_sampled_options *opt)
     const long nxs = (long)m->agents * m->order * m->dim;
     const long md = (long)m->edges * m->dim;
     const long cap = EF_INTERVAL_CAP;
-    return nxs * (opt->delay + 2) + 2 * nxs + 2 * md + cap * (1 + 6 * nxs) + 9 * nxs;
+    return nxs * (opt->delay + 2) + 3 * nxs + 2 * md + cap * (1 + 6 * nxs) + 9 * nxs;
 }
 
 typedef struct {
@@ -243,12 +263,13 @@ typedef struct {
     int enforce;
 } ef_checker;
 
-/* margins of every edge and axis at (t, x) into c->gap / c->norm; 1 if all are > 0 */
+/* margins of every edge and axis at (t, x) into c->gap / c->norm, x in the plant's
+   positions-first layout; 1 if all are > 0 */
 static int ef_inside(ef_checker *c, double t, const double *x)
 {
     const long md = (long)c->m->edges * c->m->dim;
     long k;
-    ef_margins_at(c->m, t, x, c->gap, c->norm);
+    ef_margins_at(c->m, t, x, c->m->dim, c->gap, c->norm);
     for (k = 0; k < md; ++k) {
         if (!(c->gap[k] > 0.0) || !(c->norm[k] > 0.0)) {
             return 0;
@@ -297,18 +318,15 @@ static void ef_note_violation(ef_checker *c, double t)
     }
 }
 
-/* positions-only evaluation of one step's dense output at theta into c->point */
+/* the positions (the first N*d components, positions-first layout) of one step's dense
+   output at theta into c->point */
 static void ef_dense_point(const ef_checker *c, const double *dense, double theta, long nxs)
 {
-    const ef_model *m = c->m;
-    const int nx = m->order * m->dim;
-    int i, a;
-    for (i = 0; i < m->agents; ++i) {
-        for (a = 0; a < m->dim; ++a) {
-            const long j = (long)i * nx + a;
-            c->point[j] = dense[j] + theta * (dense[nxs + j] + theta * (dense[2 * nxs + j]
-                          + theta * (dense[3 * nxs + j] + theta * dense[4 * nxs + j])));
-        }
+    const long count = (long)c->m->agents * c->m->dim;
+    long j;
+    for (j = 0; j < count; ++j) {
+        c->point[j] = dense[j] + theta * (dense[nxs + j] + theta * (dense[2 * nxs + j]
+                      + theta * (dense[3 * nxs + j] + theta * dense[4 * nxs + j])));
     }
 }
 
@@ -319,6 +337,7 @@ static void ef_dense_point(const ef_checker *c, const double *dense, double thet
 static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const double *y_out,
                           const double *dense, long nxs, int points, double *t_stop)
 {
+    const long positions = (long)c->m->agents * c->m->dim;
     long s;
     int j, it;
     for (s = 0; s < n_acc; ++s) {
@@ -328,7 +347,7 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
             const double theta = (double)j / points;
             const double t = j == points ? t_out[s + 1] : t0 + theta * h;
             if (j == points) {
-                memcpy(c->point, y_out + (s + 1) * nxs, (size_t)nxs * sizeof(double));
+                memcpy(c->point, y_out + (s + 1) * nxs, (size_t)positions * sizeof(double));
             } else {
                 ef_dense_point(c, ds, theta, nxs);
             }
@@ -356,7 +375,7 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
                     return 1;
                 }
                 if (j == points) {
-                    memcpy(c->point, y_out + (s + 1) * nxs, (size_t)nxs * sizeof(double));
+                    memcpy(c->point, y_out + (s + 1) * nxs, (size_t)positions * sizeof(double));
                 } else {
                     ef_dense_point(c, ds, theta, nxs);
                 }
@@ -406,7 +425,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     const double interval = 1.0 / opt->rate, T = opt->duration;
     const int saturate = opt->u_max > 0.0 && isfinite(opt->u_max);
     const long K = (long)ceil(T * opt->rate - 1e-9);
-    double *x, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
+    double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
     double theta_hat[EF_MAX_THD];
     double h_next = 0.0, t_stop = 0.0;
@@ -426,7 +445,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         return st->status;
     }
     x = work;
-    hist = x + nxs;
+    xq = x + nxs;
+    hist = xq + nxs;
     meas = hist + slots * nxs;
     nbr = meas + nxs;
     gapbuf = nbr + nxs;
@@ -446,6 +466,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     io.hmax = 0.0;
     io.hmin = 0.0;
     io.cancel = opt->cancel;
+    io.dense_components = N * d; /* the bound check needs positions only */
     chk.m = m;
     chk.st = st;
     chk.gap = gapbuf;
@@ -454,7 +475,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     chk.head_end = 0.75 * T;
     chk.enforce = opt->enforce;
 
-    if (!ef_inside(&chk, 0.0, x)) {
+    ef_to_plant(m, x, xq);
+    if (!ef_inside(&chk, 0.0, xq)) {
         ef_note_violation(&chk, 0.0);
         if (opt->enforce) {
             status = EF_RUN_LEFT_FUNNEL;
@@ -582,7 +604,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                     t_stop = t;
                     break;
                 }
-                rc = ef_integrate(edgeform_plant_rhs, &ctx, (int)nxs, t, tk1, x, &io, cap,
+                rc = ef_integrate(edgeform_plant_rhs, &ctx, (int)nxs, t, tk1, xq, &io, cap,
                                   t_out, y_out, dense, dwork, &is);
                 st->n_rhs += is.n_rhs;
                 st->n_steps += is.n_steps;
@@ -600,13 +622,12 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                            higher orders from the step's start (only positions are bisected) */
                         status = EF_RUN_LEFT_FUNNEL;
                         stopped = 1;
-                        for (i = 0; i < N; ++i) {
-                            memcpy(x + (long)i * nx, chk.point + (long)i * nx,
-                                   (size_t)d * sizeof(double));
-                        }
+                        memcpy(xq, chk.point, (size_t)(N * d) * sizeof(double));
+                        ef_from_plant(m, xq, x);
                         break;
                     }
-                    memcpy(x, y_out + is.n_accepted * nxs, (size_t)nxs * sizeof(double));
+                    memcpy(xq, y_out + is.n_accepted * nxs, (size_t)nxs * sizeof(double));
+                    ef_from_plant(m, xq, x);
                 }
                 t = is.t_end;
                 if (rc == EF_STATUS_OK || rc == EF_STATUS_BUFFER_FULL) {

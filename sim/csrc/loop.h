@@ -29,6 +29,8 @@ typedef int (*ef_agent_call)(int i, double t, const double *x, const double *x_n
                              double *margin);
 /* phi_i(x_i)^T theta_i of agent i: the plant's uncertain acceleration (d values). */
 typedef int (*ef_plant_call)(int i, const double *x, const double *theta, double *w);
+/* the same for every agent at once (N*d values), from the positions-first layout */
+typedef int (*ef_plant_all_call)(const double *y, const double *theta, double *w);
 
 typedef struct {
     int agents, order, dim, nu, edges;
@@ -36,6 +38,7 @@ typedef struct {
     int max_neighbours;
     ef_agent_call agent;
     ef_plant_call plant;
+    ef_plant_all_call plant_all;
     const int *nbr_start;      /* [agents + 1] */
     const int *nbr;            /* neighbour ids (0-based), ascending per agent */
     const int *edge_tail;      /* [edges] 0-based initial node i of edge [i, j] */
@@ -58,8 +61,9 @@ typedef struct {
  * margin is the smallest agent margin (or 1 when ctx->enforce is 0). */
 int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin);
 
-/* The plant alone with u held: y = [x_1..x_N]; margin is always 1 (the sampled loop checks
- * the bounds on dense output). */
+/* The plant alone with u held, in positions-first layout y = [x_{1..N,1} (N*d values);
+ * x_{1..N,2}; ...; x_{1..N,n}] (so that dense output is needed for the first N*d components
+ * only); margin is always 1 (the sampled loop checks the bounds on dense output). */
 int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, double *margin);
 
 /* u (count * N * d) and margin (count * N) of every agent at count points (t[k], y[k]) of the
