@@ -59,14 +59,23 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"warning: {w}", file=sys.stderr)
         return 0
 
-    for scn in scenarios:
+    generated = []
+    for scn in scenarios:  # every file first, so that a refused one leaves nothing written
         start = time.perf_counter()
         print(f"codegen {scn.name}: {scn.agents} agents, n = {scn.order}, d = {scn.dim}, "
               f"alpha-dot {args.alpha_dot}, {args.real} ...", end="", flush=True)
-        generated = export.generate(scn, options)
-        written = export.write(generated, args.out)
-        print(f" wrote {written.directory} ({len(written.files)} files) in "
-              f"{time.perf_counter() - start:.2f} s")
+        try:
+            generated.append((export.generate(scn, options), time.perf_counter() - start))
+        except ScenarioError as exc:
+            print(" refused", flush=True)
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(" generated", flush=True)
+    for gen, seconds in generated:
+        start = time.perf_counter()
+        written = export.write(gen, args.out)
+        print(f"  wrote {written.directory} ({len(written.files)} files) in "
+              f"{seconds + time.perf_counter() - start:.2f} s")
     return 0
 
 

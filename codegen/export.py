@@ -18,12 +18,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 from . import __version__
 from .atomic import replace_directory
 from .backstepping import INPUTS, OUTPUTS, AgentController, build_all
 from .derivatives import METHODS
+from .errors import ScenarioError
 from .scenario import Scenario
+from .templating import render
 
 REALS = ("double", "float")
 #: the controller designs that export through this module: name -> build_all(scn, method)
@@ -32,8 +35,17 @@ CONTROLLERS: dict[str, Callable[[Scenario, str], tuple[AgentController, ...]]] =
 }
 _PREFIX_PATTERN = re.compile(r"(?:[A-Za-z_][A-Za-z0-9_]*)?")
 CFLAGS = "-std=c99 -O2 -Wall -Wextra -Werror -pedantic"
-FLOAT_FUNCTIONS = ("sqrt", "atan", "exp", "tanh", "tan", "fabs", "fmin", "fmax", "pow", "sin",
-                   "cos", "log")
+#: SPEC section 7: the Arm Cortex-M4F target (single-precision FPU, hard-float ABI), plus the
+#: strict C99 warnings of CFLAGS.
+ARM_TARGET_FLAGS = "-mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16"
+ARM_CFLAGS = f"{ARM_TARGET_FLAGS} {CFLAGS}"
+#: every C99 <math.h> function CasADi may emit; --real float calls the f-suffixed variant.
+FLOAT_FUNCTIONS = ("sqrt", "cbrt", "exp", "exp2", "expm1", "log", "log2", "log10", "log1p",
+                   "pow", "sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh",
+                   "tanh", "asinh", "acosh", "atanh", "erf", "erfc", "tgamma", "lgamma",
+                   "fabs", "fmin", "fmax", "fmod", "remainder", "copysign", "hypot", "floor",
+                   "ceil", "round", "trunc", "nearbyint", "rint")
+FLT_MAX = float(np.finfo(np.float32).max)
 _LITERAL = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(?![\w.])")
 _FUNCTION_START = re.compile(
     r"^(?:static )?(?:const )?[A-Za-z_][\w ]*?\**\s*\**(\w+)\(([^)]*)\)\s*\{", re.M)
@@ -129,18 +141,66 @@ def _silence_unused(code: str) -> str:
     return "".join(out)
 
 
+class FloatRangeError(ValueError):
+    """A constant of the generated code is beyond float's range (|x| > FLT_MAX)."""
+
+    def __init__(self, value: float) -> None:
+        self.value = value
+        super().__init__(f"constant {value!r} exceeds float's range")
+
+
+def _float_literal(text: str) -> str:
+    """A double literal as the float literal of its float rounding: what the compiler would
+    make of ``text`` + "f", but written so that it compiles with -Werror (a value that
+    rounds to 0 in float is written as 0, subnormals as themselves); FloatRangeError when
+    the value has no float (|x| > FLT_MAX)."""
+    value = float(text)
+    with np.errstate(over="ignore"):
+        rounded = float(np.float32(value))
+    if not np.isfinite(rounded):
+        raise FloatRangeError(value)
+    out = f"{rounded:.9g}"  # 9 significant digits round-trip every float
+    if not any(c in out for c in ".en"):
+        out += ".0"
+    return out + "f"
+
+
 def _single_precision(code: str) -> str:
-    """Float literals and the float variants of the C99 math functions."""
+    """Float literals and the float variants of the C99 math functions, so that no double
+    arithmetic remains (no literal, libm call or promotion in double)."""
     lines = []
     for line in code.split("\n"):
         if line.lstrip().startswith(("#", "/*", "*")):
             lines.append(line)
             continue
-        line = _LITERAL.sub(lambda m: m.group(1) + "f", line)
+        line = _LITERAL.sub(lambda m: _float_literal(m.group(1)), line)
         for fn in FLOAT_FUNCTIONS:
             line = re.sub(rf"(?<![\w.]){fn}\(", f"{fn}f(", line)
         lines.append(line)
     return "\n".join(lines)
+
+
+def _scenario_constants(scn: Scenario) -> list[tuple[str, float]]:
+    """(key, value) of every scenario number that enters the controller's C."""
+    out = [(f"control.gains[{i}]", g) for i, g in enumerate(scn.gains)]
+    out += [(f"control.adaptation[{i}]", g) for i, g in enumerate(scn.adaptation)]
+    out += [(f"model.{k}", v) for k, v in scn.regressor_parameters]
+    out += [(f"formation (edge {k + 1} axis {a + 1} offset)", v)
+            for k, row in enumerate(scn.offsets) for a, v in enumerate(row)]
+    out += [(f"performance (edge {k + 1}).{name}", getattr(p, name))
+            for k, p in enumerate(scn.performance)
+            for name in ("delta_lower", "delta_upper", "beta0", "beta_inf", "decay")]
+    return out
+
+
+def check_float_range(scn: Scenario) -> None:
+    """--real float: refuse (ScenarioError, exit 2) a scenario value that float cannot hold,
+    naming its key; derived constants are checked when the C is written."""
+    for key, value in _scenario_constants(scn):
+        if abs(value) > FLT_MAX:
+            raise ScenarioError(scn.path, key, f"{value!r} is beyond float's range "
+                                f"(|x| <= {FLT_MAX:.8g}) and cannot be exported with --real "
+                                "float; use --real double")
 
 
 def _codegen(function: ca.Function, real: str) -> tuple[str, str]:
@@ -170,31 +230,62 @@ def c_source(function: ca.Function, real: str, first_line: str) -> tuple[str, st
 
 
 def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
-    code, header = c_source(ctrl.function, real, banner(scn))
+    try:
+        code, header = c_source(ctrl.function, real, banner(scn))
+    except FloatRangeError as exc:
+        raise ScenarioError(scn.path, "--real float",
+                            f"agent {ctrl.agent}'s C needs the constant {exc.value!r} (derived "
+                            "from the gains, offsets and bounds), beyond float's range "
+                            f"(|x| <= {FLT_MAX:.8g}); use --real double or smaller values"
+                            ) from None
     uses_work = bool(re.search(r"\b(?:i?w)\s*[\[+]", code))  # w[k] or w+k
-    return code, _header(scn, ctrl, header, uses_work=uses_work)
+    return code, _header(scn, ctrl, header, real, uses_work=uses_work)
 
 
-def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, uses_work: bool) -> str:
+WORK = ("ARG", "RES", "IW", "W")
+
+
+def work_sizes(header: str, fname: str) -> dict[str, int]:
+    """The generated code's own work sizes (``<fname>_SZ_ARG`` ... ``_SZ_W`` of its header,
+    what ``<fname>_work()`` returns): the one truth for what the caller provides."""
+    sizes = {}
+    for k in WORK:
+        m = re.search(rf"^#define {fname}_SZ_{k} (\d+)$", header, re.M)
+        if not m:
+            raise ValueError(f"{fname}: CasADi's header has no {fname}_SZ_{k}")
+        sizes[k] = int(m.group(1))
+    return sizes
+
+
+def io_sizes(scn: Scenario, ctrl: AgentController) -> dict[str, int]:
+    """Entries of every input and output (SPEC section 2), by macro name."""
+    n, d, nu = scn.order, scn.dim, scn.nu
+    return {"T": 1, "X": n * d, "X_NBR": len(ctrl.neighbours) * n * d, "THETA_HAT": nu,
+            "U": d, "THETA_HAT_DOT": nu, "MARGIN": 1}
+
+
+def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, real: str,
+            uses_work: bool) -> str:
     n, d, nu = scn.order, scn.dim, scn.nu
     i = ctrl.agent
-    f = ctrl.function
-    fname = f.name()
-    sizes = {k: int(v) for k, v in zip(("arg", "res", "iw", "w"),
-                                       (f.sz_arg(), f.sz_res(), f.sz_iw(), f.sz_w()),
-                                       strict=True)}
+    fname = ctrl.function.name()
+    work = work_sizes(casadi_header, fname)
+    sizes = io_sizes(scn, ctrl)
     nb = ", ".join(map(str, ctrl.neighbours)) or "none (x_nbr is empty)"
+    empty = [k.lower() for k in ("X_NBR", "THETA_HAT") if sizes[k] == 0]
     rows = [
-        f"Agent {i} of scenario {scn.name}: order n = {n}, dimension d = {d}, nu = {nu}.",
+        f"Agent {i} of scenario {scn.name}: order n = {n}, dimension d = {d}, nu = {nu}; "
+        f"casadi_real = {real}.",
         f"Edges used: {', '.join(map(str, ctrl.edges)) or 'none'}; neighbours (x_nbr order): "
         f"{nb}.",
         "",
         f"int {fname}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
         "casadi_real* w, int mem);",
-        "Inputs, arg[k] points to (order-major: x_{j,1} (d values), x_{j,2}, ..., x_{j,n}):",
+        "returns 0 (it cannot fail). Inputs, arg[k] points to (order-major: x_{j,1} (d values),",
+        "x_{j,2}, ..., x_{j,n}):",
         "  arg[0] t          (1)  time since the mission started, s",
         f"  arg[1] x          ({n * d})  own state [x_{{{i},1}}; ...; x_{{{i},{n}}}], d = {d} each",
-        f"  arg[2] x_nbr      ({len(ctrl.neighbours) * n * d})  neighbours' states, "
+        f"  arg[2] x_nbr      ({sizes['X_NBR']})  neighbours' states, "
         "each laid out like x, by ascending agent id",
         f"  arg[3] theta_hat  ({nu})  parameter estimate",
         "Outputs, res[k] points to (a null pointer skips that output):",
@@ -205,96 +296,65 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, uses_work:
         "                              one is violated, +inf with no edge; NaN when t < 0 or",
         "                              NaN (outside the controller's domain) or when u or",
         "                              theta_hat_dot is not finite: stop unless margin > 0",
-        "Work arrays (no heap is used; the caller provides these, sizes also as macros):",
-        f"  arg: {sizes['arg']} pointers, res: {sizes['res']} pointers, iw: {sizes['iw']} "
-        f"casadi_int, w: {sizes['w']} casadi_real;  mem: pass 0.",
-        *([] if uses_work else ["  (CasADi's declared sizes: this code keeps its temporaries "
-                                "in stack locals and never touches iw or w)"]),
+        *([f"An input or output of size 0 ({', '.join(empty)}) is never read or written: "
+           "any pointer, also a", "null pointer, will do."] if empty else []),
+        "What the caller provides (no heap is used; the sizes are this file's macros, and the "
+        "C's",
+        f"{fname}_work() reports the same):",
+        f"  arg: {work['ARG']} pointers ({fname}_SZ_ARG), res: {work['RES']} pointers "
+        f"({fname}_SZ_RES),",
+        f"  iw: {work['IW']} casadi_int ({fname}_SZ_IW), w: {work['W']} casadi_real "
+        f"({fname}_SZ_W);",
+        "  a work array of size 0 is never touched: pass a null pointer or a _BUF_ array;",
+        "  mem: pass 0 (the code keeps no state between calls; calls are reentrant).",
+        *([] if uses_work or work["W"] == 0 else
+          ["  (this code keeps its temporaries in stack locals and never touches iw or w)"]),
     ]
     doc = "\n".join(f" * {r}".rstrip() for r in rows)
-    guard = f"EDGEFORM_{fname.upper()}_H"
-    sizes_io = {"T": 1, "X": n * d, "X_NBR": len(ctrl.neighbours) * n * d, "THETA_HAT": nu,
-                "U": d, "THETA_HAT_DOT": nu, "MARGIN": 1}
-    macros = "".join(f"#define {fname}_N_{k} {v}\n" for k, v in sizes_io.items())
-    return (f"/* {banner(scn)} */\n/*\n{doc}\n */\n#ifndef {guard}\n#define {guard}\n\n"
-            f"/* input and output sizes */\n{macros}\n{casadi_header}\n#endif /* {guard} */\n")
+    lines = [f"#define {fname}_N_{k} {v}" for k, v in sizes.items()]
+    lines += [f"#define {fname}_BUF_{k} {max(v, 1)}" for k, v in sizes.items()]
+    lines += [f"#define {fname}_BUF_{k} {max(v, 1)}" for k, v in work.items()]
+    return render("agent.h.in", {
+        "banner": banner(scn), "doc": doc, "guard": f"EDGEFORM_{fname.upper()}_H",
+        "macros": "\n".join(lines) + "\n", "casadi_header": casadi_header, "fn": fname,
+        "real": real})
 
 
-def _makefile(scn: Scenario, agents: list[str]) -> str:
-    objs = " ".join(f"{a}.o" for a in agents)
-    return (
-        f"# {banner(scn)}\n"
-        f"# make: lib{scn.name}.a (all agents); make shared: lib{scn.name}.so "
-        "(for casadi.external)\n"
-        "CC ?= cc\n"
-        f"CFLAGS ?= {CFLAGS}\n"
-        f"OBJS = {objs}\n\n"
-        ".PHONY: all shared example clean\n"
-        f"all: lib{scn.name}.a\n\n"
-        f"lib{scn.name}.a: $(OBJS)\n\t$(AR) rcs $@ $(OBJS)\n\n"
-        f"shared: lib{scn.name}.so\n\n"
-        f"lib{scn.name}.so: {' '.join(a + '.c' for a in agents)}\n"
-        "\t$(CC) $(CFLAGS) -fPIC -shared -o $@ $^ -lm\n\n"
-        "%.o: %.c\n\t$(CC) $(CFLAGS) -c -o $@ $<\n\n"
-        f"example: firmware_example.c lib{scn.name}.a\n"
-        f"\t$(CC) $(CFLAGS) -o $@ firmware_example.c lib{scn.name}.a -lm\n\n"
-        f"clean:\n\trm -f $(OBJS) lib{scn.name}.a lib{scn.name}.so example\n"
-    )
+def library_name(scn: Scenario, options: ExportOptions) -> str:
+    """<prefix><name>: the libraries are lib<library_name>.a, ..._cortex-m4f.a, .so."""
+    return f"{options.prefix}{scn.name}"
 
 
-def _firmware_example(scn: Scenario, ctrls: tuple[AgentController, ...], real: str) -> str:
+def _makefile(scn: Scenario, agents: list[str], lib: str) -> str:
+    return render("Makefile.in", {
+        "banner": banner(scn), "lib": lib, "cflags": CFLAGS, "arm_cflags": ARM_CFLAGS,
+        "objs": " ".join(f"{a}.o" for a in agents),
+        "arm_objs": " ".join(f"{a}.cortex-m4f.o" for a in agents),
+        "sources": " ".join(f"{a}.c" for a in agents)})
+
+
+def _firmware_example(scn: Scenario, ctrls: tuple[AgentController, ...]) -> str:
     """A firmware-style program: static buffers, one control step per agent, prints u."""
     n, d, nu = scn.order, scn.dim, scn.nu
-    fmt = "%.17g"
     x0 = scn.initial_state()
-    lines = [f"/* {banner(scn)} */",
-             "/* One control step of every agent at t = 0 from the scenario's initial state,",
-             " * the way a robot's firmware calls its controller: static buffers, no heap. */",
-             "#include <stdio.h>"]
-    lines += [f'#include "{c.function.name()}.h"' for c in ctrls]
-    lines.append("")
-    lines.append(f"static casadi_real state[{scn.agents}][{n * d}] = {{")
-    for i in range(scn.agents):
-        vals = ", ".join(repr(float(v)) for v in x0[i].ravel())
-        lines.append(f"  {{{vals}}},")
-    lines.append("};")
-    th = [list(r) for r in scn.initial_theta_hat]
-    lines.append(f"static casadi_real theta_hat[{scn.agents}][{max(nu, 1)}] = {{")
-    for i in range(scn.agents):
-        lines.append("  {" + (", ".join(repr(float(v)) for v in th[i]) or "0") + "},")
-    lines.append("};")
-    lines.append("")
-    lines.append("int main(void) {")
-    lines.append("  int k;")
+    blocks = []
     for c in ctrls:
-        a = c.agent
-        fn = c.function.name()
-        p = f"a{a}_"
-        nbr = len(c.neighbours) * n * d
-        lines += [
-            f"  {{ /* agent {a} */",
-            f"    static casadi_real t = 0, x_nbr[{max(nbr, 1)}], u[{d}], "
-            f"thd[{max(nu, 1)}], margin;",
-            f"    static const casadi_real* {p}arg[{fn}_SZ_ARG > 4 ? {fn}_SZ_ARG : 4];",
-            f"    static casadi_real* {p}res[{fn}_SZ_RES > 3 ? {fn}_SZ_RES : 3];",
-            f"    static casadi_int {p}iw[{fn}_SZ_IW > 0 ? {fn}_SZ_IW : 1];",
-            f"    static casadi_real {p}w[{fn}_SZ_W > 0 ? {fn}_SZ_W : 1];",
-        ]
-        for p_idx, j in enumerate(c.neighbours):
-            lines.append(f"    for (k = 0; k < {n * d}; ++k) x_nbr[{p_idx * n * d} + k] = "
-                         f"state[{j - 1}][k];")
-        lines += [
-            f"    {p}arg[0] = &t; {p}arg[1] = state[{a - 1}]; {p}arg[2] = x_nbr; "
-            f"{p}arg[3] = theta_hat[{a - 1}];",
-            f"    {p}res[0] = u; {p}res[1] = thd; {p}res[2] = &margin;",
-            f"    if ({fn}({p}arg, {p}res, {p}iw, {p}w, 0)) return 1;",
-            f'    printf("agent {a} u");',
-            f'    for (k = 0; k < {d}; ++k) printf(" {fmt}", (double)u[k]);',
-            f'    printf(" margin {fmt}\\n", (double)margin);',
-            "  }",
-        ]
-    lines += ["  return 0;", "}", ""]
-    return "\n".join(lines)
+        gather = "".join(
+            f"    for (k = 0; k < {n * d}; ++k) x_nbr[{p * n * d} + k] = state[{j - 1}][k];\n"
+            for p, j in enumerate(c.neighbours))
+        blocks.append(render("firmware_example_agent.c.in", {
+            "agent": c.agent, "fn": c.function.name(), "index": c.agent - 1,
+            "gather": gather}).rstrip("\n"))
+    return render("firmware_example.c.in", {
+        "banner": banner(scn),
+        "includes": "\n".join(f'#include "{c.function.name()}.h"' for c in ctrls),
+        "agents": scn.agents, "nx": n * d,
+        "state_rows": "\n".join("  {" + ", ".join(repr(float(v)) for v in x0[i].ravel())
+                                 + "}," for i in range(scn.agents)),
+        "theta_len": max(nu, 1),
+        "theta_rows": "\n".join("  {" + (", ".join(repr(float(v)) for v in row) or "0") + "},"
+                                 for row in scn.initial_theta_hat),
+        "agent_blocks": "\n".join(blocks)})
 
 
 def _sha256(text: str) -> str:
@@ -303,8 +363,9 @@ def _sha256(text: str) -> str:
 
 def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], options: ExportOptions,
              sources: dict[str, str]) -> dict:
-    """Agent ids, neighbour order, input/output names and sizes, parameters, versions, the
-    reuse key and the SHA-256 of every agent file (``sources``: file name -> text)."""
+    """Agent ids, neighbour order, input/output names and sizes, the work sizes of the
+    generated code (its _SZ_ macros), parameters, versions, the reuse key and the SHA-256 of
+    every agent file (``sources``: file name -> text)."""
     agents = []
     for c in ctrls:
         f = c.function
@@ -313,8 +374,8 @@ def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], options: ExportO
             "header": f"{f.name()}.h", "neighbours": list(c.neighbours), "edges": list(c.edges),
             "inputs": [{"name": nm, "size": int(f.nnz_in(k))} for k, nm in enumerate(INPUTS)],
             "outputs": [{"name": nm, "size": int(f.nnz_out(k))} for k, nm in enumerate(OUTPUTS)],
-            "work": {"sz_arg": int(f.sz_arg()), "sz_res": int(f.sz_res()),
-                     "sz_iw": int(f.sz_iw()), "sz_w": int(f.sz_w())},
+            "work": {f"sz_{k.lower()}": v
+                     for k, v in work_sizes(sources[f"{f.name()}.h"], f.name()).items()},
             "instructions": int(f.n_instructions()),
             "sha256": {name: _sha256(sources[name]) for name in (f"{f.name()}.c",
                                                                   f"{f.name()}.h")},
@@ -334,6 +395,8 @@ def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], options: ExportO
 def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSet:
     """Every file of generated/<name>/, in memory."""
     options = options or ExportOptions()
+    if options.real == "float":
+        check_float_range(scn)
     ctrls = CONTROLLERS[options.controller](scn, options.alpha_dot, options.prefix)
     files: dict[str, str] = {}
     for c in ctrls:
@@ -341,8 +404,9 @@ def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSe
         files[f"{name}.c"], files[f"{name}.h"] = _source(scn, c, options.real)
     files["manifest.json"] = json.dumps(manifest(scn, ctrls, options, files), indent=2,
                                         allow_nan=False) + "\n"
-    files["Makefile"] = _makefile(scn, [c.function.name() for c in ctrls])
-    files["firmware_example.c"] = _firmware_example(scn, ctrls, options.real)
+    files["Makefile"] = _makefile(scn, [c.function.name() for c in ctrls],
+                                  library_name(scn, options))
+    files["firmware_example.c"] = _firmware_example(scn, ctrls)
     return GeneratedSet(options.folder(scn), files, ctrls, options, controller_key(scn, options))
 
 

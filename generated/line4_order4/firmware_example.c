@@ -23,58 +23,62 @@ static casadi_real theta_hat[4][1] = {
 int main(void) {
   int k;
   { /* agent 1 */
-    static casadi_real t = 0, x_nbr[1], u[2], thd[1], margin;
-    static const casadi_real* a1_arg[agent_1_SZ_ARG > 4 ? agent_1_SZ_ARG : 4];
-    static casadi_real* a1_res[agent_1_SZ_RES > 3 ? agent_1_SZ_RES : 3];
-    static casadi_int a1_iw[agent_1_SZ_IW > 0 ? agent_1_SZ_IW : 1];
-    static casadi_real a1_w[agent_1_SZ_W > 0 ? agent_1_SZ_W : 1];
-    a1_arg[0] = &t; a1_arg[1] = state[0]; a1_arg[2] = x_nbr; a1_arg[3] = theta_hat[0];
-    a1_res[0] = u; a1_res[1] = thd; a1_res[2] = &margin;
-    if (agent_1(a1_arg, a1_res, a1_iw, a1_w, 0)) return 1;
+    static casadi_real t = 0, x_nbr[agent_1_BUF_X_NBR], u[agent_1_BUF_U];
+    static casadi_real theta_hat_dot[agent_1_BUF_THETA_HAT_DOT], margin;
+    static const casadi_real *arg[agent_1_SZ_ARG];
+    static casadi_real *res[agent_1_SZ_RES];
+    static casadi_int iw[agent_1_BUF_IW];
+    static casadi_real w[agent_1_BUF_W];
+    arg[0] = &t; arg[1] = state[0]; arg[2] = x_nbr; arg[3] = theta_hat[0];
+    res[0] = u; res[1] = theta_hat_dot; res[2] = &margin;
+    if (agent_1(arg, res, iw, w, 0)) return 1;
     printf("agent 1 u");
-    for (k = 0; k < 2; ++k) printf(" %.17g", (double)u[k]);
+    for (k = 0; k < agent_1_N_U; ++k) printf(" %.17g", (double)u[k]);
     printf(" margin %.17g\n", (double)margin);
   }
   { /* agent 2 */
-    static casadi_real t = 0, x_nbr[8], u[2], thd[1], margin;
-    static const casadi_real* a2_arg[agent_2_SZ_ARG > 4 ? agent_2_SZ_ARG : 4];
-    static casadi_real* a2_res[agent_2_SZ_RES > 3 ? agent_2_SZ_RES : 3];
-    static casadi_int a2_iw[agent_2_SZ_IW > 0 ? agent_2_SZ_IW : 1];
-    static casadi_real a2_w[agent_2_SZ_W > 0 ? agent_2_SZ_W : 1];
+    static casadi_real t = 0, x_nbr[agent_2_BUF_X_NBR], u[agent_2_BUF_U];
+    static casadi_real theta_hat_dot[agent_2_BUF_THETA_HAT_DOT], margin;
+    static const casadi_real *arg[agent_2_SZ_ARG];
+    static casadi_real *res[agent_2_SZ_RES];
+    static casadi_int iw[agent_2_BUF_IW];
+    static casadi_real w[agent_2_BUF_W];
     for (k = 0; k < 8; ++k) x_nbr[0 + k] = state[0][k];
-    a2_arg[0] = &t; a2_arg[1] = state[1]; a2_arg[2] = x_nbr; a2_arg[3] = theta_hat[1];
-    a2_res[0] = u; a2_res[1] = thd; a2_res[2] = &margin;
-    if (agent_2(a2_arg, a2_res, a2_iw, a2_w, 0)) return 1;
+    arg[0] = &t; arg[1] = state[1]; arg[2] = x_nbr; arg[3] = theta_hat[1];
+    res[0] = u; res[1] = theta_hat_dot; res[2] = &margin;
+    if (agent_2(arg, res, iw, w, 0)) return 1;
     printf("agent 2 u");
-    for (k = 0; k < 2; ++k) printf(" %.17g", (double)u[k]);
+    for (k = 0; k < agent_2_N_U; ++k) printf(" %.17g", (double)u[k]);
     printf(" margin %.17g\n", (double)margin);
   }
   { /* agent 3 */
-    static casadi_real t = 0, x_nbr[8], u[2], thd[1], margin;
-    static const casadi_real* a3_arg[agent_3_SZ_ARG > 4 ? agent_3_SZ_ARG : 4];
-    static casadi_real* a3_res[agent_3_SZ_RES > 3 ? agent_3_SZ_RES : 3];
-    static casadi_int a3_iw[agent_3_SZ_IW > 0 ? agent_3_SZ_IW : 1];
-    static casadi_real a3_w[agent_3_SZ_W > 0 ? agent_3_SZ_W : 1];
+    static casadi_real t = 0, x_nbr[agent_3_BUF_X_NBR], u[agent_3_BUF_U];
+    static casadi_real theta_hat_dot[agent_3_BUF_THETA_HAT_DOT], margin;
+    static const casadi_real *arg[agent_3_SZ_ARG];
+    static casadi_real *res[agent_3_SZ_RES];
+    static casadi_int iw[agent_3_BUF_IW];
+    static casadi_real w[agent_3_BUF_W];
     for (k = 0; k < 8; ++k) x_nbr[0 + k] = state[1][k];
-    a3_arg[0] = &t; a3_arg[1] = state[2]; a3_arg[2] = x_nbr; a3_arg[3] = theta_hat[2];
-    a3_res[0] = u; a3_res[1] = thd; a3_res[2] = &margin;
-    if (agent_3(a3_arg, a3_res, a3_iw, a3_w, 0)) return 1;
+    arg[0] = &t; arg[1] = state[2]; arg[2] = x_nbr; arg[3] = theta_hat[2];
+    res[0] = u; res[1] = theta_hat_dot; res[2] = &margin;
+    if (agent_3(arg, res, iw, w, 0)) return 1;
     printf("agent 3 u");
-    for (k = 0; k < 2; ++k) printf(" %.17g", (double)u[k]);
+    for (k = 0; k < agent_3_N_U; ++k) printf(" %.17g", (double)u[k]);
     printf(" margin %.17g\n", (double)margin);
   }
   { /* agent 4 */
-    static casadi_real t = 0, x_nbr[8], u[2], thd[1], margin;
-    static const casadi_real* a4_arg[agent_4_SZ_ARG > 4 ? agent_4_SZ_ARG : 4];
-    static casadi_real* a4_res[agent_4_SZ_RES > 3 ? agent_4_SZ_RES : 3];
-    static casadi_int a4_iw[agent_4_SZ_IW > 0 ? agent_4_SZ_IW : 1];
-    static casadi_real a4_w[agent_4_SZ_W > 0 ? agent_4_SZ_W : 1];
+    static casadi_real t = 0, x_nbr[agent_4_BUF_X_NBR], u[agent_4_BUF_U];
+    static casadi_real theta_hat_dot[agent_4_BUF_THETA_HAT_DOT], margin;
+    static const casadi_real *arg[agent_4_SZ_ARG];
+    static casadi_real *res[agent_4_SZ_RES];
+    static casadi_int iw[agent_4_BUF_IW];
+    static casadi_real w[agent_4_BUF_W];
     for (k = 0; k < 8; ++k) x_nbr[0 + k] = state[2][k];
-    a4_arg[0] = &t; a4_arg[1] = state[3]; a4_arg[2] = x_nbr; a4_arg[3] = theta_hat[3];
-    a4_res[0] = u; a4_res[1] = thd; a4_res[2] = &margin;
-    if (agent_4(a4_arg, a4_res, a4_iw, a4_w, 0)) return 1;
+    arg[0] = &t; arg[1] = state[3]; arg[2] = x_nbr; arg[3] = theta_hat[3];
+    res[0] = u; res[1] = theta_hat_dot; res[2] = &margin;
+    if (agent_4(arg, res, iw, w, 0)) return 1;
     printf("agent 4 u");
-    for (k = 0; k < 2; ++k) printf(" %.17g", (double)u[k]);
+    for (k = 0; k < agent_4_N_U; ++k) printf(" %.17g", (double)u[k]);
     printf(" margin %.17g\n", (double)margin);
   }
   return 0;
