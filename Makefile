@@ -5,14 +5,14 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SCENARIOS := $(if $(SCENARIO),scenarios/$(SCENARIO).toml,$(wildcard scenarios/*.toml))
 
-.PHONY: all codegen sim test bench regen lint clean
+.PHONY: all codegen sim firmware test bench regen lint clean
 
 all: sim
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,firmware]'
 	touch $(STAMP)
 
 codegen: $(STAMP)
@@ -20,6 +20,11 @@ codegen: $(STAMP)
 
 sim: codegen
 	$(PY) -m sim $(SCENARIOS)
+
+# every agent of SCENARIO (default: every scenario) on an emulated Cortex-M4F; installs the
+# Arm toolchain and QEMU first when missing and this is root with apt-get
+firmware: $(STAMP)
+	$(PY) -m sim.firmware $(SCENARIOS)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check codegen sim tests

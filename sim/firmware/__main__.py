@@ -1,0 +1,74 @@
+"""python -m sim.firmware FILE.toml... [--out DIR] [--build DIR] [--agents I,J] [--real R]:
+every agent cross-compiled for an Arm Cortex-M4F, run on QEMU's mps2-an386, checked against
+the host, sized (SPEC section 7); writes DIR/<name>/firmware.json and firmware.md.
+
+Exit codes: 0 every check passed; 2 bad input, or the toolchain is missing and cannot be
+installed here (the message gives the command); 3 a check failed (files written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from codegen.errors import ScenarioError
+from codegen.scenario import load
+
+from . import toolchain
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.firmware",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
+    parser.add_argument("--out", type=Path, default=Path("results"),
+                        help="parent folder; writes OUT/<name>/firmware.{json,md} "
+                             "(default: results)")
+    parser.add_argument("--build", type=Path, default=Path("build"),
+                        help="folder for the builds (default: build)")
+    parser.add_argument("--generated", type=Path, default=Path("generated"),
+                        help="generated C the closed-loop run may reuse (default: generated)")
+    parser.add_argument("--agents", type=str, default=None,
+                        help="comma-separated agent ids (default: every agent)")
+    parser.add_argument("--real", choices=("double", "float"), action="append",
+                        help="precision (repeatable; default: both)")
+    args = parser.parse_args(argv)
+    agents = None
+    if args.agents:
+        try:
+            agents = [int(a) for a in args.agents.split(",")]
+        except ValueError:
+            parser.error(f"--agents must be comma-separated integers, got {args.agents!r}")
+    try:
+        scenarios = [load(f) for f in args.files]
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        tools = toolchain.ensure(log=lambda m: print(m, flush=True))
+    except toolchain.ToolchainMissing as exc:
+        print(f"error: toolchain: {exc}", file=sys.stderr)
+        return 2
+    from . import pil, report
+
+    code = 0
+    tables = []
+    for scn in scenarios:
+        print(f"firmware {scn.name}: {scn.agents} agents, n = {scn.order}, d = {scn.dim}; "
+              "closed-loop run ...", flush=True)
+        recording = pil.closed_loop(scn, args.generated, args.build)
+        result = pil.measure(scn, tools, args.build, recording, agents,
+                             args.real or pil.REALS, log=lambda m: print(m, flush=True))
+        folder = report.write(result, tools, args.out)
+        print(f"  wrote {folder / 'firmware.json'} and firmware.md in {result.seconds:.1f} s: "
+              f"{'PASSED' if result.passed else 'FAILED'}")
+        tables.append(f"{scn.name}\n{report.table(result)}")
+        code = max(code, 0 if result.passed else 3)
+    print()
+    print("\n\n".join(tables))
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
