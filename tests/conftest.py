@@ -144,9 +144,20 @@ def record_worst() -> Callable[[str, float, str], None]:
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
+    _firmware_skips(terminalreporter)
     if not _WORST:
         return
     terminalreporter.section("controller-math worst errors")
     for family in sorted(_WORST):
         error, where = _WORST[family]
         terminalreporter.write_line(f"{family:40s} {error:10.3e}  {where}")
+
+
+def _firmware_skips(terminalreporter: Any) -> None:
+    """One line when the firmware tests could not run here: which, why, and the command."""
+    skipped = [r for r in terminalreporter.stats.get("skipped", []) if "firmware" in r.keywords]
+    if skipped:
+        reason = skipped[0].longrepr[2] if isinstance(skipped[0].longrepr, tuple) else ""
+        terminalreporter.write_line(
+            f"NOT RUN: {len(skipped)} firmware tests (tests/test_firmware.py): "
+            f"{reason.removeprefix('Skipped: ')}", yellow=True, bold=True)
