@@ -32,6 +32,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+	$(PY) -m bench.firmware
 
 regen: $(STAMP)
 	$(PY) -m codegen $(wildcard scenarios/*.toml)
