@@ -108,7 +108,8 @@ def test_cases_cover_the_issue() -> None:
 def test_emulated_outputs_equal_the_host(measured, case: str) -> None:
     """Every agent, float and double, at 200 random inputs inside the funnel and along the
     closed loop (with its smallest margins): the board's outputs equal CasADi's within the
-    precision's bound (double 1e-12 normwise; float 64 max(1, kappa) 2^-24), every call
+    precision's bound (double max(1e-12, 64 max(1, kappa) 2^-53); float 64 max(1, kappa)
+    2^-24), every call
     returns 0, and unicorn, which counts the instructions, computes the same bits."""
     result = measured(case)
     scn = result.scenario
@@ -118,8 +119,8 @@ def test_emulated_outputs_equal_the_host(measured, case: str) -> None:
         assert a.rows["random"] == 200 and a.rows.get("closed loop, min margin", 0) >= 1, where
         assert a.checks["matches host"], f"{where}: {a.comparison.worst}"
         assert a.checks["returns 0"] and a.checks["counter agrees with board"], where
-        if a.real == "double":
-            assert max(a.comparison.max_error.values()) <= 1e-12, where
+        if a.real == "float":  # the growth constant the bound allows, measured
+            assert a.comparison.max_growth <= 64, where
     assert result.passed, [(a.agent, a.real, a.checks) for a in result.agents if not a.passed]
 
 

@@ -3,10 +3,13 @@
 Both are measured normwise per call and output, err = ||c - py||_inf / max(1, ||py||_inf)
 (NaN where both are NaN, or the same infinity, counts as equal).
 
-* double: err <= DOUBLE_RTOL. IEEE double arithmetic is correctly rounded on both sides
-  (the M4F does double in software, libgcc's soft-float, correctly rounded); only newlib's
-  libm (exp, sqrt, atan, tanh) may differ from the host's by an ulp or so per call, amplified
-  by the cancellation of the computation: 1e-12 leaves room for ~1e4 ulp.
+* double: err <= max(DOUBLE_RTOL, FLOAT_FACTOR * max(1, kappa) * 2^-53). IEEE double
+  arithmetic is correctly rounded on both sides (the M4F does double in software, libgcc's
+  soft-float, correctly rounded); only newlib's libm (exp, atan, tanh) may differ from the
+  host's by an ulp or so per call, amplified by the condition of the computation. 1e-12
+  covers kappa up to ~140; beyond that the same rounding bound as for float applies, with
+  double's unit roundoff (measured: paper_tree_asymmetric_feasible agent 3 at t = 0.094 s of
+  its closed loop, kappa = 1.3e4, differs by 3.0e-12 = 2.0 kappa 2^-53).
 * float: err <= FLOAT_FACTOR * max(1, kappa) * 2^-24, kappa the componentwise condition
   number of the output at that input, ||(|J| |in|)||_inf / max(1, ||py||_inf) with J the
   Jacobian of the output with respect to all inputs (CasADi, exact). Why: the inputs are
@@ -34,6 +37,7 @@ from .inputs import Inputs
 DOUBLE_RTOL = 1e-12
 FLOAT_FACTOR = 64.0
 U32 = 2.0 ** -24
+U64 = 2.0 ** -53
 OUTPUTS = ("u", "theta_hat_dot", "margin")
 
 
@@ -79,7 +83,7 @@ class Comparison:
     max_error: dict[str, float]  # per output, normwise as above
     max_abs_error: dict[str, float]  # per output, max |c - py| over rows and entries
     max_ratio: float  # max over outputs and rows of error / allowed (<= 1: passed)
-    max_growth: float  # float: max error / (max(1, kappa) u), the measured growth constant
+    max_growth: float  # max error / (max(1, kappa) u), the measured growth constant
     max_kappa: float
     worst: str  # where the largest ratio occurs
     passed: bool
@@ -88,7 +92,8 @@ class Comparison:
 def compare(f: ca.Function, inp: Inputs, real: str, emulated: list[np.ndarray],
             host: list[np.ndarray]) -> Comparison:
     """Emulated vs host outputs at the same inputs, against the precision's bound."""
-    kappas = condition(f, inp, host) if real == "float" else None
+    kappas = condition(f, inp, host)
+    unit = U32 if real == "float" else U64
     errors, absolute, ratio, growth, kmax, worst = {}, {}, 0.0, 0.0, 0.0, ""
     for o, name in enumerate(OUTPUTS):
         err = normwise(emulated[o], host[o])
@@ -97,13 +102,12 @@ def compare(f: ca.Function, inp: Inputs, real: str, emulated: list[np.ndarray],
             same = (emulated[o] == host[o]) | (np.isnan(emulated[o]) & np.isnan(host[o]))
             absolute[name] = float(np.where(same, 0.0, np.abs(emulated[o] - host[o])).max(
                 initial=0.0))
-        if kappas is None:
-            allowed = np.full(len(err), DOUBLE_RTOL)
-        else:
-            scale = np.maximum(1.0, kappas[o])
-            allowed = FLOAT_FACTOR * scale * U32
-            growth = max(growth, float((err / (scale * U32)).max(initial=0.0)))
-            kmax = max(kmax, float(kappas[o].max(initial=0.0)))
+        scale = np.maximum(1.0, kappas[o])
+        allowed = FLOAT_FACTOR * scale * unit
+        if real == "double":
+            allowed = np.maximum(DOUBLE_RTOL, allowed)
+        growth = max(growth, float((err / (scale * unit)).max(initial=0.0)))
+        kmax = max(kmax, float(kappas[o].max(initial=0.0)))
         r = err / allowed
         if len(r) and float(r.max()) > ratio:
             k = int(np.argmax(r))

@@ -164,7 +164,7 @@ def measure(scn: Scenario, tools: Tools, build_root: Path, recording: Recording 
             log: Callable[[str], None] = lambda _: None) -> ScenarioFirmware:
     """Every agent (or the given ones) of a scenario, in each precision."""
     start = time.perf_counter()
-    root = Path(build_root) / "firmware" / scn.name
+    root = (Path(build_root) / "firmware" / scn.name).resolve()
     results = []
     for real in reals:
         gen = export.generate(scn, export.ExportOptions(real=real))

@@ -107,6 +107,7 @@ def program_source(banner: str, function: str, real: str, inputs: Inputs) -> str
 def build_program(directory: Path, generated: Path, library: Path, banner: str, function: str,
                   real: str, inputs: Inputs, tools: Tools) -> Program:
     """Write, compile and link the test program of one agent into ``directory``."""
+    directory, generated, library = (Path(p).resolve() for p in (directory, generated, library))
     if directory.exists():
         shutil.rmtree(directory)
     directory.mkdir(parents=True)

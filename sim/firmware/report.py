@@ -42,9 +42,11 @@ METHOD = {
                                     "bound (at least one cycle per instruction; soft-float "
                                     "double, divisions and flash wait states take more)",
     "max_difference": f"to the host's CasADi evaluation at the same inputs, per output: "
-                      f"normwise ||c - py||_inf / max(1, ||py||_inf) and absolute; double "
-                      f"allowed {DOUBLE_RTOL:g}, float {FLOAT_FACTOR:g} max(1, kappa) 2^-24 "
-                      "with kappa the componentwise condition number at that input",
+                      f"normwise ||c - py||_inf / max(1, ||py||_inf) and absolute; allowed: "
+                      f"double max({DOUBLE_RTOL:g}, {FLOAT_FACTOR:g} max(1, kappa) 2^-53), "
+                      f"float {FLOAT_FACTOR:g} max(1, kappa) 2^-24, kappa the componentwise "
+                      "condition number at that input (bound_ratio: the largest error / "
+                      "allowed; growth: the largest error / (max(1, kappa) u))",
     "double_helpers": "__aeabi_d* and __aeabi_*2d symbols the agent's object references "
                       "(arm-none-eabi-nm -u); a float agent must have none",
 }
@@ -77,8 +79,7 @@ def agent_entry(a: AgentFirmware) -> dict:
         "max_difference": {k: {"normwise": c.max_error[k], "absolute": c.max_abs_error[k]}
                            for k in c.max_error},
         "bound_ratio": c.max_ratio, "worst": c.worst,
-        "float_growth": c.max_growth if a.real == "float" else None,
-        "max_condition": c.max_kappa if a.real == "float" else None,
+        "growth": c.max_growth, "max_condition": c.max_kappa,
         "double_helpers": list(a.double_helpers), "calls_double_helper": bool(a.double_helpers),
         "checks": a.checks, "passed": a.passed,
     }
