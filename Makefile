@@ -7,14 +7,14 @@ SCENARIOS := $(if $(SCENARIO),scenarios/$(SCENARIO).toml,$(wildcard scenarios/*.
 # the consensus-error baseline (--controller consensus) is generated for the paper's presets
 PAPER := $(filter scenarios/paper_%,$(SCENARIOS))
 
-.PHONY: all codegen sim test bench regen lint clean
+.PHONY: all codegen sim firmware test bench regen lint clean
 
 all: sim
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,firmware]'
 	touch $(STAMP)
 
 codegen: $(STAMP)
@@ -24,12 +24,18 @@ codegen: $(STAMP)
 sim: codegen
 	$(PY) -m sim --skip-infeasible $(SCENARIOS)
 
+# every agent of SCENARIO (default: every scenario) on an emulated Cortex-M4F; installs the
+# Arm toolchain and QEMU first when missing and this is root with apt-get
+firmware: $(STAMP)
+	$(PY) -m sim.firmware $(SCENARIOS)
+
 test: $(STAMP)
 	$(VENV)/bin/ruff check codegen sim tests
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) -m bench
+	$(PY) -m bench.firmware
 
 regen: $(STAMP)
 	$(PY) -m codegen $(wildcard scenarios/*.toml)

@@ -42,7 +42,7 @@ DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
 MAX_NAME = 64  # output folders, temporary folders and library names stay under 255 bytes
 MAX_AGENTS = 1000  # one C function per agent is generated and compiled; dense N x m matrices
 MAX_EDGES = 4000  # the design report analyses the m x m edge Laplacian densely
-MAX_ORDER = 20  # the Taylor coefficients carry 1/p!, p < n: 1/19! ~ 8e-18 still fits a float
+MAX_ORDER = 35  # the C carries p! and 1/p! for p < n; float holds 34! = 3.0e38, not 35!
 MAX_FILE_BYTES = 4 << 20  # a scenario is a small text file; larger input is refused unread
 MAX_DURATION = 1e6  # seconds of simulated time
 MAX_RATE = 1e6  # Hz
@@ -385,8 +385,8 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     N = r.integer(system["agents"], "system.agents", 2, MAX_AGENTS,
                   " (edgeform compiles one C function per agent)")
     n = r.integer(system["order"], "system.order", 2, MAX_ORDER,
-                  " (the Taylor coefficients carry 1/(n-1)!, which must stay representable "
-                  "in single precision)")
+                  " (the C carries (n-1)! and 1/(n-1)!, which must stay representable in "
+                  "single precision)")
     d = r.integer(system["dim"], "system.dim", 1)
 
     graph_t = r.section(data, "graph")

@@ -229,7 +229,7 @@ CASES = [
          graph([[1, 2], [3, 4]], directed=False)),
     # sizes edgeform cannot build (issue 12): refused with the reason, before any allocation
     Case("name_too_long", "name", "at most 64 characters", setting("name", "a" * 300)),
-    Case("order_too_high", "system.order", "must be <= 20", setting("system.order", 172)),
+    Case("order_too_high", "system.order", "must be <= 35", setting("system.order", 172)),
     Case("agents_too_many", "system.agents", "must be <= 1000",
          combined(setting("system.agents", 100_000),
                   graph([[k, k + 1] for k in range(1, 100_000)]))),
