@@ -35,18 +35,35 @@ class Recording:
     what: str  # how it was made, for the report
 
 
+RECORDING_RATE_HZ = 1000.0  # the sampled run the inputs are recorded from, unless the
+#                            scenario has a [deployment] of its own
+
+
 def closed_loop(scn: Scenario, generated_root: Path, build_root: Path) -> Recording | None:
-    """The continuous closed-loop run's dense output (None for an infeasible initial state,
-    which sim refuses to run)."""
+    """The samples of a sampled closed-loop run: the scenario's own [deployment], else
+    RECORDING_RATE_HZ in double without noise, so that each agent's inputs at a sample are
+    the states it would read (None for an infeasible initial state, which sim refuses to
+    run). A run that leaves a funnel stops there: its last samples are the closest to a
+    bound, which is where the firmware's arithmetic matters most."""
     if scn.initial_violations():
         return None
+    import dataclasses
+
+    from codegen.scenario import Deployment
     from sim.simulate import Settings, run
 
+    if scn.deployment is None:
+        scn = dataclasses.replace(scn, deployment=Deployment(RECORDING_RATE_HZ,
+                                                             noise=(0.0,) * scn.order))
+    dep = scn.deployment
     result = run(scn, Settings(), generated_root=generated_root, build_root=build_root)
     h = result.harness
+    stopped = "" if result.summary["integration_status"] == "ok" else (
+        f", stopped at t = {result.summary['t_end']:.4g} s where a bound was left")
     return Recording(result.times, h.states(result.states), h.theta_hat(result.states),
-                     result.agent_margin, f"continuous closed-loop run (dense output, "
-                     f"{len(result.times)} samples over {scn.duration:g} s)")
+                     result.agent_margin, f"sampled closed-loop run at {dep.rate:g} Hz "
+                     f"({dep.real}, noise {list(dep.noise)}, delay {dep.delay}): "
+                     f"{len(result.times)} samples over {result.summary['t_end']:g} s{stopped}")
 
 
 @dataclass(frozen=True)
