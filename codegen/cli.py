@@ -10,11 +10,21 @@ import signal
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import NoReturn
 
 import numpy as np
 
 from .errors import ScenarioError
+
+
+PROJECT = Path(__file__).resolve().parent.parent
+
+
+def project_folder(name: str) -> Path:
+    """The project's own generated/, results/ or build/ when edgeform runs from its checkout
+    (an editable install), else the folder of that name in the working directory."""
+    return PROJECT / name if (PROJECT / "pyproject.toml").is_file() else Path(name)
 
 
 class Terminated(BaseException):

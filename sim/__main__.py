@@ -16,20 +16,11 @@ from pathlib import Path
 
 from codegen import export
 from codegen.atomic import RESULTS, check_output, write_file
-from codegen.cli import Parser, integer, number, print_errors, run_main
+from codegen.cli import Parser, integer, number, print_errors, project_folder, run_main
 from codegen.errors import ScenarioError
 from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
 
 from .simulate import Settings, infeasible_message
-
-PROJECT = Path(__file__).resolve().parent.parent
-
-
-def project_folder(name: str) -> Path:
-    """The project's own generated/, results/ or build/ when edgeform runs from its checkout,
-    else the folder of that name in the working directory."""
-    return PROJECT / name if (PROJECT / "pyproject.toml").is_file() else Path(name)
-
 
 def _noise(text: str) -> list[float]:
     try:
@@ -76,6 +67,9 @@ def parser() -> Parser:
     ver.add_argument("--controller", choices=tuple(export.CONTROLLERS), default="edge",
                      help="edge: the paper's controller (default); consensus: the "
                           "consensus-error baseline")
+    ver.add_argument("--no-figures", action="store_true",
+                     help="write the report and timeseries.npz only (python -m sim.plot "
+                          "draws the figures later)")
     ver.add_argument("--skip-infeasible", action="store_true",
                      help="in a batch, list files whose initial state is infeasible as "
                           "refused and run the others (default: any bad file stops the batch "
@@ -149,11 +143,12 @@ def _simulate(scn: Scenario, args: argparse.Namespace, settings: Settings, harne
     from . import report
     from .simulate import run
 
+    print(f"  integrating {scn.duration:g} s ...", end="", flush=True)
     result = run(scn, settings, harness=harness)
     s = result.summary
-    print(f"  {s['wall_time_s'] * 1e3:.1f} ms, {s['rhs_evals']} rhs; writing report and "
-          "figures ...", end="", flush=True)
-    folder = report.write(result, args.out)
+    print(f" {s['wall_time_s'] * 1e3:.1f} ms, {s['rhs_evals']} rhs; writing the report"
+          f"{'' if args.no_figures else ' and figures'} ...", end="", flush=True)
+    folder = report.write(result, args.out, figures=not args.no_figures)
     print(f" {folder}  {'PASSED' if result.passed else 'FAILED'} ({s['outcome']})")
     for c in result.checks:
         print(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.detail}")

@@ -64,9 +64,10 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_series(series: TimeSeries, folder: Path, gif: bool = True) -> list[str]:
+def write_series(series: TimeSeries, folder: Path, gif: bool = True, figures: bool = True
+                 ) -> list[str]:
     """Figures, report.json, report.md and timeseries.npz of one run into folder."""
-    figures = [p.name for p in make_figures(series, folder, gif=gif)]
+    figures = [p.name for p in make_figures(series, folder, gif=gif)] if figures else []
     summary = dict(series.summary, figures=figures)
     (folder / "report.json").write_text(json.dumps(json_safe(summary), indent=2,
                                                    allow_nan=False) + "\n", encoding="utf-8")
@@ -75,8 +76,8 @@ def write_series(series: TimeSeries, folder: Path, gif: bool = True) -> list[str
     return figures
 
 
-def write(result: Result, out: Path) -> Path:
+def write(result: Result, out: Path, figures: bool = True) -> Path:
     """Write results/<name>/ into a temporary folder, then swap it into place."""
     with replace_directory(Path(out), result.scenario.name, RESULTS) as tmp:
-        write_series(result.series(), tmp)
+        write_series(result.series(), tmp, figures=figures)
     return Path(out) / result.scenario.name

@@ -241,12 +241,13 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
         facts["violation"] = {"t": float(times[ti]), "edge": int(edge) + 1,
                               "axis": int(axis) + 1}
     if st.status == Status.BARRIER:
-        facts["stop_detail"] = "leaves its prescribed bound (every smaller step left the funnel)"
+        facts["stop_detail"] = ("{where} leaves its prescribed bound (every smaller step left "
+                                "the funnel)")
     elif st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
         facts["stop_detail"] = (f"after {st.n_accepted} steps (mean step "
-                                f"{st.t_end / max(st.n_accepted, 1):.2g} s): the step budget ran "
-                                "out, the closed loop is stiff here; widen the funnel or raise "
-                                "--max-steps")
+                                f"{st.t_end / max(st.n_accepted, 1):.2g} s) the step budget ran "
+                                "out: the closed loop is stiff here, {where} being closest to "
+                                "its bound; widen the funnel or raise --max-steps")
     elif st.status == Status.STEP_UNDERFLOW:
         facts["stop_detail"] = _underflow_detail(settings)
     elif st.status == Status.NONFINITE:
@@ -303,7 +304,8 @@ def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) ->
                                f"({s['n_rejected']} rejected)"),
     }
     if sr.status == RunStatus.LEFT_FUNNEL:
-        facts["stop_detail"] = "leaves its prescribed bound (true state, between two samples)"
+        facts["stop_detail"] = ("{where} leaves its prescribed bound (the true state, between "
+                                "two samples)")
     elif sr.status == RunStatus.NONFINITE:
         facts["stop_detail"] = "a state or control became non-finite: the closed loop diverged"
     elif sr.status == RunStatus.MAX_STEPS:
@@ -335,10 +337,11 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
         checks.append(Check("integration", True, facts["integration_detail"]))
     else:
         where = facts.get("violation") or _where(gap[-1:], times[-1:])[1]
+        detail = facts.get("stop_detail", "").replace(
+            "{where}", f"edge {where['edge']} axis {where['axis']}")
         checks.append(Check("integration", False,
-                            f"stopped at t = {facts['t_fail']:.6g} s: {facts['status']}; edge "
-                            f"{where['edge']} axis {where['axis']} "
-                            + facts.get("stop_detail", "")))
+                            f"stopped at t = {facts['t_fail']:.6g} s ({facts['status']}): "
+                            f"{detail}"))
     violation = facts.get("violation")
     inside = min_margin > 0 and min_norm > 0 and violation is None
     if sampled is None:  # the C's own margins agree with the check on the true state

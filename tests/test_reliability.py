@@ -59,3 +59,339 @@ def test_margin_is_unchanged_for_finite_inputs(tree_library: Path) -> None:
     assert 0 < float(inside[2]) < 2
     root = ca.external("agent_5", str(tree_library))(0.0, [1.5, -0.1, 0.0, 0.0], [], [0.0, 0.0])
     assert float(root[2]) == math.inf
+
+
+# ---------------------------------------------------------------------- helpers
+import json  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import tomllib  # noqa: E402
+
+import tomli_w  # noqa: E402
+
+from codegen.scenario import parse  # noqa: E402
+
+#: bounded counts and times of the process tests (they run real processes)
+RACE_ROUNDS = 6
+STRESS_CALLS = 40
+SIGINT_LATENCY_S = 1.0  # the issue: "takes effect within a second"
+
+
+def cli(command: str, *args: str, cwd: Path, timeout: float = 120, **kwargs
+        ) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", command, *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout, check=False, **kwargs)
+
+
+def one_error_line(proc: subprocess.CompletedProcess, *fragments: str) -> str:
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    return lines[0]
+
+
+def scenario_file(folder: Path, name: str, base: str = "paper_tree_global", **changes) -> Path:
+    """folder/<name>.toml: a preset with its name and some "table.key" values changed."""
+    folder.mkdir(parents=True, exist_ok=True)
+    raw = tomllib.loads((SCENARIOS / f"{base}.toml").read_text())
+    raw["name"] = name
+    for key, value in changes.items():
+        table, field = key.split(".")
+        raw[table][field] = value
+    path = folder / f"{name}.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path
+
+
+# ---------------------------------------------------------------------- 1. no data loss
+@pytest.mark.parametrize("command", ["codegen", "sim"])
+def test_a_users_file_in_the_output_folder_is_never_deleted(tmp_path: Path, command: str) -> None:
+    """`python -m codegen /tmp/x/paper_tree_global/my.toml --out /tmp/x` used to replace
+    /tmp/x/paper_tree_global/ and my.toml with it."""
+    folder = tmp_path / "x" / "paper_tree_global"
+    folder.mkdir(parents=True)
+    mine = folder / "my.toml"
+    shutil.copy(SCENARIOS / "paper_tree_global.toml", mine)
+    proc = cli(command, mine, "--out", tmp_path / "x", "--build", tmp_path / "b", cwd=tmp_path) \
+        if command == "sim" else cli(command, mine, "--out", tmp_path / "x", cwd=tmp_path)
+    one_error_line(proc, str(folder), "'my.toml'", "left alone")
+    assert sorted(p.name for p in folder.iterdir()) == ["my.toml"]
+    assert mine.read_text() == (SCENARIOS / "paper_tree_global.toml").read_text()
+    assert not (tmp_path / "b").exists(), "refused before any work"
+
+
+@pytest.mark.parametrize("name", ["codegen", "scenarios"])
+def test_a_scenario_named_like_a_project_folder_cannot_replace_it(tmp_path: Path,
+                                                                  name: str) -> None:
+    """A scenario named `codegen` or `scenarios` with `--out .` used to replace the project's
+    own package or folder; here on a copy of those folders' shape."""
+    project = tmp_path / "project"
+    (project / name).mkdir(parents=True)
+    marker = project / name / ("__init__.py" if name == "codegen" else "preset.toml")
+    marker.write_text("# the project's own file\n")
+    path = scenario_file(tmp_path, name)
+    for command in ("codegen", "sim"):  # --out the project (run from elsewhere: a fake
+        #                                   codegen/ in the working folder would be imported)
+        proc = cli(command, path, "--out", project, *(["--build", tmp_path / "b"]
+                                                      if command == "sim" else []), cwd=tmp_path)
+        one_error_line(proc, marker.name)
+        assert marker.read_text() == "# the project's own file\n"
+
+
+def test_an_earlier_output_is_replaced_and_other_commands_files_kept(tmp_path: Path) -> None:
+    """A results folder holding only edgeform's files is replaced; firmware.json and rate.json
+    (other commands' outputs) survive a new simulation report."""
+    out = tmp_path / "r"
+    file = SCENARIOS / "paper_cycle_global.toml"
+    args = (file, "--out", out, "--build", tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    folder = out / "paper_cycle_global"
+    (folder / "firmware.json").write_text('{"kept": true}\n')
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    assert json.loads((folder / "firmware.json").read_text()) == {"kept": True}
+    assert (folder / "report.json").exists()
+
+
+# ---------------------------------------------------------------------- 2. the right report
+def test_concurrent_runs_of_same_named_scenarios_never_mix_their_controllers(
+        tmp_path: Path) -> None:
+    """Two processes, same scenario name, different gains, one build folder: every report
+    names the controller of its own scenario, and a later sequential run of each gives the
+    same numbers (the cache was not poisoned)."""
+    files = {g: scenario_file(tmp_path / g, "race_case", **{"control.gains": gains,
+                                                             "simulation.duration": 2.0})
+             for g, gains in (("soft", [2.0, 5.0]), ("stiff", [4.0, 9.0]))}
+    keys = {g: export.controller_key(load(f), export.ExportOptions()) for g, f in files.items()}
+    assert keys["soft"] != keys["stiff"]
+    build_root = tmp_path / "build"
+    seen = {g: set() for g in files}
+    for round_ in range(RACE_ROUNDS):
+        procs = {g: subprocess.Popen(
+            [sys.executable, "-m", "sim", str(f), "--out", str(tmp_path / f"out{round_}{g}"),
+             "--build", str(build_root), "--generated", str(tmp_path / "none"), "--no-figures"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for g, f in files.items()}
+        for g, p in procs.items():
+            out, err = p.communicate(timeout=120)
+            assert p.returncode == 0, err
+            report = json.loads((tmp_path / f"out{round_}{g}" / "race_case" / "report.json")
+                                .read_text())
+            assert report["controller_sha256"] == keys[g], (round_, g)
+            seen[g].add(report["min_margin"])
+    for g, f in files.items():
+        assert len(seen[g]) == 1, seen  # every round ran the same controller
+        proc = cli("sim", f, "--out", tmp_path / f"again{g}", "--build", build_root,
+                   "--generated", tmp_path / "none", "--no-figures", cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        report = json.loads((tmp_path / f"again{g}" / "race_case" / "report.json").read_text())
+        assert report["min_margin"] in seen[g] and report["controller_sha256"] == keys[g]
+    assert seen["soft"] != seen["stiff"]
+
+
+STRESS = r"""
+import sys
+from pathlib import Path
+from codegen.atomic import replace_directory
+parent, tag, calls = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+for k in range(calls):
+    with replace_directory(parent, "shared") as tmp:
+        for f in ("manifest.json", "agent_1.c", "agent_1.h"):
+            (tmp / f).write_text(f"{tag} {k}\n")
+print("ok")
+"""
+
+
+def test_replace_directory_from_two_processes_never_fails(tmp_path: Path) -> None:
+    procs = [subprocess.Popen([sys.executable, "-c", STRESS, str(tmp_path), tag,
+                               str(STRESS_CALLS)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for tag in ("a", "b")]
+    for p in procs:
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0 and out.strip() == "ok", err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shared"]  # no temporaries left
+    contents = {(tmp_path / "shared" / f).read_text() for f in
+                ("manifest.json", "agent_1.c", "agent_1.h")}
+    assert len(contents) == 1  # one writer's folder, whole
+
+
+# ---------------------------------------------------------------------- 5. one line, exit 2
+def test_out_is_checked_before_simulating(tmp_path: Path) -> None:
+    file = SCENARIOS / "paper_tree_global.toml"
+    regular = tmp_path / "a_file"
+    regular.write_text("x")
+    for out, fragment in ((regular, "is a file"), (regular / "sub", "lies under")):
+        proc = cli("sim", file, "--out", out, "--build", tmp_path / "b", cwd=tmp_path)
+        one_error_line(proc, fragment)
+        assert not (tmp_path / "b").exists(), "nothing built before the output was checked"
+
+
+@pytest.fixture
+def read_only_folder(tmp_path: Path):
+    """A folder nobody can write into: mode 555, or for root (who writes anywhere) the
+    immutable attribute, or /sys where that is not available."""
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    if os.geteuid() != 0:
+        os.chmod(locked, 0o555)
+        yield locked
+        os.chmod(locked, 0o755)
+    elif subprocess.run(["chattr", "+i", str(locked)], capture_output=True,
+                        check=False).returncode == 0:
+        yield locked
+        subprocess.run(["chattr", "-i", str(locked)], check=True)
+    else:
+        yield Path("/sys")
+
+
+def test_a_read_only_output_folder_is_refused_before_work(tmp_path: Path,
+                                                         read_only_folder: Path) -> None:
+    proc = cli("sim", SCENARIOS / "paper_tree_global.toml", "--out", read_only_folder,
+               "--build", tmp_path / "b", cwd=tmp_path)
+    one_error_line(proc, "cannot write into", str(read_only_folder))
+    assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_special_files_are_refused_unread(tmp_path: Path, kind: str) -> None:
+    path = tmp_path / "s.toml"
+    if kind == "fifo":
+        os.mkfifo(path)
+    else:
+        path = Path("/dev/zero")  # reading it would never end
+    for command in ("codegen", "sim"):
+        proc = cli(command, path, "--out", tmp_path / "o", cwd=tmp_path, timeout=30)
+        one_error_line(proc, f"{path}: file: is a", "not a regular file")
+
+
+@pytest.mark.parametrize("damage", ["corrupt manifest", "missing source", "edited source"])
+def test_a_damaged_generated_folder_names_the_file_and_make_regen(tmp_path: Path,
+                                                                 damage: str) -> None:
+    gen = tmp_path / "gen"
+    shutil.copytree(ROOT / "generated" / "paper_tree_global", gen / "paper_tree_global")
+    folder = gen / "paper_tree_global"
+    if damage == "corrupt manifest":
+        (folder / "manifest.json").write_text('{"agents": [')
+        culprit = folder / "manifest.json"
+    elif damage == "missing source":
+        (folder / "agent_2.c").unlink()
+        culprit = folder / "agent_2.c"
+    else:
+        (folder / "agent_3.c").write_text((folder / "agent_3.c").read_text() + "\n/* x */\n")
+        culprit = folder / "agent_3.c"
+    proc = cli("sim", SCENARIOS / "paper_tree_global.toml", "--generated", gen, "--out",
+               tmp_path / "r", "--build", tmp_path / "b", cwd=tmp_path)
+    one_error_line(proc, str(culprit), "make regen")
+    assert not (tmp_path / "r").exists()
+
+
+def test_same_named_files_in_one_batch_are_refused(tmp_path: Path) -> None:
+    a = scenario_file(tmp_path / "a", "twin")
+    b = scenario_file(tmp_path / "b", "twin", **{"control.gains": [3.0, 6.0]})
+    proc = cli("sim", a, b, "--out", tmp_path / "r", "--build", tmp_path / "bb", cwd=tmp_path)
+    one_error_line(proc, "'twin' is used by more than one")
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_batch_reports_every_bad_file(tmp_path: Path) -> None:
+    bad = [scenario_file(tmp_path, f"bad_{k}", **{"control.gains": [1.0]}) for k in range(3)]
+    good = scenario_file(tmp_path, "good")
+    for command in ("codegen", "sim"):
+        proc = cli(command, good, *bad, "--out", tmp_path / "r", cwd=tmp_path)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert [line.split(": ")[1] for line in lines] == [str(p) for p in bad]
+        assert all("control.gains" in line for line in lines)
+        assert not (tmp_path / "r").exists()
+
+
+# ---------------------------------------------------------------------- 7. signals
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_stale_temporaries_of_dead_processes_are_removed(tmp_path: Path) -> None:
+    out = tmp_path / "r"
+    stale = out / f".paper_cycle_global.tmp-{_dead_pid()}-abc123"
+    stale.mkdir(parents=True)
+    (stale / "report.json").write_text("{}")
+    mine = out / "mine.txt"  # not a temporary: left alone
+    mine.write_text("keep")
+    proc = cli("sim", SCENARIOS / "paper_cycle_global.toml", "--out", out, "--build",
+               tmp_path / "b", "--no-figures", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["mine.txt", "paper_cycle_global"]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_while_writing_leaves_nothing_half_done(tmp_path: Path, signum: int) -> None:
+    """The signal arrives while the figures are being written into the temporary folder:
+    exit 128 + signal with one line, no temporary folder left, the previous results whole."""
+    out = tmp_path / "r"
+    args = [sys.executable, "-m", "sim", str(SCENARIOS / "paper_undirected_global.toml"),
+            "--out", str(out), "--build", str(tmp_path / "b")]
+    assert subprocess.run([*args, "--no-figures"], capture_output=True, check=False
+                          ).returncode == 0
+    before = (out / "paper_undirected_global" / "report.json").read_bytes()
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = ""
+    while "writing the report" not in seen:
+        chunk = p.stdout.read(1)
+        assert chunk, p.stderr.read()
+        seen += chunk
+    time.sleep(0.3)  # inside the figures
+    p.send_signal(signum)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + signum, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert sorted(q.name for q in out.iterdir()) == ["paper_undirected_global"]
+    assert (out / "paper_undirected_global" / "report.json").read_bytes() == before
+
+
+def test_sigint_during_a_long_c_integration_exits_130_within_a_second(tmp_path: Path) -> None:
+    path = scenario_file(tmp_path, "long_run", **{"simulation.duration": 1000.0})
+    p = subprocess.Popen([sys.executable, "-m", "sim", str(path), "--rate", "100000", "--out",
+                          str(tmp_path / "r"), "--build", str(tmp_path / "b")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = ""
+    while "integrating" not in seen:
+        chunk = p.stdout.read(1)
+        assert chunk, p.stderr.read()
+        seen += chunk
+    time.sleep(0.5)  # well inside the C loop (1e8 samples)
+    start = time.perf_counter()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=30)
+    latency = time.perf_counter() - start
+    assert p.returncode == 130, err
+    assert err.strip().splitlines() == [err.strip()] and "Traceback" not in err, err
+    assert latency < SIGINT_LATENCY_S + 1.0, latency  # + interpreter shutdown
+    assert not (tmp_path / "r").exists()
+
+
+# ---------------------------------------------------------------------- 9. confused users
+def test_too_tight_tolerances_are_reported_as_such(tmp_path: Path) -> None:
+    proc = cli("sim", SCENARIOS / "paper_tree_global.toml", "--rtol", "1e-14", "--atol",
+               "1e-300", "--out", tmp_path / "r", "--build", tmp_path / "b", "--no-figures",
+               cwd=tmp_path)
+    assert proc.returncode == 3, proc.stderr
+    report = json.loads((tmp_path / "r" / "paper_tree_global" / "report.json").read_text())
+    integration = next(c for c in report["checks"] if c["name"] == "integration")
+    assert "more accuracy than double precision" in integration["detail"]
+    assert "stiff" not in integration["detail"]
+    assert report["outcome"] == "undecided"
+
+
+def test_unreachable_offsets_name_the_cycle() -> None:
+    raw = tomllib.loads((SCENARIOS / "paper_cycle_global.toml").read_text())
+    raw["formation"] = {"offsets": [[1.0, 0.0]] * 5}  # sums to (5, 0) around the cycle
+    with pytest.raises(Exception) as info:
+        parse(raw, "<cycle>")
+    assert "do not close around the cycle" in str(info.value)
+    assert "->" in str(info.value)
