@@ -17,7 +17,6 @@ import numpy as np
 
 from .errors import ScenarioError
 
-
 PROJECT = Path(__file__).resolve().parent.parent
 
 

@@ -22,6 +22,7 @@ from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deploy
 
 from .simulate import Settings, infeasible_message
 
+
 def _noise(text: str) -> list[float]:
     try:
         return [float(v) for v in text.split(",")]
