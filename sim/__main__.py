@@ -67,7 +67,10 @@ def parser() -> Parser:
     ver = p.add_argument_group("verification")
     ver.add_argument("--controller", choices=tuple(export.CONTROLLERS), default="edge",
                      help="edge: the paper's controller (default); consensus: the "
-                          "consensus-error baseline")
+                          "consensus-error baseline (results in OUT/<name>_consensus/)")
+    ver.add_argument("--compare", action="store_true",
+                     help="run both controllers on the scenario; writes OUT/<name>/"
+                          "comparison.md, .json and figures beside both reports")
     ver.add_argument("--no-figures", action="store_true",
                      help="write the report and timeseries.npz only (python -m sim.plot "
                           "draws the figures later)")
@@ -106,6 +109,9 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     errors collected (a batch reports every bad file). With --skip-infeasible an infeasible
     start is printed and listed as refused instead."""
     flags = {k: getattr(args, k) for k in DEPLOYMENT_KEYS}
+    if args.compare and (args.find_rate or args.controller != "edge"):
+        return [], [ScenarioError("command line", "--compare", "runs both controllers; leave "
+                                                               "out --find-rate and --controller")]
     if args.find_rate:
         if flags["rate"] is not None:
             return [], [ScenarioError("command line", "--rate", "--find-rate searches the rate; "
@@ -116,8 +122,9 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     for f in args.files:
         try:
             scn = with_deployment(load(f), flags, args.continuous)
-            if scn.initial_violations() and not args.force:
-                refusal = ScenarioError(scn.path, "initial.positions", infeasible_message(scn))
+            why = infeasible_message(scn, "edge" if args.compare else args.controller)
+            if why and not args.force:
+                refusal = ScenarioError(scn.path, "initial.positions", why)
                 if not args.skip_infeasible:
                     raise refusal
                 print_errors([refusal])
@@ -132,12 +139,52 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
             errors.append(ScenarioError(scn.path, "name", f"{scn.name!r} is used by more than "
                                                           "one of the given files; each names "
                                                           "its own results folder"))
+    folders = ["edge", "consensus"] if args.compare else [args.controller]
     for scn in scenarios:
-        try:
-            check_output(args.out, scn.name, RESULTS)
-        except ScenarioError as exc:
-            errors.append(exc)
+        for controller in folders:
+            try:
+                check_output(args.out, export.ExportOptions(controller=controller).folder(scn),
+                             RESULTS)
+            except ScenarioError as exc:
+                errors.append(exc)
     return scenarios, errors
+
+
+def _compare(scn: Scenario, args: argparse.Namespace, settings: Settings, harness) -> int:
+    from . import compare, report
+    from .harness import build
+
+    harnesses = {"edge": harness, "consensus": build(
+        scn, args.generated, args.build, export.ExportOptions(
+            real=harness.options.real, controller="consensus"))}
+    print(f"  integrating both controllers over {scn.duration:g} s ...", end="", flush=True)
+    c = compare.compare(scn, settings, harnesses)
+    print(" writing the reports and the comparison ...", flush=True)
+    for result in c.results.values():
+        if result is not None:
+            print(f"  {report.write(result, args.out, figures=not args.no_figures)}")
+    folder = compare.write(c, args.out)
+    for row in (c.row(k) for k in compare.CONTROLLERS):
+        if not row["simulated"]:
+            print(f"  {row['controller']:9}: not simulated ({row['reason']})")
+            continue
+        left = row["edge_funnel_violations"]
+        print(f"  {row['controller']:9}: edge funnels "
+              + ("held" if not left else f"LEFT on {len(left)} edge/axis pair(s), first edge "
+                 f"{left[0]['edge']} axis {left[0]['axis']} at t = {left[0]['first_t']:.4g} s")
+              + (f"; own consensus funnels {'held' if row['consensus_funnels_held'] else 'LEFT'}"
+                 if row["consensus_funnels_held"] is not None else "")
+              + f"; max |u| {row['max_abs_u']:.4g}, final error "
+                f"{row['final_max_abs_error']:.3g}")
+    print(f"  wrote {folder / 'comparison.md'}, comparison.json and figures")
+    edge = c.results["edge"]
+    args.rows.append([scn.name, "yes", "yes" if edge.passed else "NO",
+                      f"{edge.summary['min_margin']:.4g}",
+                      f"{edge.summary['min_normalized_margin']:.3g}",
+                      f"{edge.summary['final_max_abs_error']:.3g}",
+                      f"{edge.summary['max_abs_u']:.4g}",
+                      f"{edge.summary['wall_time_s'] * 1e3:.1f}"])
+    return 0 if edge.passed else 3
 
 
 def _simulate(scn: Scenario, args: argparse.Namespace, settings: Settings, harness) -> int:
@@ -238,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         harness = build(scn, args.generated, args.build, opts, explicit_generated)
         print(f" {time.perf_counter() - start:.2f} s ({harness.note})", flush=True)
-        run_one = _find_rate if args.find_rate else _simulate
+        run_one = _find_rate if args.find_rate else _compare if args.compare else _simulate
         codes.append(run_one(scn, args, settings, harness))
     if len(scenarios) + len(args.refused) > 1 and (args.rows or args.refused):
         print()

@@ -66,7 +66,8 @@ def trajectories_figure(series: TimeSeries) -> Figure:
         for i in range(scn.agents):
             ax.plot(series.t[idx], pos[idx, i, 0], lw=1.1, color=colours[i],
                     label=f"agent {i + 1}" if labelled else None)
-        ax.plot(series.t[0], pos[0, :, 0], "o", color="0.3", ms=4, ls="none", label="start")
+        ax.plot(np.full(scn.agents, series.t[0]), pos[0, :, 0], "o", color="0.3", ms=4,
+                ls="none", label="start")
         ax.plot(np.full(scn.agents, series.t[-1]), pos[-1, :, 0], "s", color="0.3", ms=4,
                 ls="none", label="end")
         ax.set_xlabel("t [s]")
@@ -231,7 +232,7 @@ def margin_figure(series: TimeSeries) -> Figure:
             continue
         ax.plot(series.t[idx], margins[idx, i], lw=1.1, color=colours[i],
                 label=f"agent {i + 1}" if scn.agents <= MAX_LEGEND else None)
-    ax.axhline(0.0, color="r", lw=1.0, label="bound")
+    ax.axhline(0.0, color="k", lw=1.2, label="bound")
     ax.axhline(0.5, color="0.5", lw=0.8, ls=":", label="middle of the funnel")
     ax.set_ylim(min(-0.02, float(np.nanmin(margins)) - 0.02) if np.isfinite(
         np.nanmin(margins)) else -0.02, 0.55)

@@ -77,7 +77,9 @@ def write_series(series: TimeSeries, folder: Path, gif: bool = True, figures: bo
 
 
 def write(result: Result, out: Path, figures: bool = True) -> Path:
-    """Write results/<name>/ into a temporary folder, then swap it into place."""
-    with replace_directory(Path(out), result.scenario.name, RESULTS) as tmp:
+    """Write results/<name>/ (results/<name>_consensus/ for the baseline) into a temporary
+    folder, then swap it into place."""
+    name = result.harness.options.folder(result.scenario)
+    with replace_directory(Path(out), name, RESULTS) as tmp:
         write_series(result.series(), tmp, figures=figures)
-    return Path(out) / result.scenario.name
+    return Path(out) / name

@@ -27,6 +27,7 @@ before).
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,7 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from codegen import consensus
 from codegen.errors import ScenarioError
+from codegen.export import ExportOptions
 from codegen.performance import NUMPY
 from codegen.scenario import Scenario
 
@@ -115,14 +118,23 @@ class Result:
                           self.agent_margin, self.normalized)
 
 
-def infeasible_message(scn: Scenario) -> str:
-    """Every initial violation and the smallest single fix, in one line."""
+def infeasible_message(scn: Scenario, controller: str = "edge") -> str:
+    """Every initial violation and the smallest single fix, in one line ("" when feasible).
+    The baseline must also start inside its own consensus funnels."""
     from codegen.design import fixes_text
     parts = [f"edge {v.edge} axis {v.axis}: e~(0) = {v.error:.6g} not in ({v.lower:.6g}, "
              f"{v.upper:.6g})" for v in scn.initial_violations()]
-    return (f"the initial state violates the initial constraint P(-delta_lower beta0) < e~_k(0) "
+    text = (f"the initial state violates the initial constraint P(-delta_lower beta0) < e~_k(0) "
             f"< P(delta_upper beta0) on {len(parts)} edge/axis pair(s): {'; '.join(parts)}; "
-            f"{fixes_text(scn)} (or run with --force)")
+            f"{fixes_text(scn)} (or run with --force)" if parts else "")
+    if controller == "consensus":
+        agents = [f"agent {v.agent} axis {v.axis}: eps(0) = {v.error:.6g} not in "
+                  f"({v.lower:.6g}, {v.upper:.6g})" for v in consensus.initial_violations(scn)]
+        if agents:
+            text = (text + "; " if text else "") + (
+                f"the consensus-error baseline's initial constraint fails on {len(agents)} "
+                f"agent/axis pair(s): {'; '.join(agents)} (or run with --force)")
+    return text
 
 
 def _where(values: np.ndarray, times: np.ndarray) -> tuple[float, dict]:
@@ -173,20 +185,67 @@ def integrate_scenario(h: Harness, settings: Settings, scn: Scenario | None = No
 
 
 def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
-        build_root: Path = Path("build"), harness: Harness | None = None, record: bool = True
-        ) -> Result:
+        build_root: Path = Path("build"), harness: Harness | None = None, record: bool = True,
+        controller: str = "edge") -> Result:
     """Compile (if needed), run and verify one scenario: sampled when it has a deployment,
-    else continuous. Refuses an infeasible initial state (:class:`InfeasibleStart`) unless
-    ``settings.force``, as the command line does. ``record=False`` (sampled runs) keeps only
-    the first and last sample in the time series; the checks still see every point."""
-    if scn.initial_violations() and not settings.force:
-        raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
-    h = harness or build(scn, generated_root, build_root)
+    else continuous; with the paper's controller, or the consensus-error baseline
+    (``controller="consensus"``, or a harness built for it). Refuses an infeasible initial
+    state (:class:`InfeasibleStart`) unless ``settings.force``, as the command line does.
+    ``record=False`` (sampled runs) keeps only the first and last sample in the time series;
+    the checks still see every point."""
+    controller = harness.options.controller if harness is not None else controller
+    message = infeasible_message(scn, controller)
+    if message and not settings.force:
+        raise InfeasibleStart(scn.path, "initial.positions", message)
+    h = harness or build(scn, generated_root, build_root,
+                         dataclasses.replace(ExportOptions(), controller=controller,
+                                             real=scn.deployment.real if scn.deployment
+                                             else "double"))
     if not h.accepts(scn):
         raise ValueError(f"the harness was built for other controllers than {scn.name}'s")
     if scn.deployment is not None:
         return _run_sampled(scn, settings, h, record)
     return _run_continuous(scn, settings, h)
+
+
+def consensus_funnels(scn: Scenario, times: np.ndarray, positions: np.ndarray) -> dict:
+    """The baseline's own guarantee on a run: every agent's consensus error eps_i against
+    the consensus funnel (agents without an edge have none): min margin in position units,
+    min normalized margin, and where (t, agent, axis)."""
+    perf = consensus.consensus_performance(scn)
+    eps = consensus.consensus_errors(scn, positions)  # (T, N, d)
+    with_edges = [i - 1 for i in range(1, scn.agents + 1) if scn.graph.used_edges(i)]
+    eps = eps[:, with_edges, :]
+    lower, upper = (b[:, None, None] for b in perf.bounds(times))
+    with np.errstate(invalid="ignore", over="ignore"):
+        gap = np.minimum(eps - lower, upper - eps)
+        zeta = perf.P.P_inv(NUMPY, eps) / perf.beta(NUMPY, times)[:, None, None]
+        norm = np.minimum(zeta + perf.delta_lower, perf.delta_upper - zeta) / (
+            perf.delta_lower + perf.delta_upper)
+    gap = np.where(np.isnan(gap), -np.inf, gap)
+    k = int(np.argmin(gap))
+    ti, agent, axis = np.unravel_index(k, gap.shape)
+    return {"min_margin": float(gap.flat[k]),
+            "min_margin_at": {"t": float(times[ti]), "agent": with_edges[agent] + 1,
+                              "axis": int(axis) + 1},
+            "min_normalized_margin": float(np.nanmin(norm))}
+
+
+def edge_funnel_violations(gap: np.ndarray, norm: np.ndarray, times: np.ndarray) -> list[dict]:
+    """Every edge and axis whose e~ left the scenario's edge funnel on the checked points
+    (T, m, d): when first, for how long (the indicator integrated by the trapezoid rule on
+    those points) and by how much at worst (position units; inf when the error was NaN)."""
+    outside = ~((gap > 0) & (norm > 0))
+    found = []
+    for edge, axis in zip(*np.nonzero(outside.any(axis=0)), strict=True):
+        mask = outside[:, edge, axis].astype(float)
+        first = int(np.argmax(mask))
+        duration = float(np.sum(0.5 * (mask[1:] + mask[:-1]) * np.diff(times)))
+        excess = float(np.max(-gap[:, edge, axis]))
+        found.append({"edge": int(edge) + 1, "axis": int(axis) + 1,
+                      "first_t": float(times[first]), "time_outside_s": duration,
+                      "worst_excess": excess if np.isfinite(excess) else math.inf})
+    return found
 
 
 def _bounds(scn: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -269,7 +328,8 @@ def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) ->
     assert dep is not None
     start = time.perf_counter()
     sr = run_sampled(h, scn, dep, rtol=settings.rtol, atol=settings.atol,
-                     enforce=not settings.force, max_steps=settings.max_steps,
+                     enforce=not settings.force and h.options.controller == "edge",
+                     max_steps=settings.max_steps,
                      points_per_step=settings.points_per_step, record=record)
     wall = time.perf_counter() - start
     s = sr.stats
@@ -343,8 +403,9 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                             f"stopped at t = {facts['t_fail']:.6g} s ({facts['status']}): "
                             f"{detail}"))
     violation = facts.get("violation")
+    baseline = h.options.controller == "consensus"
     inside = min_margin > 0 and min_norm > 0 and violation is None
-    if sampled is None:  # the C's own margins agree with the check on the true state
+    if sampled is None and not baseline:  # the C's own margins agree with the true state
         inside = inside and bool(np.all(agent_margin > 0))
     first = (f"; first left at t = {violation['t']:.6g} s on edge {violation['edge']} axis "
              f"{violation['axis']}" if violation else "")
@@ -352,6 +413,21 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                         f"min margin {min_margin:.6g} at t = {at['t']:.4g} s, edge {at['edge']} "
                         f"axis {at['axis']}; min normalized margin {min_norm:.4g} "
                         f"({facts['points']} checked points{first})"))
+    extra: dict = {}
+    if baseline:
+        own = consensus_funnels(scn, times, h.positions(states))
+        held = own["min_margin"] > 0 and (sampled is not None or bool(np.all(agent_margin > 0)))
+        where_c = own["min_margin_at"]
+        checks.append(Check("consensus_bounds", held,
+                            f"the baseline's own funnels on eps_i: min margin "
+                            f"{own['min_margin']:.6g} at t = {where_c['t']:.4g} s, agent "
+                            f"{where_c['agent']} axis {where_c['axis']}; min normalized margin "
+                            f"{own['min_normalized_margin']:.4g}"
+                            + (" (at the samples)" if sampled is not None else "")))
+        extra = {"consensus_min_margin": own["min_margin"],
+                 "consensus_min_margin_at": where_c,
+                 "consensus_min_normalized_margin": own["min_normalized_margin"],
+                 "edge_funnel_violations": edge_funnel_violations(gap, norm, times)}
     if sampled is not None:
         cues = facts["stop_cues"]
         mm = facts["min_measured_at"]
@@ -391,6 +467,8 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
         "scenario": scn.name,
         "feasible": not scn.initial_violations(),
         "violations": [vars(v) for v in scn.initial_violations()],
+        **({"consensus_violations": [vars(v) for v in consensus.initial_violations(scn)]}
+           if baseline else {}),
         "passed": passed,
         "outcome": outcome,
         "controller": h.options.controller,
@@ -417,10 +495,11 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
         "duration": scn.duration,
         "rtol": settings.rtol,
         "atol": settings.atol,
-        "forced": bool(settings.force and scn.initial_violations()),
+        "forced": bool(settings.force and infeasible_message(scn, h.options.controller)),
         "checks": [vars(c) for c in checks],
         "controllers": str(h.source_dir),
     }
+    summary |= extra
     if sampled is not None:
         summary |= {k: facts[k] for k in ("samples", "stop_cues", "min_measured_margin",
                                           "min_measured_at", "record_stride")}

@@ -1,0 +1,56 @@
+"""python -m sim.plot results/<name>...: redraw every figure of a run (and report.md, which
+links them) from its saved ``timeseries.npz``, without simulating again (e.g. after
+--no-figures, or a figure change).
+
+Each figure is written to a temporary file and renamed over the old one. Exit codes: 0 done,
+2 bad input (a folder without timeseries.npz, or a damaged one).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from codegen.cli import Parser, print_errors, run_main
+from codegen.errors import ScenarioError
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = Parser(prog="python -m sim.plot", description=__doc__.split("\n\n")[0])
+    p.add_argument("folders", nargs="+", type=Path, metavar="results/<name>")
+    p.add_argument("--no-gif", action="store_true", help="skip the formation GIF (slowest)")
+    args = p.parse_args(argv)
+    from .timeseries import TimeSeries
+
+    loaded, errors = [], []
+    for folder in args.folders:
+        path = folder / "timeseries.npz"
+        if not path.is_file():
+            errors.append(ScenarioError(str(folder), "folder", "holds no timeseries.npz (the "
+                                                               "output of python -m sim)"))
+            continue
+        try:
+            loaded.append((folder, TimeSeries.load(path)))
+        except ScenarioError as exc:
+            errors.append(exc)
+    if errors:
+        print_errors(errors)
+        return 2
+    from .figures import make_figures
+    from .report import markdown
+
+    for folder, series in loaded:
+        with tempfile.TemporaryDirectory(prefix=f".plot-{os.getpid()}-", dir=folder) as tmp:
+            written = make_figures(series, Path(tmp), gif=not args.no_gif)
+            names = [q.name for q in written]
+            (Path(tmp) / "report.md").write_text(markdown(series, names), encoding="utf-8")
+            for path in [*written, Path(tmp) / "report.md"]:
+                os.replace(path, folder / path.name)
+        print(f"{folder}: {', '.join(p.name for p in written)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))
