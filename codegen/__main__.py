@@ -22,6 +22,7 @@ from .scenario import load
 
 
 def parser() -> Parser:
+    """The command line of python -m codegen."""
     p = Parser(prog="python -m codegen", description=__doc__.split("\n\n")[0],
                epilog="See README.md and SPEC sections 1-3 and 5.")
     p.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
@@ -43,6 +44,7 @@ def parser() -> Parser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Generate (or --check) every given scenario; returns the exit code."""
     p = parser()
     args = p.parse_args(argv)
     try:

@@ -39,6 +39,7 @@ class Parser(argparse.ArgumentParser):
     """argparse with SPEC section 5's error format: one line on stderr, exit 2."""
 
     def error(self, message: str) -> NoReturn:
+        """Print one error line and exit with status 2."""
         self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
@@ -76,6 +77,7 @@ def integer(kind: str, minimum: int = 0) -> Callable[[str], int]:
 
 
 def print_errors(errors: Sequence[ScenarioError]) -> None:
+    """Print one ``error: <file>: <key>: <what>`` line per error on stderr."""
     for exc in errors:
         print(f"error: {exc}", file=sys.stderr)
 

@@ -26,12 +26,17 @@ def _fmt(v: float) -> str:
 
 
 def fixes_text(scn: Scenario) -> str:
-    """The smallest single change of delta_lower, delta_upper or beta0 that makes it feasible."""
+    """The smallest single change of delta_lower, delta_upper or beta0 that makes it feasible,
+    with the key to change: the [performance] default, or a violating edge's own override."""
     fixes = scn.feasibility_fixes()
     if not fixes:
         return ("no single change of delta_lower, delta_upper or beta0 makes it feasible "
                 "(each would leave its range)")
-    parts = [f"{k} > {v:.6g}" for k, v in fixes.items()]
+    parts = []
+    for k, v in fixes.items():
+        keys = scn.fix_keys(k)
+        where = f" (set {' and '.join(keys)})" if keys and keys != (f"performance.{k}",) else ""
+        parts.append(f"{k} > {v:.6g}{where}")
     return "smallest single change that makes it feasible: " + " or ".join(parts)
 
 

@@ -85,6 +85,7 @@ class SensingGraph:
 
     @cached_property
     def kind(self) -> str:
+        """The Assumption 1 class of the graph (GraphError if outside it)."""
         return classify(self.agents, self.edges, self.directed)
 
     @property

@@ -14,7 +14,7 @@ import os
 import re
 import stat
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -105,9 +105,14 @@ class Scenario:
     initial_theta_hat: tuple[tuple[float, ...], ...]
     duration: float
     deployment: Deployment | None = None
+    # where each edge's bound parameters were written (PERFORMANCE_KEYS order), for messages
+    # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
+    performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
+                                                           repr=False)
 
     @cached_property
     def graph(self) -> SensingGraph:
+        """The sensing graph with its incidence matrices and neighbour sets."""
         return SensingGraph(self.agents, self.edges, self.directed)
 
     @property
@@ -142,6 +147,21 @@ class Scenario:
                 if not lower < e < upper:
                     found.append(Violation(k + 1, a + 1, e, float(lower), float(upper)))
         return tuple(found)
+
+    def fix_keys(self, parameter: str) -> tuple[str, ...]:
+        """The keys a change of ``parameter`` (delta_lower, delta_upper or beta0) must be made
+        at to reach every edge whose initial error violates a bound it moves."""
+        index = PERFORMANCE_KEYS.index(parameter)
+        sides = {"delta_lower": ("lower",), "delta_upper": ("upper",),
+                 "beta0": ("lower", "upper")}[parameter]
+        keys: list[str] = []
+        for v in self.initial_violations():
+            side = "lower" if v.error <= v.lower else "upper"
+            sources = (self.performance_keys[v.edge - 1] if self.performance_keys
+                       else tuple(f"performance.{k}" for k in PERFORMANCE_KEYS))
+            if side in sides and sources[index] not in keys:
+                keys.append(sources[index])
+        return tuple(keys)
 
     def feasibility_fixes(self) -> dict[str, float]:
         """For infeasible initial states: thresholds of delta_lower, delta_upper and beta0.
@@ -265,6 +285,7 @@ class _Reader:
         self.file = file
 
     def fail(self, key: str, message: str) -> ScenarioError:
+        """A ScenarioError for this file at ``key``."""
         return ScenarioError(self.file, key, message)
 
     def table(self, data: dict, key: str, allowed: dict[str, bool]) -> None:
@@ -278,6 +299,7 @@ class _Reader:
                 raise self.fail(f"{key}{k}" if key else k, "missing required key")
 
     def section(self, data: dict, key: str) -> dict:
+        """data[key], which must be a table."""
         value = data[key]
         if not isinstance(value, dict):
             raise self.fail(key, f"must be a table ([{key}]), got {type(value).__name__}")
@@ -285,6 +307,7 @@ class _Reader:
 
     def integer(self, value: Any, key: str, minimum: int, maximum: int | None = None,
                 why: str = "") -> int:
+        """An integer >= minimum (and <= maximum, with the reason ``why``)."""
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(key, f"must be an integer >= {minimum}, got {value!r}")
         if value < minimum:
@@ -294,6 +317,7 @@ class _Reader:
         return value
 
     def real(self, value: Any, key: str) -> float:
+        """A finite number (ints accepted)."""
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(key, f"must be a number, got {value!r}")
         try:
@@ -307,6 +331,7 @@ class _Reader:
 
     def positive(self, value: Any, key: str, maximum: float | None = None, why: str = ""
                  ) -> float:
+        """A finite number > 0 (and <= maximum)."""
         value = self.real(value, key)
         if value <= 0:
             raise self.fail(key, f"must be > 0, got {value}")
@@ -315,6 +340,7 @@ class _Reader:
         return value
 
     def vector(self, value: Any, key: str, length: int, what: str) -> tuple[float, ...]:
+        """A list of ``length`` finite numbers; entries are keyed from 1."""
         if not isinstance(value, list):
             raise self.fail(key, f"must be a list of {length} numbers ({what}), got {value!r}")
         if len(value) != length:
@@ -323,6 +349,7 @@ class _Reader:
 
     def matrix(self, value: Any, key: str, rows: int, cols: int, what: str
                ) -> tuple[tuple[float, ...], ...]:
+        """A list of ``rows`` lists of ``cols`` finite numbers; keyed from 1."""
         if not isinstance(value, list) or len(value) != rows:
             got = len(value) if isinstance(value, list) else repr(value)
             raise self.fail(key, f"must be a list of {rows} rows ({what}), got {got}")
@@ -424,7 +451,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         offsets = r.matrix(formation["offsets"], "formation.offsets", m, d, f"{m} edges")
         _check_reachable(r, edges, offsets)
 
-    performance = _performance(r, r.section(data, "performance"), m)
+    performance, performance_keys = _performance(r, r.section(data, "performance"), m)
 
     model = r.section(data, "model")
     reg_name = model.get("regressor")
@@ -486,7 +513,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         directed=directed, edges=edges, offsets=offsets, performance=performance, gains=gains,
         adaptation=adaptation, regressor=reg_name, regressor_parameters=reg_params, theta=theta,
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
-        duration=duration, deployment=deployment,
+        duration=duration, deployment=deployment, performance_keys=performance_keys,
     )
 
 
@@ -497,8 +524,8 @@ def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, dur
     value = {k: v for k, (v, _) in raw.items()}
     where = {k: key for k, (_, key) in raw.items()}
     if "rate" not in raw:
-        raise r.fail("--rate", "a sampled run needs a sample rate: give --rate HZ or a "
-                               "[deployment] table with rate")
+        raise r.fail("--rate", "a sampled run needs a sample rate: give --rate HZ (rate= in "
+                               "the Python API) or a [deployment] table with rate")
     rate = r.positive(value["rate"], where["rate"], MAX_RATE, " Hz")
     if duration * rate > MAX_SAMPLES:
         raise r.fail(where["rate"], f"{rate:g} Hz over {duration:g} s is {duration * rate:.3g} "
@@ -522,17 +549,21 @@ def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, dur
     return Deployment(rate, real, noise, delay, u_max, seed)
 
 
-def with_deployment(scn: Scenario, flags: dict[str, Any], continuous: bool = False
-                    ) -> Scenario:
+def with_deployment(scn: Scenario, flags: dict[str, Any], continuous: bool = False,
+                    api: bool = False) -> Scenario:
     """``scn`` with its ``[deployment]`` table overridden by command-line ``flags`` (keys of
     :data:`DEPLOYMENT_KEYS`, values as given; None: not given), or with no deployment at all
-    when ``continuous``. Errors name the flag (``--u-max``) or the file's key."""
+    when ``continuous``. Errors name the flag (``--u-max``; ``u_max=`` for the Python API)
+    or the file's key."""
     r = _Reader(scn.path)
     given = {k: v for k, v in flags.items() if v is not None}
+
+    def flag(k: str) -> str:
+        return f"{k}=" if api else "--" + k.replace("_", "-")
     if continuous:
         if given:
-            flag = "--" + next(iter(given)).replace("_", "-")
-            raise r.fail(flag, "applies to sampled runs; --continuous ignores [deployment]")
+            raise r.fail(flag(next(iter(given))), "applies to sampled runs; continuous "
+                                                 "time ignores [deployment]")
         return dataclasses.replace(scn, deployment=None)
     if not given:
         return scn
@@ -541,7 +572,7 @@ def with_deployment(scn: Scenario, flags: dict[str, Any], continuous: bool = Fal
         raw = {k: (v, f"deployment.{k}") for k, v in scn.deployment.as_dict().items()
                if v is not None}
         raw["noise"] = (list(scn.deployment.noise), "deployment.noise")
-    raw |= {k: (v, "--" + k.replace("_", "-")) for k, v in given.items()}
+    raw |= {k: (v, flag(k)) for k, v in given.items()}
     return dataclasses.replace(scn, deployment=deployment_from(r, raw, scn.order, scn.duration))
 
 
@@ -619,9 +650,10 @@ def _check_reachable(r: _Reader, edges: tuple[tuple[int, int], ...],
                                               "around every cycle)")
 
 
-def _performance(r: _Reader, table: dict, m: int) -> tuple[EdgePerformance, ...]:
+def _performance(r: _Reader, table: dict, m: int
+                 ) -> tuple[tuple[EdgePerformance, ...], tuple[tuple[str, ...], ...]]:
     """Per-edge bounds: the defaults, then [[performance.edges]] overrides; each value is
-    checked under the key it was written at."""
+    checked under the key it was written at (returned too, per edge)."""
     allowed = {k: True for k in PERFORMANCE_KEYS} | {"edges": False}
     r.table(table, "performance.", allowed)
     defaults = {k: (table[k], f"performance.{k}") for k in PERFORMANCE_KEYS}
@@ -644,7 +676,8 @@ def _performance(r: _Reader, table: dict, m: int) -> tuple[EdgePerformance, ...]
                                         "[[performance.edges]] table per edge")
         overridden.add(k)
         per_edge[k - 1].update({kk: (v, f"{key}.{kk}") for kk, v in o.items() if kk != "edge"})
-    return tuple(_edge_performance(r, p) for p in per_edge)
+    return (tuple(_edge_performance(r, p) for p in per_edge),
+            tuple(tuple(p[k][1] for k in PERFORMANCE_KEYS) for p in per_edge))
 
 
 def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]]) -> EdgePerformance:

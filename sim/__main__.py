@@ -32,6 +32,7 @@ def _noise(text: str) -> list[float]:
 
 
 def parser() -> Parser:
+    """The command line of python -m sim."""
     p = Parser(prog="python -m sim", description=__doc__.split("\n\n")[0],
                epilog="Exit codes: 0 every check passed; 2 bad input, nothing written; 3 a "
                       "verification check failed, report written. See README.md and "
@@ -100,6 +101,7 @@ def _row(cells: list[str], widths: list[int]) -> str:
 
 
 def table(head: list[str], rows: list[list[str]]) -> str:
+    """A plain-text table with a rule under the head."""
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     return "\n".join(_row(r, widths) for r in [head, ["-" * w for w in widths], *rows])
 
@@ -257,6 +259,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Simulate, search rates or compare for every given scenario; returns the exit code."""
     args = parser().parse_args(argv)
     explicit_generated = args.generated is not None
     args.refused = []

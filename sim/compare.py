@@ -36,6 +36,7 @@ CONTROLLERS = ("edge", "consensus")
 
 @dataclass(frozen=True)
 class Comparison:
+    """Both controllers' runs of one scenario (None: not simulated, see ``refused``)."""
     scenario: Scenario
     results: dict[str, Result | None]  # None: not simulated (see refused)
     refused: dict[str, str]  # controller -> why it was not simulated
@@ -64,6 +65,7 @@ class Comparison:
         }
 
     def as_dict(self) -> dict:
+        """comparison.json: the scenario, its deployment and one row per controller."""
         return {"scenario": self.scenario.name,
                 "deployment": (self.scenario.deployment.as_dict()
                                if self.scenario.deployment else None),
@@ -89,6 +91,7 @@ def _cell(value, spec: str) -> str:
 
 
 def markdown(c: Comparison) -> str:
+    """comparison.md: the side-by-side table and every edge funnel left."""
     scn = c.scenario
     lines = [f"# {scn.name}: edge controller vs consensus-error baseline", "",
              f"{scn.graph.kind}, N = {scn.agents}, n = {scn.order}, d = {scn.dim}; "

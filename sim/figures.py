@@ -248,9 +248,9 @@ def margin_figure(series: TimeSeries) -> Figure:
     return fig
 
 
-def animation(series: TimeSeries, path: Path) -> Path:
-    """The formation over time: agents (labelled, in the trajectory plot's colours), sensing
-    edges and the desired shape."""
+def animation_figure(series: TimeSeries) -> tuple[Figure, Callable[[int], list], np.ndarray]:
+    """The formation GIF's figure, its frame-drawing function and frame indices: agents
+    (numbered, in the trajectory plot's colours), sensing edges, time in the title."""
     scn = series.scenario
     pos = series.positions
     frames = np.unique(np.searchsorted(series.t, np.linspace(0, series.t[-1], GIF_FRAMES)))
@@ -275,7 +275,7 @@ def animation(series: TimeSeries, path: Path) -> Path:
               ] if scn.agents <= 30 else []
     title = ax.set_title("")
 
-    def draw(f: int):
+    def draw(f: int) -> list:
         p = xy[f]
         for line, (a, b) in zip(edge_lines, scn.edges, strict=True):
             line.set_data([p[a - 1, 0], p[b - 1, 0]], [p[a - 1, 1], p[b - 1, 1]])
@@ -285,8 +285,14 @@ def animation(series: TimeSeries, path: Path) -> Path:
         title.set_text(f"{scn.name}  t = {series.t[f]:.2f} s")
         return [*edge_lines, dots, *labels, title]
 
-    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
-    anim.save(path, writer=PillowWriter(fps=12))
+    draw(int(frames[0]))
+    return fig, draw, frames
+
+
+def animation(series: TimeSeries, path: Path) -> Path:
+    """The formation GIF (see :func:`animation_figure`)."""
+    fig, draw, frames = animation_figure(series)
+    FuncAnimation(fig, draw, frames=frames, blit=False).save(path, writer=PillowWriter(fps=12))
     plt.close(fig)
     return path
 

@@ -81,6 +81,8 @@ class Harness:
         return export.controller_key(scn, self.options) == self.key
 
     def initial_state(self, scn: Scenario | None = None) -> np.ndarray:
+        """y(0) of the continuous layout: x(0), then theta_hat(0), of scn (default: the
+        harness's own scenario)."""
         s = scn or self.scenario
         return np.concatenate([s.initial_state().reshape(-1),
                                np.asarray(s.initial_theta_hat, dtype=float).reshape(-1)])

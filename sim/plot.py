@@ -18,6 +18,7 @@ from codegen.errors import ScenarioError
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Redraw the figures of every given results folder; returns the exit code."""
     p = Parser(prog="python -m sim.plot", description=__doc__.split("\n\n")[0])
     p.add_argument("folders", nargs="+", type=Path, metavar="results/<name>")
     p.add_argument("--no-gif", action="store_true", help="skip the formation GIF (slowest)")

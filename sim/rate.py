@@ -44,6 +44,7 @@ class Trial:
 
 @dataclass(frozen=True)
 class RateSearch:
+    """The outcome of --find-rate: the rate found, the bracket and every run tried."""
     scenario: str
     min_rate_hz: float | None  # None: even 100 kHz fails
     bracket: tuple[float | None, float | None]  # (highest failing, lowest passing)
@@ -51,6 +52,7 @@ class RateSearch:
     non_monotone: tuple[float, ...]  # confirmation rates above min_rate_hz that failed
 
     def as_dict(self, deployment: Deployment) -> dict:
+        """rate.json (SPEC section 3)."""
         return {"scenario": self.scenario, "min_rate_hz": self.min_rate_hz,
                 "bracket": list(self.bracket), "non_monotone": list(self.non_monotone),
                 "deployment": {k: v for k, v in deployment.as_dict().items() if k != "rate"},

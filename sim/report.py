@@ -18,6 +18,7 @@ def _fmt(value, spec: str) -> str:
 
 
 def markdown(series: TimeSeries, figures: list[str]) -> str:
+    """report.md: the verdict, every check, the key numbers and the figures."""
     s = series.summary
     scn = series.scenario
     dep = s.get("deployment")

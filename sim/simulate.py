@@ -72,6 +72,7 @@ class Settings:
 
 @dataclass(frozen=True)
 class Check:
+    """One verification check: its name, verdict and what was measured."""
     name: str
     passed: bool
     detail: str
@@ -108,6 +109,7 @@ class Result:
         return self.summary["outcome"]
 
     def check(self, name: str) -> Check:
+        """The check called ``name``."""
         return next(c for c in self.checks if c.name == name)
 
     def series(self) -> TimeSeries:

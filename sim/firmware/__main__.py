@@ -19,6 +19,7 @@ from . import toolchain
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Check every given scenario on the emulated board; returns the exit code."""
     parser = argparse.ArgumentParser(prog="python -m sim.firmware",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")

@@ -27,6 +27,7 @@ MAX_INSTRUCTIONS = 50_000_000  # per call: a runaway call fails instead of hangi
 
 
 def symbols(tools: Tools, elf: Path) -> dict[str, int]:
+    """Symbol name -> address of the ELF's defined symbols (arm-none-eabi-nm)."""
     out = run([tools.nm, elf]).stdout
     table = {}
     for line in out.splitlines():
@@ -65,6 +66,7 @@ def thumb_instructions(code: bytes) -> int:
 
 @dataclass
 class Call:
+    """One emulated call: instructions executed (and the per-instruction hook's count)."""
     instructions: int
     per_instruction_hook: int | None  # the slow cross-check, when asked for
 
@@ -124,4 +126,5 @@ class Counter:
         return Call(self._count, self._single if cross_check else None)
 
     def read(self, name: str, size: int) -> bytes:
+        """``size`` bytes of the emulated memory at symbol ``name``."""
         return bytes(self.uc.mem_read(self.symbols[name], size))

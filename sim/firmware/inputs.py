@@ -36,6 +36,7 @@ class Inputs:
         return self.t[:, None], self.x, self.x_nbr, self.theta_hat
 
     def casadi_args(self) -> list[np.ndarray]:
+        """The inputs as CasADi's arguments (one column per input row)."""
         return [c.T for c in self.columns()]
 
     def rounded(self, real: str) -> Inputs:

@@ -128,6 +128,7 @@ def _count(program: Program, tools: Tools, emulated: Emulated, real: str,
 def measure_agent(scn: Scenario, gen: export.GeneratedSet, ctrl: AgentController,
                   library: Path, tools: Tools, recording: Recording | None,
                   directory: Path) -> AgentFirmware:
+    """Build, run, count, size and compare one agent in one precision."""
     real = gen.options.real
     fn = ctrl.function.name()
     generated = library.parent
@@ -166,6 +167,7 @@ def measure_agent(scn: Scenario, gen: export.GeneratedSet, ctrl: AgentController
 
 @dataclass(frozen=True)
 class ScenarioFirmware:
+    """Every agent of one scenario, measured in both precisions."""
     scenario: Scenario
     agents: tuple[AgentFirmware, ...]
     recording: str | None

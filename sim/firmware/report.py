@@ -61,6 +61,7 @@ def _version(cmd: list[str]) -> str:
 
 
 def agent_entry(a: AgentFirmware) -> dict:
+    """One agent's entry of firmware.json."""
     c = a.comparison
     return {
         "agent": a.agent, "function": a.function, "real": a.real,
@@ -86,6 +87,7 @@ def agent_entry(a: AgentFirmware) -> dict:
 
 
 def document(result: ScenarioFirmware, tools: Tools) -> dict:
+    """firmware.json: the target, the tools, and every agent's measurements."""
     return {
         "scenario": result.scenario.name, "generator": f"edgeform {__version__}",
         "passed": result.passed,
@@ -102,6 +104,7 @@ def document(result: ScenarioFirmware, tools: Tools) -> dict:
 
 
 def table(result: ScenarioFirmware) -> str:
+    """The per-agent table the command prints and firmware.md holds."""
     head = ["agent", "real", "nbrs", "flash B", "(agent)", "RAM B", "stack B static",
             "stack B measured", "instr/call min", "mean", "max", "us/call >=", "max diff u",
             "of bound", "__aeabi_d*", "passed"]
@@ -122,6 +125,7 @@ def table(result: ScenarioFirmware) -> str:
 
 
 def markdown(result: ScenarioFirmware, doc: dict) -> str:
+    """firmware.md: how it was measured and the table."""
     out = [f"# {result.scenario.name} on an Arm Cortex-M4F", "",
            f"{'PASSED' if result.passed else 'FAILED'}: every agent in float and double, "
            f"built with `{ARM_CFLAGS}`, run on {doc['target']['board']} and compared with the "

@@ -64,6 +64,7 @@ def find() -> Tools:
 
 
 def can_install() -> bool:
+    """Whether this process can install Debian packages (root with apt-get)."""
     return hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("apt-get") is not None
 
 

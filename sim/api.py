@@ -1,0 +1,145 @@
+"""The Python API: everything the command lines do, for notebooks and scripts.
+
+Every function validates like the command line: a bad value raises
+:class:`~codegen.errors.ScenarioError` (a ``ValueError`` naming the file or ``<api>``, the key
+and what is allowed), an infeasible start raises :class:`~sim.simulate.InfeasibleStart` unless
+``force=True``. Outputs go where the command lines put them by default (the project's
+``generated/``, ``results/``, ``build/`` when run from its checkout).
+
+Example (see ``examples/quickstart.py``)::
+
+    from sim import api
+
+    scn = api.load("scenarios/paper_tree_global.toml")
+    stiffer = scn.replace(gains=(3.0, 8.0))          # a validated copy
+    print(api.check(stiffer).text)                   # the design report
+    result = api.simulate(stiffer)                   # continuous time
+    sampled = api.simulate(stiffer, rate=200, real="float", noise=(0.01, 0.01))
+    print(sampled.passed, sampled.summary["min_normalized_margin"])
+    series = sampled.series()                        # t, x, u, errors, bounds, margins
+    search = api.find_rate(stiffer)                  # the smallest safe sample rate
+    api.save(sampled)                                # results/<name>/ with figures
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from codegen import export
+from codegen.cli import project_folder
+from codegen.design import DesignReport, design_report
+from codegen.export import ExportOptions, Written
+from codegen.scenario import Scenario, load, parse, with_deployment
+
+from .compare import Comparison
+from .harness import Harness, build
+from .rate import RateSearch
+from .simulate import InfeasibleStart, Result, Settings
+from .timeseries import TimeSeries
+
+__all__ = ["InfeasibleStart", "Result", "Scenario", "Settings", "TimeSeries", "check",
+           "compare", "from_dict", "find_rate", "generate", "harness", "load", "save",
+           "simulate"]
+
+
+def from_dict(data: dict[str, Any], name: str = "<api>") -> Scenario:
+    """A Scenario from a TOML-shaped dict (SPEC section 1), validated like a file; ``name``
+    stands in for the file name in errors."""
+    return parse(data, name)
+
+
+def check(scn: Scenario) -> DesignReport:
+    """The design report of ``python -m codegen --check``: constraint kinds, the initial
+    constraint, the gain condition and Lemma 1 (``.text``, ``.feasible``, ``.warnings``)."""
+    return design_report(scn)
+
+
+def generate(scn: Scenario, out: Path | None = None, *, real: str = "double",
+             alpha_dot: str = "taylor", prefix: str = "", controller: str = "edge") -> Written:
+    """Write the scenario's C into ``out/<name>/`` (default: the project's generated/), as
+    ``python -m codegen`` does; returns the folder and the files written."""
+    options = ExportOptions(alpha_dot, real, prefix, controller)
+    return export.write(export.generate(scn, options), out or project_folder("generated"))
+
+
+def harness(scn: Scenario, *, real: str = "double", controller: str = "edge",
+            build_root: Path | None = None, generated_root: Path | None = None) -> Harness:
+    """The compiled closed-loop library of the scenario's controllers (built once per
+    controller set, content-keyed): pass it to :func:`simulate` to run many initial states,
+    parameters or deployments without compiling again."""
+    return build(scn, generated_root or project_folder("generated"),
+                 build_root or project_folder("build"), ExportOptions(real=real,
+                                                                      controller=controller))
+
+
+def _deployed(scn: Scenario, continuous: bool, **deployment: Any) -> Scenario:
+    """scn with the deployment arguments applied as the command-line flags are."""
+    if deployment.get("noise") is not None:
+        deployment["noise"] = list(deployment["noise"])
+    return with_deployment(scn, deployment, continuous, api=True)
+
+
+def simulate(scn: Scenario, *, rate: float | None = None, real: str | None = None,
+             noise: tuple[float, ...] | None = None, delay: int | None = None,
+             u_max: float | None = None, seed: int | None = None, continuous: bool = False,
+             controller: str = "edge", force: bool = False,
+             settings: Settings | None = None, compiled: Harness | None = None) -> Result:
+    """One verified run (``python -m sim``): continuous time, or sampled when the scenario
+    has a [deployment] table or ``rate`` is given (the other deployment arguments override
+    the table, as the command-line flags do). Raises InfeasibleStart for an infeasible start
+    unless ``force``. The Result has ``passed``, ``outcome``, ``checks``, ``summary`` (the
+    report's keys) and ``series()`` (the time series)."""
+    scn = _deployed(scn, continuous, rate=rate, real=real, noise=noise, delay=delay,
+                    u_max=u_max, seed=seed)
+    settings = dataclasses.replace(settings or Settings(), force=force or (
+        settings is not None and settings.force))
+    from .simulate import run
+
+    if compiled is None:
+        compiled = harness(scn, real=scn.deployment.real if scn.deployment else "double",
+                           controller=controller)
+    return run(scn, settings, harness=compiled)
+
+
+def find_rate(scn: Scenario, *, real: str | None = None, noise: tuple[float, ...] | None = None,
+              delay: int | None = None, u_max: float | None = None, seed: int | None = None,
+              settings: Settings | None = None) -> RateSearch:
+    """The smallest sample rate in 10 Hz..100 kHz at which every check passes
+    (``python -m sim --find-rate``): ``.min_rate_hz``, ``.bracket``, ``.tried``."""
+    from .rate import find_rate as search
+
+    scn = _deployed(scn, False, rate=1.0, real=real, noise=noise, delay=delay, u_max=u_max,
+                    seed=seed)
+    assert scn.deployment is not None
+    settings = settings or Settings()
+    from .simulate import infeasible_message
+
+    if scn.initial_violations() and not settings.force:
+        raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
+    compiled = harness(scn, real=scn.deployment.real)
+    return search(scn, scn.deployment, settings, compiled)
+
+
+def compare(scn: Scenario, *, settings: Settings | None = None) -> Comparison:
+    """Both controllers on the scenario (``python -m sim --compare``); ``.as_dict()`` is
+    comparison.json."""
+    from .compare import compare as both
+    from .simulate import infeasible_message
+
+    settings = settings or Settings()
+    if scn.initial_violations() and not settings.force:
+        raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
+    real = scn.deployment.real if scn.deployment else "double"
+    return both(scn, settings, {c: harness(scn, real=real, controller=c)
+                                for c in ("edge", "consensus")})
+
+
+def save(result: Result, out: Path | None = None, figures: bool = True) -> Path:
+    """Write the run's report, time series and figures into ``out/<name>/`` (default: the
+    project's results/); returns the folder."""
+    from . import report
+
+    return report.write(result, out or project_folder("results"), figures=figures)
+
