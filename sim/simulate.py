@@ -13,11 +13,12 @@ result. All must hold for ``passed``:
 * ``convergence``: max |e~| at the end below ``convergence_fraction`` of the tightest final
   bound P(min(delta) beta_inf), plus, with measurement noise, the floor that noise sets (four
   standard deviations of a measured relative position, 4 sqrt(2) noise[0]);
-* ``boundedness``: states, u and theta_hat finite, and the states not growing: over the last
-  quarter of the run no velocity-or-higher state or theta_hat exceeds ``growth_factor`` times
-  the largest over the first three quarters. u is reported, not judged (with measurement
-  noise it follows the noise through a gain that grows as the funnel narrows); an absolute
-  limit on |x|, |u| and |theta_hat| applies only when one is given (``bound_limit``).
+* ``boundedness``: states, u and theta_hat finite, and the states not growing: the RMS of the
+  velocities (and higher orders) and theta_hat over the last quarter of the run is at most
+  ``growth_factor`` times their RMS over the first three quarters (an RMS, not a peak, so that
+  one noise-driven spike is not "growth"). u is reported, not judged (with measurement noise
+  it follows the noise through a gain that grows as the funnel narrows); an absolute limit on
+  |x|, |u| and |theta_hat| applies only when one is given (``bound_limit``).
 
 A run's ``outcome`` is ``passed``, ``failed`` (a funnel left, divergence, no convergence) or
 ``undecided`` (the integrator gave up: step budget, step-size collapse; nothing failed
@@ -259,14 +260,24 @@ def _bounds(scn: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _growth(values: list[np.ndarray], times: np.ndarray, duration: float) -> tuple[float, float]:
-    """(max over the first three quarters, max over the last quarter) of |values| (T, ...)."""
+    """(RMS over the first three quarters, RMS over the last quarter) of values (T, ...),
+    time-weighted (trapezoid weights on the points), all components pooled."""
+    squares = np.concatenate([v.reshape(len(times), -1) ** 2 for v in values if v.size],
+                             axis=1) if any(v.size for v in values) else np.zeros((len(times),
+                                                                                    1))
+    mean = squares.mean(axis=1)
+    weights = np.zeros(len(times))
+    if len(times) > 1:
+        dt = np.diff(times)
+        weights[:-1] += 0.5 * dt
+        weights[1:] += 0.5 * dt
     head = times < HEAD_FRACTION * duration
-    h = t = 0.0
-    for v in values:
-        a = np.abs(v.reshape(len(times), -1)) if v.size else np.zeros((len(times), 1))
-        h = max(h, float(np.max(a[head], initial=0.0)))
-        t = max(t, float(np.max(a[~head], initial=0.0)))
-    return h, t
+    out = []
+    for window in (head, ~head):
+        w = weights[window]
+        out.append(float(np.sqrt(np.sum(w * mean[window]) / np.sum(w))) if np.sum(w) > 0
+                   else 0.0)
+    return out[0], out[1]
 
 
 def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
@@ -288,7 +299,7 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
         "max_abs_u": float(np.max(np.abs(u))) if u.size else 0.0,
         "max_abs_x": float(np.max(np.abs(x))) if x.size else 0.0,
         "max_abs_theta_hat": float(np.max(np.abs(h.theta_hat(states)))) if scn.nu else 0.0,
-        "head_max": head, "tail_max": tail,
+        "head_rms": head, "tail_rms": tail,
         "rhs_evals": int(st.n_rhs), "steps": int(st.n_accepted),
         "rejected_steps": int(st.n_rejected), "barrier_rejections": int(st.n_rejected_barrier),
         "saturated_fraction": 0.0, "points": len(times),
@@ -345,7 +356,7 @@ def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) ->
         "t_end": float(s["t_end"]), "t_fail": float(s["t_end"]),
         "max_abs_u": float(s["max_abs_u"]), "max_abs_x": float(s["max_abs_x"]),
         "max_abs_theta_hat": float(s["max_abs_theta_hat"]),
-        "head_max": float(s["head_max"]), "tail_max": float(s["tail_max"]),
+        "head_rms": float(s["head_rms"]), "tail_rms": float(s["tail_rms"]),
         "rhs_evals": int(s["n_rhs"]), "steps": int(s["n_steps"] - s["n_rejected"]),
         "rejected_steps": int(s["n_rejected"]), "barrier_rejections": 0,
         "saturated_fraction": s["saturated"] / max(s["agent_samples"], 1),
@@ -450,13 +461,14 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                         f"tolerance {tol:.3g}"))
     peaks = (facts["max_abs_x"], facts["max_abs_u"], facts["max_abs_theta_hat"])
     finite = all(math.isfinite(v) for v in peaks) and facts["status"] != "nonfinite"
-    growing = facts["tail_max"] > settings.growth_factor * max(facts["head_max"], 1e-300)
+    growing = facts["tail_rms"] > settings.growth_factor * max(facts["head_rms"], 1e-300)
     limit_ok = settings.bound_limit is None or max(peaks) < settings.bound_limit
     limit = (f", limit {settings.bound_limit:g}" if settings.bound_limit is not None else "")
     checks.append(Check("boundedness", finite and not growing and limit_ok,
                         f"max |x| = {peaks[0]:.4g}, max |u| = {peaks[1]:.4g}, max |theta_hat| = "
-                        f"{peaks[2]:.4g}{limit}; last-quarter peak {facts['tail_max']:.3g} vs "
-                        f"{facts['head_max']:.3g} before"
+                        f"{peaks[2]:.4g}{limit}; RMS of velocities and up and theta_hat "
+                        f"{facts['tail_rms']:.3g} over the last quarter vs "
+                        f"{facts['head_rms']:.3g} before"
                         + (" (growing)" if growing else "")
                         + ("" if finite else " (non-finite)")))
     passed = all(c.passed for c in checks)

@@ -387,18 +387,16 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
     return 0;
 }
 
-static void ef_track(double v, double *max_all, double *head, double *tail, int in_head)
+/* the peak |v| so far, and v^2 into the head (t < 0.75 T) or tail window's sum */
+static void ef_track(double v, double *max_all, double *sums, long *counts, int in_head)
 {
     const double a = fabs(v);
     if (!(a <= *max_all)) {
         *max_all = a;
     }
-    if (in_head) {
-        if (!(a <= *head)) {
-            *head = a;
-        }
-    } else if (!(a <= *tail)) {
-        *tail = a;
+    if (sums != NULL) {
+        sums[in_head ? 0 : 1] += v * v;
+        counts[in_head ? 0 : 1] += 1;
     }
 }
 
@@ -428,7 +426,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
     double theta_hat[EF_MAX_THD];
-    double h_next = 0.0, t_stop = 0.0;
+    double h_next = 0.0, t_stop = 0.0, squares[2] = {0.0, 0.0};
+    long counts[2] = {0, 0};
     ef_context ctx;
     ef_options io;
     ef_checker chk;
@@ -569,13 +568,10 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             }
         }
         for (c = 0; c < nth; ++c) {
-            ef_track(theta_hat[c], &st->max_abs_theta_hat, &st->head_max, &st->tail_max,
-                     in_head);
+            ef_track(theta_hat[c], &st->max_abs_theta_hat, squares, counts, in_head);
         }
-        for (c = 0; c < nxs; ++c) {
-            double dummy = 0.0;
-            ef_track(x[c], &st->max_abs_x, c % nx >= d ? &st->head_max : &dummy,
-                     c % nx >= d ? &st->tail_max : &dummy, in_head);
+        for (c = 0; c < nxs; ++c) {  /* velocities and higher orders judge growth */
+            ef_track(x[c], &st->max_abs_x, c % nx >= d ? squares : NULL, counts, in_head);
         }
         if (!ef_finite(u, (long)N * d) || !ef_finite(theta_hat, nth)) {
             status = EF_RUN_NONFINITE;
@@ -664,6 +660,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             st->final_axis = aa + 1;
         }
     }
+    st->head_rms = counts[0] > 0 ? sqrt(squares[0] / (double)counts[0]) : 0.0;
+    st->tail_rms = counts[1] > 0 ? sqrt(squares[1] / (double)counts[1]) : 0.0;
     st->status = status;
     return status;
 }

@@ -121,7 +121,8 @@ typedef struct {
     double min_norm, min_norm_t; int min_norm_edge, min_norm_axis;   /* 1-based */
     double violation_t; int violation_edge, violation_axis;          /* NaN / 0: none */
     double max_abs_u, max_abs_x, max_abs_theta_hat;
-    double head_max, tail_max; /* max |x_{i,q>=2}|, |theta_hat| before / after 0.75 T */
+    double head_rms, tail_rms; /* RMS of x_{i,q>=2} and theta_hat at the samples before /
+                                  after 0.75 T */
     double final_max_abs_error; int final_edge, final_axis;
     double t_end;
     long n_rhs, n_steps, n_rejected, checked_points, recorded;
