@@ -814,13 +814,14 @@ def expected_parameters(raw: dict[str, Any]) -> dict[str, Any]:
         if v and isinstance(v[0], list):
             return v
         return [list(v)] * N
-    adaptation = raw["control"]["adaptation"]
+    adaptation = raw["control"].get("adaptation", [])
     initial = raw["initial"]
     return {
         "name": raw["name"], "agents": N, "order": n, "dim": d,
         "directed": raw["graph"]["directed"], "edges": edges, "offsets": offsets,
         "performance": per_edge, "gains": raw["control"]["gains"],
-        "adaptation": adaptation if isinstance(adaptation, list) else [adaptation] * nu,
+        "adaptation": ([] if nu == 0 else adaptation if isinstance(adaptation, list)
+                       else [adaptation] * nu),  # ignored without a regressor
         "regressor": model["regressor"],
         "regressor_parameters": ({"k1": model.get("k1", 10.0), "k2": model.get("k2", 100.0)}
                                  if friction else {}),
