@@ -145,11 +145,21 @@ def edge_errors_figure(series: TimeSeries) -> Figure:
             ax.set_ylabel(f"e~{k + 1},{_axis_name(a, d)}", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
+    left = series.summary.get("first_violation")
+    if left and left["edge"] - 1 in shown:  # mark where the run left a bound
+        ax = axes[shown.index(left["edge"] - 1), left["axis"] - 1]
+        k = int(np.searchsorted(t, left["t"]))
+        k = min(k, len(t) - 1)
+        ax.plot([t[k]], [series.errors[k, left["edge"] - 1, left["axis"] - 1]], "rx", ms=9,
+                mew=2, label="bound left")
+        ax.legend(fontsize=6, loc="upper right")
     for a in range(d):
         axes[-1, a].set_xlabel("t [s]")
     axes[0, -1].legend(fontsize=6, loc="upper right")
     more = f" (first {len(shown)} of {m} edges)" if m > len(shown) else ""
-    fig.suptitle(f"{scn.name}: edge errors and prescribed bounds{more}", fontsize=10)
+    stop = (f"; edge {left['edge']} axis {left['axis']} left its bound at t = {left['t']:.4g} s"
+            if left else "")
+    fig.suptitle(f"{scn.name}: edge errors and prescribed bounds{more}{stop}", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     return fig
 
