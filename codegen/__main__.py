@@ -14,7 +14,7 @@ from pathlib import Path
 
 from . import export
 from .atomic import GENERATED, check_output
-from .cli import Parser, print_errors, project_folder, run_main
+from .cli import Parser, duplicate_names, print_errors, project_folder, run_main
 from .derivatives import METHODS
 from .design import design_report
 from .errors import ScenarioError
@@ -58,12 +58,7 @@ def main(argv: list[str] | None = None) -> int:
             scenarios.append(load(f))
         except ScenarioError as exc:
             errors.append(exc)
-    names = [s.name for s in scenarios]
-    for scn in scenarios:
-        if names.count(scn.name) > 1 and scn is scenarios[names.index(scn.name)]:
-            errors.append(ScenarioError(scn.path, "name", f"{scn.name!r} is used by more than "
-                                                          "one of the given files; each names "
-                                                          "its own output folder"))
+    errors += duplicate_names(scenarios)
     if args.check:
         if errors:
             print_errors(errors)

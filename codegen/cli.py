@@ -16,6 +16,7 @@ from typing import NoReturn
 import numpy as np
 
 from .errors import ScenarioError
+from .scenario import Scenario
 
 PROJECT = Path(__file__).resolve().parent.parent
 
@@ -74,6 +75,16 @@ def integer(kind: str, minimum: int = 0) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{kind} must be >= {minimum}, got {text}")
         return value
     return convert
+
+
+def duplicate_names(scenarios: Sequence[Scenario]) -> list[ScenarioError]:
+    """One error per name that several of a batch's files use (each names its own output
+    folder, so the later would silently replace the earlier)."""
+    names = [s.name for s in scenarios]
+    return [ScenarioError(scn.path, "name", f"{scn.name!r} is used by more than one of the "
+                                            "given files; each names its own output folder")
+            for scn in scenarios
+            if names.count(scn.name) > 1 and scn is scenarios[names.index(scn.name)]]
 
 
 def print_errors(errors: Sequence[ScenarioError]) -> None:

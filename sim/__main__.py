@@ -16,7 +16,15 @@ from pathlib import Path
 
 from codegen import export
 from codegen.atomic import RESULTS, check_output, write_file
-from codegen.cli import Parser, integer, number, print_errors, project_folder, run_main
+from codegen.cli import (
+    Parser,
+    duplicate_names,
+    integer,
+    number,
+    print_errors,
+    project_folder,
+    run_main,
+)
 from codegen.errors import ScenarioError
 from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
 
@@ -135,12 +143,7 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
             scenarios.append(scn)
         except ScenarioError as exc:
             errors.append(exc)
-    names = [s.name for s in scenarios]
-    for scn in scenarios:
-        if names.count(scn.name) > 1 and scn is scenarios[names.index(scn.name)]:
-            errors.append(ScenarioError(scn.path, "name", f"{scn.name!r} is used by more than "
-                                                          "one of the given files; each names "
-                                                          "its own results folder"))
+    errors += duplicate_names(scenarios)
     folders = ["edge", "consensus"] if args.compare else [args.controller]
     for scn in scenarios:
         for controller in folders:
