@@ -645,7 +645,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         memcpy(rec_y + r * ny, x, (size_t)nxs * sizeof(double));
         memcpy(rec_y + r * ny + nxs, theta_hat, (size_t)nth * sizeof(double));
         memcpy(rec_u + r * N * d, u, (size_t)(N * d) * sizeof(double));
-        memcpy(rec_margin + r * N, am, (size_t)N * sizeof(double));
+        for (i = 0; i < N; ++i) {
+            rec_margin[r * N + i] = NAN; /* no control sample at the end point */
+        }
         r += 1;
     }
     st->recorded = r;

@@ -135,7 +135,8 @@ long edgeform_sampled_work_size(const ef_sampled_options *opt);
  * The sampled-data loop (SPEC section 1, [deployment]). y0 = [x(0) (N*n*d); theta_hat(0)
  * (N*nu)]; theta = true theta (N*nu). Records (every record_stride-th sample, plus the end):
  *   rec_t[r], rec_y[r * ny] (true x and theta_hat), rec_u[r * N*d] (u applied from rec_t[r]),
- *   rec_margin[r * N] (each agent's own margin from its measurements).
+ *   rec_margin[r * N] (each agent's own margin from its measurements; NaN at the end point,
+ *   which is no control sample).
  */
 int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const double *theta,
                      double *rec_t, double *rec_y, double *rec_u, double *rec_margin,

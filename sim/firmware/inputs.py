@@ -98,17 +98,21 @@ def recorded(times: np.ndarray, x: np.ndarray, theta_hat: np.ndarray, margins: n
 
     Takes ``even`` samples evenly spaced over the run, the ``lowest`` samples where this
     agent's margin is smallest, and the sample where the smallest margin of all agents
-    occurs (for a tree's root, whose margin is +inf, that is its only "min margin" row)."""
+    occurs (for a tree's root, whose margin is +inf, that is its only "min margin" row);
+    only samples where every agent's margin is > 0 (a run that left a funnel, at a rate too
+    low, ends past the bound: there the firmware has stopped, and its outputs mean nothing)."""
     times, x, theta_hat, margins = (np.asarray(a, dtype=float)
                                     for a in (times, x, theta_hat, margins))
-    T = len(times)
-    i = ctrl.agent - 1
-    picks = set(np.linspace(0, T - 1, min(even, T)).round().astype(int).tolist())
-    own = margins[:, i]
-    finite = np.flatnonzero(np.isfinite(own))
-    low = set(finite[np.argsort(own[finite], kind="stable")[:lowest]].tolist())
     with np.errstate(invalid="ignore"):
-        low.add(int(np.nanargmin(np.min(margins, axis=1))))
+        inside = np.flatnonzero(np.all(margins > 0, axis=1))
+    i = ctrl.agent - 1
+    picks = set(inside[np.linspace(0, len(inside) - 1, min(even, len(inside))).round()
+                       .astype(int)].tolist()) if len(inside) else set()
+    own = margins[inside, i]
+    finite = inside[np.isfinite(own)]
+    low = set(finite[np.argsort(margins[finite, i], kind="stable")[:lowest]].tolist())
+    if len(inside):
+        low.add(int(inside[np.argmin(np.min(margins[inside], axis=1))]))
     rows = np.array(sorted(picks | low), dtype=int)
     K, nx = len(rows), x.shape[2] * x.shape[3]
     nbr = [x[rows, j - 1].reshape(K, nx) for j in ctrl.neighbours]
