@@ -386,20 +386,33 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
     options = options or export.ExportOptions()
     folder, manifest, note = agent_sources(scn, options, generated_root, build_root,
                                            explicit_generated)
-    files = library_sources(scn, manifest, folder)
+    lib = compile_library(library_sources(scn, manifest, folder), link_order(manifest),
+                          Path(build_root) / options.folder(scn))
+    return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),
+                   lib, folder, note)
+
+
+def link_order(manifest: dict) -> list[str]:
+    """The C files of the closed-loop library (names in :func:`library_sources`), in the
+    order they are compiled and linked."""
+    return [a["source"] for a in manifest["agents"]] + [f"{PLANT}.c", "closed_loop.c",
+                                                        "loop.c", "dopri5.c"]
+
+
+def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:
+    """``root/lib-<SHA-256 of files>/libclosed_loop.so`` compiled from ``files`` (the C files
+    named in ``sources``, in that order), once per distinct source set; its path. A worker
+    of a campaign on another machine compiles the shipped files here too."""
     digest = hashlib.sha256()
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
-    lib_dir = Path(build_root) / options.folder(scn) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"
+    lib_dir = Path(root) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"
     lib = lib_dir / LIBRARY
     if not lib.exists():
         def fill(tmp: Path) -> None:
             for name, data in files.items():
                 (tmp / name).write_bytes(data)
-            sources = [tmp / a["source"] for a in manifest["agents"]]
-            build_shared_library([*sources, tmp / f"{PLANT}.c", tmp / "closed_loop.c",
-                                  tmp / "loop.c", tmp / "dopri5.c"], tmp / LIBRARY,
+            build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
                                  include_dirs=(tmp,))
         _publish(lib_dir, fill)
-    return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),
-                   lib, folder, note)
+    return lib

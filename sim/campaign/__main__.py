@@ -1,0 +1,200 @@
+"""python -m sim.campaign: a Monte-Carlo campaign of verified closed-loop runs on Dask.
+
+Each run draws a start (and theta) from (seed, run index), is checked against the initial
+constraint (an infeasible start is never simulated), runs on the compiled controllers and is
+verified like ``python -m sim``; every run is repeated at every point of the [deployment]
+grid. Exit codes: 0 every run passed; 3 the campaign completed and some run failed, was
+undecided or started infeasible; 2 bad input (nothing run, nothing written); 130 interrupted
+(finished batches are on disk: --resume runs the rest).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+from codegen import export
+from codegen.atomic import CAMPAIGN, check_output
+from codegen.cli import Parser, Terminated, integer, run_main
+
+from ..__main__ import project_folder, table
+from .spec import Campaign, load
+from .store import Store
+from .worker import Batch, Library
+
+# Runs per task. A task costs the scheduler about 3 ms of this machine's CPU (measured: 1000
+# empty tasks on a 2-worker LocalCluster, 2.8 ms each); a continuous paper_tree_global run
+# costs 8 ms, so 32 runs per task keep the engine's share near 1%, while a batch in flight
+# per worker stays small enough that an interrupt loses little and the last batches
+# balance. Small campaigns use smaller batches (at least 4 per worker and grid point).
+BATCH_SIZE = 32
+BATCHES_PER_WORKER = 4
+
+
+def parser() -> Parser:
+    p = Parser(prog="python -m sim.campaign", description=__doc__.split("\n\n")[0],
+               epilog="Exit codes: 0 every run passed; 3 some run failed, was undecided or "
+                      "infeasible; 2 bad input, nothing run; 130 interrupted (--resume "
+                      "continues). See SPEC section 8 and docs/campaigns.md.")
+    p.add_argument("file", type=Path, metavar="CAMPAIGN.toml")
+    p.add_argument("--runs", type=integer("--runs", 1), metavar="N",
+                   help="number of runs (default: the file's runs); run k keeps its draws")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=integer("--workers", 1), metavar="K",
+                       help="worker processes of the local cluster (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run on an existing Dask cluster (e.g. tcp://host:8786); its "
+                            "workers compile the shipped C into their own build cache "
+                            "($EDGEFORM_BUILD, else the temporary directory)")
+    p.add_argument("--batch-size", type=integer("--batch-size", 1), metavar="B",
+                   help=f"runs per task (default {BATCH_SIZE}, smaller for small campaigns "
+                        "so that every worker gets several)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted campaign in OUT/<name>/: run only the "
+                        "missing rows")
+    p.add_argument("--out", type=Path, default=None,
+                   help="parent folder; writes OUT/<name>/ (default: the project's results/)")
+    p.add_argument("--generated", type=Path, default=None,
+                   help="generated C to use when it is current (default: the project's "
+                        "generated/, else a fresh export)")
+    p.add_argument("--build", type=Path, default=None,
+                   help="cache of exported C and compiled libraries (default: the project's "
+                        "build/)")
+    return p
+
+
+def libraries(c: Campaign, generated: Path, build: Path, compile_here: bool
+              ) -> dict[str, Library]:
+    """One closed-loop library per precision in the grid, as sources (compiled into the
+    shared build cache first when the workers run on this machine)."""
+    from ..harness import agent_sources, compile_library, library_sources, link_order
+
+    out = {}
+    for real in sorted({p.real if p is not None else "double" for p in c.grid}):
+        options = export.ExportOptions(real=real)
+        folder, manifest, _note = agent_sources(c.scenario, options, generated, build)
+        files = library_sources(c.scenario, manifest, folder)
+        lib = Library(manifest["controller_sha256"], options, options.folder(c.scenario),
+                      files, tuple(link_order(manifest)))
+        if compile_here:
+            compile_library(files, list(lib.sources), build / lib.folder)
+        out[real] = lib
+    return out
+
+
+def batches(c: Campaign, missing: list[tuple[int, int]], size: int,
+            libs: dict[str, Library], build_root: str | None) -> Iterator[Batch]:
+    """The missing rows in order, in batches of at most ``size`` runs of one grid point."""
+    by_point: dict[int, list[int]] = {}
+    for g, k in missing:
+        by_point.setdefault(g, []).append(k)
+    for g, runs in by_point.items():
+        point = c.grid[g]
+        lib = libs[point.real if point is not None else "double"]
+        for start in range(0, len(runs), size):
+            yield Batch(c, g, tuple(runs[start:start + size]), lib, build_root)
+
+
+def batch_size(requested: int | None, missing: int, points: int, workers: int) -> int:
+    if requested is not None:
+        return requested
+    per_point = math.ceil(missing / max(points, 1))
+    return max(1, min(BATCH_SIZE, math.ceil(per_point / (BATCHES_PER_WORKER * workers))))
+
+
+def finish(store: Store) -> dict:
+    """The final files from every row on disk; the summary."""
+    from .figures import pngs
+    from .summary import final_files
+
+    rows = store.sorted_rows()
+    summary, files = final_files(store.campaign, rows)
+    files |= pngs(summary, rows)
+    store.write_final(files)
+    store.mark("complete")
+    return summary
+
+
+def print_summary(summary: dict, folder: Path) -> None:
+    rows = []
+    for p in summary["points"]:
+        o = p["outcomes"]
+        lo, hi = p["pass_rate_95"]
+        m = p["min_normalized_margin"]["min"]
+        rows.append([str(p["grid"]), p["label"], str(p["runs"]), str(o["passed"]),
+                     str(o["failed"]), str(o["undecided"]), str(o["infeasible"]),
+                     f"{p['pass_rate']:.3f} [{lo:.3f}, {hi:.3f}]",
+                     "-" if m is None else f"{m:.4g}"])
+    print(table(["grid", "setting", "runs", "passed", "failed", "undecided", "infeasible",
+                 "pass rate [95% CI]", "min normalized"], rows))
+    if summary["acceptance"]:
+        a = summary["acceptance"]
+        print(f"feasible_only: acceptance rate {a['rate']:.4g} ({a['accepted']} feasible "
+              f"starts in {a['draws']} draws)")
+    print(f"wrote {folder}/: runs.csv, summary.json, summary.md, figures, "
+          f"{len(summary['worst'])} worst/ scenario file(s)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    out = args.out or project_folder("results")
+    generated = args.generated or project_folder("generated")
+    build = args.build or project_folder("build")
+    c = load(args.file)
+    if args.runs is not None:
+        c = c.with_runs(args.runs)
+    check_output(out, c.name, CAMPAIGN)
+    resumed = Store.reopen(out, c) if args.resume else None
+    mode = ("continuous time" if not c.sampled else
+            f"{len(c.grid)} deployment grid point(s)")
+    print(f"campaign {c.name}: {c.runs} runs of {c.scenario.name}, {mode}", flush=True)
+
+    from .engine import Progress, cluster, execute
+
+    start = time.perf_counter()
+    libs = libraries(c, generated, build, compile_here=args.scheduler is None)
+    print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
+          flush=True)
+    store = resumed
+    try:
+        with cluster(args.workers, args.scheduler) as cl:
+            store = store or Store.create(out, c)
+            missing = store.missing()
+            size = batch_size(args.batch_size, len(missing), len(c.grid), cl.workers)
+            print(f"  {len(missing)} of {c.rows} rows to run on {cl.workers} worker(s) "
+                  f"({'local cluster' if cl.local else cl.address}), {size} runs per batch",
+                  flush=True)
+            progress = Progress(c.name, c.rows, len(store.rows),
+                                sum(bool(r["passed"]) for r in store.rows.values()),
+                                sys.stderr)
+
+            def done(rows: list[dict]) -> None:
+                store.append(rows)
+                progress.update(rows)
+
+            execute(cl, batches(c, missing, size, libs, str(build) if cl.local else None),
+                    done)
+            progress.close()
+    except (KeyboardInterrupt, Terminated) as exc:
+        if store is not None:
+            store.mark("interrupted")
+        if isinstance(exc, Terminated):
+            raise
+        end = "\n" if sys.stderr.isatty() else ""  # below the progress bar
+        if store is None:
+            print(f"{end}interrupted before the first run; nothing written", file=sys.stderr)
+        else:
+            print(f"{end}interrupted: {len(store.rows)} of {c.rows} rows are in "
+                  f"{store.folder / 'runs.csv'}; --resume runs the other "
+                  f"{c.rows - len(store.rows)}", file=sys.stderr)
+        return 130
+    summary = finish(store)
+    print_summary(summary, store.folder)
+    return summary["exit_code"]
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))

@@ -1,0 +1,182 @@
+"""The Dask side: a local cluster of single-threaded worker processes (or an existing
+scheduler), batches submitted as tasks with a bounded number in flight, results handed to
+the caller as each batch finishes.
+
+Faults: a worker process that dies takes its running and queued batches with it; the
+scheduler runs them again elsewhere (a batch that kills
+``distributed.scheduler.allowed-failures`` + 1 workers is reported as an error). Results are
+only ever written by the client, once per (grid point, run), so every run appears exactly
+once whatever happened to the workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from codegen.errors import ScenarioError
+
+from .worker import Batch, run_batch
+
+CONNECT_TIMEOUT_S = 20.0  # --scheduler: connecting to it
+WORKER_WAIT_S = 60.0  # --scheduler: waiting for its first worker
+IN_FLIGHT_PER_WORKER = 2  # batches submitted ahead per worker: one running, one queued
+QUIET = ("distributed", "dask", "tornado", "bokeh")
+
+
+@dataclass
+class Cluster:
+    """A connected client; ``local`` when this process started the workers (they share this
+    machine's build cache)."""
+
+    client: Any
+    workers: int
+    local: bool
+    address: str
+
+
+def _quiet() -> None:
+    """No Dask log lines on stderr below errors (the progress bar is the only output)."""
+    for name in QUIET:
+        logging.getLogger(name).setLevel(logging.ERROR)
+
+
+@contextmanager
+def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Cluster]:
+    """A local cluster of ``workers`` (default: one per core) single-threaded worker
+    processes, or a client of the scheduler at ``scheduler``; closed on exit."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    _quiet()
+    with dask.config.set({"distributed.logging.distributed": "error"}):
+        if scheduler is not None:
+            try:
+                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError) as exc:
+                raise ScenarioError("command line", "--scheduler",
+                                    f"cannot connect to {scheduler}: {exc}") from None
+            try:
+                try:
+                    client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+                except TimeoutError:
+                    raise ScenarioError("command line", "--scheduler",
+                                        f"no worker joined {scheduler} within "
+                                        f"{WORKER_WAIT_S:g} s") from None
+                count = len(client.scheduler_info(n_workers=-1)["workers"])
+                yield Cluster(client, count, False, scheduler)
+            finally:
+                client.close()
+            return
+        count = workers or os.cpu_count() or 1
+        # the workers ignore SIGINT (a terminal's Ctrl-C reaches the whole process group):
+        # only this process handles it, and it shuts them down
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            local = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,
+                                 silence_logs=logging.ERROR, dashboard_address=None)
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        try:
+            client = Client(local)
+            try:
+                yield Cluster(client, count, True, local.scheduler_address)
+            finally:
+                client.close()
+        finally:
+            local.close(timeout=10)
+
+
+def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], None],
+            in_flight: int | None = None) -> None:
+    """Run every batch on the cluster, at most ``in_flight`` submitted at a time (the tasks
+    carry their sources: the bound keeps the scheduler's memory small), calling ``done``
+    with each batch's rows in the order they finish."""
+    from distributed import as_completed
+
+    limit = in_flight or IN_FLIGHT_PER_WORKER * c.workers + 1
+    pending = iter(batches)
+    futures = as_completed()
+    submitted = 0
+    for batch in pending:
+        futures.add(c.client.submit(run_batch, batch, pure=False))
+        submitted += 1
+        if submitted >= limit:
+            break
+    try:
+        for future in futures:
+            rows = future.result()
+            future.release()
+            done(rows)
+            nxt = next(pending, None)
+            if nxt is not None:
+                futures.add(c.client.submit(run_batch, nxt, pure=False))
+    except BaseException:
+        futures.clear()
+        raise
+
+
+class Progress:
+    """Runs done, runs/s, pass rate so far and ETA on stderr: one line rewritten in place
+    on a terminal (at most 5 times a second), a plain line every ``plain_every_s`` seconds
+    otherwise."""
+
+    def __init__(self, name: str, total: int, done: int, passed: int, stream: Any,
+                 plain_every_s: float = 10.0) -> None:
+        self.name, self.total, self.done, self.passed = name, total, done, passed
+        self.start_done = done
+        self.stream = stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.every = 0.2 if self.tty else plain_every_s
+        self.started = self.last = time.perf_counter()
+        self.shown = done  # runs done when the last line was written
+
+    def update(self, rows: list[dict]) -> None:
+        self.done += len(rows)
+        self.passed += sum(bool(r["passed"]) for r in rows)
+        now = time.perf_counter()
+        if now - self.last >= self.every or self.done == self.total:
+            self.last = now
+            self._show(now)
+
+    def line(self, now: float | None = None) -> str:
+        elapsed = (now or time.perf_counter()) - self.started
+        fresh = self.done - self.start_done
+        rate = fresh / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        share = self.passed / self.done if self.done else float("nan")
+        width = 24
+        filled = int(width * self.done / max(self.total, 1))
+        bar = "#" * filled + "." * (width - filled)
+        return (f"{self.name} [{bar}] {self.done}/{self.total} runs  {rate:.1f} runs/s  "
+                f"pass {share:.1%}  ETA {_duration(eta)}")
+
+    def _show(self, now: float) -> None:
+        self.shown = self.done
+        if self.tty:
+            self.stream.write("\r\x1b[K" + self.line(now))
+        else:
+            self.stream.write(self.line(now) + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        """The final line (a terminal's bar ends with a newline)."""
+        if self.shown != self.done:
+            self._show(time.perf_counter())
+        if self.tty:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _duration(seconds: float) -> str:
+    if seconds != seconds or seconds == float("inf"):  # NaN: nothing measured yet
+        return "-"
+    s = int(round(seconds))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else (
+        f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s")

@@ -1,0 +1,210 @@
+"""The campaign's folder ``OUT/<name>/`` while it runs: append-only runs.csv plus a progress
+record, so an interrupted campaign loses at most the batches in flight and ``--resume`` runs
+only the rows that are missing.
+
+A fresh campaign replaces the folder (only if it holds nothing but campaign outputs,
+:data:`codegen.atomic.CAMPAIGN`) with one holding a copy of the campaign file, the header of
+runs.csv and progress.json. Every finished batch is appended to runs.csv in one write, then
+flushed to disk, and progress.json (replaced atomically) counts it. Finalizing rewrites
+runs.csv sorted by (grid point, run index), so the final files do not depend on which batch
+finished first.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from codegen.atomic import CAMPAIGN, check_output, replace_directory, write_file
+from codegen.errors import ScenarioError
+
+from .spec import Campaign
+
+RUNS = "runs.csv"
+PROGRESS = "progress.json"
+COPY = "campaign.toml"
+CHECKS_CONTINUOUS = ("integration", "bounds", "convergence", "boundedness")
+CHECKS_SAMPLED = ("integration", "bounds", "measured_margin", "convergence", "boundedness")
+OUTCOMES = ("passed", "failed", "undecided", "infeasible")
+_WHERE = ("t", "edge", "axis")
+
+
+def columns(c: Campaign) -> list[str]:
+    """runs.csv's header: the run's identity and draws, its deployment, its outcome and
+    checks, then SPEC section 4's numbers (wall_time_s last: the one column that differs
+    between two executions of the same campaign)."""
+    scn = c.scenario
+    cols = ["grid", "run", "seed", "attempts"]
+    for name, drawn, width in (("x0", c.positions, scn.dim), ("v0", c.velocities, scn.dim),
+                               ("theta", c.theta, scn.nu)):
+        if drawn is not None:
+            cols += [f"{name}_{i}_{a}" for i in range(1, scn.agents + 1)
+                     for a in range(1, width + 1)]
+    if c.sampled:
+        cols += ["rate", "real", *(f"noise_{q}" for q in range(1, scn.order + 1)), "delay",
+                 "u_max", "noise_seed"]
+    checks = CHECKS_SAMPLED if c.sampled else CHECKS_CONTINUOUS
+    cols += ["outcome", "passed", *(f"check_{n}" for n in checks), "initial_normalized_margin"]
+    for key in ("min_margin", "min_normalized_margin", "first_violation"):
+        cols += ([key] if key != "first_violation" else []) + [f"{key}_{w}" for w in _WHERE]
+    return cols + ["max_abs_u", "final_max_abs_error", "saturated_fraction",
+                   "integration_status", "steps", "rhs_evals", "wall_time_s"]
+
+
+def _kind(column: str) -> str:
+    if column in ("outcome", "real", "integration_status"):
+        return "str"
+    if column == "passed" or column.startswith("check_"):
+        return "bool"
+    if column in ("grid", "run", "seed", "attempts", "delay", "noise_seed", "steps",
+                  "rhs_evals") or column.endswith(("_edge", "_axis")):
+        return "int"
+    return "float"
+
+
+def cell(value: Any) -> str:
+    """One CSV cell: floats exactly (repr), booleans as true/false, None as empty."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def parse_cell(column: str, text: str) -> Any:
+    if text == "":
+        return None
+    kind = _kind(column)
+    if kind == "bool":
+        return text == "true"
+    if kind == "int":
+        return int(text)
+    if kind == "float":
+        return float(text)
+    return text
+
+
+def csv_text(cols: list[str], rows: list[dict[str, Any]], header: bool = False) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    if header:
+        writer.writerow(cols)
+    for row in rows:
+        unknown = set(row) - set(cols)
+        if unknown:  # a new check or number in sim.simulate needs its column here
+            raise RuntimeError(f"runs.csv has no column for {sorted(unknown)}")
+        writer.writerow([cell(row.get(k)) for k in cols])
+    return buf.getvalue()
+
+
+class Store:
+    """An open campaign folder: ``append`` finished rows, ``finish`` the final files."""
+
+    def __init__(self, folder: Path, campaign: Campaign, done: dict[tuple[int, int], dict]):
+        self.folder = folder
+        self.campaign = campaign
+        self.columns = columns(campaign)
+        self.rows = done  # (grid, run) -> row
+        self.started = time.time()
+
+    @property
+    def total(self) -> int:
+        return self.campaign.rows
+
+    def missing(self) -> list[tuple[int, int]]:
+        """The (grid point, run) pairs not on disk yet, in order."""
+        return [(g, k) for g in range(len(self.campaign.grid))
+                for k in range(self.campaign.runs) if (g, k) not in self.rows]
+
+    @classmethod
+    def create(cls, out: Path, c: Campaign) -> Store:
+        """A fresh folder (replacing a previous campaign's outputs, nothing else)."""
+        with replace_directory(out, c.name, CAMPAIGN) as tmp:
+            (tmp / COPY).write_bytes(Path(c.path).read_bytes())
+            (tmp / RUNS).write_text(csv_text(columns(c), [], header=True))
+            store = cls(Path(out) / c.name, c, {})
+            (tmp / PROGRESS).write_text(store._progress("running"))
+        return store
+
+    @classmethod
+    def reopen(cls, out: Path, c: Campaign) -> Store:
+        """The folder of an interrupted run of the same campaign, with its finished rows."""
+        folder = check_output(out, c.name, CAMPAIGN)
+        progress = folder / PROGRESS
+        try:
+            record = json.loads(progress.read_text(encoding="utf-8"))
+            text = (folder / RUNS).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            why = getattr(exc, "strerror", None) or str(exc)
+            raise ScenarioError(str(folder), "--resume", f"no campaign to resume here ({why}); "
+                                                         "run without --resume") from None
+        if not isinstance(record, dict) or record.get("fingerprint") != c.fingerprint:
+            raise ScenarioError(str(progress), "--resume",
+                                "holds a campaign with other settings (campaign file or "
+                                "scenario changed); run without --resume to start over")
+        if not text.endswith("\n"):  # a batch cut short by a hard kill: drop its part line
+            text = text[: text.rfind("\n") + 1]
+            write_file(folder / RUNS, text.encode())
+        reader = csv.reader(io.StringIO(text))
+        header = next(reader, None)
+        cols = columns(c)
+        if header != cols:
+            raise ScenarioError(str(folder / RUNS), "--resume",
+                                "its columns differ from this campaign's; run without "
+                                "--resume to start over")
+        done: dict[tuple[int, int], dict] = {}
+        for line in reader:
+            row = {k: parse_cell(k, v) for k, v in zip(cols, line, strict=True)}
+            done.setdefault((row["grid"], row["run"]), row)
+        store = cls(folder, c, {key: r for key, r in done.items()
+                                if key[1] < c.runs and key[0] < len(c.grid)})
+        store.started = time.time() - float(record.get("elapsed_s", 0.0))
+        return store
+
+    def append(self, rows: list[dict[str, Any]]) -> None:
+        """One finished batch: appended to runs.csv (one write, flushed to disk), then
+        counted in progress.json."""
+        fresh = [r for r in rows if (r["grid"], r["run"]) not in self.rows]
+        if not fresh:
+            return
+        with open(self.folder / RUNS, "a", encoding="utf-8") as fh:
+            fh.write(csv_text(self.columns, fresh))
+            fh.flush()
+            os.fsync(fh.fileno())
+        for r in fresh:
+            self.rows[(r["grid"], r["run"])] = r
+        self.mark("running")
+
+    def mark(self, state: str, extra: dict[str, Any] | None = None) -> None:
+        write_file(self.folder / PROGRESS, self._progress(state, extra).encode())
+
+    def _progress(self, state: str, extra: dict[str, Any] | None = None) -> str:
+        c = self.campaign
+        record = {"campaign": c.name, "file": c.path, "fingerprint": c.fingerprint,
+                  "state": state, "runs": c.runs, "grid_points": len(c.grid),
+                  "rows_total": self.total, "rows_done": len(self.rows),
+                  "elapsed_s": round(time.time() - self.started, 3)} | (extra or {})
+        return json.dumps(record, indent=2) + "\n"
+
+    def sorted_rows(self) -> list[dict[str, Any]]:
+        return [self.rows[key] for key in sorted(self.rows)]
+
+    def write_final(self, files: dict[str, bytes]) -> None:
+        """runs.csv sorted by (grid point, run), then the summary, figures and worst/ files
+        (every name relative to the folder; worst/ is emptied of older scenario files)."""
+        write_file(self.folder / RUNS, csv_text(self.columns, self.sorted_rows(),
+                                                header=True).encode())
+        worst = self.folder / "worst"
+        worst.mkdir(exist_ok=True)
+        for old in worst.glob("*.toml"):
+            if f"worst/{old.name}" not in files:
+                old.unlink()
+        for name, data in files.items():
+            write_file(self.folder / name, data)
