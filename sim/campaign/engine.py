@@ -28,6 +28,12 @@ CONNECT_TIMEOUT_S = 20.0  # --scheduler: connecting to it
 WORKER_WAIT_S = 60.0  # --scheduler: waiting for its first worker
 IN_FLIGHT_PER_WORKER = 2  # batches submitted ahead per worker: one running, one queued
 QUIET = ("distributed", "dask", "tornado", "bokeh")
+# Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers (to hand memory back to the
+# system); that also fixes glibc's mmap threshold, so the arrays every run allocates and frees
+# are mapped and faulted in afresh each time: measured 28% slower runs (paper_tree_global,
+# continuous). The local cluster's workers keep malloc's default.
+CONFIG = {"distributed.logging.distributed": "error",
+          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
 @dataclass
@@ -55,7 +61,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     from distributed import Client, LocalCluster
 
     _quiet()
-    with dask.config.set({"distributed.logging.distributed": "error"}):
+    with dask.config.set(CONFIG):
         if scheduler is not None:
             try:
                 client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
