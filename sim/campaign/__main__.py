@@ -21,6 +21,7 @@ from codegen.atomic import CAMPAIGN, check_output
 from codegen.cli import Parser, Terminated, integer, run_main
 
 from ..__main__ import project_folder, table
+from ..simulate import Settings
 from .spec import Campaign, load
 from .store import Store
 from .worker import Batch, Library
@@ -55,6 +56,9 @@ def parser() -> Parser:
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted campaign in OUT/<name>/: run only the "
                         "missing rows")
+    p.add_argument("--max-steps", type=integer("--max-steps", 1), default=Settings.max_steps,
+                   help="integrator step attempts before a run is given up as undecided "
+                        f"(default {Settings.max_steps}, as python -m sim)")
     p.add_argument("--out", type=Path, default=None,
                    help="parent folder; writes OUT/<name>/ (default: the project's results/)")
     p.add_argument("--generated", type=Path, default=None,
@@ -86,7 +90,8 @@ def libraries(c: Campaign, generated: Path, build: Path, compile_here: bool
 
 
 def batches(c: Campaign, missing: list[tuple[int, int]], size: int,
-            libs: dict[str, Library], build_root: str | None) -> Iterator[Batch]:
+            libs: dict[str, Library], build_root: str | None, settings: Settings
+            ) -> Iterator[Batch]:
     """The missing rows in order, in batches of at most ``size`` runs of one grid point."""
     by_point: dict[int, list[int]] = {}
     for g, k in missing:
@@ -95,7 +100,7 @@ def batches(c: Campaign, missing: list[tuple[int, int]], size: int,
         point = c.grid[g]
         lib = libs[point.real if point is not None else "double"]
         for start in range(0, len(runs), size):
-            yield Batch(c, g, tuple(runs[start:start + size]), lib, build_root)
+            yield Batch(c, g, tuple(runs[start:start + size]), lib, build_root, settings)
 
 
 def batch_size(requested: int | None, missing: int, points: int, workers: int) -> int:
@@ -111,7 +116,7 @@ def finish(store: Store) -> dict:
     from .summary import final_files
 
     rows = store.sorted_rows()
-    summary, files = final_files(store.campaign, rows)
+    summary, files = final_files(store.campaign, rows, store.settings)
     files |= pngs(summary, rows)
     store.write_final(files)
     store.mark("complete")
@@ -146,8 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     c = load(args.file)
     if args.runs is not None:
         c = c.with_runs(args.runs)
+    settings = Settings(max_steps=args.max_steps)
     check_output(out, c.name, CAMPAIGN)
-    resumed = Store.reopen(out, c) if args.resume else None
+    resumed = Store.reopen(out, c, settings) if args.resume else None
     mode = ("continuous time" if not c.sampled else
             f"{len(c.grid)} deployment grid point(s)")
     print(f"campaign {c.name}: {c.runs} runs of {c.scenario.name}, {mode}", flush=True)
@@ -161,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     store = resumed
     try:
         with cluster(args.workers, args.scheduler) as cl:
-            store = store or Store.create(out, c)
+            store = store or Store.create(out, c, settings)
             missing = store.missing()
             size = batch_size(args.batch_size, len(missing), len(c.grid), cl.workers)
             print(f"  {len(missing)} of {c.rows} rows to run on {cl.workers} worker(s) "
@@ -175,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
                 store.append(rows)
                 progress.update(rows)
 
-            execute(cl, batches(c, missing, size, libs, str(build) if cl.local else None),
-                    done)
+            execute(cl, batches(c, missing, size, libs, str(build) if cl.local else None,
+                                settings), done)
             progress.close()
     except (KeyboardInterrupt, Terminated) as exc:
         if store is not None:

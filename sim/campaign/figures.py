@@ -85,7 +85,8 @@ def pass_rate_figure(summary: dict[str, Any]) -> Figure | None:
         y = np.array([p["pass_rate"] for p in ps], dtype=float)
         lo = np.array([p["pass_rate_95"][0] for p in ps])
         hi = np.array([p["pass_rate_95"][1] for p in ps])
-        ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3, label=label)
+        ax.errorbar(x, y, yerr=[np.maximum(y - lo, 0), np.maximum(hi - y, 0)], marker="o",
+                    capsize=3, label=label)
     ax.set_xscale("log")
     ax.set_ylim(-0.03, 1.03)
     ax.set_xlabel("sample rate [Hz]")

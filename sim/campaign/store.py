@@ -13,6 +13,8 @@ finished first.
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -23,6 +25,7 @@ from typing import Any
 from codegen.atomic import CAMPAIGN, check_output, replace_directory, write_file
 from codegen.errors import ScenarioError
 
+from ..simulate import Settings
 from .spec import Campaign
 
 RUNS = "runs.csv"
@@ -107,12 +110,22 @@ def csv_text(cols: list[str], rows: list[dict[str, Any]], header: bool = False) 
 class Store:
     """An open campaign folder: ``append`` finished rows, ``finish`` the final files."""
 
-    def __init__(self, folder: Path, campaign: Campaign, done: dict[tuple[int, int], dict]):
+    def __init__(self, folder: Path, campaign: Campaign, settings: Settings,
+                 done: dict[tuple[int, int], dict]):
         self.folder = folder
         self.campaign = campaign
+        self.settings = settings
         self.columns = columns(campaign)
         self.rows = done  # (grid, run) -> row
         self.started = time.time()
+
+    @property
+    def fingerprint(self) -> str:
+        """The campaign's fingerprint and the verification settings: what a resumed folder
+        must have been written with."""
+        text = json.dumps([self.campaign.fingerprint, dataclasses.asdict(self.settings)],
+                          sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()
 
     @property
     def total(self) -> int:
@@ -124,17 +137,17 @@ class Store:
                 for k in range(self.campaign.runs) if (g, k) not in self.rows]
 
     @classmethod
-    def create(cls, out: Path, c: Campaign) -> Store:
+    def create(cls, out: Path, c: Campaign, settings: Settings) -> Store:
         """A fresh folder (replacing a previous campaign's outputs, nothing else)."""
         with replace_directory(out, c.name, CAMPAIGN) as tmp:
             (tmp / COPY).write_bytes(Path(c.path).read_bytes())
             (tmp / RUNS).write_text(csv_text(columns(c), [], header=True))
-            store = cls(Path(out) / c.name, c, {})
+            store = cls(Path(out) / c.name, c, settings, {})
             (tmp / PROGRESS).write_text(store._progress("running"))
         return store
 
     @classmethod
-    def reopen(cls, out: Path, c: Campaign) -> Store:
+    def reopen(cls, out: Path, c: Campaign, settings: Settings) -> Store:
         """The folder of an interrupted run of the same campaign, with its finished rows."""
         folder = check_output(out, c.name, CAMPAIGN)
         progress = folder / PROGRESS
@@ -145,10 +158,12 @@ class Store:
             why = getattr(exc, "strerror", None) or str(exc)
             raise ScenarioError(str(folder), "--resume", f"no campaign to resume here ({why}); "
                                                          "run without --resume") from None
-        if not isinstance(record, dict) or record.get("fingerprint") != c.fingerprint:
+        store = cls(folder, c, settings, {})
+        if not isinstance(record, dict) or record.get("fingerprint") != store.fingerprint:
             raise ScenarioError(str(progress), "--resume",
-                                "holds a campaign with other settings (campaign file or "
-                                "scenario changed); run without --resume to start over")
+                                "holds a campaign with other settings (the campaign file, its "
+                                "scenario or --max-steps changed); run without --resume to "
+                                "start over")
         if not text.endswith("\n"):  # a batch cut short by a hard kill: drop its part line
             text = text[: text.rfind("\n") + 1]
             write_file(folder / RUNS, text.encode())
@@ -163,8 +178,8 @@ class Store:
         for line in reader:
             row = {k: parse_cell(k, v) for k, v in zip(cols, line, strict=True)}
             done.setdefault((row["grid"], row["run"]), row)
-        store = cls(folder, c, {key: r for key, r in done.items()
-                                if key[1] < c.runs and key[0] < len(c.grid)})
+        store.rows = {key: r for key, r in done.items()
+                      if key[1] < c.runs and key[0] < len(c.grid)}
         store.started = time.time() - float(record.get("elapsed_s", 0.0))
         return store
 
@@ -187,7 +202,7 @@ class Store:
 
     def _progress(self, state: str, extra: dict[str, Any] | None = None) -> str:
         c = self.campaign
-        record = {"campaign": c.name, "file": c.path, "fingerprint": c.fingerprint,
+        record = {"campaign": c.name, "file": c.path, "fingerprint": self.fingerprint,
                   "state": state, "runs": c.runs, "grid_points": len(c.grid),
                   "rows_total": self.total, "rows_done": len(self.rows),
                   "elapsed_s": round(time.time() - self.started, 3)} | (extra or {})

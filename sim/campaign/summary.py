@@ -23,6 +23,7 @@ import numpy as np
 
 from codegen.scenario import MAX_NAME, Deployment, Scenario
 
+from ..simulate import Settings
 from ..timeseries import json_safe
 from .draw import draw, run_scenario
 from .spec import Campaign
@@ -40,7 +41,9 @@ def wilson(passed: int, n: int, z: float = Z95) -> tuple[float, float]:
     p = passed / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+    lo = 0.0 if passed == 0 else max(0.0, centre - half)  # exact ends, not rounding noise
+    hi = 1.0 if passed == n else min(1.0, centre + half)
+    return lo, hi
 
 
 def point_label(point: Deployment | None) -> str:
@@ -88,7 +91,7 @@ def worst_scenario(c: Campaign, row: dict[str, Any]) -> Scenario:
     return dataclasses.replace(scn, name=worst_name(c, row), description=text)
 
 
-def summarize(c: Campaign, rows: list[dict[str, Any]]) -> dict[str, Any]:
+def summarize(c: Campaign, rows: list[dict[str, Any]], settings: Settings) -> dict[str, Any]:
     """summary.json's content (rows sorted by grid point and run)."""
     points = []
     for g, point in enumerate(c.grid):
@@ -136,6 +139,8 @@ def summarize(c: Campaign, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "draws": {"positions": dataclasses.asdict(c.positions) if c.positions else None,
                   "velocities": dataclasses.asdict(c.velocities) if c.velocities else None,
                   "theta": dataclasses.asdict(c.theta) if c.theta else None},
+        "settings": {"rtol": settings.rtol, "atol": settings.atol,
+                     "max_steps": settings.max_steps},
         "acceptance": acceptance, "outcomes": counts,
         "pass_rate": counts["passed"] / len(rows) if rows else None,
         "pass_rate_95": list(wilson(counts["passed"], len(rows))),
@@ -183,7 +188,9 @@ def markdown(s: dict[str, Any]) -> str:
                   + ", ".join(f"{k} {sum(p['checks_failed'].get(k, 0) for p in s['points'])}"
                               for k in failed) + "."]
     if s["worst"]:
-        lines += ["", "## Worst runs", "", "`python -m sim <file>` reproduces each.", "",
+        flags = ("" if s["settings"]["max_steps"] == Settings.max_steps
+                 else f" --max-steps {s['settings']['max_steps']}")
+        lines += ["", "## Worst runs", "", f"`python -m sim <file>{flags}` reproduces each.", "",
                   "| grid | run | outcome | min normalized margin | min margin | failed checks "
                   "| file |", "| ---: | ---: | --- | ---: | ---: | --- | --- |"]
         for w in s["worst"]:
@@ -193,10 +200,10 @@ def markdown(s: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def final_files(c: Campaign, rows: list[dict[str, Any]]) -> tuple[dict[str, Any],
-                                                                   dict[str, bytes]]:
+def final_files(c: Campaign, rows: list[dict[str, Any]], settings: Settings
+                ) -> tuple[dict[str, Any], dict[str, bytes]]:
     """(summary, {relative name: bytes}) of summary.json, summary.md and worst/."""
-    s = summarize(c, rows)
+    s = summarize(c, rows, settings)
     files = {"summary.json": (json.dumps(json_safe(s), indent=2, allow_nan=False)
                               + "\n").encode(),
              "summary.md": markdown(s).encode()}
