@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import alpha_dot, report, simulation
+from . import alpha_dot, campaign, report, simulation
 from .common import OUT, elapsed, load_text, machine, progress
 
 
@@ -21,7 +21,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2", help="which tables: 1, 2 or 1,2 (default)")
+    p.add_argument("--sections", default="1,2,3",
+                   help="which tables: any of 1, 2, 3 (campaigns), comma-separated (default "
+                        "1,2,3)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")
@@ -84,6 +86,13 @@ def main(argv: list[str] | None = None) -> int:
         results["table2"] = simulation.as_dict(paper, rings)
         tables += report.table2(paper, rings)
         targets += report.targets2(paper)
+
+    if "3" in sections:
+        progress("table 3: campaign throughput, plain loop vs the Dask engine")
+        rows3, big = campaign.run(OUT, quick=args.quick)
+        results["table3"] = campaign.as_dict(rows3, big)
+        tables += campaign.tables(rows3, big)
+        targets += campaign.targets(rows3, big)
 
     end_load = load_text()
     results["load_end"] = end_load
