@@ -110,8 +110,9 @@ def batch_size(requested: int | None, missing: int, points: int, workers: int) -
     return max(1, min(BATCH_SIZE, math.ceil(per_point / (BATCHES_PER_WORKER * workers))))
 
 
-def finish(store: Store) -> dict:
-    """The final files from every row on disk; the summary."""
+def finish(store: Store, timing: dict) -> dict:
+    """The final files from every row on disk (``timing`` goes to progress.json only: the
+    final files do not depend on it); the summary."""
     from .figures import pngs
     from .summary import final_files
 
@@ -119,7 +120,7 @@ def finish(store: Store) -> dict:
     summary, files = final_files(store.campaign, rows, store.settings)
     files |= pngs(summary, rows)
     store.write_final(files)
-    store.mark("complete")
+    store.mark("complete", timing)
     return summary
 
 
@@ -154,11 +155,16 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(max_steps=args.max_steps)
     check_output(out, c.name, CAMPAIGN)
     resumed = Store.reopen(out, c, settings) if args.resume else None
+    if resumed is None:
+        previous = Store.state(Path(out) / c.name)
+        if previous not in (None, "complete"):
+            print(f"note: {Path(out) / c.name} holds an {previous} campaign; starting over "
+                  "(--resume would continue it)", flush=True)
     mode = ("continuous time" if not c.sampled else
             f"{len(c.grid)} deployment grid point(s)")
     print(f"campaign {c.name}: {c.runs} runs of {c.scenario.name}, {mode}", flush=True)
 
-    from .engine import Progress, cluster, execute
+    from .engine import CampaignError, Progress, cluster, execute
 
     start = time.perf_counter()
     libs = libraries(c, generated, build, compile_here=args.scheduler is None)
@@ -181,9 +187,19 @@ def main(argv: list[str] | None = None) -> int:
                 store.append(rows)
                 progress.update(rows)
 
+            started = time.perf_counter()
             execute(cl, batches(c, missing, size, libs, str(build) if cl.local else None,
                                 settings), done)
             progress.close()
+            seconds = time.perf_counter() - started
+            timing = {"workers": cl.workers, "batch_size": size, "rows_run": len(missing),
+                      "run_s": round(seconds, 3),
+                      "rows_per_s": round(len(missing) / seconds, 3) if seconds else None}
+    except CampaignError as exc:
+        store.mark("failed")
+        print(f"error: {exc}; {len(store.rows)} of {c.rows} rows are in "
+              f"{store.folder / 'runs.csv'} (--resume runs the others)", file=sys.stderr)
+        return 1
     except (KeyboardInterrupt, Terminated) as exc:
         if store is not None:
             store.mark("interrupted")
@@ -197,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{store.folder / 'runs.csv'}; --resume runs the other "
                   f"{c.rows - len(store.rows)}", file=sys.stderr)
         return 130
-    summary = finish(store)
+    summary = finish(store, timing)
     print_summary(summary, store.folder)
     return summary["exit_code"]
 

@@ -36,6 +36,10 @@ CONFIG = {"distributed.logging.distributed": "error",
           "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
+class CampaignError(RuntimeError):
+    """The cluster could not run a batch: every worker it was given to died."""
+
+
 @dataclass
 class Cluster:
     """A connected client; ``local`` when this process started the workers (they share this
@@ -104,7 +108,7 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
     """Run every batch on the cluster, at most ``in_flight`` submitted at a time (the tasks
     carry their sources: the bound keeps the scheduler's memory small), calling ``done``
     with each batch's rows in the order they finish."""
-    from distributed import as_completed
+    from distributed import KilledWorker, as_completed
 
     limit = in_flight or IN_FLIGHT_PER_WORKER * c.workers + 1
     pending = iter(batches)
@@ -117,7 +121,11 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
             break
     try:
         for future in futures:
-            rows = future.result()
+            try:
+                rows = future.result()
+            except KilledWorker as exc:
+                raise CampaignError(f"{exc} (out of memory, or a crash in the compiled "
+                                    "closed loop for some start)") from None
             future.release()
             done(rows)
             nxt = next(pending, None)

@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 MAX_PANELS = 12  # grid points drawn as panels (the rest are in summary.md)
 COLOURS = {"passed": "tab:green", "failed": "tab:red", "undecided": "tab:orange"}
@@ -36,29 +37,41 @@ def _simulated(rows: list[dict[str, Any]], g: int) -> list[dict[str, Any]]:
     return [r for r in rows if r["grid"] == g and r["outcome"] != "infeasible"]
 
 
+def _bins(values: list[float], count: int = 40) -> np.ndarray:
+    """Bin edges over the values' own range (a narrow band still shows its shape)."""
+    lo, hi = (min(values), max(values)) if values else (0.0, 0.5)
+    pad = max(hi - lo, 1e-3 * max(abs(hi), 1e-12)) * 0.05
+    return np.linspace(lo - pad, hi + pad, count + 1)
+
+
 def margin_histogram_figure(summary: dict[str, Any], rows: list[dict[str, Any]]) -> Figure:
     """Per grid point: how close the runs came to a bound (0 on a bound, 0.5 in the
-    middle), stacked by outcome."""
+    middle), stacked by outcome; each panel over its own range (a run that left a bound is
+    drawn at its most negative finite value)."""
     fig, axes = _panels(len(summary["points"]))
-    finite = [r["min_normalized_margin"] for r in rows
-              if r.get("min_normalized_margin") is not None
-              and math.isfinite(r["min_normalized_margin"])]
-    low = min([0.0, *finite])
-    edges = np.linspace(low, max([0.5, *finite]), 41)
     for ax, p in zip(axes, summary["points"], strict=False):
         mine = _simulated(rows, p["grid"])
+        finite = [r["min_normalized_margin"] for r in mine
+                  if r.get("min_normalized_margin") is not None
+                  and math.isfinite(r["min_normalized_margin"])]
+        floor = min(finite, default=0.0)
         data, labels, colours = [], [], []
         for outcome, colour in COLOURS.items():
-            v = [max(r["min_normalized_margin"], low) if r.get("min_normalized_margin")
-                 is not None else low for r in mine if r["outcome"] == outcome]
+            v = [r["min_normalized_margin"] if r.get("min_normalized_margin") is not None
+                 and math.isfinite(r["min_normalized_margin"]) else floor
+                 for r in mine if r["outcome"] == outcome]
             if v:
                 data.append(v)
                 labels.append(f"{outcome} ({len(v)})")
                 colours.append(colour)
         if data:
-            ax.hist(data, bins=edges, stacked=True, color=colours, label=labels)
+            ax.hist(data, bins=_bins([v for d in data for v in d]), stacked=True,
+                    color=colours, label=labels)
             ax.legend(fontsize=7)
-        ax.axvline(0.0, color="k", lw=0.8)
+        ax.xaxis.set_major_locator(MaxNLocator(4))
+        lo, hi = ax.get_xlim()
+        if lo <= 0.0 <= hi:
+            ax.axvline(0.0, color="k", lw=0.8)
         ax.set_title(f"{p['grid']}: {p['label']}", fontsize=8)
         ax.set_xlabel("min normalized margin")
         ax.set_ylabel("runs")

@@ -183,6 +183,15 @@ class Store:
         store.started = time.time() - float(record.get("elapsed_s", 0.0))
         return store
 
+    @staticmethod
+    def state(folder: Path) -> str | None:
+        """The state a campaign folder's progress record gives, if any."""
+        try:
+            record = json.loads((folder / PROGRESS).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError):
+            return None
+        return record.get("state") if isinstance(record, dict) else None
+
     def append(self, rows: list[dict[str, Any]]) -> None:
         """One finished batch: appended to runs.csv (one write, flushed to disk), then
         counted in progress.json."""

@@ -65,6 +65,8 @@ def default_build_root() -> Path:
 def harness(lib: Library, scn: Scenario, build_root: str | None) -> Harness:
     """The loaded closed-loop library of ``lib`` (compiled here if this cache lacks it)."""
     root = Path(build_root) if build_root is not None else default_build_root()
+    if any(Path(name).name != name or name.startswith(".") for name in lib.files):
+        raise ValueError("a library source must be a plain file name")  # stays in the cache
     path = compile_library(lib.files, list(lib.sources), root / lib.folder)
     if path not in _LOADED:
         _LOADED[path] = Harness(scn, lib.options, lib.key, ctypes.CDLL(str(path.resolve())),
