@@ -15,6 +15,7 @@ import logging
 import os
 import signal
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -52,9 +53,11 @@ class Cluster:
 
 
 def _quiet() -> None:
-    """No Dask log lines on stderr below errors (the progress bar is the only output)."""
+    """No Dask log lines below errors and no Dask warnings on stderr (the progress bar is
+    the only output)."""
     for name in QUIET:
         logging.getLogger(name).setLevel(logging.ERROR)
+        warnings.filterwarnings("ignore", module=rf"{name}(\.|$)")
 
 
 @contextmanager
@@ -89,8 +92,11 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
         # only this process handles it, and it shuts them down
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
+            # no dashboard; the scheduler's health routes on a free loopback port (its
+            # default, 8787, is another campaign's when two run at once)
             local = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,
-                                 silence_logs=logging.ERROR, dashboard_address=None)
+                                 silence_logs=logging.ERROR, dashboard_address=None,
+                                 scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         finally:
             signal.signal(signal.SIGINT, previous)
         try:
