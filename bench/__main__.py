@@ -21,9 +21,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2,3",
-                   help="which tables: any of 1, 2, 3 (campaigns), comma-separated (default "
-                        "1,2,3)")
+    p.add_argument("--sections", default="1,2,4",
+                   help="which tables: any of 1, 2, 4 (campaigns), comma-separated (default "
+                        "1,2,4)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")
@@ -87,12 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         tables += report.table2(paper, rings)
         targets += report.targets2(paper)
 
-    if "3" in sections:
-        progress("table 3: campaign throughput, plain loop vs the Dask engine")
-        rows3, big = campaign.run(OUT, quick=args.quick)
-        results["table3"] = campaign.as_dict(rows3, big)
-        tables += campaign.tables(rows3, big)
-        targets += campaign.targets(rows3, big)
+    if "4" in sections:
+        progress("table 4: campaign throughput, plain loop vs the Dask engine")
+        rows4, big = campaign.run(OUT, quick=args.quick)
+        results["table4"] = campaign.as_dict(rows4, big)
+        tables += campaign.tables(rows4, big)
+        targets += campaign.targets(rows4, big)
 
     end_load = load_text()
     results["load_end"] = end_load

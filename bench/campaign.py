@@ -1,4 +1,4 @@
-"""Table 3: Monte-Carlo campaign throughput (issue 10). The same runs of paper_tree_global
+"""Table 4: Monte-Carlo campaign throughput (issue 10). The same runs of paper_tree_global
 (starts spread +-0.1 around the printed one; continuous, and sampled at 1 kHz) in a plain
 loop in this process and through the campaign engine (Dask local cluster of 1 and of 2
 worker processes, default batches, every batch appended to runs.csv as the command line
@@ -88,7 +88,7 @@ def _through_campaign(cl, c, libs, out: Path, build: Path) -> tuple[float, float
 
 def run(out: Path, quick: bool = False, rounds: int = 3) -> tuple[list[ThroughputRow],
                                                                   BigRun | None]:
-    """Table 3's measurements; build caches and outputs under ``out/campaign``."""
+    """Table 4's measurements; build caches and outputs under ``out/campaign``."""
     work = out / "campaign"
     build = ROOT / "build"
     runs = {"continuous": 120 if quick else 600, "sampled 1 kHz": 30 if quick else 120}
@@ -149,7 +149,7 @@ def tables(rows: list[ThroughputRow], big: BigRun | None) -> list[Table]:
         notes.append(f"{big.runs} continuous runs through python -m sim.campaign on 2 "
                      f"workers, whole command (start-up, compile check, runs, final files): "
                      f"{big.wall_s:.0f} s, exit {big.returncode}")
-    return [Table("Table 3: campaign throughput (runs/s), plain loop vs the Dask engine",
+    return [Table("Table 4: campaign throughput (runs/s), plain loop vs the Dask engine",
                   ["mode", "runs", "plain loop", "1 worker", "overhead", "2 workers, per "
                    "worker", "overhead", "client CPU [ms/run]"], body, notes)]
 

@@ -58,8 +58,8 @@ RESULTS = OutputKind("simulation results", files=(
     carry=("rate.json", "rate.png", "firmware.json", "firmware.md", "comparison.json",
            "comparison.md", "comparison_*.png"))
 CAMPAIGN = OutputKind("campaign results", files=(
-    "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json"),
-    folders=("worst",), folder_files=("*.toml",))
+    "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json",
+    ".*.tmp-*"), folders=("worst",), folder_files=("*.toml", ".*.tmp-*"))  # tmp: write_file's
 
 
 def _foreign(folder: Path, kind: OutputKind) -> str | None:

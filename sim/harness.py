@@ -386,17 +386,18 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
     options = options or export.ExportOptions()
     folder, manifest, note = agent_sources(scn, options, generated_root, build_root,
                                            explicit_generated)
-    lib = compile_library(library_sources(scn, manifest, folder), link_order(manifest),
+    files = library_sources(scn, manifest, folder)
+    lib = compile_library(files, link_order(manifest, files),
                           Path(build_root) / options.folder(scn))
     return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),
                    lib, folder, note)
 
 
-def link_order(manifest: dict) -> list[str]:
-    """The C files of the closed-loop library (names in :func:`library_sources`), in the
-    order they are compiled and linked."""
-    return [a["source"] for a in manifest["agents"]] + [f"{PLANT}.c", "closed_loop.c",
-                                                        "loop.c", "dopri5.c"]
+def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
+    """The C files of :func:`library_sources` in the order they are compiled and linked:
+    the agents (manifest order), then the others in the order library_sources lists them."""
+    agents = [a["source"] for a in manifest["agents"]]
+    return agents + [name for name in files if name.endswith(".c") and name not in agents]
 
 
 def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:

@@ -82,7 +82,7 @@ def libraries(c: Campaign, generated: Path, build: Path, compile_here: bool
         folder, manifest, _note = agent_sources(c.scenario, options, generated, build)
         files = library_sources(c.scenario, manifest, folder)
         lib = Library(manifest["controller_sha256"], options, options.folder(c.scenario),
-                      files, tuple(link_order(manifest)))
+                      files, tuple(link_order(manifest, files)))
         if compile_here:
             compile_library(files, list(lib.sources), build / lib.folder)
         out[real] = lib

@@ -37,6 +37,18 @@ OUTCOMES = ("passed", "failed", "undecided", "infeasible")
 _WHERE = ("t", "edge", "axis")
 
 
+def _remove_stale_files(folder: Path) -> None:
+    """write_file's temporary files left by a process that no longer runs (a hard kill
+    while progress.json was being replaced)."""
+    for path in [*folder.glob(".*.tmp-*"), *folder.glob("worst/.*.tmp-*")]:
+        try:
+            os.kill(int(path.name.split(".tmp-")[1].split("-")[0]), 0)
+        except ProcessLookupError:
+            path.unlink(missing_ok=True)
+        except (ValueError, IndexError, PermissionError):
+            pass
+
+
 def columns(c: Campaign) -> list[str]:
     """runs.csv's header: the run's identity and draws, its deployment, its outcome and
     checks, then SPEC section 4's numbers (wall_time_s last: the one column that differs
@@ -150,6 +162,7 @@ class Store:
     def reopen(cls, out: Path, c: Campaign, settings: Settings) -> Store:
         """The folder of an interrupted run of the same campaign, with its finished rows."""
         folder = check_output(out, c.name, CAMPAIGN)
+        _remove_stale_files(folder)
         progress = folder / PROGRESS
         try:
             record = json.loads(progress.read_text(encoding="utf-8"))
