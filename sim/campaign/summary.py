@@ -69,10 +69,16 @@ def _rank(row: dict[str, Any]) -> tuple:
 
 
 def worst_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The runs for worst/: every simulated run that did not pass, else the lowest margins;
-    at most :data:`MAX_WORST` (infeasible starts are not simulated, so none of them)."""
-    simulated = [r for r in rows if r["outcome"] != "infeasible"]
-    return sorted(simulated, key=_rank)[:MAX_WORST]
+    """The runs for worst/, at most :data:`MAX_WORST`: per grid point, the simulated runs
+    that did not pass, then the lowest margins; taken from the grid points in turn (every
+    grid point's worst run first), so each setting that failed has a file to reproduce.
+    Infeasible starts are not simulated, so none of them."""
+    ranked: dict[int, list[dict[str, Any]]] = {}
+    for r in sorted((r for r in rows if r["outcome"] != "infeasible"), key=_rank):
+        ranked.setdefault(r["grid"], []).append(r)
+    order = sorted(((k, r) for runs in ranked.values() for k, r in enumerate(runs)),
+                   key=lambda kr: (kr[0], _rank(kr[1])))
+    return [r for _, r in order][:MAX_WORST]
 
 
 def worst_name(c: Campaign, row: dict[str, Any]) -> str:
