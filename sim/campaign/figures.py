@@ -26,7 +26,7 @@ def _panels(count: int) -> tuple[Figure, list]:
     shown = min(count, MAX_PANELS)
     cols = min(shown, 4)
     rows = math.ceil(shown / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols + 0.6, 2.9 * rows + 0.6),
+    fig, axes = plt.subplots(rows, cols, figsize=(max(3.6 * cols + 0.6, 6.0), 2.9 * rows + 0.6),
                              squeeze=False, constrained_layout=True)
     for ax in axes.flat[shown:]:
         ax.set_visible(False)
