@@ -171,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
           flush=True)
     store = resumed
+    if store is not None and not store.missing():  # finished: only the final files again
+        summary = finish(store, store.timing)
+        print_summary(summary, store.folder)
+        return summary["exit_code"]
     try:
         with cluster(args.workers, args.scheduler) as cl:
             store = store or Store.create(out, c, settings)

@@ -116,13 +116,17 @@ def start_margin_figure(summary: dict[str, Any], rows: list[dict[str, Any]]) -> 
     fig, axes = _panels(len(summary["points"]))
     for ax, p in zip(axes, summary["points"], strict=False):
         mine = _simulated(rows, p["grid"])
+        span = [0.0]
         for outcome, colour in COLOURS.items():
             pts = [(r["initial_normalized_margin"], r["min_normalized_margin"]) for r in mine
-                   if r["outcome"] == outcome and r.get("min_normalized_margin") is not None]
+                   if r["outcome"] == outcome and r.get("min_normalized_margin") is not None
+                   and math.isfinite(r["min_normalized_margin"])]
             if pts:
                 x, y = np.array(pts).T
                 ax.scatter(x, y, s=6, color=colour, label=f"{outcome} ({len(pts)})")
-        ax.plot([0, 0.5], [0, 0.5], color="0.6", lw=0.8, ls="--")
+                span += [float(x.max()), float(y.max())]
+        top = max(span) * 1.05 or 0.5
+        ax.plot([0, top], [0, top], color="0.6", lw=0.8, ls="--")  # as close as it started
         ax.axhline(0.0, color="k", lw=0.8)
         ax.set_title(f"{p['grid']}: {p['label']}", fontsize=8)
         ax.set_xlabel("initial normalized margin")

@@ -34,6 +34,7 @@ COPY = "campaign.toml"
 CHECKS_CONTINUOUS = ("integration", "bounds", "convergence", "boundedness")
 CHECKS_SAMPLED = ("integration", "bounds", "measured_margin", "convergence", "boundedness")
 OUTCOMES = ("passed", "failed", "undecided", "infeasible")
+TIMING = ("workers", "batch_size", "rows_run", "run_s", "rows_per_s")  # progress.json
 _WHERE = ("t", "edge", "axis")
 
 
@@ -130,6 +131,7 @@ class Store:
         self.columns = columns(campaign)
         self.rows = done  # (grid, run) -> row
         self.started = time.time()
+        self.timing: dict[str, Any] = {}  # of the last execution that ran rows
 
     @property
     def fingerprint(self) -> str:
@@ -194,6 +196,7 @@ class Store:
         store.rows = {key: r for key, r in done.items()
                       if key[1] < c.runs and key[0] < len(c.grid)}
         store.started = time.time() - float(record.get("elapsed_s", 0.0))
+        store.timing = {k: record[k] for k in TIMING if k in record}
         return store
 
     @staticmethod
