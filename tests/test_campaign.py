@@ -20,8 +20,9 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -69,6 +70,18 @@ def write_campaign(folder: Path, data: dict[str, Any],
     path = folder / "campaigns" / f"{name or data['name']}.toml"
     path.write_text(tomli_w.dumps(data))
     return path
+
+
+@contextmanager
+def interruptible_children() -> Iterator[None]:
+    """Children started in this block get SIGINT's default action, even when this process
+    ignores SIGINT (as a shell's background job does, and exec keeps an ignored signal
+    ignored): a handled signal is reset to the default in the child."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def cli(args: list[Any], cwd: Path, env: dict[str, str] | None = None,
@@ -309,9 +322,10 @@ def test_interrupted_then_resumed_equals_uninterrupted(long_reference: Done, bui
     folder = tmp_path / "out" / "long"
     args = campaign_args(long_reference.file, tmp_path / "out", build, "--workers", 2,
                          "--batch-size", 2)
-    proc = subprocess.Popen([sys.executable, "-m", "sim.campaign", *map(str, args)],
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    with interruptible_children():
+        proc = subprocess.Popen([sys.executable, "-m", "sim.campaign", *map(str, args)],
+                                cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
     seen = wait_for_rows(folder, 6, proc, 160)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=TIMEOUT_S)
