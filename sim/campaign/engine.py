@@ -29,10 +29,10 @@ CONNECT_TIMEOUT_S = 20.0  # --scheduler: connecting to it
 WORKER_WAIT_S = 60.0  # --scheduler: waiting for its first worker
 IN_FLIGHT_PER_WORKER = 2  # batches submitted ahead per worker: one running, one queued
 QUIET = ("distributed", "dask", "tornado", "bokeh")
-# Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers (to hand memory back to the
-# system); that also fixes glibc's mmap threshold, so the arrays every run allocates and frees
-# are mapped and faulted in afresh each time: measured 28% slower runs (paper_tree_global,
-# continuous). The local cluster's workers keep malloc's default.
+# Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers: glibc then hands freed memory
+# back at once and stops adapting its mmap threshold, so the arrays every run allocates are
+# faulted in afresh each time: measured 28% slower runs (paper_tree_global, continuous). The
+# local cluster's workers keep malloc's defaults.
 CONFIG = {"distributed.logging.distributed": "error",
           "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
