@@ -57,14 +57,15 @@ def parser() -> Parser:
                    help="continue an interrupted campaign in OUT/<name>/: run only the "
                         "missing rows")
     p.add_argument("--max-steps", type=integer("--max-steps", 1), default=Settings.max_steps,
+                   metavar="S",
                    help="integrator step attempts before a run is given up as undecided "
                         f"(default {Settings.max_steps}, as python -m sim)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="parent folder; writes OUT/<name>/ (default: the project's results/)")
-    p.add_argument("--generated", type=Path, default=None,
+    p.add_argument("--generated", type=Path, default=None, metavar="DIR",
                    help="generated C to use when it is current (default: the project's "
                         "generated/, else a fresh export)")
-    p.add_argument("--build", type=Path, default=None,
+    p.add_argument("--build", type=Path, default=None, metavar="DIR",
                    help="cache of exported C and compiled libraries (default: the project's "
                         "build/)")
     return p
