@@ -11,10 +11,12 @@ PAPER := $(filter scenarios/paper_%,$(SCENARIOS))
 
 all: sim
 
+# (PYTHONWARNINGS: setuptools' notice that an editable install of a flat layout uses a meta
+# path finder is printed on every install, and nothing a user of edgeform can act on)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,firmware]'
+	PYTHONWARNINGS=ignore $(PY) -m pip install --quiet -e '.[test,firmware]'
 	touch $(STAMP)
 
 codegen: $(STAMP)
