@@ -428,6 +428,8 @@ CASES = [
     Case("runs_zero", "runs", "must be >= 1", setting("runs", 0)),
     Case("runs_string", "runs", "must be an integer", setting("runs", "40")),
     Case("runs_times_grid_too_many", "runs", "at most 1000000", setting("runs", 600_000)),
+    Case("controller_unknown", "controller", "must be one of edge, consensus",
+         setting("controller", "pid")),
     Case("seed_negative", "seed", "must be >= 0", setting("seed", -1)),
     Case("seed_float", "seed", "must be an integer", setting("seed", 1.5)),
     Case("description_not_string", "description", "must be a string",
@@ -580,3 +582,37 @@ def test_a_foreign_file_in_the_results_folder_is_refused(tmp_path: Path) -> None
                                   "'notes.txt'"), proc.stderr
     assert (tmp_path / "out" / "good" / "notes.txt").read_text() == "mine"
     assert sorted(os.listdir(tmp_path / "out" / "good")) == ["notes.txt"]
+
+
+# ---------------------------------------------------------------------- the baseline
+def test_the_same_starts_under_both_controllers(tmp_path: Path, build: Path) -> None:
+    """controller = "consensus": the baseline on the very starts of the edge controller's
+    campaign (same seed, same draws), its own funnels as an extra check, edge funnels left
+    counted per run, and starts outside its consensus funnels counted infeasible (never
+    simulated) while the acceptance rate still counts the scenario's feasible draws."""
+    data = {"name": "pair", "scenario": "../scenario.toml", "runs": 12, "seed": 3,
+            "initial": {"positions": {"around": "scenario", "scale": 0.2,
+                                      "feasible_only": True}}}
+    edge = write_campaign(tmp_path / "edge", data, "paper_cycle_asymmetric")
+    base = write_campaign(tmp_path / "base", data | {"controller": "consensus"},
+                          "paper_cycle_asymmetric")
+    runs = {}
+    for label, file in (("edge", edge), ("base", base)):
+        proc = cli(campaign_args(file, tmp_path / label / "out", build, "--workers", 1),
+                   cwd=tmp_path)
+        assert proc.returncode in (0, 3), proc.stderr
+        runs[label] = read_rows(tmp_path / label / "out" / "pair")
+    starts = [{k: v for k, v in r.items() if k.startswith("x0_")} for r in runs["edge"]]
+    assert starts == [{k: v for k, v in r.items() if k.startswith("x0_")}
+                      for r in runs["base"]]
+    assert all(r["drawn_feasible"] == "true" for r in runs["edge"] + runs["base"])
+    assert "check_consensus_bounds" in runs["base"][0]
+    assert "check_consensus_bounds" not in runs["edge"][0]
+    for r in runs["base"]:
+        if r["outcome"] == "infeasible":  # outside the baseline's own funnels at t = 0
+            assert r["edge_funnels_left"] == ""
+        else:
+            assert (int(r["edge_funnels_left"]) > 0) == (r["check_bounds"] == "false")
+    summary = json.loads((tmp_path / "base" / "out" / "pair" / "summary.json").read_text())
+    assert summary["controller"] == "consensus"
+    assert summary["acceptance"]["accepted"] == 12

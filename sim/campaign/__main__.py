@@ -79,7 +79,7 @@ def libraries(c: Campaign, generated: Path, build: Path, compile_here: bool
 
     out = {}
     for real in sorted({p.real if p is not None else "double" for p in c.grid}):
-        options = export.ExportOptions(real=real)
+        options = export.ExportOptions(real=real, controller=c.controller)
         folder, manifest, _note = agent_sources(c.scenario, options, generated, build)
         files = library_sources(c.scenario, manifest, folder)
         lib = Library(manifest["controller_sha256"], options, options.folder(c.scenario),

@@ -32,7 +32,8 @@ from codegen.scenario import (
 AROUND = ("formation", "scenario")
 DISTRIBUTIONS = ("uniform", "normal")
 SECTIONS = {"name": True, "description": False, "scenario": True, "runs": True, "seed": False,
-            "initial": False, "model": False, "deployment": False}
+            "controller": False, "initial": False, "model": False, "deployment": False}
+CONTROLLERS = ("edge", "consensus")  # the paper's controller, or the consensus-error baseline
 GRID_KEYS = tuple(k for k in DEPLOYMENT_KEYS if k != "seed")  # rate, real, noise, delay, u_max
 MAX_REDRAWS = 1000  # feasible_only: draws of one run's start before it counts as infeasible
 MAX_ROWS = 10**6  # runs x grid points: every row is kept in memory and in runs.csv
@@ -85,6 +86,7 @@ class Campaign:
     velocities: VelocityDraw | None
     theta: ThetaDraw | None
     grid: tuple[Deployment | None, ...]
+    controller: str = "edge"
 
     @property
     def sampled(self) -> bool:
@@ -110,6 +112,7 @@ class Campaign:
             "velocities": dataclasses.asdict(self.velocities) if self.velocities else None,
             "theta": dataclasses.asdict(self.theta) if self.theta else None,
             "grid": [p.as_dict() if p is not None else None for p in self.grid],
+            **({"controller": self.controller} if self.controller != "edge" else {}),
         }
 
     @property
@@ -140,6 +143,10 @@ def parse_campaign(data: dict[str, Any], file: str) -> Campaign:
         raise r.fail("description", f"must be a string, got {description!r}")
     runs = r.integer(data["runs"], "runs", 1)
     seed = r.integer(data.get("seed", 0), "seed", 0, MAX_SEED)
+    controller = data.get("controller", "edge")
+    if controller not in CONTROLLERS:
+        raise r.fail("controller", f"must be one of {', '.join(CONTROLLERS)}, got "
+                                   f"{controller!r}")
 
     target = data["scenario"]
     if not isinstance(target, str) or not target:
@@ -186,7 +193,7 @@ def parse_campaign(data: dict[str, Any], file: str) -> Campaign:
         grid = _grid(r, r.section(data, "deployment"), scn, runs)
     _check_rows(r, "runs", runs, len(grid))
     return Campaign(file, name, description, scn, formation, runs, seed, positions, velocities,
-                    theta, grid)
+                    theta, grid, controller)
 
 
 def _table(r: _Reader, parent: dict, name: str, prefix: str) -> dict:

@@ -55,7 +55,7 @@ def columns(c: Campaign) -> list[str]:
     checks, then SPEC section 4's numbers (wall_time_s last: the one column that differs
     between two executions of the same campaign)."""
     scn = c.scenario
-    cols = ["grid", "run", "seed", "attempts"]
+    cols = ["grid", "run", "seed", "attempts", "drawn_feasible"]
     for name, drawn, width in (("x0", c.positions, scn.dim), ("v0", c.velocities, scn.dim),
                                ("theta", c.theta, scn.nu)):
         if drawn is not None:
@@ -64,21 +64,24 @@ def columns(c: Campaign) -> list[str]:
     if c.sampled:
         cols += ["rate", "real", *(f"noise_{q}" for q in range(1, scn.order + 1)), "delay",
                  "u_max", "noise_seed"]
-    checks = CHECKS_SAMPLED if c.sampled else CHECKS_CONTINUOUS
+    checks = list(CHECKS_SAMPLED if c.sampled else CHECKS_CONTINUOUS)
+    if c.controller == "consensus":  # the baseline's own funnels: one more check
+        checks.insert(checks.index("bounds") + 1, "consensus_bounds")
     cols += ["outcome", "passed", *(f"check_{n}" for n in checks), "initial_normalized_margin"]
     for key in ("min_margin", "min_normalized_margin", "first_violation"):
         cols += ([key] if key != "first_violation" else []) + [f"{key}_{w}" for w in _WHERE]
     return cols + ["max_abs_u", "final_max_abs_error", "saturated_fraction",
-                   "integration_status", "steps", "rhs_evals", "wall_time_s"]
+                   "integration_status", "steps", "rhs_evals", "edge_funnels_left",
+                   "wall_time_s"]
 
 
 def _kind(column: str) -> str:
     if column in ("outcome", "real", "integration_status"):
         return "str"
-    if column == "passed" or column.startswith("check_"):
+    if column in ("passed", "drawn_feasible") or column.startswith("check_"):
         return "bool"
     if column in ("grid", "run", "seed", "attempts", "delay", "noise_seed", "steps",
-                  "rhs_evals") or column.endswith(("_edge", "_axis")):
+                  "rhs_evals", "edge_funnels_left") or column.endswith(("_edge", "_axis")):
         return "int"
     return "float"
 

@@ -127,7 +127,7 @@ def summarize(c: Campaign, rows: list[dict[str, Any]], settings: Settings) -> di
     first = [r for r in rows if r["grid"] == 0]
     acceptance = None
     if c.positions is not None and c.positions.feasible_only and first:
-        accepted = sum(r["outcome"] != "infeasible" for r in first)
+        accepted = sum(bool(r["drawn_feasible"]) for r in first)
         acceptance = {"accepted": accepted, "draws": sum(r["attempts"] for r in first),
                       "rate": accepted / sum(r["attempts"] for r in first)}
     counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}
@@ -140,7 +140,8 @@ def summarize(c: Campaign, rows: list[dict[str, Any]], settings: Settings) -> di
     return {
         "campaign": c.name, "description": c.description, "file": c.path,
         "scenario": c.scenario.name, "scenario_file": c.scenario.path,
-        "scenario_sha256": c.scenario.sha256, "seed": c.seed, "runs": c.runs,
+        "scenario_sha256": c.scenario.sha256, "controller": c.controller, "seed": c.seed,
+        "runs": c.runs,
         "grid_points": len(c.grid), "rows": len(rows),
         "draws": {"positions": dataclasses.asdict(c.positions) if c.positions else None,
                   "velocities": dataclasses.asdict(c.velocities) if c.velocities else None,
@@ -168,7 +169,10 @@ def markdown(s: dict[str, Any]) -> str:
     lines = [f"# Campaign {s['campaign']}", "", *([s["description"], ""] if s["description"]
                                                    else []),
              f"{s['runs']} runs x {s['grid_points']} grid point(s) of scenario "
-             f"`{s['scenario']}` (`{s['scenario_file']}`), seed {s['seed']}; drawn per run: "
+             f"`{s['scenario']}` (`{s['scenario_file']}`)"
+             + (", the consensus-error baseline (bounds held: every edge funnel; infeasible: "
+                "outside its own consensus funnels too)" if s["controller"] == "consensus"
+                else "") + f", seed {s['seed']}; drawn per run: "
              + ("; ".join(draws) if draws else "nothing (every run is the scenario's own)")
              + ".", ""]
     if s["acceptance"]:
@@ -196,6 +200,7 @@ def markdown(s: dict[str, Any]) -> str:
     if s["worst"]:
         flags = ("" if s["settings"]["max_steps"] == Settings.max_steps
                  else f" --max-steps {s['settings']['max_steps']}")
+        flags += " --controller consensus" if s["controller"] == "consensus" else ""
         lines += ["", "## Worst runs", "", f"`python -m sim <file>{flags}` reproduces each.", "",
                   "| grid | run | outcome | min normalized margin | min margin | failed checks "
                   "| file |", "| ---: | ---: | --- | ---: | ---: | --- | --- |"]

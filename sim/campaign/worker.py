@@ -21,7 +21,7 @@ from codegen import export
 from codegen.scenario import Scenario
 
 from ..harness import Harness, compile_library
-from ..simulate import Result, Settings, run
+from ..simulate import InfeasibleStart, Result, Settings, run
 from .draw import draw, initial_normalized_margin, run_scenario
 from .spec import Campaign
 
@@ -86,7 +86,8 @@ def row(c: Campaign, point: int, k: int, h: Harness, settings: Settings) -> dict
     margins. An infeasible start is never simulated: its outcome is ``infeasible``."""
     d = draw(c, k)
     scn = run_scenario(d, c.grid[point])
-    out: dict[str, Any] = {"grid": point, "run": k, "seed": c.seed, "attempts": d.attempts}
+    out: dict[str, Any] = {"grid": point, "run": k, "seed": c.seed, "attempts": d.attempts,
+                           "drawn_feasible": d.feasible}
     for name, values in (("x0", d.positions), ("v0", d.velocities), ("theta", d.theta)):
         if values is not None:
             out |= {f"{name}_{i}_{a}": v for i, r in enumerate(values, 1)
@@ -99,7 +100,10 @@ def row(c: Campaign, point: int, k: int, h: Harness, settings: Settings) -> dict
     out["initial_normalized_margin"] = initial_normalized_margin(scn)
     if not d.feasible:
         return out | {"outcome": "infeasible", "passed": False}
-    return out | outcome(run(scn, settings, harness=h, record=False))
+    try:
+        return out | outcome(run(scn, settings, harness=h, record=False))
+    except InfeasibleStart:  # the baseline: inside every edge funnel, not its own
+        return out | {"outcome": "infeasible", "passed": False}
 
 
 def outcome(result: Result) -> dict[str, Any]:
@@ -114,5 +118,9 @@ def outcome(result: Result) -> dict[str, Any]:
     out |= {f"first_violation_{w}": first.get(w) for w in ("t", "edge", "axis")}
     out |= {k: s[k] for k in ("max_abs_u", "final_max_abs_error", "saturated_fraction",
                               "integration_status", "steps", "rhs_evals")}
+    # did the run leave an edge funnel? (the baseline goes on past one: how many pairs)
+    left = s.get("edge_funnel_violations")
+    out["edge_funnels_left"] = (len(left) if left is not None
+                                else int(s["first_violation"] is not None))
     out["wall_time_s"] = s["wall_time_s"]
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
