@@ -14,7 +14,7 @@ from pathlib import Path
 
 from . import export
 from .atomic import GENERATED, check_output
-from .cli import Parser, duplicate_names, print_errors, project_folder, run_main
+from .cli import Parser, duplicate_names, folder, print_errors, project_folder, run_main
 from .derivatives import METHODS
 from .design import design_report
 from .errors import ScenarioError
@@ -26,7 +26,7 @@ def parser() -> Parser:
     p = Parser(prog="python -m codegen", description=__doc__.split("\n\n")[0],
                epilog="See README.md and SPEC sections 1-3 and 5.")
     p.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=folder("--out"), default=None,
                    help="parent folder; writes OUT/<name>/ (default: the project's generated/)")
     p.add_argument("--alpha-dot", choices=METHODS, default="taylor",
                    help="time-derivative method for the virtual controls (default: taylor)")

@@ -21,6 +21,7 @@ import ctypes.util
 import errno
 import fcntl
 import fnmatch
+import json
 import os
 import re
 import shutil
@@ -47,24 +48,47 @@ class OutputKind:
     folders: tuple[str, ...] = ()
     folder_files: tuple[str, ...] = ()
     carry: tuple[str, ...] = ()
+    # (file, key): a JSON file with this key marks the folder as edgeform's; a non-empty
+    # folder needs one (file names alone do not tell a user's report.md from edgeform's)
+    markers: tuple[tuple[str, str], ...] = ()
 
 
 GENERATED = OutputKind("generated C", files=(
     "manifest.json", "Makefile", "firmware_example.c", "*agent_*.c", "*agent_*.h", "*.o",
-    "lib*.a", "lib*.so", "example", "*.su", "*.map", "*.elf"))
+    "lib*.a", "lib*.so", "example", "*.su", "*.map", "*.elf"),
+    markers=(("manifest.json", "generator"),))
 RESULTS = OutputKind("simulation results", files=(
     "report.json", "report.md", "*.png", "*.gif", "timeseries.npz", "rate.json",
     "firmware.json", "firmware.md", "comparison.json", "comparison.md"),
-    carry=("rate.json", "rate.png", "firmware.json", "firmware.md", "comparison.json",
-           "comparison.md", "comparison_*.png"))
+    carry=("rate.json", "rate.png", "firmware.json", "firmware.md"),
+    markers=(("report.json", "scenario"), ("rate.json", "scenario"),
+             ("firmware.json", "scenario"), ("comparison.json", "scenario")))
 CAMPAIGN = OutputKind("campaign results", files=(
     "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json",
-    ".*.tmp-*"), folders=("worst",), folder_files=("*.toml", ".*.tmp-*"))  # tmp: write_file's
+    ".*.tmp-*"), folders=("worst",), folder_files=("*.toml", ".*.tmp-*"),  # tmp: write_file's
+    markers=(("summary.json", "campaign"), ("progress.json", "campaign")))
+
+
+def _marked(folder: Path, kind: OutputKind) -> bool:
+    """Whether folder holds one of kind's marker files: edgeform's JSON with its key."""
+    for name, key in kind.markers:
+        try:
+            data = json.loads((folder / name).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError):
+            continue
+        if isinstance(data, dict) and key in data and (
+                key != "generator" or str(data[key]).startswith("edgeform")):
+            return True
+    return False
 
 
 def _foreign(folder: Path, kind: OutputKind) -> str | None:
-    """The first entry of folder that ``kind`` does not account for, or None."""
-    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+    """The first entry of folder that ``kind`` does not account for, or None; a folder with
+    files but none of kind's markers is not edgeform's at all (the first file is named)."""
+    entries = sorted(os.scandir(folder), key=lambda e: e.name)
+    if entries and kind.markers and not _marked(folder, kind):
+        return entries[0].name + ("/" if entries[0].is_dir() else "")
+    for entry in entries:
         if entry.is_dir(follow_symlinks=False):
             if not any(fnmatch.fnmatchcase(entry.name, p) for p in kind.folders):
                 return entry.name + "/"
@@ -106,7 +130,7 @@ def check_output(parent: Path, name: str, kind: OutputKind) -> Path:
         foreign = _foreign(target, kind)
         if foreign is not None:
             raise _fail(target, f"holds {foreign!r}, which is not {kind.name} edgeform "
-                                "writes; the folder is left alone (move that file, or "
+                                "wrote; the folder is left alone (move that file, or "
                                 "choose another --out)")
     return target
 
@@ -166,8 +190,25 @@ def remove_stale_temporaries(parent: Path) -> None:
             pass  # alive, another user's
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+UMASK = _umask()  # read once: tempfile creates 0700 folders and 0600 files, outputs follow it
+
+
+def temporary_folder(parent: Path, prefix: str) -> Path:
+    """A new folder in parent, with the permissions of a folder made by mkdir (tempfile's
+    are private), since it becomes an output folder by a rename."""
+    path = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    os.chmod(path, 0o777 & ~UMASK)
+    return path
+
+
 def _temporary(parent: Path, name: str, what: str) -> Path:
-    return Path(tempfile.mkdtemp(prefix=f".{name}.{what}-{os.getpid()}-", dir=parent))
+    return temporary_folder(parent, f".{name}.{what}-{os.getpid()}-")
 
 
 @contextmanager
@@ -187,34 +228,45 @@ def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> 
     tmp = _temporary(parent, name, "tmp")
     try:
         yield tmp
-        with _locked(parent):
-            if target.exists():
-                check_output(parent, name, kind)
-                for entry in os.scandir(target):
-                    keep = any(fnmatch.fnmatchcase(entry.name, p) for p in kind.carry)
-                    if keep and entry.is_file() and not (tmp / entry.name).exists():
-                        shutil.copy2(entry.path, tmp / entry.name)
-                if _exchange(tmp, target):
-                    return  # tmp now holds the previous folder: removed below
-                old = _temporary(parent, name, "old")
-                os.rename(target, old / name)
-                try:
-                    os.rename(tmp, target)
-                except BaseException:
-                    os.rename(old / name, target)  # put the previous output back
-                    raise
-                finally:
-                    shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, target)
+        try:
+            _swap(parent, name, kind, tmp)
+        except OSError as exc:  # e.g. an immutable folder: the output is refused, not lost
+            raise _fail(target, f"cannot be replaced ({exc.strerror}); the previous folder is "
+                                "left as it was") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:
+    """Put tmp in place of parent/name under the lock (see :func:`replace_directory`)."""
+    target = parent / name
+    with _locked(parent):
+        if target.exists():
+            check_output(parent, name, kind)
+            for entry in os.scandir(target):
+                keep = any(fnmatch.fnmatchcase(entry.name, p) for p in kind.carry)
+                if keep and entry.is_file() and not (tmp / entry.name).exists():
+                    shutil.copy2(entry.path, tmp / entry.name)
+            if _exchange(tmp, target):
+                return  # tmp now holds the previous folder: removed by the caller
+            old = _temporary(parent, name, "old")
+            os.rename(target, old / name)
+            try:
+                os.rename(tmp, target)
+            except BaseException:
+                os.rename(old / name, target)  # put the previous output back
+                raise
+            finally:
+                shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, target)
 
 
 def write_file(path: Path, data: bytes) -> None:
     """Replace one file atomically (a temporary sibling, then os.replace)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-", dir=path.parent)
+    os.chmod(tmp, 0o666 & ~UMASK)  # as open() would create it
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import warnings
@@ -64,6 +65,15 @@ def number(kind: str, *, positive: bool = True, maximum: float | None = None,
     return convert
 
 
+def folder(kind: str) -> Callable[[str], Path]:
+    """An argparse type: a folder path, not empty (an empty --out would mean "here")."""
+    def convert(text: str) -> Path:
+        if not text.strip():
+            raise argparse.ArgumentTypeError(f"{kind} must name a folder, got {text!r}")
+        return Path(text)
+    return convert
+
+
 def integer(kind: str, minimum: int = 0) -> Callable[[str], int]:
     """An argparse type: an integer >= minimum."""
     def convert(text: str) -> int:
@@ -81,10 +91,11 @@ def duplicate_names(scenarios: Sequence[Scenario]) -> list[ScenarioError]:
     """One error per name that several of a batch's files use (each names its own output
     folder, so the later would silently replace the earlier)."""
     names = [s.name for s in scenarios]
-    return [ScenarioError(scn.path, "name", f"{scn.name!r} is used by more than one of the "
-                                            "given files; each names its own output folder")
-            for scn in scenarios
-            if names.count(scn.name) > 1 and scn is scenarios[names.index(scn.name)]]
+    return [ScenarioError(scn.path, "name", f"{scn.name!r} is also the name of "
+                          + ", ".join(s.path for s in scenarios[k + 1:] if s.name == scn.name)
+                          + "; each names its own output folder")
+            for k, scn in enumerate(scenarios)
+            if names.count(scn.name) > 1 and k == names.index(scn.name)]
 
 
 def print_errors(errors: Sequence[ScenarioError]) -> None:
@@ -97,11 +108,40 @@ def _raise_terminated(signum: int, frame: object) -> None:
     raise Terminated(signum)
 
 
+class _TolerantStdout:
+    """stdout that goes quiet when its reader has gone (``| head``): the work goes on and
+    its files are written; only the progress text is lost."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+        self._gone = False
+
+    def write(self, text: str) -> int:
+        if not self._gone:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._gone = True
+        return len(text)
+
+    def flush(self) -> None:
+        if not self._gone:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._gone = True
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
+
+
 def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
     """Run a command's main with the shared guards: ScenarioError -> one line, exit 2;
     SIGINT -> one line, exit 130; SIGTERM/SIGHUP -> one line, exit 128 + signal number;
     RuntimeWarnings (overflow in a user's extreme numbers) never printed."""
     previous = {s: signal.signal(s, _raise_terminated) for s in (signal.SIGTERM, signal.SIGHUP)}
+    stdout = sys.stdout
+    sys.stdout = _TolerantStdout(stdout)
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -110,12 +150,17 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: nothing half-written was left behind", file=sys.stderr)
+        print("interrupted: no output folder was left half-written", file=sys.stderr)
         return 130
     except Terminated as exc:
         name = signal.Signals(exc.signum).name
-        print(f"terminated by {name}: nothing half-written was left behind", file=sys.stderr)
+        print(f"terminated by {name}: no output folder was left half-written", file=sys.stderr)
         return 128 + exc.signum
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        sys.stdout.flush()
+        if getattr(sys.stdout, "_gone", False):  # let the interpreter's exit flush nothing
+            sys.stdout = open(os.devnull, "w")
+        else:
+            sys.stdout = stdout

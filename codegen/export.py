@@ -183,9 +183,10 @@ def _single_precision(code: str) -> str:
 
 
 def _scenario_constants(scn: Scenario) -> list[tuple[str, float]]:
-    """(key, value) of every scenario number that enters the controller's C."""
-    out = [(f"control.gains[{i}]", g) for i, g in enumerate(scn.gains)]
-    out += [(f"control.adaptation[{i}]", g) for i, g in enumerate(scn.adaptation)]
+    """(key, value) of every scenario number that enters the controller's C; list indices
+    count from 1, as the loader's keys do."""
+    out = [(f"control.gains[{i}]", g) for i, g in enumerate(scn.gains, start=1)]
+    out += [(f"control.adaptation[{i}]", g) for i, g in enumerate(scn.adaptation, start=1)]
     out += [(f"model.{k}", v) for k, v in scn.regressor_parameters]
     out += [(f"formation (edge {k + 1} axis {a + 1} offset)", v)
             for k, row in enumerate(scn.offsets) for a, v in enumerate(row)]
@@ -197,12 +198,17 @@ def _scenario_constants(scn: Scenario) -> list[tuple[str, float]]:
 
 def check_float_range(scn: Scenario) -> None:
     """--real float: refuse (ScenarioError, exit 2) a scenario value that float cannot hold,
-    naming its key; derived constants are checked when the C is written."""
+    naming its key: beyond float's range, or a gain or adaptation rate (which must be > 0)
+    that rounds to 0 in float; derived constants are checked when the C is written."""
     for key, value in _scenario_constants(scn):
         if abs(value) > FLT_MAX:
             raise ScenarioError(scn.path, key, f"{value!r} is beyond float's range "
                                 f"(|x| <= {FLT_MAX:.8g}) and cannot be exported with --real "
                                 "float; use --real double")
+        if key.startswith(("control.gains", "control.adaptation")) and float(
+                np.float32(value)) == 0.0:
+            raise ScenarioError(scn.path, key, f"{value!r} rounds to 0 in float, and must be "
+                                "> 0; use a larger value or --real double")
 
 
 def _codegen(function: ca.Function, real: str) -> tuple[str, str]:

@@ -271,6 +271,11 @@ class Scenario:
     def replace(self, **changes: Any) -> Scenario:
         """A copy with ``changes`` applied to its fields, validated like a loaded file (the
         checked counterpart of ``dataclasses.replace``; ScenarioError names the field)."""
+        fields = {f.name for f in dataclasses.fields(self)} - {"path", "performance_keys"}
+        for key in changes:
+            if key not in fields:
+                raise ScenarioError(self.path, key, f"not a field of a Scenario; fields: "
+                                                    f"{', '.join(sorted(fields))}")
         changed = dataclasses.replace(self, **changes)
         return parse(changed.to_dict(), self.path)
 
@@ -336,7 +341,7 @@ class _Reader:
         if value <= 0:
             raise self.fail(key, f"must be > 0, got {value}")
         if maximum is not None and value > maximum:
-            raise self.fail(key, f"must be <= {maximum:g}{why}, got {value:g}")
+            raise self.fail(key, f"must be <= {maximum:g}{why}, got {value!r}")
         return value
 
     def vector(self, value: Any, key: str, length: int, what: str) -> tuple[float, ...]:
@@ -492,6 +497,14 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     initial = r.section(data, "initial")
     r.table(initial, "initial.", {"positions": True, "velocities": False, "theta_hat": False})
     x0 = r.matrix(initial["positions"], "initial.positions", N, d, f"{N} agents")
+    with np.errstate(over="ignore", invalid="ignore"):
+        e0 = np.asarray([np.asarray(x0[i - 1]) - np.asarray(x0[j - 1]) - np.asarray(o)
+                         for (i, j), o in zip(edges, offsets, strict=True)])
+    if not np.all(np.isfinite(e0)):
+        k = int(np.argwhere(~np.isfinite(e0))[0][0])
+        i, j = edges[k]
+        raise r.fail("initial.positions", f"the initial error of edge {k + 1} [{i}, {j}] "
+                                          "overflows; positions must differ by a finite number")
     v0 = (r.matrix(initial["velocities"], "initial.velocities", N, d, f"{N} agents")
           if "velocities" in initial else ((0.0,) * d,) * N)
     theta_hat0 = _per_agent(r, initial.get("theta_hat", [0.0] * nu), "initial.theta_hat", N, nu)

@@ -19,6 +19,7 @@ from codegen.atomic import RESULTS, check_output, write_file
 from codegen.cli import (
     Parser,
     duplicate_names,
+    folder,
     integer,
     number,
     print_errors,
@@ -47,13 +48,13 @@ def parser() -> Parser:
                       "SPEC sections 3-5.")
     p.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
     out = p.add_argument_group("folders")
-    out.add_argument("--out", type=Path, default=None,
+    out.add_argument("--out", type=folder("--out"), default=None,
                      help="parent folder; writes OUT/<name>/ (default: the project's results/)")
-    out.add_argument("--generated", type=Path, default=None,
+    out.add_argument("--generated", type=folder("--generated"), default=None,
                      help="generated C to use when it is current for the scenario; given "
                           "explicitly, it must be (default: the project's generated/, else a "
                           "fresh export)")
-    out.add_argument("--build", type=Path, default=None,
+    out.add_argument("--build", type=folder("--build"), default=None,
                      help="cache of exported C and compiled closed-loop libraries, keyed by "
                           "content (default: the project's build/)")
     dep = p.add_argument_group("deployment (sampled runs; flags override the file's "
@@ -119,9 +120,12 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     errors collected (a batch reports every bad file). With --skip-infeasible an infeasible
     start is printed and listed as refused instead."""
     flags = {k: getattr(args, k) for k in DEPLOYMENT_KEYS}
-    if args.compare and (args.find_rate or args.controller != "edge"):
+    if args.compare and args.find_rate:
+        return [], [ScenarioError("command line", "--compare", "compares two runs, --find-rate "
+                                                               "searches a rate: give one")]
+    if args.compare and args.controller != "edge":
         return [], [ScenarioError("command line", "--compare", "runs both controllers; leave "
-                                                               "out --find-rate and --controller")]
+                                                               "out --controller")]
     if args.find_rate:
         if flags["rate"] is not None:
             return [], [ScenarioError("command line", "--rate", "--find-rate searches the rate; "
@@ -129,6 +133,9 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
         flags["rate"] = 1.0  # validated now, replaced by every rate the search tries
     scenarios: list[Scenario] = []
     errors: list[ScenarioError] = []
+    if args.explicit_generated and not args.generated.is_dir():
+        errors.append(ScenarioError(str(args.generated), "--generated", "is not a folder (the "
+                                                                        "generated C to use)"))
     for f in args.files:
         try:
             scn = with_deployment(load(f), flags, args.continuous)
@@ -168,7 +175,7 @@ def _compare(scn: Scenario, args: argparse.Namespace, settings: Settings, harnes
     for result in c.results.values():
         if result is not None:
             print(f"  {report.write(result, args.out, figures=not args.no_figures)}")
-    folder = compare.write(c, args.out)
+    folder = compare.write(c, args.out, figures=not args.no_figures)
     for row in (c.row(k) for k in compare.CONTROLLERS):
         if not row["simulated"]:
             print(f"  {row['controller']:9}: not simulated ({row['reason']})")
@@ -181,7 +188,8 @@ def _compare(scn: Scenario, args: argparse.Namespace, settings: Settings, harnes
                  if row["consensus_funnels_held"] is not None else "")
               + f"; max |u| {row['max_abs_u']:.4g}, final error "
                 f"{row['final_max_abs_error']:.3g}")
-    print(f"  wrote {folder / 'comparison.md'}, comparison.json and figures")
+    print(f"  wrote {folder / 'comparison.md'}, comparison.json"
+          + ("" if args.no_figures else " and figures"))
     edge = c.results["edge"]
     args.rows.append([scn.name, "yes", "yes" if edge.passed else "NO",
                       f"{edge.summary['min_margin']:.4g}",
@@ -236,10 +244,11 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     folder.mkdir(parents=True, exist_ok=True)
     write_file(folder / "rate.json", (json.dumps(search.as_dict(scn.deployment), indent=2,
                                                  allow_nan=False) + "\n").encode())
-    fig = rate_figure(search)
-    fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
-    plt.close(fig)
-    (folder / ".rate.png.tmp").replace(folder / "rate.png")
+    if not args.no_figures:
+        fig = rate_figure(search)
+        fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
+        plt.close(fig)
+        (folder / ".rate.png.tmp").replace(folder / "rate.png")
     tried = sorted(search.tried, key=lambda t: t.rate_hz)
     print(table(["rate [Hz]", "passed", "min margin", "min normalized", "max |u|",
                  "failed check"],
@@ -250,7 +259,8 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
         print(f"  no rate up to 100 kHz passes every check; wrote {folder / 'rate.json'}")
         return 3
     print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz (bracket {search.bracket[0]} .. "
-          f"{search.bracket[1]} Hz); wrote {folder / 'rate.json'} and rate.png")
+          f"{search.bracket[1]} Hz); wrote {folder / 'rate.json'}"
+          + ("" if args.no_figures else " and rate.png"))
     if search.non_monotone:
         print(f"  warning: pass/fail is not monotone in the rate here: "
               f"{', '.join(f'{r:g} Hz' for r in search.non_monotone)} failed above the found "
@@ -264,7 +274,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
 def main(argv: list[str] | None = None) -> int:
     """Simulate, search rates or compare for every given scenario; returns the exit code."""
     args = parser().parse_args(argv)
-    explicit_generated = args.generated is not None
+    explicit_generated = args.explicit_generated = args.generated is not None
     args.refused = []
     args.out = args.out or project_folder("results")
     args.generated = args.generated or project_folder("generated")
@@ -303,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
             rows = args.rows + [[n, "no", "refused", *["-"] * 5] for n in args.refused]
             print(table(["scenario", "feasible", "passed", "min margin", "min normalized",
                          "final error", "max |u|", "wall [ms]"], sorted(rows)))
+    if not scenarios:  # --skip-infeasible refused every file
+        return 2
     return 3 if 3 in codes else 0
 
 

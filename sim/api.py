@@ -50,10 +50,11 @@ def from_dict(data: dict[str, Any], name: str = "<api>") -> Scenario:
     return parse(data, name)
 
 
-def check(scn: Scenario) -> DesignReport:
-    """The design report of ``python -m codegen --check``: constraint kinds, the initial
-    constraint, the gain condition and Lemma 1 (``.text``, ``.feasible``, ``.warnings``)."""
-    return design_report(scn)
+def check(scn: Scenario | str | Path) -> DesignReport:
+    """The design report of ``python -m codegen --check`` of a Scenario (or a file path):
+    constraint kinds, the initial constraint, the gain condition and Lemma 1 (``.text``,
+    ``.feasible``, ``.warnings``)."""
+    return design_report(scn if isinstance(scn, Scenario) else load(scn))
 
 
 def generate(scn: Scenario, out: Path | None = None, *, real: str = "double",

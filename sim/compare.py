@@ -203,14 +203,14 @@ def consensus_figure(c: Comparison):
     return fig
 
 
-def write(c: Comparison, out: Path) -> Path:
+def write(c: Comparison, out: Path, figures: bool = True) -> Path:
     """comparison.json, comparison.md and the two figures into out/<name>/ (beside the edge
     controller's report), each through a temporary file."""
     check_output(out, c.scenario.name, RESULTS)
     folder = Path(out) / c.scenario.name
     folder.mkdir(parents=True, exist_ok=True)
     for name, build in (("comparison_edges.png", edges_figure),
-                        ("comparison_consensus.png", consensus_figure)):
+                        ("comparison_consensus.png", consensus_figure)) if figures else ():
         fig = build(c)
         tmp = folder / f".{name}.tmp"
         fig.savefig(tmp, dpi=110, format="png")

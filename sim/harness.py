@@ -26,7 +26,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from codegen import export
+from codegen.atomic import temporary_folder
 from codegen.errors import ScenarioError
 from codegen.regressors import phi
 from codegen.scenario import Scenario
@@ -383,8 +383,7 @@ def _publish(target: Path, fill) -> None:
     """Create the immutable folder target once: fill a temporary sibling, rename it into
     place; if another process got there first, keep theirs."""
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-{os.getpid()}-",
-                                dir=target.parent))
+    tmp = temporary_folder(target.parent, f".{target.name}.tmp-{os.getpid()}-")
     try:
         fill(tmp)
         try:

@@ -101,7 +101,7 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
     if not h.accepts(scn):
         raise ValueError("the harness holds other controllers than this scenario's")
     lib = h.library
-    samples = int(np.ceil(scn.duration * deployment.rate - 1e-9))
+    samples = max(1, int(np.ceil(scn.duration * deployment.rate - 1e-9)))  # as loop.c
     stride = max(1, -(-samples // max_records)) if record else max(samples, 1)
     cap = samples // stride + 2
     N, d = scn.agents, scn.dim

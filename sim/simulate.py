@@ -313,6 +313,9 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
         facts["violation"] = {"t": float(times[ti]), "edge": int(edge) + 1,
                               "axis": int(axis) + 1}
     if st.status == Status.BARRIER:
+        if "violation" not in facts:  # left inside the rejected steps, after the last point
+            _, last = _where(norm[-1:], times[-1:])
+            facts["violation"] = last | {"t": float(st.t_fail)}
         facts["stop_detail"] = ("{where} leaves its prescribed bound (every smaller step left "
                                 "the funnel)")
     elif st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
@@ -461,14 +464,18 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                         f"tolerance {tol:.3g}"))
     peaks = (facts["max_abs_x"], facts["max_abs_u"], facts["max_abs_theta_hat"])
     finite = all(math.isfinite(v) for v in peaks) and facts["status"] != "nonfinite"
-    growing = facts["tail_rms"] > settings.growth_factor * max(facts["head_rms"], 1e-300)
+    judged = facts["t_end"] >= HEAD_FRACTION * scn.duration  # a last quarter to look at
+    growing = judged and facts["tail_rms"] > settings.growth_factor * max(facts["head_rms"],
+                                                                          1e-300)
     limit_ok = settings.bound_limit is None or max(peaks) < settings.bound_limit
     limit = (f", limit {settings.bound_limit:g}" if settings.bound_limit is not None else "")
     checks.append(Check("boundedness", finite and not growing and limit_ok,
                         f"max |x| = {peaks[0]:.4g}, max |u| = {peaks[1]:.4g}, max |theta_hat| = "
-                        f"{peaks[2]:.4g}{limit}; RMS of velocities and up and theta_hat "
-                        f"{facts['tail_rms']:.3g} over the last quarter vs "
-                        f"{facts['head_rms']:.3g} before"
+                        f"{peaks[2]:.4g}{limit}; "
+                        + (f"RMS of velocities and up and theta_hat {facts['tail_rms']:.3g} "
+                           f"over the last quarter vs {facts['head_rms']:.3g} before"
+                           if judged else f"growth not judged: the run stopped at t = "
+                           f"{facts['t_end']:.4g} s, before the last quarter")
                         + (" (growing)" if growing else "")
                         + ("" if finite else " (non-finite)")))
     passed = all(c.passed for c in checks)

@@ -208,10 +208,11 @@ def test_float_export_at_order_35_compiles(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("changes", "key"), [
-    ({"control.gains": [1e39, 1.0]}, "control.gains[0]"),
+    ({"control.gains": [1e39, 1.0]}, "control.gains[1]"),
+    ({"control.gains": [1.0, 1e-50]}, "control.gains[2]"),  # rounds to 0: not a gain
     ({"model.k1": 1e39}, "model.k1"),
     ({"performance.decay": 1e39}, "performance (edge 1).decay"),
-    ({"control.adaptation": 5e38}, "control.adaptation[0]"),
+    ({"control.adaptation": 5e38}, "control.adaptation[1]"),
 ])
 def test_float_export_refuses_values_beyond_float(tmp_path: Path, capsys: pytest.CaptureFixture,
                                                   changes: dict, key: str) -> None:

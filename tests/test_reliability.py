@@ -17,6 +17,13 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
 
+def empty_folder(tmp_path: Path) -> Path:
+    """An existing folder with no generated C: every run exports fresh C into its build."""
+    folder = tmp_path / "no-generated"
+    folder.mkdir(exist_ok=True)
+    return folder
+
+
 # ---------------------------------------------------------------------- 4. margin
 @pytest.fixture(scope="module")
 def tree_library(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -126,6 +133,23 @@ def test_a_users_file_in_the_output_folder_is_never_deleted(tmp_path: Path, comm
     assert not (tmp_path / "b").exists(), "refused before any work"
 
 
+@pytest.mark.parametrize(("command", "name", "kind"), [
+    ("sim", "report.md", "results"), ("codegen", "Makefile", "generated C"),
+    ("codegen", "agent_1.c", "generated C")])
+def test_a_users_file_named_like_edgeforms_is_not_replaced(tmp_path: Path, command: str,
+                                                           name: str, kind: str) -> None:
+    """A folder without edgeform's marker (a report.json or manifest.json edgeform wrote) is
+    not edgeform's, even if its files have the names edgeform uses."""
+    folder = tmp_path / "x" / "paper_tree_global"
+    folder.mkdir(parents=True)
+    (folder / name).write_text("my notes\n")
+    extra = ["--build", tmp_path / "b", "--no-figures"] if command == "sim" else []
+    proc = cli(command, SCENARIOS / "paper_tree_global.toml", "--out", tmp_path / "x", *extra,
+               cwd=tmp_path)
+    one_error_line(proc, str(folder), f"'{name}'", kind)
+    assert (folder / name).read_text() == "my notes\n"
+
+
 @pytest.mark.parametrize("name", ["codegen", "scenarios"])
 def test_a_scenario_named_like_a_project_folder_cannot_replace_it(tmp_path: Path,
                                                                   name: str) -> None:
@@ -174,7 +198,8 @@ def test_concurrent_runs_of_same_named_scenarios_never_mix_their_controllers(
     for round_ in range(RACE_ROUNDS):
         procs = {g: subprocess.Popen(
             [sys.executable, "-m", "sim", str(f), "--out", str(tmp_path / f"out{round_}{g}"),
-             "--build", str(build_root), "--generated", str(tmp_path / "none"), "--no-figures"],
+             "--build", str(build_root), "--generated", str(empty_folder(tmp_path)),
+             "--no-figures"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for g, f in files.items()}
         for g, p in procs.items():
             out, err = p.communicate(timeout=120)
@@ -186,7 +211,7 @@ def test_concurrent_runs_of_same_named_scenarios_never_mix_their_controllers(
     for g, f in files.items():
         assert len(seen[g]) == 1, seen  # every round ran the same controller
         proc = cli("sim", f, "--out", tmp_path / f"again{g}", "--build", build_root,
-                   "--generated", tmp_path / "none", "--no-figures", cwd=tmp_path)
+                   "--generated", empty_folder(tmp_path), "--no-figures", cwd=tmp_path)
         assert proc.returncode == 0, proc.stderr
         report = json.loads((tmp_path / f"again{g}" / "race_case" / "report.json").read_text())
         assert report["min_margin"] in seen[g] and report["controller_sha256"] == keys[g]
@@ -200,7 +225,8 @@ from codegen.atomic import replace_directory
 parent, tag, calls = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 for k in range(calls):
     with replace_directory(parent, "shared") as tmp:
-        for f in ("manifest.json", "agent_1.c", "agent_1.h"):
+        (tmp / "manifest.json").write_text(f'{{"generator": "edgeform {tag} {k}"}}\n')
+        for f in ("agent_1.c", "agent_1.h"):
             (tmp / f).write_text(f"{tag} {k}\n")
 print("ok")
 """
@@ -214,9 +240,9 @@ def test_replace_directory_from_two_processes_never_fails(tmp_path: Path) -> Non
         out, err = p.communicate(timeout=120)
         assert p.returncode == 0 and out.strip() == "ok", err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shared"]  # no temporaries left
-    contents = {(tmp_path / "shared" / f).read_text() for f in
-                ("manifest.json", "agent_1.c", "agent_1.h")}
+    contents = {(tmp_path / "shared" / f).read_text() for f in ("agent_1.c", "agent_1.h")}
     assert len(contents) == 1  # one writer's folder, whole
+    assert contents.pop().strip() in (tmp_path / "shared" / "manifest.json").read_text()
 
 
 # ---------------------------------------------------------------------- 5. one line, exit 2
@@ -293,7 +319,7 @@ def test_same_named_files_in_one_batch_are_refused(tmp_path: Path) -> None:
     a = scenario_file(tmp_path / "a", "twin")
     b = scenario_file(tmp_path / "b", "twin", **{"control.gains": [3.0, 6.0]})
     proc = cli("sim", a, b, "--out", tmp_path / "r", "--build", tmp_path / "bb", cwd=tmp_path)
-    one_error_line(proc, "'twin' is used by more than one")
+    one_error_line(proc, f"'twin' is also the name of {b}")
     assert not (tmp_path / "r").exists()
 
 
@@ -395,3 +421,117 @@ def test_unreachable_offsets_name_the_cycle() -> None:
         parse(raw, "<cycle>")
     assert "do not close around the cycle" in str(info.value)
     assert "->" in str(info.value)
+
+
+# ---------------------------------------------------------------------- the new-user trial
+def two_robots(folder: Path, **changes) -> Path:
+    """Two robots on a line, no regressor, one moving: the trial's smallest case."""
+    raw = {"name": "two", "system": {"agents": 2, "order": 2, "dim": 1},
+           "graph": {"directed": True, "edges": [[1, 2]]},
+           "formation": {"positions": [[0.0], [1.0]]},
+           "performance": {"function": "sqrt", "delta_lower": 1.0, "delta_upper": 1.0,
+                           "beta0": 1.0, "beta_inf": 0.1, "decay": 1.0},
+           "control": {"gains": [2.0, 5.0]}, "model": {"regressor": "none"},
+           "initial": {"positions": [[0.2], [1.0]], "velocities": [[0.0], [0.3]]},
+           "simulation": {"duration": 10.0}}
+    for key, value in changes.items():
+        table, field = key.split(".")
+        raw[table][field] = value
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "two.toml"
+    path.write_text(tomli_w.dumps(raw))
+    return path
+
+
+def test_a_rate_below_one_sample_per_run_still_samples_once(tmp_path: Path) -> None:
+    """rate x duration <= 1e-9 used to take no sample at all and report PASSED: the loop
+    samples at t = 0 and holds that u; here the funnel is then left."""
+    path = two_robots(tmp_path)
+    proc = cli("sim", path, "--rate", "1e-11", "--no-figures", "--out", tmp_path / "r",
+               "--build", tmp_path / "b", cwd=tmp_path)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    report = json.loads((tmp_path / "r" / "two" / "report.json").read_text())
+    assert report["samples"] == 1 and report["first_violation"] is not None
+
+
+def test_a_barrier_stop_fails_the_bounds_check_too(tmp_path: Path) -> None:
+    """A funnel collapsing at once (decay 1e300) stops the integration at the barrier; the
+    bounds check must agree that a bound was left, not report min margin inf as held."""
+    path = two_robots(tmp_path, **{"performance.decay": 1e300})
+    proc = cli("sim", path, "--no-figures", "--out", tmp_path / "r", "--build", tmp_path / "b",
+               cwd=tmp_path)
+    assert proc.returncode == 3
+    report = json.loads((tmp_path / "r" / "two" / "report.json").read_text())
+    checks = {c["name"]: c["passed"] for c in report["checks"]}
+    assert not checks["integration"] and not checks["bounds"]
+    assert report["first_violation"]["edge"] == 1
+
+
+@pytest.fixture
+def immutable(tmp_path: Path):
+    """make(path): chattr +i, undone afterwards; skips where the attribute cannot be set."""
+    made = []
+
+    def make(path: Path) -> Path:
+        if subprocess.run(["chattr", "+i", str(path)], capture_output=True,
+                          check=False).returncode:
+            pytest.skip("chattr +i is not available here")
+        made.append(path)
+        return path
+    yield make
+    for path in made:
+        subprocess.run(["chattr", "-i", str(path)], check=False)
+
+
+def test_an_output_folder_that_cannot_be_replaced_is_one_error_line(tmp_path: Path,
+                                                                    immutable) -> None:
+    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    folder = immutable(tmp_path / "r" / "line4_order4")
+    before = sorted(p.name for p in folder.iterdir())
+    one_error_line(cli("sim", *args, cwd=tmp_path), str(folder), "cannot be replaced")
+    assert sorted(p.name for p in folder.iterdir()) == before
+    assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["line4_order4"]
+
+
+def test_a_closed_stdout_does_not_lose_the_run(tmp_path: Path) -> None:
+    """`python -m sim ... | head -1`: the progress text goes, the report is written."""
+    p = subprocess.Popen([sys.executable, "-m", "sim", str(SCENARIOS / "line4_order4.toml"),
+                          "--out", str(tmp_path / "r"), "--build", str(tmp_path / "b"),
+                          "--no-figures"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         cwd=tmp_path)
+    p.stdout.readline()
+    p.stdout.close()  # the reader is gone
+    err = p.stderr.read().decode()
+    p.stderr.close()
+    assert p.wait(timeout=120) == 0 and "Traceback" not in err, err
+    assert (tmp_path / "r" / "line4_order4" / "report.json").exists()
+
+
+def test_outputs_follow_the_umask(tmp_path: Path) -> None:
+    proc = subprocess.run(["sh", "-c", f"umask 022 && {sys.executable} -m sim "
+                           f"{SCENARIOS / 'line4_order4.toml'} --out {tmp_path / 'r'} --build "
+                           f"{tmp_path / 'b'} --no-figures"], capture_output=True, text=True,
+                          check=False)
+    assert proc.returncode == 0, proc.stderr
+    folder = tmp_path / "r" / "line4_order4"
+    assert folder.stat().st_mode & 0o777 == 0o755
+    assert (folder / "report.json").stat().st_mode & 0o777 == 0o644
+
+
+@pytest.mark.parametrize(("command", "args", "fragment"), [
+    ("sim", ["--generated", "no/such/folder"], "--generated: is not a folder"),
+    ("sim", ["--out", ""], "--out must name a folder"),
+    ("sim.firmware", ["--agents", "0,9"], "--agents: agent(s) [0, 9] out of range"),
+])
+def test_more_command_line_rules(tmp_path: Path, command: str, args: list[str],
+                                 fragment: str) -> None:
+    proc = cli(command, SCENARIOS / "paper_tree_global.toml", *args, cwd=tmp_path)
+    one_error_line(proc, fragment)
+
+
+def test_campaign_workers_are_bounded(tmp_path: Path) -> None:
+    proc = cli("sim.campaign", ROOT / "campaigns" / "tree_global_anywhere.toml", "--workers",
+               "500", "--out", tmp_path / "r", cwd=tmp_path, timeout=60)
+    one_error_line(proc, "--workers must be <=")

@@ -238,6 +238,8 @@ CASES = [
     Case("formation_overflow", "formation.positions", "overflows",
          setting("formation.positions", [[1e308, 0.0], [-1e308, 0.0], [0.0, 0.0],
                                          [1.0, 0.0]])),
+    Case("initial_error_overflow", "initial.positions", "overflows",
+         setting("initial.positions", [[1e308, 0.0], [-1e308, 0.0], [0.0, 0.0], [1.0, 0.0]])),
     Case("offsets_not_closing_a_cycle", "formation.offsets", "do not close around the cycle",
          combined(graph([[1, 2], [2, 3], [3, 4], [4, 1]]),
                   setting("formation", {"offsets": [[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0],

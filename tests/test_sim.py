@@ -31,6 +31,13 @@ FEASIBLE_PRESETS = sorted(p.stem for p in SCENARIOS.glob("*.toml")
                           if not load(p).initial_violations())
 
 
+def empty_folder(tmp_path: Path) -> Path:
+    """An existing folder with no generated C: every run exports fresh C into its build."""
+    folder = tmp_path / "no-generated"
+    folder.mkdir(exist_ok=True)
+    return folder
+
+
 @pytest.fixture(scope="session")
 def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("build")
@@ -108,7 +115,7 @@ def test_forced_run_integrates_past_the_bounds_and_exits_3(tmp_path: Path) -> No
     proc = subprocess.run(
         [sys.executable, "-m", "sim", str(SCENARIOS / "paper_tree_asymmetric.toml"), "--force",
          "--out", str(out), "--build", str(tmp_path / "build"), "--generated",
-         str(tmp_path / "none")], capture_output=True, text=True, cwd=tmp_path, check=False)
+         str(empty_folder(tmp_path))], capture_output=True, text=True, cwd=tmp_path, check=False)
     assert proc.returncode == 3, proc.stderr
     report = json.loads((out / "paper_tree_asymmetric" / "report.json").read_text())
     assert not report["passed"] and not report["feasible"] and report["forced"]

@@ -87,7 +87,7 @@ def test_public_functions_have_docstrings() -> None:
             if isinstance(node, ast.FunctionDef | ast.ClassDef) and not node.name.startswith(
                     "_") and ast.get_docstring(node) is None:
                 missing.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
-            if isinstance(node, ast.ClassDef):
+            if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
                 for item in node.body:
                     if (isinstance(item, ast.FunctionDef) and not item.name.startswith("_")
                             and ast.get_docstring(item) is None

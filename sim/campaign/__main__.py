@@ -10,7 +10,9 @@ undecided or started infeasible; 2 bad input (nothing run, nothing written); 130
 
 from __future__ import annotations
 
+import argparse
 import math
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -36,15 +38,16 @@ BATCHES_PER_WORKER = 4
 
 
 def parser() -> Parser:
+    """The command line of python -m sim.campaign."""
     p = Parser(prog="python -m sim.campaign", description=__doc__.split("\n\n")[0],
                epilog="Exit codes: 0 every run passed; 3 some run failed, was undecided or "
                       "infeasible; 2 bad input, nothing run; 130 interrupted (--resume "
-                      "continues). See SPEC section 8 and docs/campaigns.md.")
+                      "continues). See SPEC section 8 and README.md.")
     p.add_argument("file", type=Path, metavar="CAMPAIGN.toml")
     p.add_argument("--runs", type=integer("--runs", 1), metavar="N",
                    help="number of runs (default: the file's runs); run k keeps its draws")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=integer("--workers", 1), metavar="K",
+    where.add_argument("--workers", type=workers, metavar="K",
                        help="worker processes of the local cluster (default: one per core)")
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="run on an existing Dask cluster (e.g. tcp://host:8786); its "
@@ -104,7 +107,23 @@ def batches(c: Campaign, missing: list[tuple[int, int]], size: int,
             yield Batch(c, g, tuple(runs[start:start + size]), lib, build_root, settings)
 
 
+MAX_WORKERS_PER_CORE = 4  # more local worker processes than this only thrash the machine
+
+
+def workers(text: str) -> int:
+    """--workers: 1 .. 4 x the cores of this machine (each is a process with its own copy of
+    the controllers; hundreds of them exhaust the machine before they start)."""
+    value = integer("--workers", 1)(text)
+    cap = MAX_WORKERS_PER_CORE * (os.cpu_count() or 1)
+    if value > cap:
+        raise argparse.ArgumentTypeError(f"--workers must be <= {cap} ({MAX_WORKERS_PER_CORE} "
+                                         f"per core here), got {value}")
+    return value
+
+
 def batch_size(requested: int | None, missing: int, points: int, workers: int) -> int:
+    """Runs per Dask task: the requested size, else BATCH_SIZE, fewer when a grid point's runs
+    would give a worker under BATCHES_PER_WORKER batches."""
     if requested is not None:
         return requested
     per_point = math.ceil(missing / max(points, 1))
@@ -126,6 +145,7 @@ def finish(store: Store, timing: dict) -> dict:
 
 
 def print_summary(summary: dict, folder: Path) -> None:
+    """The summary table of the campaign on stdout."""
     rows = []
     for p in summary["points"]:
         o = p["outcomes"]
@@ -146,6 +166,7 @@ def print_summary(summary: dict, folder: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run (or resume) every given campaign; returns the exit code."""
     args = parser().parse_args(argv)
     out = args.out or project_folder("results")
     generated = args.generated or project_folder("generated")

@@ -158,6 +158,7 @@ class Progress:
         self.shown = done  # runs done when the last line was written
 
     def update(self, rows: list[dict]) -> None:
+        """Count finished rows, and redraw (on a terminal) or print a line (every few seconds)."""
         self.done += len(rows)
         self.passed += sum(bool(r["passed"]) for r in rows)
         now = time.perf_counter()
@@ -166,6 +167,7 @@ class Progress:
             self._show(now)
 
     def line(self, now: float | None = None) -> str:
+        """Runs done, runs/s, pass rate so far and the ETA, as one line."""
         elapsed = (now or time.perf_counter()) - self.started
         fresh = self.done - self.start_done
         rate = fresh / elapsed if elapsed > 0 else 0.0

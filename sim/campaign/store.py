@@ -98,6 +98,7 @@ def cell(value: Any) -> str:
 
 
 def parse_cell(column: str, text: str) -> Any:
+    """A runs.csv cell back to its value (the column's type; empty: None)."""
     if text == "":
         return None
     kind = _kind(column)
@@ -111,6 +112,7 @@ def parse_cell(column: str, text: str) -> Any:
 
 
 def csv_text(cols: list[str], rows: list[dict[str, Any]], header: bool = False) -> str:
+    """Rows as CSV text in the columns' order (with the header if asked)."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     if header:
@@ -226,6 +228,7 @@ class Store:
         self.mark("running")
 
     def mark(self, state: str, extra: dict[str, Any] | None = None) -> None:
+        """Replace progress.json with this state (running, interrupted, complete)."""
         write_file(self.folder / PROGRESS, self._progress(state, extra).encode())
 
     def _progress(self, state: str, extra: dict[str, Any] | None = None) -> str:
@@ -237,6 +240,7 @@ class Store:
         return json.dumps(record, indent=2) + "\n"
 
     def sorted_rows(self) -> list[dict[str, Any]]:
+        """The rows so far, by (grid point, run)."""
         return [self.rows[key] for key in sorted(self.rows)]
 
     def write_final(self, files: dict[str, bytes]) -> None:

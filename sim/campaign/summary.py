@@ -47,6 +47,8 @@ def wilson(passed: int, n: int, z: float = Z95) -> tuple[float, float]:
 
 
 def point_label(point: Deployment | None) -> str:
+    """A grid point as a short human label ("continuous", or its rate, precision, noise, delay,
+    u_max)."""
     if point is None:
         return "continuous"
     noise = ", ".join(f"{v:g}" for v in point.noise)

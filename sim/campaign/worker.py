@@ -13,9 +13,12 @@ import ctypes
 import math
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from codegen import export
 from codegen.scenario import Scenario
@@ -75,10 +78,14 @@ def harness(lib: Library, scn: Scenario, build_root: str | None) -> Harness:
 
 
 def run_batch(batch: Batch) -> list[dict[str, Any]]:
-    """Every run of the batch, as runs.csv rows (see :func:`row`)."""
+    """Every run of the batch, as runs.csv rows (see :func:`row`); numpy's warnings about a
+    user's extreme numbers (overflow in a draw of scale 1e300) stay in the rows' outcomes,
+    not on the worker's stderr."""
     c = batch.campaign
     h = harness(batch.library, c.scenario, batch.build_root)
-    return [row(c, batch.point, k, h, batch.settings) for k in batch.runs]
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return [row(c, batch.point, k, h, batch.settings) for k in batch.runs]
 
 
 def row(c: Campaign, point: int, k: int, h: Harness, settings: Settings) -> dict[str, Any]:

@@ -422,7 +422,10 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     const long cap = EF_INTERVAL_CAP;
     const double interval = 1.0 / opt->rate, T = opt->duration;
     const int saturate = opt->u_max > 0.0 && isfinite(opt->u_max);
-    const long K = (long)ceil(T * opt->rate - 1e-9);
+    /* intervals: duration * rate, rounded up (but an exact product stays), at least one: a
+       rate below 1 / duration samples at t = 0 and holds that u to the end */
+    const double intervals = ceil(T * opt->rate - 1e-9);
+    const long K = intervals < 1.0 ? 1 : (long)intervals;
     double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
     double theta_hat[EF_MAX_THD];
@@ -578,8 +581,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             t_stop = tk;
             break;
         }
-        /* the estimate, as the firmware integrates it (in the controller's precision) */
-        for (c = 0; c < nth; ++c) {
+        /* the estimate, as the firmware integrates it (in the controller's precision); after
+           the last sample no control uses it */
+        for (c = 0; c < nth && k + 1 < K; ++c) {
             const double next = theta_hat[c] + thd[c] * interval;
             theta_hat[c] = m->single ? (double)(float)next : next;
         }

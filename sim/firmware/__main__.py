@@ -8,10 +8,10 @@ installed here (the message gives the command); 3 a check failed (files written)
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
+from codegen.cli import Parser, duplicate_names, folder, print_errors, project_folder, run_main
 from codegen.errors import ScenarioError
 from codegen.scenario import load
 
@@ -20,31 +20,47 @@ from . import toolchain
 
 def main(argv: list[str] | None = None) -> int:
     """Check every given scenario on the emulated board; returns the exit code."""
-    parser = argparse.ArgumentParser(prog="python -m sim.firmware",
-                                     description=__doc__.split("\n")[0])
+    parser = Parser(prog="python -m sim.firmware", description=__doc__.split("\n\n")[0],
+                    epilog="See README.md and SPEC section 7.")
     parser.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
-    parser.add_argument("--out", type=Path, default=Path("results"),
+    parser.add_argument("--out", type=folder("--out"), default=None,
                         help="parent folder; writes OUT/<name>/firmware.{json,md} "
-                             "(default: results)")
-    parser.add_argument("--build", type=Path, default=Path("build"),
-                        help="folder for the builds (default: build)")
-    parser.add_argument("--generated", type=Path, default=Path("generated"),
-                        help="generated C the closed-loop run may reuse (default: generated)")
+                             "(default: the project's results/)")
+    parser.add_argument("--build", type=folder("--build"), default=None,
+                        help="folder for the builds (default: the project's build/)")
+    parser.add_argument("--generated", type=folder("--generated"), default=None,
+                        help="generated C the closed-loop run may reuse (default: the "
+                             "project's generated/)")
     parser.add_argument("--agents", type=str, default=None,
                         help="comma-separated agent ids (default: every agent)")
     parser.add_argument("--real", choices=("double", "float"), action="append",
                         help="precision (repeatable; default: both)")
     args = parser.parse_args(argv)
+    args.out = args.out or project_folder("results")
+    args.build = args.build or project_folder("build")
+    args.generated = args.generated or project_folder("generated")
+    scenarios, errors = [], []
+    for f in args.files:
+        try:
+            scenarios.append(load(f))
+        except ScenarioError as exc:
+            errors.append(exc)
+    errors += duplicate_names(scenarios)
     agents = None
     if args.agents:
         try:
-            agents = [int(a) for a in args.agents.split(",")]
+            agents = sorted({int(a) for a in args.agents.split(",")})
         except ValueError:
-            parser.error(f"--agents must be comma-separated integers, got {args.agents!r}")
-    try:
-        scenarios = [load(f) for f in args.files]
-    except ScenarioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+            errors.append(ScenarioError("command line", "--agents", "must be comma-separated "
+                                        f"agent numbers, got {args.agents!r}"))
+        for scn in scenarios:
+            wrong = [a for a in agents or () if not 1 <= a <= scn.agents]
+            if wrong:
+                errors.append(ScenarioError(scn.path, "--agents", f"agent(s) {wrong} out of "
+                                                                  f"range; agents are "
+                                                                  f"1..{scn.agents}"))
+    if errors:
+        print_errors(errors)
         return 2
     try:
         tools = toolchain.ensure(log=lambda m: print(m, flush=True))
@@ -61,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         recording = pil.closed_loop(scn, args.generated, args.build)
         result = pil.measure(scn, tools, args.build, recording, agents,
                              args.real or pil.REALS, log=lambda m: print(m, flush=True))
-        folder = report.write(result, tools, args.out)
-        print(f"  wrote {folder / 'firmware.json'} and firmware.md in {result.seconds:.1f} s: "
+        written = report.write(result, tools, args.out)
+        print(f"  wrote {written / 'firmware.json'} and firmware.md in {result.seconds:.1f} s: "
               f"{'PASSED' if result.passed else 'FAILED'}")
         tables.append(f"{scn.name}\n{report.table(result)}")
         code = max(code, 0 if result.passed else 3)
@@ -72,4 +88,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

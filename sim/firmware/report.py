@@ -5,15 +5,14 @@ in the same folder and an atomic rename; nothing else there is touched."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import tempfile
 from pathlib import Path
 
 import casadi as ca
 import unicorn
 
 from codegen import __version__
+from codegen.atomic import write_file
 from codegen.export import ARM_CFLAGS
 
 from .accuracy import DOUBLE_RTOL, FLOAT_FACTOR
@@ -146,22 +145,12 @@ def markdown(result: ScenarioFirmware, doc: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def _replace(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(text.encode("utf-8"))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write(result: ScenarioFirmware, tools: Tools, out: Path) -> Path:
     """results/<name>/firmware.json and firmware.md; returns the folder."""
     folder = Path(out) / result.scenario.name
     folder.mkdir(parents=True, exist_ok=True)
     doc = document(result, tools)
-    _replace(folder / "firmware.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
-    _replace(folder / "firmware.md", markdown(result, doc))
+    write_file(folder / "firmware.json",
+               (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode("utf-8"))
+    write_file(folder / "firmware.md", markdown(result, doc).encode("utf-8"))
     return folder
