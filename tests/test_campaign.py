@@ -351,6 +351,44 @@ def test_interrupted_then_resumed_equals_uninterrupted(long_reference: Done, bui
         p.name for p in (long_reference.folder / "worst").iterdir())
 
 
+def test_ctrl_c_while_the_cluster_starts_is_not_lost(build: Path, tmp_path: Path) -> None:
+    """The moment a terminal's Ctrl-C is most likely (just after pressing Enter) is while the
+    workers start; it interrupts the command at once, which stops them."""
+    path = write_campaign(tmp_path, FEASIBLE)
+    with interruptible_children():
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "sim.campaign",
+             *map(str, campaign_args(path, tmp_path / "out", build, "--workers", 2))],
+            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = ""
+    while "controllers ready" not in seen:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+        seen += line
+    time.sleep(0.3)  # the cluster takes over a second to start
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert err.strip() == "interrupted before the first run; nothing written", err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_local_cluster_runs_in_a_session_of_its_own() -> None:
+    """A terminal's Ctrl-C (sent to the foreground process group) never reaches a worker;
+    the workers are gone when the block ends, even when it ends in an error."""
+    from sim.campaign.engine import cluster
+
+    with pytest.raises(RuntimeError, match="the block failed"), cluster(2) as c:
+        pids = list(c.client.run(os.getpid).values())
+        assert len(pids) == 2 and c.local
+        assert all(os.getsid(pid) != os.getsid(0) for pid in pids)
+        raise RuntimeError("the block failed")
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in pids)
+
+
 # ---------------------------------------------------------------------- draws, statistics
 def test_run_k_draws_depend_on_seed_and_k_only(tmp_path: Path) -> None:
     write_campaign(tmp_path, FEASIBLE)
@@ -361,6 +399,33 @@ def test_run_k_draws_depend_on_seed_and_k_only(tmp_path: Path) -> None:
     assert len({d.noise_seed for d in forward}) == 6
     assert all(d.feasible for d in forward)  # feasible_only
     assert max(d.attempts for d in forward) > 1  # some starts were redrawn
+
+
+def test_the_interrupted_sync_traceback_is_dropped_and_only_it() -> None:
+    """Ctrl-C inside distributed's ``sync`` makes its ``cancel`` callback raise NameError on
+    the event loop; that record is filtered from tornado's log, any other error is kept."""
+    import logging
+
+    from sim.campaign.engine import _InterruptedSyncFilter
+
+    def record_of(source: str, filename: str) -> logging.LogRecord:
+        scope: dict[str, Any] = {}
+        exec(compile(source, filename, "exec"), scope)
+        try:
+            scope["cancel"]()
+        except Exception:
+            info = sys.exc_info()
+        return logging.LogRecord("tornado.application", logging.ERROR, filename, 1,
+                                 "Exception in callback", None, info)
+
+    unbound = "def cancel():\n    if future is not None:\n        pass\n    future = 1\n"
+    dask = os.path.join("site-packages", "distributed", "utils.py")
+    keep = _InterruptedSyncFilter()
+    assert not keep.filter(record_of(unbound, dask))
+    assert keep.filter(record_of(unbound, os.path.join("project", "utils.py")))
+    assert keep.filter(record_of("def cancel():\n    raise ValueError\n", dask))
+    assert keep.filter(logging.LogRecord("tornado.application", logging.ERROR, dask, 1,
+                                         "no traceback", None, None))
 
 
 def test_wilson_interval() -> None:

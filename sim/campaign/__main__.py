@@ -222,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
                       "run_s": round(seconds, 3),
                       "rows_per_s": round(len(missing) / seconds, 3) if seconds else None}
     except CampaignError as exc:
+        if store is None:
+            print(f"error: {exc}; nothing written", file=sys.stderr)
+            return 1
         store.mark("failed")
         print(f"error: {exc}; {len(store.rows)} of {c.rows} rows are in "
               f"{store.folder / 'runs.csv'} (--resume runs the others)", file=sys.stderr)

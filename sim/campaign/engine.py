@@ -11,14 +11,19 @@ once whatever happened to the workers.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
+import subprocess
+import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from codegen.errors import ScenarioError
@@ -27,6 +32,7 @@ from .worker import Batch, run_batch
 
 CONNECT_TIMEOUT_S = 20.0  # --scheduler: connecting to it
 WORKER_WAIT_S = 60.0  # --scheduler: waiting for its first worker
+CLOSE_TIMEOUT_S = 30.0  # the local cluster's process closing its workers
 IN_FLIGHT_PER_WORKER = 2  # batches submitted ahead per worker: one running, one queued
 QUIET = ("distributed", "dask", "tornado", "bokeh")
 # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in its workers: glibc then hands freed memory
@@ -52,12 +58,32 @@ class Cluster:
     address: str
 
 
-def _quiet() -> None:
+class _InterruptedSyncFilter(logging.Filter):
+    """Drops the traceback distributed (2026.11) logs when Ctrl-C lands in ``sync`` before
+    its coroutine started: the ``cancel`` callback it schedules reads a variable not yet
+    bound and raises NameError on the event loop, which tornado logs. Nothing was lost (the
+    interrupt still propagates); the user should see one "interrupted" line, not that."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info is None or not isinstance(record.exc_info[1], NameError):
+            return True
+        tb = record.exc_info[2]
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        code = tb.tb_frame.f_code if tb is not None else None
+        return not (code is not None and code.co_name == "cancel"
+                    and code.co_filename.endswith(os.path.join("distributed", "utils.py")))
+
+
+def quiet() -> None:
     """No Dask log lines below errors and no Dask warnings on stderr (the progress bar is
     the only output)."""
     for name in QUIET:
         logging.getLogger(name).setLevel(logging.ERROR)
         warnings.filterwarnings("ignore", module=rf"{name}(\.|$)")
+    tornado = logging.getLogger("tornado.application")
+    if not any(isinstance(f, _InterruptedSyncFilter) for f in tornado.filters):
+        tornado.addFilter(_InterruptedSyncFilter())
 
 
 @contextmanager
@@ -65,9 +91,9 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     """A local cluster of ``workers`` (default: one per core) single-threaded worker
     processes, or a client of the scheduler at ``scheduler``; closed on exit."""
     import dask
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    _quiet()
+    quiet()
     with dask.config.set(CONFIG):
         if scheduler is not None:
             try:
@@ -88,25 +114,49 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
                 client.close()
             return
         count = workers or os.cpu_count() or 1
-        # the workers ignore SIGINT (a terminal's Ctrl-C reaches the whole process group):
-        # only this process handles it, and it shuts them down
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            # no dashboard; the scheduler's health routes on a free loopback port (its
-            # default, 8787, is another campaign's when two run at once)
-            local = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,
-                                 silence_logs=logging.ERROR, dashboard_address=None,
-                                 scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
-        finally:
-            signal.signal(signal.SIGINT, previous)
-        try:
-            client = Client(local)
+        with local_cluster(count) as address:
+            client = Client(address)
             try:
-                yield Cluster(client, count, True, local.scheduler_address)
+                yield Cluster(client, count, True, address)
             finally:
                 client.close()
+
+
+@contextmanager
+def local_cluster(count: int) -> Iterator[str]:
+    """The address of a local cluster of ``count`` workers run by ``sim.campaign.localcluster``
+    in a session of its own (a terminal's Ctrl-C reaches this process only, and it closes
+    the cluster); the cluster closes when this block ends or this process dies."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(
+        [root, *filter(None, [os.environ.get("PYTHONPATH")])])}
+    with tempfile.TemporaryFile("w+") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "sim.campaign.localcluster", str(count)],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+                                env=env, text=True, start_new_session=True)
+        try:
+            address = proc.stdout.readline().strip()
+            if not address:
+                proc.wait()
+                log.seek(0)
+                lines = log.read().strip().splitlines()
+                raise CampaignError(f"the local cluster did not start (exit {proc.returncode})"
+                                    + (f": {lines[-1]}" if lines else ""))
+            yield address
+        except BaseException:
+            # an interrupt or an error: the workers' results are not needed, and a graceful
+            # close waits for the batches they are running (4 s measured)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            raise
         finally:
-            local.close(timeout=10)
+            proc.stdin.close()
+            try:
+                proc.wait(timeout=CLOSE_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            proc.stdout.close()
 
 
 def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], None],
