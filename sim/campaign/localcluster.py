@@ -17,6 +17,7 @@ from .engine import CONFIG, quiet
 
 
 def main(argv: list[str]) -> int:
+    """Run a cluster of ``argv[0]`` workers until standard input ends; exit status 0."""
     import dask
     from distributed import LocalCluster
 
