@@ -200,8 +200,10 @@ def build_shared_library(
     extra_flags: Iterable[str] = (),
     compiler: str | None = None,
 ) -> Path:
-    """Compile ``sources`` into the shared library ``out`` (``-O2 -fPIC -std=c99``), one
-    object per source on every core, then link them (``-shared``).
+    """Compile ``sources`` into the shared library ``out`` (``-O3 -fPIC -std=c99``), one
+    object per source on every core, then link them (``-shared``). -O3 over -O2: the sampled
+    loop of paper_tree_global at 1 kHz takes 22.4 ms instead of 25.2 ms (median of 15, this
+    machine) with bitwise the same results (-std=c99 keeps floating-point contraction off).
 
     The compiler is ``compiler``, else ``$CC``, else ``cc``/``gcc``; failures raise
     ``RuntimeError`` carrying the compiler's stderr.  ``out`` is replaced atomically.
@@ -209,7 +211,7 @@ def build_shared_library(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cc = _compiler(compiler)
-    flags = ["-O2", "-fPIC", "-std=c99", *(f"-I{Path(d)}" for d in include_dirs),
+    flags = ["-O3", "-fPIC", "-std=c99", *(f"-I{Path(d)}" for d in include_dirs),
              *extra_flags]
 
     def run(cmd: list[str]) -> None:

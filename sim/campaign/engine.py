@@ -168,7 +168,7 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
 
     limit = in_flight or IN_FLIGHT_PER_WORKER * c.workers + 1
     pending = iter(batches)
-    futures = as_completed()
+    futures = as_completed(loop=c.client.loop)  # not the default client's: the last made
     submitted = 0
     for batch in pending:
         futures.add(c.client.submit(run_batch, batch, pure=False))
