@@ -3,12 +3,15 @@ performance settings, as plain TOML-shaped dicts (so tests can also write them t
 
 from __future__ import annotations
 
+import functools
+import tomllib
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from codegen.scenario import Scenario, parse
+from codegen.scenario import Scenario, load, parse
 
 KINDS = ("tree", "cycle", "undirected")
 
@@ -120,3 +123,36 @@ def to_toml(raw: dict[str, Any]) -> str:
 def write_scenario(raw: dict[str, Any], path: Path) -> Path:
     path.write_text(to_toml(raw))
     return path
+
+
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+@functools.cache
+def _entry(key: str, case: tuple[tuple[str, Any], ...] | None,
+           feasible: bool) -> tuple[dict[str, Any], Scenario]:
+    if case is None:
+        path = SCENARIO_DIR / f"{key}.toml"
+        return tomllib.loads(path.read_text(encoding="utf-8")), load(path)
+    spec = dict(case)
+    rng = np.random.default_rng(zlib.crc32(key.encode()))
+    for _ in range(100 if feasible else 1):
+        raw = scenario_dict(rng, **spec)
+        raw["name"] = key
+        if spec["regressor"] == "friction":  # a nonzero initial estimate
+            raw["initial"]["theta_hat"] = rng.uniform(
+                -0.3, 0.3, (spec["agents"], spec["dim"])).tolist()
+        scn = parse(raw, f"<{key}>")
+        if not feasible or not scn.initial_violations():
+            return raw, scn
+    raise RuntimeError(f"no feasible draw for {key}")
+
+
+def entry(key: str, cases: dict[str, dict[str, Any]],
+          feasible: bool = False) -> tuple[dict[str, Any], Scenario]:
+    """(raw TOML-shaped dict, validated Scenario) of the shipped preset ``key``, or of the
+    random case ``cases[key]`` (drawn from a seed of its name, a nonzero initial estimate
+    with friction; with ``feasible`` redrawn until the start is inside the funnels), cached."""
+    case = cases.get(key)
+    return _entry(key, None if case is None else tuple(sorted(case.items())), feasible)
+

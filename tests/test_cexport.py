@@ -35,7 +35,6 @@ import shutil
 import subprocess
 import sys
 import time
-import tomllib
 import zlib
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -44,9 +43,10 @@ from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import factory
 import numpy as np
 import pytest
-from factory import scenario_dict, write_scenario
+from factory import write_scenario
 
 import codegen
 from codegen import export
@@ -159,32 +159,9 @@ def _print_measurements(request: pytest.FixtureRequest) -> Iterator[None]:
 
 
 # ---------------------------------------------------------------------- scenarios
-_SCENARIOS: dict[str, tuple[dict[str, Any], Scenario]] = {}
-
-
 def scenario_entry(key: str) -> tuple[dict[str, Any], Scenario]:
     """(raw TOML-shaped dict, validated Scenario) of a preset or a random case."""
-    if key not in _SCENARIOS:
-        if key in RANDOM_CASES:
-            spec = RANDOM_CASES[key]
-            rng = np.random.default_rng(zlib.crc32(key.encode()))
-            for _ in range(100):
-                raw = scenario_dict(rng, **spec)
-                raw["name"] = key
-                if spec["regressor"] == "friction":  # a nonzero initial estimate
-                    raw["initial"]["theta_hat"] = rng.uniform(
-                        -0.3, 0.3, (spec["agents"], spec["dim"])).tolist()
-                scn = parse(raw, f"<{key}>")
-                if not scn.initial_violations():
-                    break
-            else:
-                raise RuntimeError(f"no feasible draw for {key}")
-        else:
-            path = SCENARIO_DIR / f"{key}.toml"
-            raw = tomllib.loads(path.read_text(encoding="utf-8"))
-            scn = load(path)
-        _SCENARIOS[key] = (raw, scn)
-    return _SCENARIOS[key]
+    return factory.entry(key, RANDOM_CASES, feasible=True)
 
 
 def scenario(key: str) -> Scenario:

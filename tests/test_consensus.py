@@ -23,7 +23,6 @@ the end of the module.
 from __future__ import annotations
 
 import math
-import tomllib
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import casadi as ca
+import factory
 import numpy as np
 import pytest
 from closed_loop import ClosedLoop, formation_positions
@@ -65,7 +65,7 @@ from test_cexport import (
 
 from codegen import backstepping, consensus, export
 from codegen.design import design_report
-from codegen.scenario import Scenario, load, parse
+from codegen.scenario import Scenario, parse
 
 # ---------------------------------------------------------------------- named tolerances
 #: closed-loop integration of the checks 2-4 (DOP853), the product's sim defaults: the funnel
@@ -128,24 +128,9 @@ def _print_measurements(request: pytest.FixtureRequest) -> Iterator[None]:
 
 
 # ---------------------------------------------------------------------- scenarios
-_ENTRIES: dict[str, tuple[dict[str, Any], Scenario]] = {}
-
-
 def entry(key: str) -> tuple[dict[str, Any], Scenario]:
     """(raw TOML-shaped dict, Scenario) of a shipped preset or a random case."""
-    if key not in _ENTRIES:
-        if key in RANDOM_CASES:
-            rng = np.random.default_rng(zlib.crc32(key.encode()))
-            raw = scenario_dict(rng, **RANDOM_CASES[key])
-            raw["name"] = key
-            if RANDOM_CASES[key]["regressor"] == "friction":
-                raw["initial"]["theta_hat"] = rng.uniform(
-                    -0.3, 0.3, (raw["system"]["agents"], raw["system"]["dim"])).tolist()
-            _ENTRIES[key] = (raw, parse(raw, f"<{key}>"))
-        else:
-            path = SCENARIO_DIR / f"{key}.toml"
-            _ENTRIES[key] = (tomllib.loads(path.read_text(encoding="utf-8")), load(path))
-    return _ENTRIES[key]
+    return factory.entry(key, RANDOM_CASES)
 
 
 def funnel_of(raw: dict[str, Any]) -> SimpleNamespace:
