@@ -38,7 +38,7 @@ from codegen.errors import ScenarioError
 from codegen.regressors import phi
 from codegen.scenario import Scenario
 
-from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_library
+from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_library, toolchain
 
 PLANT = "edgeform_plant"
 PLANT_BLOCK = "edgeform_plant_block"
@@ -435,10 +435,11 @@ def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
 
 
 def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:
-    """``root/lib-<SHA-256 of files>/libclosed_loop.so`` compiled from ``files`` (the C files
-    named in ``sources``, in that order), once per distinct source set; its path. A worker
-    of a campaign on another machine compiles the shipped files here too."""
-    digest = hashlib.sha256()
+    """``root/lib-<SHA-256>/libclosed_loop.so`` compiled from ``files`` (the C files named in
+    ``sources``, in that order), once per distinct source set and toolchain (the key hashes
+    both); its path. A worker of a campaign on another machine compiles the shipped files
+    here too."""
+    digest = hashlib.sha256(toolchain().encode() + b"\0")
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
     lib_dir = Path(root) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"

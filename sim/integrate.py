@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import enum
+import functools
 import os
 import shutil
 import subprocess
@@ -185,6 +186,23 @@ class Trajectory:
         return np.append(times, self.t[-1]), np.vstack([states, self.y[-1:]])
 
 
+# -O3 over -O2: the sampled loop of paper_tree_global at 1 kHz takes 22.4 ms instead of
+# 25.2 ms (median of 15, this machine), bitwise the same results (-std=c99 keeps
+# floating-point contraction off)
+FLAGS = ("-O3", "-fPIC", "-std=c99")
+
+
+@functools.cache
+def toolchain(compiler: str | None = None) -> str:
+    """What a compiled library depends on besides its sources: the compiler (``compiler``,
+    else ``$CC``, else ``cc``/``gcc``), its version line and the flags; part of a library's
+    cache key, so a new compiler or new flags never load a library built with the old."""
+    cc = _compiler(compiler)
+    proc = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False)
+    version = proc.stdout.splitlines()[0] if proc.stdout else ""
+    return "\0".join([cc, version, *FLAGS])
+
+
 def _compiler(compiler: str | None) -> str:
     candidates = [compiler] if compiler else [os.environ.get("CC", ""), "cc", "gcc"]
     for cand in candidates:
@@ -200,10 +218,8 @@ def build_shared_library(
     extra_flags: Iterable[str] = (),
     compiler: str | None = None,
 ) -> Path:
-    """Compile ``sources`` into the shared library ``out`` (``-O3 -fPIC -std=c99``), one
-    object per source on every core, then link them (``-shared``). -O3 over -O2: the sampled
-    loop of paper_tree_global at 1 kHz takes 22.4 ms instead of 25.2 ms (median of 15, this
-    machine) with bitwise the same results (-std=c99 keeps floating-point contraction off).
+    """Compile ``sources`` into the shared library ``out`` (``FLAGS``), one object per source
+    on every core, then link them (``-shared``).
 
     The compiler is ``compiler``, else ``$CC``, else ``cc``/``gcc``; failures raise
     ``RuntimeError`` carrying the compiler's stderr.  ``out`` is replaced atomically.
@@ -211,7 +227,7 @@ def build_shared_library(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cc = _compiler(compiler)
-    flags = ["-O3", "-fPIC", "-std=c99", *(f"-I{Path(d)}" for d in include_dirs),
+    flags = [*FLAGS, *(f"-I{Path(d)}" for d in include_dirs),
              *extra_flags]
 
     def run(cmd: list[str]) -> None:

@@ -303,6 +303,25 @@ def test_changed_gains_get_their_own_controllers(build_root: Path) -> None:
         run(stiff, harness=h)
 
 
+def test_a_new_toolchain_never_loads_an_old_library(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The library's cache key covers the compiler and its flags as well as the sources:
+    other flags compile their own library, the same ones reuse it."""
+    from sim import integrate
+    from sim.harness import compile_library
+
+    files = {"f.c": b"int edgeform_key_probe(void) { return 1; }\n"}
+    first = compile_library(files, ["f.c"], tmp_path)
+    assert compile_library(files, ["f.c"], tmp_path) == first
+    monkeypatch.setattr(integrate, "FLAGS", (*integrate.FLAGS, "-DEDGEFORM_KEY_PROBE"))
+    integrate.toolchain.cache_clear()
+    try:
+        other = compile_library(files, ["f.c"], tmp_path)
+    finally:
+        integrate.toolchain.cache_clear()
+    assert other != first and other.exists() and first.exists()
+
+
 def test_generated_folder_with_float_c_is_not_replaced_by_double(tmp_path: Path) -> None:
     gen = tmp_path / "gen"
     file = str(SCENARIOS / "paper_tree_global.toml")
