@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import io
 import json
 import math
 import os
@@ -32,6 +33,7 @@ import pytest
 import tomli_w
 
 from sim.campaign.draw import draw
+from sim.campaign.engine import Progress
 from sim.campaign.spec import parse_campaign
 from sim.campaign.summary import Z95, wilson
 
@@ -426,6 +428,35 @@ def test_the_interrupted_sync_traceback_is_dropped_and_only_it() -> None:
     assert keep.filter(record_of("def cancel():\n    raise ValueError\n", dask))
     assert keep.filter(logging.LogRecord("tornado.application", logging.ERROR, dask, 1,
                                          "no traceback", None, None))
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_an_error_below_the_progress_bar_starts_on_its_own_line() -> None:
+    """A terminal's bar is one line rewritten in place; a message after it (a worker lost,
+    the cluster gone) must not be written onto it."""
+    term = _Terminal()
+    bar = Progress("c", total=10, done=0, passed=0, stream=term)
+    for rows in ([{"passed": True}] * 3, [{"passed": False}]):
+        bar.last = 0.0  # redraw whatever the clock says
+        bar.update(rows)
+    assert term.getvalue().count("\r") == 2 and "4/10 runs" in term.getvalue()
+    assert "\n" not in term.getvalue()
+    bar.end()
+    bar.end()  # once
+    assert term.getvalue().count("\n") == 1 and term.getvalue().endswith("\n")
+    bar.close()  # nothing new to draw, the line is ended: no blank line
+    assert term.getvalue().count("\n") == 1
+    plain = io.StringIO()  # not a terminal: whole lines, nothing to end
+    Progress("c", total=2, done=0, passed=0, stream=plain).update([{"passed": True}] * 2)
+    before = plain.getvalue()
+    assert before.count("\n") == 1
+    quiet = Progress("c", total=2, done=0, passed=0, stream=plain)
+    quiet.end()
+    assert plain.getvalue() == before
 
 
 def test_wilson_interval() -> None:

@@ -193,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
           flush=True)
     store = resumed
+    progress = None
     if store is not None and not store.missing():  # finished: only the final files again
         summary = finish(store, store.timing)
         print_summary(summary, store.folder)
@@ -222,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
                       "run_s": round(seconds, 3),
                       "rows_per_s": round(len(missing) / seconds, 3) if seconds else None}
     except CampaignError as exc:
+        if progress is not None:
+            progress.end()
         if store is None:
             print(f"error: {exc}; nothing written", file=sys.stderr)
             return 1
@@ -234,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             store.mark("interrupted")
         if isinstance(exc, Terminated):
             raise
-        end = "\n" if sys.stderr.isatty() else ""  # below the progress bar
+        end = "\n" if sys.stderr.isatty() else ""  # below the bar and the terminal's ^C
         if store is None:
             print(f"{end}interrupted before the first run; nothing written", file=sys.stderr)
         else:

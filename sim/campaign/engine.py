@@ -206,6 +206,7 @@ class Progress:
         self.every = 0.2 if self.tty else plain_every_s
         self.started = self.last = time.perf_counter()
         self.shown = done  # runs done when the last line was written
+        self.open = False  # a terminal's bar is on the line, not yet ended
 
     def update(self, rows: list[dict]) -> None:
         """Count finished rows, and redraw (on a terminal) or print a line (every few seconds)."""
@@ -233,6 +234,7 @@ class Progress:
         self.shown = self.done
         if self.tty:
             self.stream.write("\r\x1b[K" + self.line(now))
+            self.open = True
         else:
             self.stream.write(self.line(now) + "\n")
         self.stream.flush()
@@ -241,9 +243,14 @@ class Progress:
         """The final line (a terminal's bar ends with a newline)."""
         if self.shown != self.done:
             self._show(time.perf_counter())
-        if self.tty:
+        self.end()
+
+    def end(self) -> None:
+        """End a terminal's bar line, so that a message printed next starts on its own line."""
+        if self.open:
             self.stream.write("\n")
-        self.stream.flush()
+            self.stream.flush()
+            self.open = False
 
 
 def _duration(seconds: float) -> str:
