@@ -120,7 +120,7 @@ def check_output(parent: Path, name: str, kind: OutputKind) -> Path:
         where = "is a file" if probe == parent else f"lies under {probe}, which is a file"
         raise _fail(parent, f"{where}; --out must name a folder")
     try:  # the truth about writability (os.access says yes to root for a read-only folder)
-        os.rmdir(tempfile.mkdtemp(prefix=f".edgeform-probe-{os.getpid()}-", dir=probe))
+        _probe(probe)
     except OSError as exc:
         raise _fail(parent, f"cannot write into {probe}: {exc.strerror}") from None
     if target.is_symlink() or (target.exists() and not target.is_dir()):
@@ -132,7 +132,16 @@ def check_output(parent: Path, name: str, kind: OutputKind) -> Path:
             raise _fail(target, f"holds {foreign!r}, which is not {kind.name} edgeform "
                                 "wrote; the folder is left alone (move that file, or "
                                 "choose another --out)")
+        try:  # rate.json and firmware.json are written into it; a new output replaces it
+            _probe(target)
+        except OSError as exc:
+            raise _fail(target, f"cannot be replaced or written into: {exc.strerror} (the "
+                                "folder is left as it is)") from None
     return target
+
+
+def _probe(folder: Path) -> None:
+    os.rmdir(tempfile.mkdtemp(prefix=f".edgeform-probe-{os.getpid()}-", dir=folder))
 
 
 @contextmanager

@@ -495,6 +495,28 @@ def test_an_output_folder_that_cannot_be_replaced_is_one_error_line(tmp_path: Pa
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["line4_order4"]
 
 
+def test_find_rate_into_a_folder_it_cannot_write_is_refused_before_the_search(
+        tmp_path: Path, immutable) -> None:
+    """--find-rate and make firmware write into an existing results folder; one that cannot
+    be written is exit 2 and one line before any work, never a traceback after it."""
+    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    folder = immutable(tmp_path / "r" / "line4_order4")
+    before = sorted(p.name for p in folder.iterdir())
+    p = cli("sim", *args, "--find-rate", cwd=tmp_path)
+    one_error_line(p, str(folder), "cannot be replaced or written into")
+    assert "searching" not in p.stdout
+    p = cli("sim.firmware", SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r",
+            "--build", tmp_path / "b", cwd=tmp_path)
+    one_error_line(p, str(folder), "cannot be replaced or written into")
+    assert p.stdout == ""  # neither the toolchain nor the closed-loop run was started
+    assert sorted(p.name for p in folder.iterdir()) == before
+    (tmp_path / "file").write_text("")
+    one_error_line(cli("sim.firmware", SCENARIOS / "line4_order4.toml", "--out",
+                       tmp_path / "file", cwd=tmp_path), "is a file")
+
+
 def test_a_closed_stdout_does_not_lose_the_run(tmp_path: Path) -> None:
     """`python -m sim ... | head -1`: the progress text goes, the report is written."""
     p = subprocess.Popen([sys.executable, "-m", "sim", str(SCENARIOS / "line4_order4.toml"),

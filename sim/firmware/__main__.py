@@ -11,6 +11,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from codegen.atomic import RESULTS, check_output
 from codegen.cli import Parser, duplicate_names, folder, print_errors, project_folder, run_main
 from codegen.errors import ScenarioError
 from codegen.scenario import load
@@ -46,6 +47,11 @@ def main(argv: list[str] | None = None) -> int:
         except ScenarioError as exc:
             errors.append(exc)
     errors += duplicate_names(scenarios)
+    for scn in scenarios:  # firmware.json and firmware.md go into OUT/<name>/
+        try:
+            check_output(args.out, scn.name, RESULTS)
+        except ScenarioError as exc:
+            errors.append(exc)
     agents = None
     if args.agents:
         try:
