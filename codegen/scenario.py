@@ -265,8 +265,9 @@ class Scenario:
         return data
 
     def to_toml(self) -> str:
-        """:meth:`to_dict` as TOML text (floats written exactly, as Python's repr)."""
-        return tomli_w.dumps(self.to_dict())
+        """:meth:`to_dict` as TOML text, laid out as the presets are (a matrix one row per
+        line when it does not fit on one; floats written exactly, as Python's repr)."""
+        return _toml_text(self.to_dict())
 
     def replace(self, **changes: Any) -> Scenario:
         """A copy with ``changes`` applied to its fields, validated like a loaded file (the
@@ -360,6 +361,41 @@ class _Reader:
             raise self.fail(key, f"must be a list of {rows} rows ({what}), got {got}")
         return tuple(self.vector(r, f"{key}[{i}]", cols, f"{cols} per row")
                      for i, r in enumerate(value, start=1))
+
+
+
+def _toml_inline(value: Any) -> str:
+    """One TOML value on one line (tomli_w escapes strings and writes numbers exactly)."""
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_inline(v) for v in value) + "]"
+    return tomli_w.dumps({"v": value})[len("v = "):-1]
+
+
+def _toml_entry(key: str, value: Any) -> str:
+    key = tomli_w.dumps({key: 0})[:-len(" = 0\n")]  # quoted when not a bare key
+    line = f"{key} = {_toml_inline(value)}"
+    if len(line) <= 100 or not (isinstance(value, list) and value
+                                and all(isinstance(v, list) for v in value)):
+        return line
+    return f"{key} = [\n" + "".join(f"    {_toml_inline(v)},\n" for v in value) + "]"
+
+
+def _toml_text(data: dict[str, Any]) -> str:
+    """A scenario dict (scalars, then tables of scalars and lists, arrays of tables of
+    scalars inside them) as TOML text that tomllib reads back to the same dict."""
+    out = [_toml_entry(k, v) for k, v in data.items() if not isinstance(v, dict)]
+    for name, table in data.items():
+        if not isinstance(table, dict):
+            continue
+        out.append(f"\n[{name}]")
+        arrays = {k: v for k, v in table.items()
+                  if isinstance(v, list) and v and all(isinstance(r, dict) for r in v)}
+        out += [_toml_entry(k, v) for k, v in table.items() if k not in arrays]
+        for key, rows in arrays.items():
+            for row in rows:
+                out.append(f"\n[[{name}.{key}]]")
+                out += [_toml_entry(k, v) for k, v in row.items()]
+    return "\n".join(out) + "\n"
 
 
 def read_toml(path: str | Path, what: str = "scenario") -> dict[str, Any]:

@@ -250,3 +250,33 @@ def test_pip_builds_without_packaging_warnings(tmp_path: Path) -> None:
     for needed in ("sim/csrc/loop.c", "sim/csrc/dopri5.h", "codegen/templates/Makefile.in",
                    "sim/firmware/templates/startup.S"):
         assert needed in names, needed
+
+
+@pytest.mark.parametrize("source", ["presets", "random"])
+def test_a_scenario_as_toml_reads_back_equal_and_as_the_presets_are_laid_out(
+        source: str) -> None:
+    """Scenario.to_toml (the campaign's worst/ files, the API's saved scenarios): tomllib
+    reads back the same dict, parse the same scenario; a vector or a matrix row is one line
+    (tomli_w alone writes one number per line: 164 lines for the paper's pentagon)."""
+    from factory import make_scenario
+
+    from codegen.scenario import Deployment
+
+    if source == "presets":
+        scenarios = [load(f) for f in sorted(SCENARIOS.glob("*.toml"))]
+    else:
+        rng = np.random.default_rng(7)
+        scenarios = [make_scenario(rng, kind=kind, order=order, dim=dim, function=fn)
+                     for kind, order, dim, fn in [("tree", 2, 1, "sqrt"), ("cycle", 3, 3, "tan"),
+                                                  ("undirected", 4, 2, "sqrt")]]
+        scenarios.append(scenarios[0].replace(
+            name="quoted", description='a "quoted" \\ description\nover two lines',
+            deployment=Deployment(250.0, "float", (0.01, 0.0), 1, 3.5, 2**63)))
+    for scn in scenarios:
+        text = scn.to_toml()
+        assert tomllib.loads(text) == scn.to_dict(), scn.name
+        assert parse(tomllib.loads(text), scn.name).to_dict() == scn.to_dict()
+        for line in text.splitlines():  # no lone number or bracket-comma lines
+            assert not re.fullmatch(r"\s+(-?[0-9][0-9.e+-]*|true|false|\[|\]),?", line), line
+        rows = 4 * scn.agents + len(scn.edges) + 60  # a line per matrix row, and the rest
+        assert len(text.splitlines()) <= rows, (scn.name, len(text.splitlines()))
