@@ -205,27 +205,18 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     return 0;
 }
 
-/* agent-major x (x_i = [x_{i,1}; ...; x_{i,n}]) <-> positions-first y (the plant's layout) */
-static void ef_to_plant(const ef_model *m, const double *x, double *y)
+/* agent-major x (x_i = [x_{i,1}; ...; x_{i,n}]) <-> positions-first y (the plant's layout):
+   to_plant copies x into y, else y into x */
+static void ef_relayout(const ef_model *m, double *x, double *y, int to_plant)
 {
     const int d = m->dim, n = m->order, nx = n * d;
     const long block = (long)m->agents * d;
+    const size_t bytes = (size_t)d * sizeof(double);
     int i, q;
     for (i = 0; i < m->agents; ++i) {
         for (q = 0; q < n; ++q) {
-            memcpy(y + q * block + i * d, x + i * nx + q * d, (size_t)d * sizeof(double));
-        }
-    }
-}
-
-static void ef_from_plant(const ef_model *m, const double *y, double *x)
-{
-    const int d = m->dim, n = m->order, nx = n * d;
-    const long block = (long)m->agents * d;
-    int i, q;
-    for (i = 0; i < m->agents; ++i) {
-        for (q = 0; q < n; ++q) {
-            memcpy(x + i * nx + q * d, y + q * block + i * d, (size_t)d * sizeof(double));
+            double *agent = x + i * nx + q * d, *plant = y + q * block + i * d;
+            memcpy(to_plant ? plant : agent, to_plant ? agent : plant, bytes);
         }
     }
 }
@@ -477,7 +468,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     chk.head_end = 0.75 * T;
     chk.enforce = opt->enforce;
 
-    ef_to_plant(m, x, xq);
+    ef_relayout(m, x, xq, 1);
     if (!ef_inside(&chk, 0.0, xq)) {
         ef_note_violation(&chk, 0.0);
         if (opt->enforce) {
@@ -623,11 +614,11 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                         status = EF_RUN_LEFT_FUNNEL;
                         stopped = 1;
                         memcpy(xq, chk.point, (size_t)(N * d) * sizeof(double));
-                        ef_from_plant(m, xq, x);
+                        ef_relayout(m, x, xq, 0);
                         break;
                     }
                     memcpy(xq, y_out + is.n_accepted * nxs, (size_t)nxs * sizeof(double));
-                    ef_from_plant(m, xq, x);
+                    ef_relayout(m, x, xq, 0);
                 }
                 t = is.t_end;
                 if (rc == EF_STATUS_OK || rc == EF_STATUS_BUFFER_FULL) {
