@@ -70,6 +70,35 @@ class Settings:
     memory_budget: int = 1 << 30  # bytes for stored nodes and dense output
     points_per_step: int = DENSE_POINTS_PER_STEP
 
+    def __post_init__(self) -> None:
+        """The command line's rules, for settings made in code (ScenarioError names the field)."""
+        def number(name: str, low: float, high: float = math.inf, none: bool = False) -> None:
+            v = getattr(self, name)
+            if none and v is None:
+                return
+            if (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
+                    or not low <= v <= high):
+                within = f"in [{low:g}, {high:g}]" if high < math.inf else f">= {low:g}"
+                raise ScenarioError("<api>", f"Settings.{name}", f"must be a finite number "
+                                    f"{within}, got {v!r}")
+
+        def integer(name: str) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ScenarioError("<api>", f"Settings.{name}", f"must be an integer >= 1, "
+                                    f"got {v!r}")
+
+        number("rtol", 1e-14, 0.1)
+        number("atol", 1e-300)
+        number("convergence_fraction", 1e-300)
+        number("growth_factor", 1e-300)
+        number("bound_limit", 1e-300, none=True)
+        for name in ("max_steps", "memory_budget", "points_per_step"):
+            integer(name)
+        if not isinstance(self.force, bool):
+            raise ScenarioError("<api>", "Settings.force", f"must be true or false, got "
+                                f"{self.force!r}")
+
 
 @dataclass(frozen=True)
 class Check:
@@ -206,6 +235,11 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                                              else "double"))
     if not h.accepts(scn):
         raise ValueError(f"the harness was built for other controllers than {scn.name}'s")
+    real = scn.deployment.real if scn.deployment is not None else "double"
+    if h.options.real != real:  # the report would state a precision that did not run
+        raise ValueError(f"the harness holds {h.options.real} C, but this run is {real} "
+                         f"({'its deployment' if scn.deployment else 'continuous time'}); "
+                         f"build one with real={real!r}")
     if scn.deployment is not None:
         return _run_sampled(scn, settings, h, record)
     return _run_continuous(scn, settings, h)

@@ -280,3 +280,38 @@ def test_a_scenario_as_toml_reads_back_equal_and_as_the_presets_are_laid_out(
             assert not re.fullmatch(r"\s+(-?[0-9][0-9.e+-]*|true|false|\[|\]),?", line), line
         rows = 4 * scn.agents + len(scn.edges) + 60  # a line per matrix row, and the rest
         assert len(text.splitlines()) <= rows, (scn.name, len(text.splitlines()))
+
+
+def test_the_api_refuses_what_it_would_report_untruly_and_names_wrong_types(
+        tmp_path: Path) -> None:
+    """A harness of other precision or controller than the run's is refused (the report
+    would state the run's settings over another controller's numbers); wrong argument
+    types are a TypeError saying what is taken, bad settings a ScenarioError naming them."""
+    from sim.simulate import Settings as S
+
+    scn = api.load(SCENARIOS / "paper_tree_global.toml")
+    h = api.harness(scn, build_root=tmp_path / "b", generated_root=tmp_path / "g")
+    with pytest.raises(ValueError, match="holds double C, but this run is float"):
+        api.simulate(scn, rate=100.0, real="float", compiled=h)
+    with pytest.raises(ValueError, match="holds the 'edge' controller"):
+        api.simulate(scn, controller="consensus", compiled=h)
+    short = scn.replace(duration=0.2)
+    assert api.simulate(short, rate=100.0, compiled=h).summary["deployment"]["real"] == "double"
+    for call, taken in [(lambda: api.simulate({"name": "x"}), "takes a Scenario"),
+                        (lambda: api.compare(3), "takes a Scenario"),
+                        (lambda: api.save(scn), "takes the Result"),
+                        (lambda: api.simulate(short, settings={"rtol": 1e-6}), "api.Settings"),
+                        (lambda: api.simulate(short, compiled="lib.so"), "the Harness"),
+                        (lambda: api.load(0), "path of a scenario file"),
+                        (lambda: api.from_dict(None), "dict shaped like")]:
+        with pytest.raises(TypeError, match=taken):
+            call()
+    with pytest.raises(ScenarioError) as info:
+        api.simulate(short, rate=100.0, noise=0.01)
+    assert info.value.key == "noise="
+    for field, value in [("max_steps", 0), ("rtol", "1e-6"), ("rtol", -1.0),
+                         ("atol", float("nan")), ("force", 1)]:
+        with pytest.raises(ScenarioError) as info:
+            S(**{field: value})
+        assert info.value.key == f"Settings.{field}"
+    assert api.check(str(SCENARIOS / "paper_tree_global.toml")).feasible
