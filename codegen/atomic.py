@@ -26,7 +26,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +47,8 @@ class OutputKind:
     files: tuple[str, ...]
     folders: tuple[str, ...] = ()
     folder_files: tuple[str, ...] = ()
+    # a file matching folder_files is edgeform's only when this says so (None: by name)
+    folder_file_owned: Callable[[Path], bool] | None = None
     carry: tuple[str, ...] = ()
     # (file, key): a JSON file with this key marks the folder as edgeform's; a non-empty
     # folder needs one (file names alone do not tell a user's report.md from edgeform's)
@@ -63,9 +65,25 @@ RESULTS = OutputKind("simulation results", files=(
     carry=("rate.json", "rate.png", "firmware.json", "firmware.md"),
     markers=(("report.json", "scenario"), ("rate.json", "scenario"),
              ("firmware.json", "scenario"), ("comparison.json", "scenario")))
+def worst_file(path: Path) -> bool:
+    """Whether path is a worst/ scenario file a campaign wrote (its name line and the
+    description sim.campaign.summary gives it), not a user's file of a similar name."""
+    if fnmatch.fnmatchcase(path.name, ".*.tmp-*"):
+        return True
+    try:
+        with open(path, encoding="utf-8") as fh:
+            head = [fh.readline(), fh.readline(64)]
+    except (OSError, UnicodeDecodeError):
+        return False
+    return (head[0] == f'name = "{path.stem}"\n'
+            and head[1].startswith('description = "campaign '))
+
+
 CAMPAIGN = OutputKind("campaign results", files=(
     "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json",
-    ".*.tmp-*"), folders=("worst",), folder_files=("*.toml", ".*.tmp-*"),  # tmp: write_file's
+    ".*.tmp-*"), folders=("worst",), folder_files=("*_run[0-9]*.toml", ".*.tmp-*"),  # tmp:
+    # write_file's; worst/ holds <campaign>[_g<grid>]_run<k>.toml (sim.campaign.summary)
+    folder_file_owned=worst_file,
     markers=(("summary.json", "campaign"), ("progress.json", "campaign")))
 
 
@@ -94,7 +112,9 @@ def _foreign(folder: Path, kind: OutputKind) -> str | None:
                 return entry.name + "/"
             for sub in os.scandir(entry.path):
                 if not (sub.is_file(follow_symlinks=False)
-                        and any(fnmatch.fnmatchcase(sub.name, p) for p in kind.folder_files)):
+                        and any(fnmatch.fnmatchcase(sub.name, p) for p in kind.folder_files)
+                        and (kind.folder_file_owned is None
+                             or kind.folder_file_owned(Path(sub.path)))):
                     return f"{entry.name}/{sub.name}"
         elif not (entry.is_file(follow_symlinks=False)
                   and any(fnmatch.fnmatchcase(entry.name, p) for p in kind.files)):

@@ -680,6 +680,30 @@ def test_a_foreign_file_in_the_results_folder_is_refused(tmp_path: Path) -> None
     assert sorted(os.listdir(tmp_path / "out" / "good")) == ["notes.txt"]
 
 
+def test_a_users_file_in_worst_is_never_deleted(mixed: Done, build: Path,
+                                                tmp_path: Path) -> None:
+    """worst/ holds the campaign's scenario files; a user's .toml there (any name, even one
+    shaped like a worst file) makes a fresh run and --resume refuse the folder (both
+    replaced every worst/*.toml before)."""
+    out = tmp_path / "out"
+    shutil.copytree(mixed.folder, out / "mixed")
+    worst = out / "mixed" / "worst"
+    kept = sorted(p.name for p in worst.iterdir())
+    assert kept and all(p.endswith(".toml") for p in kept)
+    (worst / "my_notes.toml").write_text("mine")
+    args = campaign_args(mixed.file, out, build, "--workers", 1)
+    proc = cli(args, cwd=tmp_path)
+    assert proc.returncode == 2 and "worst/my_notes.toml" in proc.stderr, proc.stderr
+    (worst / "my_notes.toml").unlink()
+    (worst / "mixed_run999.toml").write_text('name = "mine"\n')  # a worst file's name
+    proc = cli(args, cwd=tmp_path)
+    assert proc.returncode == 2 and "worst/mixed_run999.toml" in proc.stderr, proc.stderr
+    proc = cli([*args, "--resume"], cwd=tmp_path)  # finished: would write the final files
+    assert proc.returncode == 2 and "worst/mixed_run999.toml" in proc.stderr, proc.stderr
+    assert (worst / "mixed_run999.toml").read_text() == 'name = "mine"\n'
+    assert sorted(p.name for p in worst.iterdir()) == sorted([*kept, "mixed_run999.toml"])
+
+
 # ---------------------------------------------------------------------- the baseline
 def test_the_same_starts_under_both_controllers(tmp_path: Path, build: Path) -> None:
     """controller = "consensus": the baseline on the very starts of the edge controller's
