@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -179,6 +180,28 @@ def test_instruction_counter_is_exact_on_known_loops(measured, arm: toolchain.To
         assert call.instructions == call.per_instruction_hook == 2 * n + 1
         call = counter.call("pil_calibrate_it", (n,), cross_check=True)
         assert call.instructions == 5 * n + 1 and call.per_instruction_hook == 4 * n + 1
+
+
+def test_ctrl_c_during_a_counted_call_is_not_lost(measured, arm: toolchain.Tools) -> None:
+    """SIGINT while unicorn runs a counted call stops it and raises KeyboardInterrupt from
+    call() (its hooks are ctypes callbacks that printed and dropped the exception, and
+    make firmware went on to write its results)."""
+    import signal
+    import threading
+
+    from sim.firmware import icount
+
+    counter = icount.Counter(measured("tree_n2_d1_none").agents[0].program, arm)
+    for _ in range(3):
+        timer = threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGINT))
+        timer.start()
+        start = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            counter.call("pil_calibrate", (icount.MAX_INSTRUCTIONS // 2 - 1,))
+        timer.join()
+        assert time.monotonic() - start < 5.0
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert counter.call("pil_calibrate", (17,)).instructions == 35  # usable afterwards
 
 
 def test_thumb_instruction_lengths() -> None:

@@ -10,7 +10,11 @@ instruction hook and against ``pil_calibrate(n)``, whose length is exactly 2 n +
 
 from __future__ import annotations
 
+import signal
 import struct
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,6 +75,34 @@ class Call:
     per_instruction_hook: int | None  # the slow cross-check, when asked for
 
 
+@contextmanager
+def _signals_deferred(uc: unicorn.Uc) -> Iterator[None]:
+    """SIGINT and SIGTERM during an emulation stop it and are delivered after it.
+
+    The hooks are ctypes callbacks: a signal handler's exception raised on entry to one (a
+    KeyboardInterrupt, the command line's SIGTERM exception) escapes unicorn's guard, is
+    printed as "Exception ignored" and lost, and the run went on to write its results. Here
+    the signal only stops the emulation; the previous handler gets it once it has returned.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+
+    def defer(signum: int, _frame: object) -> None:
+        caught.append(signum)
+        uc.emu_stop()
+
+    previous = {s: signal.signal(s, defer) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for s in dict.fromkeys(caught):
+            signal.raise_signal(s)  # the previous handler runs here, outside the hooks
+
+
 class Counter:
     """One ELF loaded into unicorn with the FPU enabled, ready for counted calls."""
 
@@ -117,7 +149,8 @@ class Counter:
         self._count = self._single = 0
         hook = uc.hook_add(unicorn.UC_HOOK_CODE, self._instruction) if cross_check else None
         try:
-            uc.emu_start(self.symbols[name] | 1, RETURN, count=MAX_INSTRUCTIONS)
+            with _signals_deferred(uc):
+                uc.emu_start(self.symbols[name] | 1, RETURN, count=MAX_INSTRUCTIONS)
         finally:
             if hook is not None:
                 uc.hook_del(hook)
