@@ -122,27 +122,34 @@ def _foreign(folder: Path, kind: OutputKind) -> str | None:
     return None
 
 
-def _fail(path: Path, message: str) -> ScenarioError:
-    return ScenarioError(str(path), "--out", message)
+def _fail(path: Path, message: str, flag: str = "--out") -> ScenarioError:
+    return ScenarioError(str(path), flag, message)
+
+
+def check_writable(folder: Path, flag: str) -> Path:
+    """Refuse, before any work, a folder (given as ``flag``) that is a file, lies under one,
+    or cannot be written into (its nearest existing ancestor, when it does not exist yet)."""
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists():
+        if probe.is_symlink():
+            raise _fail(folder, f"{probe} is a dangling symbolic link", flag)
+        probe = probe.parent
+    if not probe.is_dir():
+        where = "is a file" if probe == folder else f"lies under {probe}, which is a file"
+        raise _fail(folder, f"{where}; {flag} must name a folder", flag)
+    try:  # the truth about writability (os.access says yes to root for a read-only folder)
+        _probe(probe)
+    except OSError as exc:
+        raise _fail(folder, f"cannot write into {probe}: {exc.strerror}", flag) from None
+    return folder
 
 
 def check_output(parent: Path, name: str, kind: OutputKind) -> Path:
     """Refuse, before any work, an output that could not be written or would replace
     something that is not edgeform's own output; returns parent/name."""
-    parent = Path(parent)
+    parent = check_writable(parent, "--out")
     target = parent / name
-    probe = parent
-    while not probe.exists():
-        if probe.is_symlink():
-            raise _fail(parent, f"{probe} is a dangling symbolic link")
-        probe = probe.parent
-    if not probe.is_dir():
-        where = "is a file" if probe == parent else f"lies under {probe}, which is a file"
-        raise _fail(parent, f"{where}; --out must name a folder")
-    try:  # the truth about writability (os.access says yes to root for a read-only folder)
-        _probe(probe)
-    except OSError as exc:
-        raise _fail(parent, f"cannot write into {probe}: {exc.strerror}") from None
     if target.is_symlink() or (target.exists() and not target.is_dir()):
         raise _fail(target, "exists and is not a folder edgeform wrote; it is left alone "
                             "(remove it or choose another --out)")

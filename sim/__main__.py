@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import RESULTS, check_output, write_file
+from codegen.atomic import RESULTS, check_output, check_writable, write_file
 from codegen.cli import (
     Parser,
     duplicate_names,
@@ -136,6 +136,10 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     if args.explicit_generated and not args.generated.is_dir():
         errors.append(ScenarioError(str(args.generated), "--generated", "is not a folder (the "
                                                                         "generated C to use)"))
+    try:
+        check_writable(args.build, "--build")
+    except ScenarioError as exc:
+        errors.append(exc)
     for f in args.files:
         try:
             scn = with_deployment(load(f), flags, args.continuous)
@@ -158,7 +162,8 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
                 check_output(args.out, export.ExportOptions(controller=controller).folder(scn),
                              RESULTS)
             except ScenarioError as exc:
-                errors.append(exc)
+                if str(exc) not in map(str, errors):  # --compare: both folders' parent
+                    errors.append(exc)
     return scenarios, errors
 
 

@@ -30,6 +30,7 @@ from typing import Any
 
 from codegen import export
 from codegen import scenario as _scenario_file
+from codegen.atomic import check_writable
 from codegen.cli import project_folder
 from codegen.design import DesignReport, design_report
 from codegen.errors import ScenarioError
@@ -103,9 +104,9 @@ def harness(scn: Scenario, *, real: str = "double", controller: str = "edge",
     """The compiled closed-loop library of the scenario's controllers (built once per
     controller set, content-keyed): pass it to :func:`simulate` to run many initial states,
     parameters or deployments without compiling again."""
+    build_root = check_writable(build_root or project_folder("build"), "build_root=")
     return build(_scenario(scn, "harness"), generated_root or project_folder("generated"),
-                 build_root or project_folder("build"), ExportOptions(real=real,
-                                                                      controller=controller))
+                 build_root, ExportOptions(real=real, controller=controller))
 
 
 def _deployed(scn: Scenario, continuous: bool, **deployment: Any) -> Scenario:

@@ -517,6 +517,29 @@ def test_find_rate_into_a_folder_it_cannot_write_is_refused_before_the_search(
                        tmp_path / "file", cwd=tmp_path), "is a file")
 
 
+@pytest.mark.parametrize("command", ["sim", "sim.firmware", "sim.campaign"])
+def test_a_build_folder_that_cannot_be_written_is_one_error_line(tmp_path: Path,
+                                                                  command: str) -> None:
+    """--build a file, or under one: exit 2 and one line before any work (a traceback from
+    the compile step before), in every command that compiles; the API says the same."""
+    from codegen.errors import ScenarioError
+    from sim import api
+
+    (tmp_path / "file").write_text("")
+    source = (ROOT / "campaigns" / "tree_global_anywhere.toml" if command == "sim.campaign"
+              else SCENARIOS / "line4_order4.toml")
+    for build in (tmp_path / "file", tmp_path / "file" / "below"):
+        p = cli(command, source, "--out", tmp_path / "r", "--build", build, cwd=tmp_path)
+        one_error_line(p, f"{build}: --build:", "file")
+        assert not (tmp_path / "r").exists()
+    if command == "sim":
+        with pytest.raises(ScenarioError, match="build_root=: is a file"):
+            api.harness(api.load(source), build_root=tmp_path / "file")
+        # --compare checks two results folders under one --out: one line, not two
+        one_error_line(cli(command, source, "--compare", "--out", tmp_path / "file",
+                           cwd=tmp_path), "--out: is a file")
+
+
 def test_a_closed_stdout_does_not_lose_the_run(tmp_path: Path) -> None:
     """`python -m sim ... | head -1`: the progress text goes, the report is written."""
     p = subprocess.Popen([sys.executable, "-m", "sim", str(SCENARIOS / "line4_order4.toml"),

@@ -19,8 +19,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import CAMPAIGN, check_output
+from codegen.atomic import CAMPAIGN, check_output, check_writable
 from codegen.cli import Parser, Terminated, integer, run_main
+from codegen.errors import ScenarioError
 
 from ..__main__ import project_folder, table
 from ..simulate import Settings
@@ -169,8 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run (or resume) every given campaign; returns the exit code."""
     args = parser().parse_args(argv)
     out = args.out or project_folder("results")
+    if args.generated is not None and not args.generated.is_dir():
+        raise ScenarioError(str(args.generated), "--generated", "is not a folder (the "
+                                                                "generated C to use)")
     generated = args.generated or project_folder("generated")
-    build = args.build or project_folder("build")
+    build = check_writable(args.build or project_folder("build"), "--build")
     c = load(args.file)
     if args.runs is not None:
         c = c.with_runs(args.runs)
