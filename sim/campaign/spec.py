@@ -37,6 +37,7 @@ CONTROLLERS = ("edge", "consensus")  # the paper's controller, or the consensus-
 GRID_KEYS = tuple(k for k in DEPLOYMENT_KEYS if k != "seed")  # rate, real, noise, delay, u_max
 MAX_REDRAWS = 1000  # feasible_only: draws of one run's start before it counts as infeasible
 MAX_ROWS = 10**6  # runs x grid points: every row is kept in memory and in runs.csv
+MAX_SPREAD = 1e100  # spreads, shifts and theta bounds: draws of wider ranges overflow
 MAX_SEED = 2**63 - 1  # a TOML integer (signed 64 bits)
 
 
@@ -182,8 +183,8 @@ def parse_campaign(data: dict[str, Any], file: str) -> Campaign:
             if not scn.nu:
                 raise r.fail("model.theta", f"the scenario's regressor {scn.regressor!r} has "
                                             "no parameters theta to draw (nu = 0)")
-            low = r.real(table["low"], "model.theta.low")
-            high = r.real(table["high"], "model.theta.high")
+            low = _bounded(r, table["low"], "model.theta.low")
+            high = _bounded(r, table["high"], "model.theta.high")
             if high < low:
                 raise r.fail("model.theta.high", f"must be >= low = {low}, got {high}")
             theta = ThetaDraw(low, high)
@@ -211,9 +212,18 @@ def _check_rows(r: _Reader, key: str, runs: int, points: int) -> None:
 
 
 def _nonnegative(r: _Reader, value: Any, key: str) -> float:
-    v = r.real(value, key)
+    v = _bounded(r, value, key)
     if v < 0:
         raise r.fail(key, f"must be >= 0, got {v}")
+    return v
+
+
+def _bounded(r: _Reader, value: Any, key: str) -> float:
+    """A finite number of magnitude <= MAX_SPREAD (wider ranges overflow the draws)."""
+    v = r.real(value, key)
+    if abs(v) > MAX_SPREAD:
+        raise r.fail(key, f"must be within +-{MAX_SPREAD:g} (a draw of a wider range "
+                          f"overflows), got {v!r}")
     return v
 
 
