@@ -712,6 +712,27 @@ def test_a_users_file_in_worst_is_never_deleted(mixed: Done, build: Path,
     assert sorted(p.name for p in worst.iterdir()) == sorted([*kept, "mixed_run999.toml"])
 
 
+def test_resume_on_a_damaged_runs_csv_or_a_bad_scheduler_is_one_error_line(
+        mixed: Done, build: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    shutil.copytree(mixed.folder, out / "mixed")
+    runs = out / "mixed" / "runs.csv"
+    good = runs.read_text()
+    lines = good.splitlines(keepends=True)
+    damaged = {"extra line": good + "garbage,line\n",
+               "bad cell": lines[0] + "abc" + lines[1][lines[1].index(","):] + "".join(lines[2:])}
+    for what, text in damaged.items():
+        runs.write_text(text)
+        proc = cli(campaign_args(mixed.file, out, build, "--resume"), tmp_path)
+        assert proc.returncode == 2, (what, proc.stderr)
+        assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+        assert f"{runs}: --resume: line " in proc.stderr, proc.stderr
+        assert runs.read_text() == text  # left as it was
+    proc = cli([mixed.file, "--out", tmp_path / "o2", "--scheduler", "notaurl:::"], tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith("error: command line: --scheduler: cannot connect"), proc.stderr
+
+
 # ---------------------------------------------------------------------- the baseline
 def test_the_same_starts_under_both_controllers(tmp_path: Path, build: Path) -> None:
     """controller = "consensus": the baseline on the very starts of the edge controller's

@@ -98,7 +98,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
         if scheduler is not None:
             try:
                 client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-            except (OSError, TimeoutError) as exc:
+            except (OSError, TimeoutError, ValueError) as exc:  # ValueError: a bad address
                 raise ScenarioError("command line", "--scheduler",
                                     f"cannot connect to {scheduler}: {exc}") from None
             try:

@@ -195,9 +195,15 @@ class Store:
                                 "its columns differ from this campaign's; run without "
                                 "--resume to start over")
         done: dict[tuple[int, int], dict] = {}
-        for line in reader:
-            row = {k: parse_cell(k, v) for k, v in zip(cols, line, strict=True)}
-            done.setdefault((row["grid"], row["run"]), row)
+        for number, line in enumerate(reader, start=2):
+            try:
+                row = {k: parse_cell(k, v) for k, v in zip(cols, line, strict=True)}
+                key = (int(row["grid"]), int(row["run"]))
+            except (ValueError, TypeError) as exc:
+                raise ScenarioError(str(folder / RUNS), "--resume", f"line {number} is not a "
+                                    f"row this campaign wrote ({exc}); run without --resume "
+                                    "to start over") from None
+            done.setdefault(key, row)
         store.rows = {key: r for key, r in done.items()
                       if key[1] < c.runs and key[0] < len(c.grid)}
         store.started = time.time() - float(record.get("elapsed_s", 0.0))
