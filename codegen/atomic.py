@@ -145,25 +145,25 @@ def check_writable(folder: Path, flag: str) -> Path:
     return folder
 
 
-def check_output(parent: Path, name: str, kind: OutputKind) -> Path:
+def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out") -> Path:
     """Refuse, before any work, an output that could not be written or would replace
     something that is not edgeform's own output; returns parent/name."""
-    parent = check_writable(parent, "--out")
+    parent = check_writable(parent, flag)
     target = parent / name
     if target.is_symlink() or (target.exists() and not target.is_dir()):
         raise _fail(target, "exists and is not a folder edgeform wrote; it is left alone "
-                            "(remove it or choose another --out)")
+                            "(remove it or choose another --out)", flag)
     if target.is_dir():
         foreign = _foreign(target, kind)
         if foreign is not None:
             raise _fail(target, f"holds {foreign!r}, which is not {kind.name} edgeform "
                                 "wrote; the folder is left alone (move that file, or "
-                                "choose another --out)")
+                                "choose another --out)", flag)
         try:  # rate.json and firmware.json are written into it; a new output replaces it
             _probe(target)
         except OSError as exc:
             raise _fail(target, f"cannot be replaced or written into: {exc.strerror} (the "
-                                "folder is left as it is)") from None
+                                "folder is left as it is)", flag) from None
     return target
 
 

@@ -3,7 +3,8 @@ links them) from its saved ``timeseries.npz``, without simulating again (e.g. af
 --no-figures, or a figure change).
 
 Each figure is written to a temporary file and renamed over the old one. Exit codes: 0 done,
-2 bad input (a folder without timeseries.npz, or a damaged one).
+2 bad input (a folder without timeseries.npz, or a damaged one; a folder that is not
+edgeform's results or cannot be written).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from codegen.atomic import RESULTS, check_output
 from codegen.cli import Parser, print_errors, run_main
 from codegen.errors import ScenarioError
 
@@ -32,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
             errors.append(ScenarioError(str(folder), "folder", "holds no timeseries.npz (the "
                                                                "output of python -m sim)"))
             continue
-        try:
+        try:  # figures and report.md are replaced: only in a results folder edgeform wrote
+            check_output(folder.parent, folder.name, RESULTS, "folder")
             loaded.append((folder, TimeSeries.load(path)))
         except ScenarioError as exc:
             errors.append(exc)

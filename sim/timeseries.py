@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import tomllib
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,10 +64,14 @@ class TimeSeries:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in ARRAYS}
                 text, summary = str(data["scenario"]), json.loads(str(data["summary"]))
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise ScenarioError(str(path), "file", f"not a timeseries.npz of edgeform "
-                                                   f"({exc})") from None
-        scn = parse(tomllib.loads(text), str(path))
+                                                   f"({exc or type(exc).__name__})") from None
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(str(path), "scenario", f"not a scenario ({exc})") from None
+        scn = parse(raw, str(path))
         return cls(scn, summary, **arrays)
 
 

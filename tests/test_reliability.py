@@ -540,6 +540,35 @@ def test_a_build_folder_that_cannot_be_written_is_one_error_line(tmp_path: Path,
                            cwd=tmp_path), "--out: is a file")
 
 
+def test_sim_plot_redraws_only_edgeforms_own_folders(tmp_path: Path, immutable) -> None:
+    """python -m sim.plot replaces figures and report.md: it draws a run's folder, refuses
+    one that holds a user's report.md beside a copied timeseries.npz (it overwrote it), and
+    a damaged npz or a folder it cannot write is one error line (tracebacks before)."""
+    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    run = tmp_path / "r" / "line4_order4"
+    p = cli("sim.plot", run, "--no-gif", cwd=tmp_path)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    assert (run / "edge_errors.png").stat().st_size > 0 and "edge_errors.png" in p.stdout
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    shutil.copy(run / "timeseries.npz", mine)
+    (mine / "report.md").write_text("my notes")
+    one_error_line(cli("sim.plot", mine, cwd=tmp_path), str(mine), "folder: holds")
+    assert (mine / "report.md").read_text() == "my notes"
+    damaged = tmp_path / "damaged"
+    shutil.copytree(run, damaged)
+    data = (damaged / "timeseries.npz").read_bytes()
+    (damaged / "timeseries.npz").write_bytes(data[:1000])
+    one_error_line(cli("sim.plot", damaged, cwd=tmp_path), "timeseries.npz: file: not a "
+                                                           "timeseries.npz")
+    before = sorted(q.name for q in run.iterdir())
+    immutable(run)
+    one_error_line(cli("sim.plot", run, cwd=tmp_path), str(run), "cannot be replaced")
+    assert sorted(q.name for q in run.iterdir()) == before
+
+
 def test_a_closed_stdout_does_not_lose_the_run(tmp_path: Path) -> None:
     """`python -m sim ... | head -1`: the progress text goes, the report is written."""
     p = subprocess.Popen([sys.executable, "-m", "sim", str(SCENARIOS / "line4_order4.toml"),
