@@ -127,6 +127,10 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
         return [], [ScenarioError("command line", "--compare", "runs both controllers; leave "
                                                                "out --controller")]
     if args.find_rate:
+        if args.continuous:
+            return [], [ScenarioError("command line", "--continuous", "--find-rate searches "
+                                                                     "the rate of sampled runs; "
+                                                                     "leave out --continuous")]
         if flags["rate"] is not None:
             return [], [ScenarioError("command line", "--rate", "--find-rate searches the rate; "
                                                                "leave out --rate")]

@@ -598,11 +598,18 @@ def test_outputs_follow_the_umask(tmp_path: Path) -> None:
     ("sim", ["--generated", "no/such/folder"], "--generated: is not a folder"),
     ("sim", ["--out", ""], "--out must name a folder"),
     ("sim.firmware", ["--agents", "0,9"], "--agents: agent(s) [0, 9] out of range"),
+    ("sim.firmware", ["--agents", ""], "--agents: must be comma-separated agent numbers"),
+    ("sim.firmware", ["--agents", "\uff11"], "--agents: must be comma-separated"),
+    ("sim.firmware", ["--generated", "no/such/folder"], "--generated: is not a folder"),
+    ("sim.campaign", ["--generated", "no/such/folder"], "--generated: is not a folder"),
 ])
 def test_more_command_line_rules(tmp_path: Path, command: str, args: list[str],
                                  fragment: str) -> None:
-    proc = cli(command, SCENARIOS / "paper_tree_global.toml", *args, cwd=tmp_path)
+    source = (ROOT / "campaigns" / "tree_global_anywhere.toml" if command == "sim.campaign"
+              else SCENARIOS / "paper_tree_global.toml")
+    proc = cli(command, source, *args, "--out", tmp_path / "r", cwd=tmp_path)
     one_error_line(proc, fragment)
+    assert not (tmp_path / "r").exists()
 
 
 def test_campaign_workers_are_bounded(tmp_path: Path) -> None:

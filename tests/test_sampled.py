@@ -381,6 +381,7 @@ FLAG_CASES = [
     (["--rate", "100", "--seed", "-2"], "--seed", "must be >= 0"),
     (["--real", "float"], "--rate", "needs a sample rate"),
     (["--find-rate", "--rate", "100"], "--rate", "leave out --rate"),
+    (["--find-rate", "--continuous"], "--continuous", "leave out --continuous"),
     (["--continuous", "--rate", "100"], "--rate", "continuous time ignores"),
     (["--rtol", "inf"], "--rtol", "finite"),
     (["--rtol", "1e-300"], "--rtol", "must be >= 1e-14"),

@@ -60,10 +60,11 @@ def main(argv: list[str] | None = None) -> int:
         except ScenarioError as exc:
             errors.append(exc)
     agents = None
-    if args.agents:
-        try:
-            agents = sorted({int(a) for a in args.agents.split(",")})
-        except ValueError:
+    if args.agents is not None:
+        parts = [a.strip() for a in args.agents.split(",")]
+        if all(part.isascii() and part.isdigit() for part in parts):
+            agents = sorted({int(a) for a in parts})
+        else:
             errors.append(ScenarioError("command line", "--agents", "must be comma-separated "
                                         f"agent numbers, got {args.agents!r}"))
         for scn in scenarios:
@@ -89,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
               "closed-loop run ...", flush=True)
         recording = pil.closed_loop(scn, args.generated, args.build)
         result = pil.measure(scn, tools, args.build, recording, agents,
-                             args.real or pil.REALS, log=lambda m: print(m, flush=True))
+                             tuple(dict.fromkeys(args.real or pil.REALS)),
+                             log=lambda m: print(m, flush=True))
         written = report.write(result, tools, args.out)
         print(f"  wrote {written / 'firmware.json'} and firmware.md in {result.seconds:.1f} s: "
               f"{'PASSED' if result.passed else 'FAILED'}")
