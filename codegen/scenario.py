@@ -277,8 +277,18 @@ class Scenario:
             if key not in fields:
                 raise ScenarioError(self.path, key, f"not a field of a Scenario; fields: "
                                                     f"{', '.join(sorted(fields))}")
-        changed = dataclasses.replace(self, **changes)
-        return parse(changed.to_dict(), self.path)
+        deployment = changes.pop("deployment", self.deployment)
+        if not isinstance(deployment, Deployment | dict | None):
+            raise ScenarioError(self.path, "deployment", "must be a Deployment, a dict of "
+                                "the [deployment] table or None, got "
+                                f"{type(deployment).__name__}")
+        data = dataclasses.replace(self, deployment=None, **changes).to_dict()
+        if isinstance(deployment, Deployment):
+            data["deployment"] = dataclasses.replace(self, deployment=deployment).to_dict()[
+                "deployment"]
+        elif isinstance(deployment, dict):  # as the file's table, checked by its rules
+            data["deployment"] = deployment
+        return parse(data, self.path)
 
 
 class _Reader:

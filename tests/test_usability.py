@@ -315,3 +315,10 @@ def test_the_api_refuses_what_it_would_report_untruly_and_names_wrong_types(
             S(**{field: value})
         assert info.value.key == f"Settings.{field}"
     assert api.check(str(SCENARIOS / "paper_tree_global.toml")).feasible
+    table = short.replace(deployment={"rate": 100.0, "noise": [0.01, 0.0]})  # as in a file
+    assert (table.deployment.rate, table.deployment.noise) == (100.0, (0.01, 0.0))
+    with pytest.raises(ScenarioError) as info:
+        short.replace(deployment={"rate": -1.0})
+    assert info.value.key == "deployment.rate"
+    with pytest.raises(ScenarioError, match="must be a Deployment"):
+        short.replace(deployment=100.0)
