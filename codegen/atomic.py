@@ -24,6 +24,7 @@ import fnmatch
 import json
 import os
 import re
+import secrets
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
@@ -103,7 +104,9 @@ def _marked(folder: Path, kind: OutputKind) -> bool:
 def _foreign(folder: Path, kind: OutputKind) -> str | None:
     """The first entry of folder that ``kind`` does not account for, or None; a folder with
     files but none of kind's markers is not edgeform's at all (the first file is named)."""
-    entries = sorted(os.scandir(folder), key=lambda e: e.name)
+    # another process's writability probe (there for microseconds) is not an entry
+    entries = sorted((e for e in os.scandir(folder) if not e.name.startswith(PROBE_PREFIX)),
+                     key=lambda e: e.name)
     if entries and kind.markers and not _marked(folder, kind):
         return entries[0].name + ("/" if entries[0].is_dir() else "")
     for entry in entries:
@@ -161,14 +164,28 @@ def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out")
                                 "choose another --out)", flag)
         try:  # rate.json and firmware.json are written into it; a new output replaces it
             _probe(target)
+        except FileNotFoundError:
+            pass  # another edgeform process replaced it meanwhile: it can be replaced
         except OSError as exc:
             raise _fail(target, f"cannot be replaced or written into: {exc.strerror} (the "
                                 "folder is left as it is)", flag) from None
     return target
 
 
+PROBE_PREFIX = ".edgeform-probe-"
+
+
 def _probe(folder: Path) -> None:
-    os.rmdir(tempfile.mkdtemp(prefix=f".edgeform-probe-{os.getpid()}-", dir=folder))
+    """Create and remove a folder in folder (the truth about writability, for root too),
+    through a descriptor: when another process swaps folder meanwhile, the probe is still
+    removed from the folder it was made in."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        name = f"{PROBE_PREFIX}{os.getpid()}-{secrets.token_hex(4)}"
+        os.mkdir(name, 0o700, dir_fd=fd)
+        os.rmdir(name, dir_fd=fd)
+    finally:
+        os.close(fd)
 
 
 @contextmanager
@@ -270,7 +287,10 @@ def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> 
             raise _fail(target, f"cannot be replaced ({exc.strerror}); the previous folder is "
                                 "left as it was") from None
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        for _ in range(3):  # again if another process's probe appeared in it meanwhile
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not os.path.lexists(tmp):
+                break
 
 
 def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:

@@ -236,8 +236,8 @@ def test_replace_directory_from_two_processes_never_fails(tmp_path: Path) -> Non
     procs = [subprocess.Popen([sys.executable, "-c", STRESS, str(tmp_path), tag,
                                str(STRESS_CALLS)], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for tag in ("a", "b")]
-    for p in procs:
-        out, err = p.communicate(timeout=120)
+    results = [(p, *p.communicate(timeout=120)) for p in procs]  # both, before asserting
+    for p, out, err in results:
         assert p.returncode == 0 and out.strip() == "ok", err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["shared"]  # no temporaries left
     contents = {(tmp_path / "shared" / f).read_text() for f in ("agent_1.c", "agent_1.h")}
