@@ -16,6 +16,7 @@ from typing import NoReturn
 
 import numpy as np
 
+from .atomic import check_writable
 from .errors import ScenarioError
 from .scenario import Scenario
 
@@ -85,6 +86,21 @@ def integer(kind: str, minimum: int = 0) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{kind} must be >= {minimum}, got {text}")
         return value
     return convert
+
+
+def folder_errors(generated: Path | None, build: Path) -> list[ScenarioError]:
+    """The checks of a command that compiles: an explicit ``--generated`` must be a folder,
+    ``--build`` one that can be written (nothing is compiled into a file or a read-only
+    folder after the work)."""
+    errors = []
+    if generated is not None and not generated.is_dir():
+        errors.append(ScenarioError(str(generated), "--generated", "is not a folder (the "
+                                                                   "generated C to use)"))
+    try:
+        check_writable(build, "--build")
+    except ScenarioError as exc:
+        errors.append(exc)
+    return errors
 
 
 def duplicate_names(scenarios: Sequence[Scenario]) -> list[ScenarioError]:

@@ -15,11 +15,12 @@ import time
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import RESULTS, check_output, check_writable, write_file
+from codegen.atomic import RESULTS, check_output, write_file
 from codegen.cli import (
     Parser,
     duplicate_names,
     folder,
+    folder_errors,
     integer,
     number,
     print_errors,
@@ -137,13 +138,7 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
         flags["rate"] = 1.0  # validated now, replaced by every rate the search tries
     scenarios: list[Scenario] = []
     errors: list[ScenarioError] = []
-    if args.explicit_generated and not args.generated.is_dir():
-        errors.append(ScenarioError(str(args.generated), "--generated", "is not a folder (the "
-                                                                        "generated C to use)"))
-    try:
-        check_writable(args.build, "--build")
-    except ScenarioError as exc:
-        errors.append(exc)
+    errors += folder_errors(args.generated if args.explicit_generated else None, args.build)
     for f in args.files:
         try:
             scn = with_deployment(load(f), flags, args.continuous)

@@ -19,9 +19,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import CAMPAIGN, check_output, check_writable
-from codegen.cli import Parser, Terminated, integer, run_main
-from codegen.errors import ScenarioError
+from codegen.atomic import CAMPAIGN, check_output
+from codegen.cli import Parser, Terminated, folder_errors, integer, run_main
 
 from ..__main__ import project_folder, table
 from ..simulate import Settings
@@ -170,11 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run (or resume) every given campaign; returns the exit code."""
     args = parser().parse_args(argv)
     out = args.out or project_folder("results")
-    if args.generated is not None and not args.generated.is_dir():
-        raise ScenarioError(str(args.generated), "--generated", "is not a folder (the "
-                                                                "generated C to use)")
+    build = args.build or project_folder("build")
+    for error in folder_errors(args.generated, build):
+        raise error
     generated = args.generated or project_folder("generated")
-    build = check_writable(args.build or project_folder("build"), "--build")
     c = load(args.file)
     if args.runs is not None:
         c = c.with_runs(args.runs)

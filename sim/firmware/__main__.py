@@ -11,8 +11,16 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from codegen.atomic import RESULTS, check_output, check_writable
-from codegen.cli import Parser, duplicate_names, folder, print_errors, project_folder, run_main
+from codegen.atomic import RESULTS, check_output
+from codegen.cli import (
+    Parser,
+    duplicate_names,
+    folder,
+    folder_errors,
+    print_errors,
+    project_folder,
+    run_main,
+)
 from codegen.errors import ScenarioError
 from codegen.scenario import load
 
@@ -40,14 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out = args.out or project_folder("results")
     args.build = args.build or project_folder("build")
     scenarios, errors = [], []
-    if args.generated is not None and not args.generated.is_dir():
-        errors.append(ScenarioError(str(args.generated), "--generated", "is not a folder (the "
-                                                                        "generated C to use)"))
+    errors += folder_errors(args.generated, args.build)
     args.generated = args.generated or project_folder("generated")
-    try:
-        check_writable(args.build, "--build")
-    except ScenarioError as exc:
-        errors.append(exc)
     for f in args.files:
         try:
             scenarios.append(load(f))
