@@ -260,7 +260,12 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
                   f"{t.min_normalized_margin:.4g}", f"{t.max_abs_u:.4g}",
                   (t.failed_check or {}).get("name", "-")] for t in tried]))
     if search.min_rate_hz is None:
+        undecided = [t for t in tried if t.outcome == "undecided"]
         print(f"  no rate up to 100 kHz passes every check; wrote {folder / 'rate.json'}")
+        if undecided:
+            print(f"  note: {len(undecided)} of {len(tried)} rates were undecided, not failed "
+                  "(the integrator gave up or the step budget ran out: raise --max-steps)",
+                  file=sys.stderr)
         return 3
     print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz (bracket {search.bracket[0]} .. "
           f"{search.bracket[1]} Hz); wrote {folder / 'rate.json'}"

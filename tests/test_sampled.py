@@ -343,6 +343,21 @@ def test_generated_folder_with_float_c_is_not_replaced_by_double(tmp_path: Path)
 
 
 # ---------------------------------------------------------------------- --find-rate
+def test_find_rate_says_when_no_rate_was_decided(tmp_path: Path, build_root: Path) -> None:
+    """A step budget too small for any rate: every run is undecided, and the search says so
+    rather than only that no rate passed."""
+    proc = run_cli(tmp_path, str(SCENARIOS / "line4_order4.toml"), "--find-rate",
+                   "--max-steps", "10", "--no-figures", "--out", str(tmp_path / "r"),
+                   build=build_root)
+    assert proc.returncode == 3, proc.stderr
+    assert "no rate up to 100 kHz passes" in proc.stdout
+    assert proc.stderr.strip() == ("note: 4 of 4 rates were undecided, not failed (the "
+                                   "integrator gave up or the step budget ran out: raise "
+                                   "--max-steps)"), proc.stderr
+    tried = json.loads((tmp_path / "r" / "line4_order4" / "rate.json").read_text())["tried"]
+    assert {t["outcome"] for t in tried} == {"undecided"}
+
+
 def test_find_rate_brackets_the_minimum_safe_rate(tmp_path: Path, build_root: Path) -> None:
     file = str(SCENARIOS / "paper_tree_global.toml")
     out = tmp_path / "r"
