@@ -17,6 +17,7 @@ from .derivatives import jet_kernel, time_jet
 from .performance import CASADI, EdgePerformance
 from .regressors import phi
 from .scenario import Scenario
+from .signals import deferred
 
 # Above this many instructions of the straight-line function (about 45 kB of x86 code, more
 # than a 32 kB instruction cache holds), taylor emits alpha_1's jet as one Taylor kernel per
@@ -207,6 +208,10 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
 
 def build_all(scn: Scenario, method: str = "taylor", prefix: str = ""
               ) -> tuple[AgentController, ...]:
-    """Every agent's controller, agent 1..N, named ``<prefix>agent_<i>``."""
-    return tuple(build_agent(scn, i, method, f"{prefix}agent_{i}")
-                 for i in range(1, scn.agents + 1))
+    """Every agent's controller, agent 1..N, named ``<prefix>agent_<i>`` (a signal waits
+    for the agent being built, see :mod:`codegen.signals`)."""
+    built = []
+    for i in range(1, scn.agents + 1):
+        with deferred():
+            built.append(build_agent(scn, i, method, f"{prefix}agent_{i}"))
+    return tuple(built)

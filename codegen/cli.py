@@ -16,9 +16,11 @@ from typing import NoReturn
 
 import numpy as np
 
+from . import signals
 from .atomic import check_writable
 from .errors import ScenarioError
 from .scenario import Scenario
+from .signals import Terminated
 
 PROJECT = Path(__file__).resolve().parent.parent
 
@@ -27,15 +29,6 @@ def project_folder(name: str) -> Path:
     """The project's own generated/, results/ or build/ when edgeform runs from its checkout
     (an editable install), else the folder of that name in the working directory."""
     return PROJECT / name if (PROJECT / "pyproject.toml").is_file() else Path(name)
-
-
-class Terminated(BaseException):
-    """SIGTERM or SIGHUP arrived; raised in the main thread so that every temporary folder
-    is cleaned up on the way out (like KeyboardInterrupt for SIGINT)."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signum)
-        self.signum = signum
 
 
 class Parser(argparse.ArgumentParser):
@@ -120,10 +113,6 @@ def print_errors(errors: Sequence[ScenarioError]) -> None:
         print(f"error: {exc}", file=sys.stderr)
 
 
-def _raise_terminated(signum: int, frame: object) -> None:
-    raise Terminated(signum)
-
-
 class _TolerantStdout:
     """stdout that goes quiet when its reader has gone (``| head``): the work goes on and
     its files are written; only the progress text is lost."""
@@ -155,11 +144,10 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
     """Run a command's main with the shared guards: ScenarioError -> one line, exit 2;
     SIGINT -> one line, exit 130; SIGTERM/SIGHUP -> one line, exit 128 + signal number;
     RuntimeWarnings (overflow in a user's extreme numbers) never printed."""
-    previous = {s: signal.signal(s, _raise_terminated) for s in (signal.SIGTERM, signal.SIGHUP)}
     stdout = sys.stdout
     sys.stdout = _TolerantStdout(stdout)
     try:
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
+        with signals.install(), warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
             return main(argv)
     except ScenarioError as exc:
@@ -173,8 +161,6 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
         print(f"terminated by {name}: no output folder was left half-written", file=sys.stderr)
         return 128 + exc.signum
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
         sys.stdout.flush()
         if getattr(sys.stdout, "_gone", False):  # let the interpreter's exit flush nothing
             sys.stdout = open(os.devnull, "w")

@@ -55,6 +55,7 @@ import numpy as np
 from .backstepping import INPUTS, OUTPUTS, AgentController, _nan_min, guarded_margin
 from .performance import CASADI, EdgePerformance
 from .scenario import Scenario
+from .signals import deferred
 
 #: the internals of :func:`build_agent` (``AgentController.internals`` outputs), in order
 INTERNALS = ("eps", "zeta_eps", "xi", "zeta_xi", "alpha")
@@ -176,5 +177,9 @@ def build_all(scn: Scenario, method: str = "taylor", prefix: str = ""
     signature as :func:`codegen.backstepping.build_all`. ``method`` (the alpha-dot method) is
     accepted and unused: the baseline differentiates nothing."""
     del method
-    return tuple(build_agent(scn, i, f"{prefix}agent_{i}") for i in range(1, scn.agents + 1))
+    built = []
+    for i in range(1, scn.agents + 1):
+        with deferred():  # see codegen.signals
+            built.append(build_agent(scn, i, f"{prefix}agent_{i}"))
+    return tuple(built)
 

@@ -26,6 +26,7 @@ from .backstepping import INPUTS, OUTPUTS, AgentController, build_all
 from .derivatives import METHODS
 from .errors import ScenarioError
 from .scenario import Scenario
+from .signals import deferred
 from .templating import render
 
 REALS = ("double", "float")
@@ -409,9 +410,11 @@ def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSe
     files: dict[str, str] = {}
     for c in ctrls:
         name = c.function.name()
-        files[f"{name}.c"], files[f"{name}.h"] = _source(scn, c, options.real)
-    files["manifest.json"] = json.dumps(manifest(scn, ctrls, options, files), indent=2,
-                                        allow_nan=False) + "\n"
+        with deferred():  # CasADi's code generator: see codegen.signals
+            files[f"{name}.c"], files[f"{name}.h"] = _source(scn, c, options.real)
+    with deferred():
+        files["manifest.json"] = json.dumps(manifest(scn, ctrls, options, files), indent=2,
+                                            allow_nan=False) + "\n"
     files["Makefile"] = _makefile(scn, [c.function.name() for c in ctrls],
                                   library_name(scn, options))
     files["firmware_example.c"] = _firmware_example(scn, ctrls)

@@ -37,6 +37,7 @@ from codegen.atomic import temporary_folder
 from codegen.errors import ScenarioError
 from codegen.regressors import phi
 from codegen.scenario import Scenario
+from codegen.signals import deferred
 
 from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_library, toolchain
 
@@ -399,11 +400,12 @@ def _publish(target: Path, fill) -> None:
 def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, bytes]:
     """Every source of the closed-loop library by file name (agent C from folder)."""
     banner = f"{export.banner(scn)} (plant model, simulation only)"
-    code, _header = export.c_source(plant_function(scn), "double", banner)
-    block, _header = export.c_source(plant_block_function(scn), "double", banner)
-    files = {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
-             "closed_loop.c": closed_loop_source(scn, manifest).encode(),
-             "ef_sizes.h": sizes_header(scn, manifest).encode()}
+    with deferred():  # CasADi: see codegen.signals
+        code, _header = export.c_source(plant_function(scn), "double", banner)
+        block, _header = export.c_source(plant_block_function(scn), "double", banner)
+        files = {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
+                 "closed_loop.c": closed_loop_source(scn, manifest).encode(),
+                 "ef_sizes.h": sizes_header(scn, manifest).encode()}
     for a in manifest["agents"]:
         for name in (a["source"], a["header"]):
             files[name] = (folder / name).read_bytes()

@@ -380,6 +380,37 @@ def test_a_signal_while_writing_leaves_nothing_half_done(tmp_path: Path, signum:
     assert (out / "paper_undirected_global" / "report.json").read_bytes() == before
 
 
+def test_a_signal_during_symbolic_generation_is_never_lost(tmp_path: Path) -> None:
+    """SIGINT, SIGTERM and SIGHUP at several moments of a 300-agent export: exit 130 / 128 +
+    signal with one line and nothing written. Raised inside CasADi's SWIG code, the
+    exception was dropped (the export finished and exited 0) or became a SystemError
+    traceback; now it waits for the agent being built."""
+    import numpy as np
+    from factory import scenario_dict, write_scenario
+
+    raw = scenario_dict(np.random.default_rng(3), agents=300, kind="tree", asymmetric=False)
+    path = write_scenario(raw | {"name": "big_tree"}, tmp_path / "big_tree.toml")
+    for k, (signum, delay) in enumerate([(signal.SIGTERM, 0.05), (signal.SIGINT, 0.2),
+                                         (signal.SIGHUP, 0.35), (signal.SIGTERM, 0.5),
+                                         (signal.SIGINT, 0.65)]):
+        out = tmp_path / f"out{k}"
+        p = subprocess.Popen([sys.executable, "-m", "codegen", str(path), "--out", str(out)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        seen = ""
+        while "controller edge ..." not in seen:  # the handlers are installed, work begun
+            chunk = p.stdout.read(1)
+            assert chunk, p.stderr.read()
+            seen += chunk
+        time.sleep(delay)
+        p.send_signal(signum)
+        rest, err = p.communicate(timeout=60)
+        assert "wrote" not in rest, (signum, delay, rest)  # the export did not go on
+        expected = 130 if signum == signal.SIGINT else 128 + signum
+        assert p.returncode == expected, (signum, delay, p.returncode, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+        assert not out.exists() or not any(out.iterdir()), sorted(out.iterdir())
+
+
 def test_sigint_during_a_long_c_integration_exits_130_within_a_second(tmp_path: Path) -> None:
     path = scenario_file(tmp_path, "long_run", **{"simulation.duration": 1000.0})
     p = subprocess.Popen([sys.executable, "-m", "sim", str(path), "--rate", "100000", "--out",

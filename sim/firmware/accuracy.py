@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from codegen.signals import deferred
+
 from .inputs import Inputs
 
 DOUBLE_RTOL = 1e-12
@@ -56,15 +58,17 @@ def normwise(c: np.ndarray, py: np.ndarray) -> np.ndarray:
 
 def condition(f: ca.Function, inp: Inputs, py: list[np.ndarray]) -> list[np.ndarray]:
     """kappa per row for u, theta_hat_dot, margin: ||(|J| |in|)||_inf / max(1, ||py||_inf)."""
-    sx = f.sx_in()
-    y = f.call(sx)
-    everything = ca.vertcat(*sx)
-    jac = ca.Function("sensitivity", sx, [ca.jacobian(v, everything) for v in y])
     K = len(inp)
+    with deferred():  # see codegen.signals
+        sx = f.sx_in()
+        y = f.call(sx)
+        everything = ca.vertcat(*sx)
+        jac = ca.Function("sensitivity", sx, [ca.jacobian(v, everything) for v in y])
+        sensitivities = [np.array(J, dtype=float) for J in jac.map(K)(*inp.casadi_args())]
+        sizes = [f.nnz_out(o) for o in range(len(sensitivities))]
     rows = np.abs(np.hstack(inp.columns()))
     kappas = []
-    for o, J in enumerate(jac.map(K)(*inp.casadi_args())):
-        m = f.nnz_out(o)
+    for o, (J, m) in enumerate(zip(sensitivities, sizes, strict=True)):
         if m == 0:
             kappas.append(np.zeros(K))
             continue

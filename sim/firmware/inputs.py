@@ -12,6 +12,7 @@ import numpy as np
 from codegen.backstepping import AgentController
 from codegen.performance import NUMPY
 from codegen.scenario import Scenario
+from codegen.signals import deferred
 
 RANDOM_SAMPLES = 200  # seeded random inputs per agent (issue 9)
 RECORDED_EVEN = 48  # closed-loop samples evenly spaced in time, per agent
@@ -124,5 +125,6 @@ def recorded(times: np.ndarray, x: np.ndarray, theta_hat: np.ndarray, margins: n
 
 def evaluate(f: ca.Function, inp: Inputs) -> list[np.ndarray]:
     """The host's CasADi evaluation: (K, size) arrays of u, theta_hat_dot, margin."""
-    out = f.map(len(inp))(*inp.casadi_args())
-    return [np.array(o, dtype=float).reshape(o.shape).T for o in out]
+    with deferred():  # see codegen.signals
+        out = f.map(len(inp))(*inp.casadi_args())
+        return [np.array(o, dtype=float).reshape(o.shape).T for o in out]
