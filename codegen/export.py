@@ -421,10 +421,15 @@ def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSe
     return GeneratedSet(options.folder(scn), files, ctrls, options, controller_key(scn, options))
 
 
-def write(generated: GeneratedSet, out: Path) -> Written:
-    """Write into out/<name>/ atomically: a temporary folder renamed into place."""
+def write(generated: GeneratedSet, out: Path,
+          then: Callable[[Path], None] | None = None) -> Written:
+    """Write into out/<name>/ atomically: a temporary folder renamed into place. ``then``
+    runs on the temporary folder before the rename (a build whose products go in with the
+    C, or nothing: an interrupted build leaves no half-built folder)."""
     with replace_directory(Path(out), generated.name) as tmp:
         for fname, text in sorted(generated.files.items()):
             (tmp / fname).write_bytes(text.encode("utf-8"))
+        if then is not None:
+            then(tmp)
     target = Path(out) / generated.name
     return Written(target, tuple(target / f for f in sorted(generated.files)))

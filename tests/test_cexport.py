@@ -1140,6 +1140,27 @@ def test_failing_write_keeps_previous_output(tmp_path: Path, monkeypatch: pytest
     assert tree(tmp_path / scn.name) == {k: v.encode() for k, v in new.files.items()}
 
 
+def test_a_build_interrupted_inside_write_leaves_the_previous_folder(tmp_path: Path) -> None:
+    """export.write(..., then=build): the build runs in the temporary folder, so a build
+    stopped half-way (a signal; make firmware left an ar temporary that blocked every later
+    run) leaves the previous folder as it was and nothing else; a finished one goes in whole."""
+    scn = scenario("paper_tree_global")
+    gen = export.generate(scn)
+    export.write(gen, tmp_path)
+    before = tree(tmp_path / scn.name)
+
+    def interrupted(folder: Path) -> None:
+        (folder / "stZVPddm").write_bytes(b"")  # what ar leaves while it writes
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        export.write(gen, tmp_path, then=interrupted)
+    assert tree(tmp_path / scn.name) == before
+    assert only_entries(tmp_path) == [scn.name]
+    written = export.write(gen, tmp_path, then=lambda f: (f / "lib_x.a").write_bytes(b"!"))
+    assert (written.directory / "lib_x.a").read_bytes() == b"!"
+
+
 def test_failing_cli_keeps_previous_output(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                                            ) -> None:
     """CLI with two scenarios, the second's write fails mid-way: the first is fully replaced,

@@ -17,7 +17,7 @@ from codegen.scenario import Scenario
 from . import analysis, icount
 from .accuracy import Comparison, compare
 from .inputs import Inputs, evaluate, random_inside, recorded, seed
-from .program import Emulated, Program, build_library, build_program, emulate
+from .program import Emulated, Program, build_library, build_program, emulate, library_file
 from .toolchain import Tools
 
 CLOCK_HZ = 168e6  # an STM32F4-class Cortex-M4F; time per call is at least instructions / clock
@@ -187,8 +187,11 @@ def measure(scn: Scenario, tools: Tools, build_root: Path, recording: Recording 
     results = []
     for real in reals:
         gen = export.generate(scn, export.ExportOptions(real=real))
-        generated = export.write(gen, root / real).directory
-        library = build_library(generated, export.library_name(scn, gen.options), tools)
+        name = export.library_name(scn, gen.options)
+        generated = export.write(gen, root / real,
+                                 then=lambda tmp, name=name: build_library(tmp, name, tools)
+                                 ).directory
+        library = generated / library_file(name)
         for ctrl in gen.controllers:
             if agents is not None and ctrl.agent not in agents:
                 continue

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import struct
 import subprocess
 from dataclasses import dataclass
@@ -70,10 +71,24 @@ def build_library(generated: Path, lib_name: str, tools: Tools) -> Path:
     which changes no code): lib<lib_name>_cortex-m4f.a and one .su file per agent."""
     cmd = ["make", "-C", str(generated), f"-j{max(os.cpu_count() or 1, 2)}", "cortex-m4f",
            f"ARM_CC={tools.gcc}", f"ARM_AR={tools.ar}", "ARM_EXTRA=-fstack-usage"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=_clean_env(), timeout=900)
+    # make and its compilers in a process group of their own: on a signal or a timeout the
+    # whole group stops (killing make alone left gcc and ar writing into the folder)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=_clean_env(), start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=900)
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise
     if proc.returncode != 0:
-        raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{proc.stdout[-2000:]}{proc.stderr[-4000:]}")
-    return generated / f"lib{lib_name}_cortex-m4f.a"
+        raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{out[-2000:]}{err[-4000:]}")
+    return generated / library_file(lib_name)
+
+
+def library_file(lib_name: str) -> str:
+    """The file name of the generated Makefile's cortex-m4f library."""
+    return f"lib{lib_name}_cortex-m4f.a"
 
 
 def c_constant(value: float, real: str) -> str:
