@@ -383,8 +383,12 @@ def agent_sources(scn: Scenario, options: export.ExportOptions, generated_root: 
 def _publish(target: Path, fill) -> None:
     """Create the immutable folder target once: fill a temporary sibling, rename it into
     place; if another process got there first, keep theirs."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_folder(target.parent, f".{target.name}.tmp-{os.getpid()}-")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = temporary_folder(target.parent, f".{target.name}.tmp-{os.getpid()}-")
+    except OSError as exc:  # a read-only or immutable folder inside --build
+        raise ScenarioError(str(target.parent), "--build", f"cannot write into it: "
+                                                           f"{exc.strerror}") from None
     try:
         fill(tmp)
         try:

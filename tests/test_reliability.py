@@ -600,6 +600,19 @@ def test_sim_plot_redraws_only_edgeforms_own_folders(tmp_path: Path, immutable) 
     assert sorted(q.name for q in run.iterdir()) == before
 
 
+def test_an_unwritable_folder_inside_build_is_one_error_line(tmp_path: Path,
+                                                             immutable) -> None:
+    """--build itself writable, the scenario's cache folder in it not: a run that needs a
+    new library is exit 2 and one line (a PermissionError traceback before)."""
+    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    immutable(tmp_path / "b" / "line4_order4")
+    one_error_line(cli("sim", *args, "--rate", "100", "--real", "float", cwd=tmp_path),
+                   f"{tmp_path / 'b' / 'line4_order4'}: --build: cannot write into it")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0  # what is built still runs
+
+
 def test_a_closed_stdout_does_not_lose_the_run(tmp_path: Path) -> None:
     """`python -m sim ... | head -1`: the progress text goes, the report is written."""
     p = subprocess.Popen([sys.executable, "-m", "sim", str(SCENARIOS / "line4_order4.toml"),
