@@ -35,7 +35,10 @@ CONTROLLERS: dict[str, Callable[[Scenario, str], tuple[AgentController, ...]]] =
     "edge": build_all,
     "consensus": consensus.build_all,
 }
-_PREFIX_PATTERN = re.compile(r"(?:[A-Za-z_][A-Za-z0-9_]*)?")
+# CasADi's function names: a letter first, no two underscores in a row; short enough that
+# lib<prefix><name>_cortex-m4f.a and every symbol stay far below file-name limits
+_PREFIX_PATTERN = re.compile(r"(?:[A-Za-z](?:[A-Za-z0-9]|_(?!_))*)?")
+MAX_PREFIX = 32
 CFLAGS = "-std=c99 -O2 -Wall -Wextra -Werror -pedantic"
 #: SPEC section 7: the Arm Cortex-M4F target (single-precision FPU, hard-float ABI), plus the
 #: strict C99 warnings of CFLAGS.
@@ -73,8 +76,10 @@ class ExportOptions:
             raise ValueError(f"alpha_dot must be one of {METHODS}, got {self.alpha_dot!r}")
         if self.real not in REALS:
             raise ValueError(f"real must be one of {REALS}, got {self.real!r}")
-        if not isinstance(self.prefix, str) or not _PREFIX_PATTERN.fullmatch(self.prefix):
-            raise ValueError(f"prefix must be a C identifier prefix, got {self.prefix!r}")
+        if (not isinstance(self.prefix, str) or not _PREFIX_PATTERN.fullmatch(self.prefix)
+                or len(self.prefix) > MAX_PREFIX):
+            raise ValueError(f"prefix must be up to {MAX_PREFIX} letters, digits and single "
+                             f"underscores, starting with a letter, got {self.prefix!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {tuple(CONTROLLERS)}, "
                              f"got {self.controller!r}")

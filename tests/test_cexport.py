@@ -1161,6 +1161,18 @@ def test_a_build_interrupted_inside_write_leaves_the_previous_folder(tmp_path: P
     assert (written.directory / "lib_x.a").read_bytes() == b"!"
 
 
+@pytest.mark.parametrize("prefix", ["_", "__x", "p__q", "9p", "x" * 33, "p-q"])
+def test_a_prefix_casadi_cannot_take_is_one_error_line(prefix: str, tmp_path: Path) -> None:
+    """Leading or double underscores are not CasADi function names and a long prefix is not
+    a file name: refused by the option's own rule (a CasADi traceback before)."""
+    proc = subprocess.run([sys.executable, "-m", "codegen", str(SCENARIO_DIR /
+                                                               "line4_order4.toml"),
+                           "--out", str(tmp_path), "--prefix", prefix],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert "prefix must be up to 32 letters" in proc.stderr and not any(tmp_path.iterdir())
+
+
 def test_failing_cli_keeps_previous_output(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                                            ) -> None:
     """CLI with two scenarios, the second's write fails mid-way: the first is fully replaced,
