@@ -718,9 +718,27 @@ def test_resume_on_a_damaged_runs_csv_or_a_bad_scheduler_is_one_error_line(
     shutil.copytree(mixed.folder, out / "mixed")
     runs = out / "mixed" / "runs.csv"
     good = runs.read_text()
-    lines = good.splitlines(keepends=True)
+    cells = list(csv.reader(io.StringIO(good)))
+    outcome = cells[0].index("outcome")
+
+    def edited(**changes: str) -> list[str]:
+        row = list(cells[1])
+        for k, v in changes.items():
+            row[cells[0].index(k)] = v
+        return row
+
+    def text_of(rows: list[list[str]]) -> str:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(rows)
+        return buf.getvalue()
+
+    other = "failed" if cells[1][outcome] != "failed" else "passed"
     damaged = {"extra line": good + "garbage,line\n",
-               "bad cell": lines[0] + "abc" + lines[1][lines[1].index(","):] + "".join(lines[2:])}
+               "bad cell": text_of([cells[0], edited(grid="abc"), *cells[2:]]),
+               "negative run": text_of([cells[0], edited(run="-1"), *cells[2:]]),
+               "unknown outcome": text_of([cells[0], edited(outcome="bogus"), *cells[2:]]),
+               "a run again, other results": text_of([*cells, edited(outcome=other)])}
+    assert text_of(cells) == good  # the rewriting itself changes nothing
     for what, text in damaged.items():
         runs.write_text(text)
         proc = cli(campaign_args(mixed.file, out, build, "--resume"), tmp_path)

@@ -98,7 +98,8 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
         if scheduler is not None:
             try:
                 client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-            except (OSError, TimeoutError, ValueError) as exc:  # ValueError: a bad address
+            except (OSError, TimeoutError, ValueError, TypeError) as exc:  # a bad address,
+                # or a scheme that needs more than an address (tls://, ucx://)
                 raise ScenarioError("command line", "--scheduler",
                                     f"cannot connect to {scheduler}: {exc}") from None
             try:

@@ -199,6 +199,11 @@ class Store:
             try:
                 row = {k: parse_cell(k, v) for k, v in zip(cols, line, strict=True)}
                 key = (int(row["grid"]), int(row["run"]))
+                if min(key) < 0 or row["outcome"] not in OUTCOMES:
+                    raise ValueError(f"grid {key[0]}, run {key[1]}, outcome {row['outcome']!r}")
+                if key in done and _differ(done[key], row):  # a run is deterministic
+                    raise ValueError(f"grid point {key[0]} run {key[1]} again, with other "
+                                     "results")
             except (ValueError, TypeError) as exc:
                 raise ScenarioError(str(folder / RUNS), "--resume", f"line {number} is not a "
                                     f"row this campaign wrote ({exc}); run without --resume "
@@ -261,3 +266,10 @@ class Store:
                 old.unlink()
         for name, data in files.items():
             write_file(self.folder / name, data)
+
+
+def _differ(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two rows of one run disagree in anything but their wall time."""
+    def same(x: Any, y: Any) -> bool:
+        return x == y or (x != x and y != y)  # NaN: the same NaN
+    return not all(same(a[k], b[k]) for k in a if k != "wall_time_s")
