@@ -746,9 +746,11 @@ def test_resume_on_a_damaged_runs_csv_or_a_bad_scheduler_is_one_error_line(
         assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
         assert f"{runs}: --resume: line " in proc.stderr, proc.stderr
         assert runs.read_text() == text  # left as it was
-    proc = cli([mixed.file, "--out", tmp_path / "o2", "--scheduler", "notaurl:::"], tmp_path)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    assert proc.stderr.startswith("error: command line: --scheduler: cannot connect"), proc.stderr
+    for address in ("notaurl:::", "tls://127.0.0.1:8786"):
+        proc = cli([mixed.file, "--out", tmp_path / "o2", "--scheduler", address], tmp_path)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+        assert proc.stderr.startswith("error: command line: --scheduler: cannot connect"), \
+            proc.stderr
 
 
 # ---------------------------------------------------------------------- the baseline
