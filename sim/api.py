@@ -130,10 +130,16 @@ def simulate(scn: Scenario, *, rate: float | None = None, real: str | None = Non
     the table, as the command-line flags do). Raises InfeasibleStart for an infeasible start
     unless ``force``. The Result has ``passed``, ``outcome``, ``checks``, ``summary`` (the
     report's keys) and ``series()`` (the time series)."""
+    for name, flag in (("force", force), ("continuous", continuous)):
+        if not isinstance(flag, bool):  # bool("no") is True
+            raise TypeError(f"simulate({name}=...) takes True or False, got {flag!r}")
+    if controller is not None and not isinstance(controller, str):
+        raise TypeError(f"simulate(controller=...) takes 'edge' or 'consensus', got "
+                        f"{controller!r}")
     scn = _deployed(_scenario(scn, "simulate"), continuous, rate=rate, real=real, noise=noise,
                     delay=delay, u_max=u_max, seed=seed)
     settings = _settings(settings, "simulate")
-    settings = dataclasses.replace(settings, force=bool(force) or settings.force)
+    settings = dataclasses.replace(settings, force=force or settings.force)
     if compiled is not None and not isinstance(compiled, Harness):
         raise TypeError(f"simulate(compiled=...) takes the Harness of api.harness(), got "
                         f"{type(compiled).__name__}")

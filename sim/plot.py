@@ -51,7 +51,12 @@ def main(argv: list[str] | None = None) -> int:
             names = [q.name for q in written]
             (Path(tmp) / "report.md").write_text(markdown(series, names), encoding="utf-8")
             for path in [*written, Path(tmp) / "report.md"]:
-                os.replace(path, folder / path.name)
+                try:
+                    os.replace(path, folder / path.name)
+                except OSError as exc:  # e.g. an immutable figure: the rest stays redrawn
+                    raise ScenarioError(str(folder / path.name), "folder", f"cannot be "
+                                        f"replaced ({exc.strerror}); the figures before it "
+                                        "were redrawn, it and those after it not") from None
         print(f"{folder}: {', '.join(p.name for p in written)}")
     return 0
 

@@ -595,6 +595,10 @@ def test_sim_plot_redraws_only_edgeforms_own_folders(tmp_path: Path, immutable) 
     one_error_line(cli("sim.plot", damaged, cwd=tmp_path), "timeseries.npz: file: not a "
                                                            "timeseries.npz")
     before = sorted(q.name for q in run.iterdir())
+    figure = immutable(run / "margins.png")  # one figure the user froze
+    one_error_line(cli("sim.plot", run, "--no-gif", cwd=tmp_path), str(figure),
+                   "cannot be replaced")
+    assert sorted(q.name for q in run.iterdir()) == before  # no temporary left
     immutable(run)
     one_error_line(cli("sim.plot", run, cwd=tmp_path), str(run), "cannot be replaced")
     assert sorted(q.name for q in run.iterdir()) == before

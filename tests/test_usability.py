@@ -303,7 +303,10 @@ def test_the_api_refuses_what_it_would_report_untruly_and_names_wrong_types(
                         (lambda: api.simulate(short, settings={"rtol": 1e-6}), "api.Settings"),
                         (lambda: api.simulate(short, compiled="lib.so"), "the Harness"),
                         (lambda: api.load(0), "path of a scenario file"),
-                        (lambda: api.from_dict(None), "dict shaped like")]:
+                        (lambda: api.from_dict(None), "dict shaped like"),
+                        (lambda: api.simulate(short, force="no"), "takes True or False"),
+                        (lambda: api.simulate(short, continuous="yes"), "takes True or False"),
+                        (lambda: api.simulate(short, controller=3), "'edge' or 'consensus'")]:
         with pytest.raises(TypeError, match=taken):
             call()
     with pytest.raises(ScenarioError) as info:
