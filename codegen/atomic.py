@@ -26,6 +26,7 @@ import os
 import re
 import secrets
 import shutil
+import sys
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -291,6 +292,9 @@ def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> 
             shutil.rmtree(tmp, ignore_errors=True)
             if not os.path.lexists(tmp):
                 break
+        else:  # e.g. an immutable file in the previous folder: kept, and said where
+            print(f"warning: {tmp} (the previous {name}, or an unfinished one) could not be "
+                  "removed entirely; what is left of it is there", file=sys.stderr)
 
 
 def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:

@@ -617,6 +617,23 @@ def test_an_unwritable_folder_inside_build_is_one_error_line(tmp_path: Path,
     assert cli("sim", *args, cwd=tmp_path).returncode == 0  # what is built still runs
 
 
+def test_a_previous_folder_that_cannot_be_removed_is_said(tmp_path: Path, immutable) -> None:
+    """An immutable file in the previous results: the new folder goes in, and what could not
+    be removed of the old one is named on stderr (it was left as a hidden folder silently)."""
+    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    immutable(tmp_path / "r" / "line4_order4" / "report.md")
+    p = cli("sim", *args, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    left = [q for q in (tmp_path / "r").iterdir() if q.name != "line4_order4"]
+    assert len(left) == 1 and (left[0] / "report.md").exists()
+    assert p.stderr.strip() == (f"warning: {left[0]} (the previous line4_order4, or an "
+                                "unfinished one) could not be removed entirely; what is left "
+                                "of it is there")
+    immutable(left[0] / "report.md")  # undone with the others afterwards
+
+
 def test_a_closed_stdout_does_not_lose_the_run(tmp_path: Path) -> None:
     """`python -m sim ... | head -1`: the progress text goes, the report is written."""
     p = subprocess.Popen([sys.executable, "-m", "sim", str(SCENARIOS / "line4_order4.toml"),
