@@ -120,8 +120,11 @@ class _TolerantStdout:
     def __init__(self, stream) -> None:
         self._stream = stream
         self._gone = False
+        self.mid_line = False  # a progress line ("compiling ...") waits for its end
 
     def write(self, text: str) -> int:
+        if text:
+            self.mid_line = not text.endswith("\n")
         if not self._gone:
             try:
                 return self._stream.write(text)
@@ -140,6 +143,14 @@ class _TolerantStdout:
         return getattr(self._stream, name)
 
 
+def _end_line() -> None:
+    """End a progress line cut short, so that the message below starts on a line of its own
+    in a terminal (stdout and stderr share it)."""
+    if getattr(sys.stdout, "mid_line", False):
+        sys.stdout.write("\n")
+        sys.stdout.flush()
+
+
 def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
     """Run a command's main with the shared guards: ScenarioError -> one line, exit 2;
     SIGINT -> one line, exit 130; SIGTERM/SIGHUP -> one line, exit 128 + signal number;
@@ -151,12 +162,15 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
             warnings.simplefilter("ignore", RuntimeWarning)
             return main(argv)
     except ScenarioError as exc:
+        _end_line()
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _end_line()
         print("interrupted: no output folder was left half-written", file=sys.stderr)
         return 130
     except Terminated as exc:
+        _end_line()
         name = signal.Signals(exc.signum).name
         print(f"terminated by {name}: no output folder was left half-written", file=sys.stderr)
         return 128 + exc.signum

@@ -612,8 +612,9 @@ def test_an_unwritable_folder_inside_build_is_one_error_line(tmp_path: Path,
             tmp_path / "b", "--no-figures")
     assert cli("sim", *args, cwd=tmp_path).returncode == 0
     immutable(tmp_path / "b" / "line4_order4")
-    one_error_line(cli("sim", *args, "--rate", "100", "--real", "float", cwd=tmp_path),
-                   f"{tmp_path / 'b' / 'line4_order4'}: --build: cannot write into it")
+    p = cli("sim", *args, "--rate", "100", "--real", "float", cwd=tmp_path)
+    one_error_line(p, f"{tmp_path / 'b' / 'line4_order4'}: --build: cannot write into it")
+    assert p.stdout.endswith("compiling 4 controllers ...\n")  # the line cut short is ended
     assert cli("sim", *args, cwd=tmp_path).returncode == 0  # what is built still runs
 
 
