@@ -67,6 +67,10 @@ RESULTS = OutputKind("simulation results", files=(
     carry=("rate.json", "rate.png", "firmware.json", "firmware.md"),
     markers=(("report.json", "scenario"), ("rate.json", "scenario"),
              ("firmware.json", "scenario"), ("comparison.json", "scenario")))
+
+WORST_FILES = "*_run[0-9]*.toml"  # <campaign>[_g<grid>]_run<k>.toml (sim.campaign.summary)
+
+
 def worst_file(path: Path) -> bool:
     """Whether path is a worst/ scenario file a campaign wrote (its name line and the
     description sim.campaign.summary gives it), not a user's file of a similar name."""
@@ -83,8 +87,7 @@ def worst_file(path: Path) -> bool:
 
 CAMPAIGN = OutputKind("campaign results", files=(
     "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json",
-    ".*.tmp-*"), folders=("worst",), folder_files=("*_run[0-9]*.toml", ".*.tmp-*"),  # tmp:
-    # write_file's; worst/ holds <campaign>[_g<grid>]_run<k>.toml (sim.campaign.summary)
+    ".*.tmp-*"), folders=("worst",), folder_files=(WORST_FILES, ".*.tmp-*"),  # tmp: write_file's
     folder_file_owned=worst_file,
     markers=(("summary.json", "campaign"), ("progress.json", "campaign")))
 

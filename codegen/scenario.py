@@ -80,6 +80,10 @@ class Deployment:
         return {"rate": self.rate, "real": self.real, "noise": list(self.noise),
                 "delay": self.delay, "u_max": self.u_max, "seed": self.seed}
 
+    def table(self) -> dict[str, Any]:
+        """The settings as a scenario file's ``[deployment]`` table (no u_max: none)."""
+        return {k: v for k, v in self.as_dict().items() if k != "u_max" or v is not None}
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -122,6 +126,11 @@ class Scenario:
     @property
     def parameters(self) -> dict[str, float]:
         return dict(self.regressor_parameters)
+
+    @property
+    def real(self) -> str:
+        """The precision a run of it computes in: its deployment's, else double."""
+        return self.deployment.real if self.deployment is not None else "double"
 
     def initial_state(self) -> np.ndarray:
         """x(0) as an (N, n, d) array: positions, velocities, zero higher derivatives."""
@@ -258,10 +267,7 @@ class Scenario:
             "simulation": {"duration": self.duration},
         }
         if self.deployment is not None:
-            dep = self.deployment
-            data["deployment"] = {"rate": dep.rate, "real": dep.real, "noise": list(dep.noise),
-                                  "delay": dep.delay, "seed": dep.seed} \
-                | ({"u_max": dep.u_max} if dep.u_max is not None else {})
+            data["deployment"] = self.deployment.table()
         return data
 
     def to_toml(self) -> str:
@@ -283,11 +289,9 @@ class Scenario:
                                 "the [deployment] table or None, got "
                                 f"{type(deployment).__name__}")
         data = dataclasses.replace(self, deployment=None, **changes).to_dict()
-        if isinstance(deployment, Deployment):
-            data["deployment"] = dataclasses.replace(self, deployment=deployment).to_dict()[
-                "deployment"]
-        elif isinstance(deployment, dict):  # as the file's table, checked by its rules
-            data["deployment"] = deployment
+        if deployment is not None:  # a dict as the file's table, checked by its rules
+            data["deployment"] = (deployment.table() if isinstance(deployment, Deployment)
+                                  else deployment)
         return parse(data, self.path)
 
 
@@ -371,7 +375,6 @@ class _Reader:
             raise self.fail(key, f"must be a list of {rows} rows ({what}), got {got}")
         return tuple(self.vector(r, f"{key}[{i}]", cols, f"{cols} per row")
                      for i, r in enumerate(value, start=1))
-
 
 
 def _toml_inline(value: Any) -> str:

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import RESULTS, check_output, write_file
+from codegen.atomic import RESULTS, check_output, check_writable, write_file
 from codegen.cli import (
     Parser,
     duplicate_names,
@@ -30,7 +30,7 @@ from codegen.cli import (
 from codegen.errors import ScenarioError
 from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
 
-from .simulate import Settings, infeasible_message
+from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
 
 
 def _noise(text: str) -> list[float]:
@@ -92,9 +92,9 @@ def parser() -> Parser:
     ver.add_argument("--force", action="store_true",
                      help="simulate even if the initial state violates the initial "
                           "constraint, and go on past a left bound (exit 3)")
-    ver.add_argument("--rtol", type=number("--rtol", minimum=1e-14, maximum=0.1),
+    ver.add_argument("--rtol", type=number("--rtol", minimum=RTOL_RANGE[0], maximum=RTOL_RANGE[1]),
                      default=Settings.rtol, help=f"relative tolerance (default {Settings.rtol:g})")
-    ver.add_argument("--atol", type=number("--atol", minimum=1e-300),
+    ver.add_argument("--atol", type=number("--atol", minimum=ATOL_MIN),
                      default=Settings.atol, help=f"absolute tolerance (default {Settings.atol:g})")
     ver.add_argument("--max-steps", type=integer("--max-steps", 1), default=Settings.max_steps,
                      help="integrator step attempts before a run is given up as undecided "
@@ -154,6 +154,10 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
         except ScenarioError as exc:
             errors.append(exc)
     errors += duplicate_names(scenarios)
+    try:  # --out once: --compare writes two folders into it
+        check_writable(args.out, "--out")
+    except ScenarioError as exc:
+        return scenarios, [*errors, exc]
     folders = ["edge", "consensus"] if args.compare else [args.controller]
     for scn in scenarios:
         for controller in folders:
@@ -161,8 +165,7 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
                 check_output(args.out, export.ExportOptions(controller=controller).folder(scn),
                              RESULTS)
             except ScenarioError as exc:
-                if str(exc) not in map(str, errors):  # --compare: both folders' parent
-                    errors.append(exc)
+                errors.append(exc)
     return scenarios, errors
 
 
@@ -300,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     codes = []
     args.rows = []
     for scn in scenarios:
-        real = scn.deployment.real if scn.deployment is not None else "double"
+        real = scn.real
         opts = export.ExportOptions(options.alpha_dot, real, options.prefix, options.controller)
         start = time.perf_counter()
         mode = ("continuous time" if scn.deployment is None else

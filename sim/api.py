@@ -146,8 +146,7 @@ def simulate(scn: Scenario, *, rate: float | None = None, real: str | None = Non
     from .simulate import run
 
     if compiled is None:
-        compiled = harness(scn, real=scn.deployment.real if scn.deployment else "double",
-                           controller=controller or "edge")
+        compiled = harness(scn, real=scn.real, controller=controller or "edge")
     elif controller is not None and controller != compiled.options.controller:
         raise ValueError(f"controller={controller!r}, but the compiled harness holds the "
                          f"{compiled.options.controller!r} controller")
@@ -177,15 +176,13 @@ def compare(scn: Scenario, *, settings: Settings | None = None) -> Comparison:
     """Both controllers on the scenario (``python -m sim --compare``); ``.as_dict()`` is
     comparison.json."""
     from .compare import compare as both
-
-    scn = _scenario(scn, "compare")
     from .simulate import infeasible_message
 
+    scn = _scenario(scn, "compare")
     settings = _settings(settings, "compare")
     if scn.initial_violations() and not settings.force:
         raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
-    real = scn.deployment.real if scn.deployment else "double"
-    return both(scn, settings, {c: harness(scn, real=real, controller=c)
+    return both(scn, settings, {c: harness(scn, real=scn.real, controller=c)
                                 for c in ("edge", "consensus")})
 
 

@@ -56,6 +56,10 @@ class InfeasibleStart(ScenarioError):
     """The initial state violates the initial constraint (the paper's Lemma precondition)."""
 
 
+RTOL_RANGE = (1e-14, 0.1)  # below: under a few ulp of the states; above: no accuracy left
+ATOL_MIN = 1e-300
+
+
 @dataclass(frozen=True)
 class Settings:
     """Integration and verification settings (the defaults pass the tolerance-halving test)."""
@@ -88,8 +92,8 @@ class Settings:
                 raise ScenarioError("<api>", f"Settings.{name}", f"must be an integer >= 1, "
                                     f"got {v!r}")
 
-        number("rtol", 1e-14, 0.1)
-        number("atol", 1e-300)
+        number("rtol", *RTOL_RANGE)
+        number("atol", ATOL_MIN)
         number("convergence_fraction", 1e-300)
         number("growth_factor", 1e-300)
         number("bound_limit", 1e-300, none=True)
@@ -231,15 +235,13 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
         raise InfeasibleStart(scn.path, "initial.positions", message)
     h = harness or build(scn, generated_root, build_root,
                          dataclasses.replace(ExportOptions(), controller=controller,
-                                             real=scn.deployment.real if scn.deployment
-                                             else "double"))
+                                             real=scn.real))
     if not h.accepts(scn):
         raise ValueError(f"the harness was built for other controllers than {scn.name}'s")
-    real = scn.deployment.real if scn.deployment is not None else "double"
-    if h.options.real != real:  # the report would state a precision that did not run
-        raise ValueError(f"the harness holds {h.options.real} C, but this run is {real} "
+    if h.options.real != scn.real:  # the report would state a precision that did not run
+        raise ValueError(f"the harness holds {h.options.real} C, but this run is {scn.real} "
                          f"({'its deployment' if scn.deployment else 'continuous time'}); "
-                         f"build one with real={real!r}")
+                         f"build one with real={scn.real!r}")
     if scn.deployment is not None:
         return _run_sampled(scn, settings, h, record)
     return _run_continuous(scn, settings, h)

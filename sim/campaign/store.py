@@ -22,7 +22,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from codegen.atomic import CAMPAIGN, check_output, replace_directory, worst_file, write_file
+from codegen.atomic import (
+    CAMPAIGN,
+    WORST_FILES,
+    check_output,
+    replace_directory,
+    worst_file,
+    write_file,
+)
 from codegen.errors import ScenarioError
 
 from ..simulate import Settings
@@ -261,7 +268,7 @@ class Store:
                                                 header=True).encode())
         worst = self.folder / "worst"
         worst.mkdir(exist_ok=True)
-        for old in worst.glob("*_run[0-9]*.toml"):
+        for old in worst.glob(WORST_FILES):
             if f"worst/{old.name}" not in files and worst_file(old):
                 old.unlink()
         for name, data in files.items():
