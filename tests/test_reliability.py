@@ -498,6 +498,15 @@ def test_a_barrier_stop_fails_the_bounds_check_too(tmp_path: Path) -> None:
     assert report["first_violation"]["edge"] == 1
 
 
+def line4_results(tmp_path: Path) -> tuple:
+    """The arguments of a `python -m sim` of line4_order4 into tmp_path/r (build cache
+    tmp_path/b, no figures), after one such run has written its results folder."""
+    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    return args
+
+
 @pytest.fixture
 def immutable(tmp_path: Path):
     """make(path): chattr +i, undone afterwards; skips where the attribute cannot be set."""
@@ -516,9 +525,7 @@ def immutable(tmp_path: Path):
 
 def test_an_output_folder_that_cannot_be_replaced_is_one_error_line(tmp_path: Path,
                                                                     immutable) -> None:
-    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
-            tmp_path / "b", "--no-figures")
-    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    args = line4_results(tmp_path)
     folder = immutable(tmp_path / "r" / "line4_order4")
     before = sorted(p.name for p in folder.iterdir())
     one_error_line(cli("sim", *args, cwd=tmp_path), str(folder), "cannot be replaced")
@@ -530,9 +537,7 @@ def test_find_rate_into_a_folder_it_cannot_write_is_refused_before_the_search(
         tmp_path: Path, immutable) -> None:
     """--find-rate and make firmware write into an existing results folder; one that cannot
     be written is exit 2 and one line before any work, never a traceback after it."""
-    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
-            tmp_path / "b", "--no-figures")
-    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    args = line4_results(tmp_path)
     folder = immutable(tmp_path / "r" / "line4_order4")
     before = sorted(p.name for p in folder.iterdir())
     p = cli("sim", *args, "--find-rate", cwd=tmp_path)
@@ -575,9 +580,7 @@ def test_sim_plot_redraws_only_edgeforms_own_folders(tmp_path: Path, immutable) 
     """python -m sim.plot replaces figures and report.md: it draws a run's folder, refuses
     one that holds a user's report.md beside a copied timeseries.npz (it overwrote it), and
     a damaged npz or a folder it cannot write is one error line (tracebacks before)."""
-    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
-            tmp_path / "b", "--no-figures")
-    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    line4_results(tmp_path)
     run = tmp_path / "r" / "line4_order4"
     p = cli("sim.plot", run, "--no-gif", cwd=tmp_path)
     assert p.returncode == 0 and p.stderr == "", p.stderr
@@ -608,9 +611,7 @@ def test_an_unwritable_folder_inside_build_is_one_error_line(tmp_path: Path,
                                                              immutable) -> None:
     """--build itself writable, the scenario's cache folder in it not: a run that needs a
     new library is exit 2 and one line (a PermissionError traceback before)."""
-    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
-            tmp_path / "b", "--no-figures")
-    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    args = line4_results(tmp_path)
     immutable(tmp_path / "b" / "line4_order4")
     p = cli("sim", *args, "--rate", "100", "--real", "float", cwd=tmp_path)
     one_error_line(p, f"{tmp_path / 'b' / 'line4_order4'}: --build: cannot write into it")
@@ -621,9 +622,7 @@ def test_an_unwritable_folder_inside_build_is_one_error_line(tmp_path: Path,
 def test_a_previous_folder_that_cannot_be_removed_is_said(tmp_path: Path, immutable) -> None:
     """An immutable file in the previous results: the new folder goes in, and what could not
     be removed of the old one is named on stderr (it was left as a hidden folder silently)."""
-    args = (SCENARIOS / "line4_order4.toml", "--out", tmp_path / "r", "--build",
-            tmp_path / "b", "--no-figures")
-    assert cli("sim", *args, cwd=tmp_path).returncode == 0
+    args = line4_results(tmp_path)
     immutable(tmp_path / "r" / "line4_order4" / "report.md")
     p = cli("sim", *args, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
