@@ -103,8 +103,10 @@ def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: 
 
 
 def build_agent(scn: Scenario, agent: int, method: str = "taylor",
-                name: str | None = None) -> AgentController:
-    """CasADi function agent_<i>(t, x, x_nbr, theta_hat) -> (u, theta_hat_dot, margin)."""
+                name: str | None = None, smooth: bool = False) -> AgentController:
+    """CasADi function agent_<i>(t, x, x_nbr, theta_hat) -> (u, theta_hat_dot, margin).
+    ``smooth``: the regressor's smooth formulation (same values, exact automatic derivatives:
+    :func:`codegen.regressors.phi`), for linearizations; the exported C never uses it."""
     n, d, nu = scn.order, scn.dim, scn.nu
     graph = scn.graph
     nbrs = graph.neighbours(agent)
@@ -152,7 +154,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
             alpha = nxt
             alphas.append(alpha)
         state = ca.reshape(x, d, n).T  # rows x_{i,1}..x_{i,n}
-        regressor = phi(scn.regressor, state, scn.parameters)  # nu x d
+        regressor = phi(scn.regressor, state, scn.parameters, smooth)  # nu x d
         z_n = zs[-1][0]
         u = -c[n - 1] * z_n + alpha[1] - ca.mtimes(regressor.T, theta_hat)  # eq. (u)
         if n >= 3:
@@ -206,12 +208,13 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     return AgentController(agent, nbrs, tuple(k + 1 for k in used), function, internals)
 
 
-def build_all(scn: Scenario, method: str = "taylor", prefix: str = ""
+def build_all(scn: Scenario, method: str = "taylor", prefix: str = "", smooth: bool = False
               ) -> tuple[AgentController, ...]:
     """Every agent's controller, agent 1..N, named ``<prefix>agent_<i>`` (a signal waits
-    for the agent being built, see :mod:`codegen.signals`)."""
+    for the agent being built, see :mod:`codegen.signals`); ``smooth`` as in
+    :func:`build_agent`."""
     built = []
     for i in range(1, scn.agents + 1):
         with deferred():
-            built.append(build_agent(scn, i, method, f"{prefix}agent_{i}"))
+            built.append(build_agent(scn, i, method, f"{prefix}agent_{i}", smooth))
     return tuple(built)

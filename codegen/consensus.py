@@ -171,12 +171,13 @@ def build_agent(scn: Scenario, agent: int, name: str | None = None) -> AgentCont
     return AgentController(agent, nbrs, tuple(e + 1 for e in used), function, internals)
 
 
-def build_all(scn: Scenario, method: str = "taylor", prefix: str = ""
+def build_all(scn: Scenario, method: str = "taylor", prefix: str = "", smooth: bool = False
               ) -> tuple[AgentController, ...]:
     """Every agent's baseline controller, agent 1..N, named ``<prefix>agent_<i>``; the same
     signature as :func:`codegen.backstepping.build_all`. ``method`` (the alpha-dot method) is
-    accepted and unused: the baseline differentiates nothing."""
-    del method
+    accepted and unused: the baseline differentiates nothing; ``smooth`` too (it has no
+    regressor)."""
+    del method, smooth
     built = []
     for i in range(1, scn.agents + 1):
         with deferred():  # see codegen.signals

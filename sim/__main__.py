@@ -262,6 +262,11 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
                 [[f"{t.rate_hz:.5g}", "yes" if t.passed else "no", f"{t.min_margin:.4g}",
                   f"{t.min_normalized_margin:.4g}", f"{t.max_abs_u:.4g}",
                   (t.failed_check or {}).get("name", "-")] for t in tried]))
+    if search.min_rate_hz is None and search.transient_rate_hz is not None:
+        print(f"  the transient holds from {search.transient_rate_hz:.4g} Hz, but the loop "
+              "linearized at the converged formation is unstable at every rate up to 100 kHz "
+              f"({search.steady_state['dominant_mode']}); wrote {folder / 'rate.json'}")
+        return 3
     if search.min_rate_hz is None:
         undecided = [t for t in tried if t.outcome == "undecided"]
         print(f"  no rate up to 100 kHz passes every check; wrote {folder / 'rate.json'}")
@@ -270,9 +275,15 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
                   "(the integrator gave up or the step budget ran out: raise --max-steps)",
                   file=sys.stderr)
         return 3
-    print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz (bracket {search.bracket[0]} .. "
+    print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz, decided by the "
+          f"{search.decided_by.replace('_', ' ')} (transient {search.transient_rate_hz:.4g} Hz, "
+          f"steady state {search.steady_state_rate_hz:.4g} Hz; bracket {search.bracket[0]} .. "
           f"{search.bracket[1]} Hz); wrote {folder / 'rate.json'}"
           + ("" if args.no_figures else " and rate.png"))
+    if search.steady_state_rate_hz > search.transient_rate_hz:
+        print(f"  between {search.transient_rate_hz:.4g} and {search.steady_state_rate_hz:.4g} "
+              "Hz the transient holds but the steady state is unstable: a longer run leaves "
+              "its funnel")
     if search.non_monotone:
         print(f"  warning: pass/fail is not monotone in the rate here: "
               f"{', '.join(f'{r:g} Hz' for r in search.non_monotone)} failed above the found "

@@ -26,7 +26,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import casadi as ca
@@ -67,6 +67,16 @@ class Harness:
     path: Path
     source_dir: Path  # where the agent C came from
     note: str = ""  # why that C was used (current generated/, or a fresh export)
+    memo: dict = field(default_factory=dict, compare=False, repr=False)  # see linearizer()
+
+    def linearizer(self):
+        """The Jacobian functions of these controllers (:func:`sim.steady.linearizer`), built
+        on first use and kept with the harness (a campaign worker builds them once)."""
+        if "linearizer" not in self.memo:
+            from .steady import linearizer
+            self.memo["linearizer"] = linearizer(self.scenario, self.options.controller,
+                                                 self.options.alpha_dot)
+        return self.memo["linearizer"]
 
     @property
     def nx(self) -> int:

@@ -23,6 +23,7 @@ from .harness import Harness
 from .integrate import run_cancellable
 
 MAX_RECORDS = 200_000  # recorded samples of one run (every k-th sample beyond this)
+GROWTH_WINDOWS = 8  # EF_GROWTH_WINDOWS of loop.h
 
 
 class RunStatus(enum.IntEnum):
@@ -67,6 +68,7 @@ class _Stats(ctypes.Structure):
         ("final_edge", ctypes.c_int), ("final_axis", ctypes.c_int), ("t_end", ctypes.c_double),
         ("n_rhs", ctypes.c_long), ("n_steps", ctypes.c_long), ("n_rejected", ctypes.c_long),
         ("checked_points", ctypes.c_long), ("recorded", ctypes.c_long),
+        ("tail_error", ctypes.c_double * GROWTH_WINDOWS),
     ]
 
 
@@ -136,6 +138,7 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
         raise RuntimeError(f"edgeform_sampled failed: {RunStatus(status).name}")
     r = int(st.recorded)
     stats = {name: getattr(st, name) for name, _ in _Stats._fields_}
+    stats["tail_error"] = list(st.tail_error)
     return SampledRun(rec_t[:r].copy(), rec_y[:r].copy(), rec_u[:r].copy(), rec_m[:r].copy(),
                       stride, RunStatus(status), stats)
 

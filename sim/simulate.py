@@ -18,7 +18,15 @@ result. All must hold for ``passed``:
   ``growth_factor`` times their RMS over the first three quarters (an RMS, not a peak, so that
   one noise-driven spike is not "growth"). u is reported, not judged (with measurement noise
   it follows the noise through a gain that grows as the funnel narrows); an absolute limit on
-  |x|, |u| and |theta_hat| applies only when one is given (``bound_limit``).
+  |x|, |u| and |theta_hat| applies only when one is given (``bound_limit``); and the edge
+  errors not growing exponentially: the envelope max |e~| over each of eight equal windows of
+  the last quarter, fitted by a line in log scale, neither rises by ``GROWTH_RATIO`` nor
+  more with a correlation of at least ``GROWTH_FIT`` (growth at the 1e-12 level, which an RMS
+  comparison cannot see, is the sign of a loop that is locally unstable at its rate);
+* ``steady_state``: the loop linearized at the converged formation (:mod:`sim.steady`) is
+  stable at the run's rate (spectral radius < 1; continuous: every seen eigenvalue in the
+  left half-plane), over the run's final estimate, its initial one and the true theta: a run
+  that is still inside its funnels at ``duration`` but would leave them later is not passed.
 
 A run's ``outcome`` is ``passed``, ``failed`` (a funnel left, divergence, no convergence) or
 ``undecided`` (the integrator gave up: step budget, step-size collapse; nothing failed
@@ -45,11 +53,15 @@ from codegen.scenario import Scenario
 from .harness import Harness, build
 from .integrate import Status, Trajectory, integrate, run_cancellable
 from .sampled import RunStatus, SampledRun, run_sampled
+from .steady import certificate
 from .timeseries import TimeSeries
 
 DENSE_POINTS_PER_STEP = 8  # dense-output samples per accepted step for the bound checks
 MAX_DENSE_SAMPLES = 400_000  # fewer points per step beyond this (very stiff runs)
 HEAD_FRACTION = 0.75  # boundedness: the last quarter is compared with the first three
+GROWTH_WINDOWS = 8  # windows of the last quarter whose edge-error envelopes are fitted
+GROWTH_RATIO = 10.0  # the fitted envelope rising by this much over the last quarter: growth
+GROWTH_FIT = 0.9  # ... with at least this correlation of log envelope and time
 
 
 class InfeasibleStart(ScenarioError):
@@ -222,13 +234,16 @@ def integrate_scenario(h: Harness, settings: Settings, scn: Scenario | None = No
 
 def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
         build_root: Path = Path("build"), harness: Harness | None = None, record: bool = True,
-        controller: str = "edge") -> Result:
+        controller: str = "edge", steady_rate: bool | None = None) -> Result:
     """Compile (if needed), run and verify one scenario: sampled when it has a deployment,
     else continuous; with the paper's controller, or the consensus-error baseline
     (``controller="consensus"``, or a harness built for it). Refuses an infeasible initial
     state (:class:`InfeasibleStart`) unless ``settings.force``, as the command line does.
     ``record=False`` (sampled runs) keeps only the first and last sample in the time series;
-    the checks still see every point."""
+    the checks still see every point. ``steady_rate`` (default: ``record``): the report's
+    steady-state section also gives the smallest stable rate and, with noise, the prediction
+    along the run (a noise-free twin run); without it only the verdict at the run's rate."""
+    steady_rate = record if steady_rate is None else steady_rate
     controller = harness.options.controller if harness is not None else controller
     message = infeasible_message(scn, controller)
     if message and not settings.force:
@@ -243,8 +258,8 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                          f"({'its deployment' if scn.deployment else 'continuous time'}); "
                          f"build one with real={scn.real!r}")
     if scn.deployment is not None:
-        return _run_sampled(scn, settings, h, record)
-    return _run_continuous(scn, settings, h)
+        return _run_sampled(scn, settings, h, record, steady_rate)
+    return _run_continuous(scn, settings, h, steady_rate)
 
 
 def consensus_funnels(scn: Scenario, times: np.ndarray, positions: np.ndarray) -> dict:
@@ -316,7 +331,41 @@ def _growth(values: list[np.ndarray], times: np.ndarray, duration: float) -> tup
     return out[0], out[1]
 
 
-def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
+def tail_envelope(times: np.ndarray, errors: np.ndarray, duration: float) -> list[float]:
+    """max |e~| over edges and axes in each of GROWTH_WINDOWS equal windows of [0.75 T, T)
+    (-1 where a window has no point), as the sampled loop's C gathers it."""
+    start = HEAD_FRACTION * duration
+    out = [-1.0] * GROWTH_WINDOWS
+    tail = times >= start
+    if not np.any(tail) or errors.size == 0:
+        return out
+    window = np.clip(((times[tail] - start) / (duration - start) * GROWTH_WINDOWS).astype(int),
+                     0, GROWTH_WINDOWS - 1)
+    peak = np.max(np.abs(errors[tail]).reshape(int(np.sum(tail)), -1), axis=1)
+    for w, v in zip(window, peak, strict=True):
+        out[w] = max(out[w], float(v)) if np.isfinite(v) else math.inf
+    return out
+
+
+def exponential_growth(envelope: list[float]) -> float | None:
+    """The factor by which the fitted log-linear envelope rises over the last quarter when it
+    rises like an exponential (correlation >= GROWTH_FIT), else None; not judged when a window
+    is empty, zero or not finite."""
+    env = np.asarray(envelope, dtype=float)
+    if len(env) < 3 or not np.all(np.isfinite(env)) or np.any(env <= 0):
+        return None
+    k = np.arange(len(env), dtype=float)
+    y = np.log(env)
+    if np.ptp(y) == 0:
+        return None
+    slope = float(np.polyfit(k, y, 1)[0])
+    fit = float(np.corrcoef(k, y)[0, 1])
+    ratio = math.exp(slope * (len(env) - 1))
+    return ratio if fit >= GROWTH_FIT and ratio >= GROWTH_RATIO else None
+
+
+def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool
+                    ) -> Result:
     traj, wall = integrate_scenario(h, settings, scn)
     per_step = int(np.clip(MAX_DENSE_SAMPLES // max(traj.n_steps, 1), 1,
                            settings.points_per_step))
@@ -339,6 +388,8 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness) -> Result:
         "rhs_evals": int(st.n_rhs), "steps": int(st.n_accepted),
         "rejected_steps": int(st.n_rejected), "barrier_rejections": int(st.n_rejected_barrier),
         "saturated_fraction": 0.0, "points": len(times),
+        "tail_error": tail_envelope(times, scn.edge_errors(h.positions(states)), scn.duration),
+        "steady_rate": steady_rate,
         "integration_detail": (f"reached t = {st.t_end:g} s in {st.n_accepted} steps "
                                f"({st.n_rejected} rejected, {st.n_rejected_barrier} at the "
                                "barrier)"),
@@ -375,7 +426,8 @@ def _underflow_detail(settings: Settings) -> str:
             "or non-smooth closed loop)")
 
 
-def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) -> Result:
+def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool,
+                 steady_rate: bool) -> Result:
     dep = scn.deployment
     assert dep is not None
     start = time.perf_counter()
@@ -400,6 +452,7 @@ def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) ->
         "rejected_steps": int(s["n_rejected"]), "barrier_rejections": 0,
         "saturated_fraction": s["saturated"] / max(s["agent_samples"], 1),
         "points": int(s["checked_points"]), "samples": int(s["samples"]),
+        "tail_error": s["tail_error"], "steady_rate": steady_rate,
         "stop_cues": int(s["stop_cues"]), "record_stride": sr.stride,
         "min_measured_margin": float(s["min_measured_margin"]),
         "min_measured_at": {"t": float(s["min_measured_t"]),
@@ -424,6 +477,13 @@ def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool) ->
         facts["stop_detail"] = ("the plant's step budget ran out; raise --max-steps")
     elif sr.status == RunStatus.UNDERFLOW:
         facts["stop_detail"] = _underflow_detail(settings)
+    if steady_rate and any(dep.noise):  # the noise prediction along the same run, noise-free
+        twin = run_sampled(h, scn, dataclasses.replace(dep, noise=(0.0,) * len(dep.noise)),
+                           rtol=settings.rtol, atol=settings.atol, enforce=False,
+                           max_steps=settings.max_steps, points_per_step=1, record=True)
+        if twin.stride == 1 and twin.status == RunStatus.OK and len(twin.t) > 2:
+            facts["noise_free"] = (twin.t[:-1], h.states(twin.y[:-1]).reshape(
+                len(twin.t) - 1, scn.agents, -1), h.theta_hat(twin.y[:-1]))
     return _finish(scn, settings, h, times, states, sr.u, sr.margin, gap, norm, wall, facts,
                    sampled=sr)
 
@@ -505,7 +565,8 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                                                                           1e-300)
     limit_ok = settings.bound_limit is None or max(peaks) < settings.bound_limit
     limit = (f", limit {settings.bound_limit:g}" if settings.bound_limit is not None else "")
-    checks.append(Check("boundedness", finite and not growing and limit_ok,
+    growth = exponential_growth(facts["tail_error"]) if judged else None
+    checks.append(Check("boundedness", finite and not growing and limit_ok and growth is None,
                         f"max |x| = {peaks[0]:.4g}, max |u| = {peaks[1]:.4g}, max |theta_hat| = "
                         f"{peaks[2]:.4g}{limit}; "
                         + (f"RMS of velocities and up and theta_hat {facts['tail_rms']:.3g} "
@@ -513,7 +574,13 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                            if judged else f"growth not judged: the run stopped at t = "
                            f"{facts['t_end']:.4g} s, before the last quarter")
                         + (" (growing)" if growing else "")
+                        + (f"; the edge errors grow exponentially over the last quarter "
+                           f"(x{growth:.3g}, envelope {facts['tail_error'][0]:.3g} -> "
+                           f"{facts['tail_error'][-1]:.3g})" if growth is not None else "")
                         + ("" if finite else " (non-finite)")))
+    cert = certificate(h, scn, h.theta_hat(states[-1]), facts["steady_rate"],
+                       facts.get("noise_free"))
+    checks.append(Check("steady_state", cert.stable, cert.detail()))
     passed = all(c.passed for c in checks)
     failed_for_sure = (not inside or facts["status"] in ("left_funnel", "nonfinite")
                        or (ok and not passed))
@@ -555,6 +622,7 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
         "forced": bool(settings.force and infeasible_message(scn, h.options.controller)),
         "checks": [vars(c) for c in checks],
         "controllers": str(h.source_dir),
+        "steady_state": cert.to_dict(),
     }
     summary |= extra
     if sampled is not None:

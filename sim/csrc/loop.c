@@ -431,6 +431,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     memset(st, 0, sizeof(*st));
     st->min_measured_margin = st->min_gap = st->min_norm = INFINITY;
     st->violation_t = NAN;
+    for (c = 0; c < EF_GROWTH_WINDOWS; ++c) {
+        st->tail_error[c] = -1.0;
+    }
     if (opt->rate <= 0.0 || !(T > 0.0) || opt->delay < 0 || opt->record_stride < 1 ||
         opt->points_per_step < 1 || work_size < edgeform_sampled_work_size(opt) ||
         nth > EF_MAX_THD || (long)N * d > EF_MAX_U) {
@@ -566,6 +569,18 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         }
         for (c = 0; c < nxs; ++c) {  /* velocities and higher orders judge growth */
             ef_track(x[c], &st->max_abs_x, c % nx >= d ? squares : NULL, counts, in_head);
+        }
+        if (!in_head) {  /* the edge errors' envelope over the last quarter, per window */
+            long w = (long)((tk - chk.head_end) / (T - chk.head_end) * EF_GROWTH_WINDOWS);
+            w = w < 0 ? 0 : (w >= EF_GROWTH_WINDOWS ? EF_GROWTH_WINDOWS - 1 : w);
+            for (c = 0; c < md; ++c) {
+                const int kk = (int)(c / d), aa = (int)(c % d);
+                const double e = fabs(x[m->edge_tail[kk] * nx + aa]
+                                      - x[m->edge_head[kk] * nx + aa] - m->edge_offset[c]);
+                if (!(e <= st->tail_error[w])) {
+                    st->tail_error[w] = e;
+                }
+            }
         }
         if (!ef_finite(u, (long)N * d) || !ef_finite(theta_hat, nth)) {
             status = EF_RUN_NONFINITE;

@@ -110,6 +110,8 @@ enum {
     EF_RUN_BUFFER = 7       /* the record buffers were too small (caller error) */
 };
 
+#define EF_GROWTH_WINDOWS 8
+
 typedef struct {
     int status;
     long samples;          /* control samples taken */
@@ -126,6 +128,8 @@ typedef struct {
     double final_max_abs_error; int final_edge, final_axis;
     double t_end;
     long n_rhs, n_steps, n_rejected, checked_points, recorded;
+    double tail_error[EF_GROWTH_WINDOWS]; /* max |e~| at the samples of each of the equal
+                                             windows of [0.75 T, T) (-1: no sample there) */
 } ef_sampled_stats;
 
 /* doubles of work edgeform_sampled needs */

@@ -1,0 +1,789 @@
+"""The steady-state certificate: the closed loop linearized at the converged formation.
+
+Once beta(t) has reached beta_inf the closed loop is time-invariant, and its local behaviour at
+the converged formation is decided by its linearization there (docs/rate-certificate.md):
+
+* the operating point: every edge error e~_k = 0 (the formation reached; s(0) = 0 for every
+  performance function, so it is an equilibrium), every higher derivative 0, theta_hat given
+  (the run's final estimate, the true theta, ...), t so large that beta = beta_inf exactly;
+* the Jacobians of every agent's controller (:mod:`codegen.backstepping`, built with the
+  regressor's smooth formulation so that automatic derivatives are exact at v = 0) with respect
+  to its own state, its neighbours' and its estimate, and of the plant's phi^T theta;
+* sampled: the exact zero-order-hold discretization of each agent's linearized plant
+  (``scipy.linalg.expm`` of the augmented matrix), the neighbours' ``delay`` by state
+  augmentation, theta_hat by the firmware's forward Euler step; the one-sample map Phi and its
+  noise input Gamma; continuous: the Jacobian of the closed loop's right-hand side;
+* the modes no edge error sees (the largest Phi-invariant subspace inside the kernel of the
+  edge-error map: the formation's common translation, estimates the regressor does not feed at
+  the operating point) are excluded and named; the verdict is on the quotient, whose
+  eigenvalues are those of Q^T Phi Q for an orthonormal complement Q of that subspace.
+
+Noise: the stationary covariance of the seen part solves a discrete Lyapunov equation
+(``scipy.linalg.solve_discrete_lyapunov``); the same Jacobians along a noise-free run propagate
+the covariance sample by sample (an extended Kalman filter's prediction step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+import scipy.special
+from threadpoolctl import threadpool_limits
+
+from codegen import export
+from codegen.regressors import phi
+from codegen.scenario import Scenario
+
+LOWEST_HZ = 10.0
+HIGHEST_HZ = 100_000.0
+GRID_POINTS = 41  # log-spaced rates scanned from the top before the bisection (ratio 1.26)
+RATE_RTOL = 1e-4  # the bisection stops when the bracket's ratio is below 1 + this
+SEEN_TOL = 1e-9  # singular values below this (relative to the map's norm) count as zero
+HIDDEN_TOL = 1e-10  # a quotient eigenvector whose edge errors are below this is unseen too
+COMMON_SHARE = 0.99  # ... and one whose states are this much the team moving together
+PARTICIPATION = 0.1  # agents and edges named in a mode: at least this share of the largest
+LIKELY = 0.01  # a per-sample exceedance probability from which leaving is "likely"
+EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at decay * t >= this
+
+
+def steady_time(scn: Scenario) -> float:
+    """A time at which every edge's beta(t) equals beta_inf in double precision."""
+    return EXP_ZERO / min(p.decay for p in scn.performance)
+
+
+def formation_positions(scn: Scenario) -> np.ndarray:
+    """Positions (N, d) at which every edge error e~_k = 0 (least squares on E^T p = e^d; the
+    offsets are consistent, so the residual is rounding)."""
+    et = np.zeros((scn.graph.m, scn.agents))
+    for k, (tail, head) in enumerate(scn.edges):
+        et[k, tail - 1] += 1.0
+        et[k, head - 1] -= 1.0
+    return np.linalg.lstsq(et, np.asarray(scn.offsets, dtype=float), rcond=None)[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Linearizer:
+    """Jacobian functions of one controller set: per agent d[u; theta_hat_dot] / d[x, x_nbr,
+    theta_hat] (CasADi, exact), and the plant's d(phi^T theta) / dx."""
+
+    scenario: Scenario
+    neighbours: tuple[tuple[int, ...], ...]  # 1-based, ascending (the C's x_nbr order)
+    agent_jacobians: tuple[ca.Function, ...]
+    plant_jacobian: ca.Function
+    _mapped: dict = field(default_factory=dict, repr=False)
+
+    def mapped(self, which: int, count: int) -> ca.Function:
+        """The Jacobian function of agent ``which`` (or the plant, -1) mapped over count points."""
+        key = (which, count)
+        if key not in self._mapped:
+            f = self.plant_jacobian if which < 0 else self.agent_jacobians[which]
+            self._mapped[key] = f.map(count)
+        return self._mapped[key]
+
+
+def linearizer(scn: Scenario, controller: str = "edge", method: str = "taylor") -> Linearizer:
+    """The Jacobian functions of scn's controllers (``controller`` as in
+    :data:`codegen.export.CONTROLLERS`), built symbolically with the smooth regressor."""
+    ctrls = export.CONTROLLERS[controller](scn, method, "", smooth=True)
+    jacobians = []
+    for c in ctrls:
+        f = c.function
+        args = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        out = f(*args)
+        jac = ca.jacobian(ca.vertcat(out[0], out[1]), ca.vertcat(*args[1:]))
+        jacobians.append(ca.Function(f"{f.name()}_jacobian", args, [ca.densify(jac)]))
+    n, d = scn.order, scn.dim
+    x = ca.SX.sym("x", n * d)
+    theta = ca.SX.sym("theta", scn.nu)
+    w = ca.mtimes(phi(scn.regressor, ca.reshape(x, d, n).T, scn.parameters, smooth=True).T,
+                  theta) if scn.nu else ca.SX.zeros(d)
+    plant = ca.Function("plant_jacobian", [x, theta], [ca.densify(ca.jacobian(w, x))])
+    return Linearizer(scn, tuple(c.neighbours for c in ctrls), tuple(jacobians), plant)
+
+
+@dataclass(frozen=True, eq=False)
+class Linearization:
+    """The closed loop's pieces at one point: per agent K = d[u; theta_hat_dot] / d[x_i,
+    x_nbr, theta_hat_i] ((d + nu) x (nx + |N_i| nx + nu)) and the plant's continuous-time
+    Jacobian A_i (nx x nx: the integrator chain plus d(phi^T theta)/dx in its last rows)."""
+
+    scenario: Scenario
+    neighbours: tuple[tuple[int, ...], ...]
+    gains: tuple[np.ndarray, ...]
+    plant: tuple[np.ndarray, ...]
+
+    @property
+    def sizes(self) -> tuple[int, int, int, int]:
+        s = self.scenario
+        return s.agents, s.order * s.dim, s.dim, s.nu
+
+
+def _chain(n: int, d: int) -> np.ndarray:
+    a = np.zeros((n * d, n * d))
+    a[: (n - 1) * d, d:] = np.eye((n - 1) * d)
+    return a
+
+
+def linearize_at(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.ndarray,
+                 theta: np.ndarray, delay: int = 0) -> list[Linearization]:
+    """The linearizations at T points: t (T,), x (T, N, n*d) order-major per agent, theta_hat
+    (T, N, nu), true theta (N, nu); the neighbours' states ``delay`` points late (clamped at
+    the first), as the sampled loop reads them."""
+    scn = lin.scenario
+    T = len(t)
+    N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    late = np.maximum(np.arange(T) - delay, 0)
+    gains = []
+    for i in range(N):
+        nbr = lin.neighbours[i]
+        xn = (x[late][:, [j - 1 for j in nbr], :].reshape(T, -1) if nbr
+              else np.zeros((T, 0)))
+        out = lin.mapped(i, T)(t[None, :], x[:, i, :].T, xn.T, theta_hat[:, i, :].T)
+        gains.append(np.asarray(out).reshape(d + nu, T, -1).transpose(1, 0, 2))
+    plants = []
+    chain = _chain(n, d)
+    for i in range(N):
+        out = np.asarray(lin.mapped(-1, T)(x[:, i, :].T, np.tile(theta[i][:, None], (1, T))))
+        jw = out.reshape(d, T, n * d).transpose(1, 0, 2)
+        a = np.repeat(chain[None], T, axis=0)
+        a[:, (n - 1) * d:, :] += jw
+        plants.append(a)
+    return [Linearization(scn, lin.neighbours, tuple(g[k] for g in gains),
+                          tuple(p[k] for p in plants)) for k in range(T)]
+
+
+def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray
+                    ) -> Linearization:
+    """The linearization at the converged formation, beta = beta_inf, with estimate
+    theta_hat (N, nu) and true theta (N, nu)."""
+    scn = lin.scenario
+    N, n, d = scn.agents, scn.order, scn.dim
+    x = np.zeros((1, N, n * d))
+    x[0, :, :d] = formation_positions(scn)
+    return linearize_at(lin, np.array([steady_time(scn)]), x,
+                        np.asarray(theta_hat, dtype=float).reshape(1, N, scn.nu),
+                        np.asarray(theta, dtype=float).reshape(N, scn.nu))[0]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Index layout of the sampled map's state z = [x_k; x_{k-1}; ...; x_{k-delay};
+    theta_hat_k] (x agent-major, order-major per agent, as the continuous layout)."""
+
+    agents: int
+    nx: int
+    nu: int
+    delay: int
+
+    @property
+    def size(self) -> int:
+        return (self.delay + 1) * self.agents * self.nx + self.agents * self.nu
+
+    def x(self, agent: int, slot: int = 0) -> slice:
+        start = (slot * self.agents + agent) * self.nx
+        return slice(start, start + self.nx)
+
+    def theta(self, agent: int) -> slice:
+        start = (self.delay + 1) * self.agents * self.nx + agent * self.nu
+        return slice(start, start + self.nu)
+
+
+def edge_map(scn: Scenario, layout: Layout) -> np.ndarray:
+    """C: z -> e~ (m*d, edge-major), the current positions' edge errors."""
+    d = scn.dim
+    c = np.zeros((scn.graph.m * d, layout.size))
+    for k, (tail, head) in enumerate(scn.edges):
+        for a in range(d):
+            c[k * d + a, layout.x(tail - 1).start + a] += 1.0
+            c[k * d + a, layout.x(head - 1).start + a] -= 1.0
+    return c
+
+
+def zoh(plant: np.ndarray, d: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Ad, Bd) of x' = A x + B u, B = [0; I_d] (the last d rows), u held over h."""
+    nx = plant.shape[-1]
+    m = np.zeros(plant.shape[:-2] + (nx + d, nx + d))
+    m[..., :nx, :nx] = plant * h
+    m[..., nx - d:nx, nx:] = np.eye(d) * h
+    e = scipy.linalg.expm(m)
+    return e[..., :nx, :nx], e[..., :nx, nx:]
+
+
+def sampled_map(lz: Linearization, rate: float, delay: int = 0
+                ) -> tuple[np.ndarray, np.ndarray, Layout]:
+    """The one-sample map z_{k+1} = Phi z_k + Gamma w_k of the sampled loop, and the layout.
+    w_k: per agent its own measured state (nx), then each neighbour's (nx), as the C draws."""
+    N, nx, d, nu = lz.sizes
+    h = 1.0 / rate
+    lay = Layout(N, nx, nu, delay)
+    phi_m = np.zeros((lay.size, lay.size))
+    widths = [nx * (1 + len(nb)) for nb in lz.neighbours]
+    gamma = np.zeros((lay.size, sum(widths)))
+    ad, bd = zoh(np.stack(lz.plant), d, h)
+    col = 0
+    for i in range(N):
+        k = lz.gains[i]
+        ku, kt = k[:d], k[d:]
+        xi, ti = lay.x(i), lay.theta(i)
+        phi_m[xi, xi] += ad[i]
+        blocks = [(lay.x(i), slice(0, nx))] + [
+            (lay.x(j - 1, delay), slice(nx * (p + 1), nx * (p + 2)))
+            for p, j in enumerate(lz.neighbours[i])]
+        for p, (target, cols) in enumerate(blocks):
+            phi_m[xi, target] += bd[i] @ ku[:, cols]
+            phi_m[ti, target] += h * kt[:, cols]
+            gamma[xi, col + p * nx: col + (p + 1) * nx] = bd[i] @ ku[:, cols]
+            gamma[ti, col + p * nx: col + (p + 1) * nx] = h * kt[:, cols]
+        own = slice(widths[i], widths[i] + nu)
+        phi_m[xi, ti] += bd[i] @ ku[:, own]
+        phi_m[ti, ti] += np.eye(nu) + h * kt[:, own]
+        col += widths[i]
+    for slot in range(1, delay + 1):
+        for i in range(N):
+            phi_m[lay.x(i, slot), lay.x(i, slot - 1)] = np.eye(nx)
+    return phi_m, gamma, lay
+
+
+def continuous_matrix(lz: Linearization) -> tuple[np.ndarray, Layout]:
+    """The Jacobian of the continuous closed loop's right-hand side in y = [x; theta_hat]."""
+    N, nx, d, nu = lz.sizes
+    lay = Layout(N, nx, nu, 0)
+    j = np.zeros((lay.size, lay.size))
+    for i in range(N):
+        k = lz.gains[i]
+        xi, ti = lay.x(i), lay.theta(i)
+        j[xi, xi] += lz.plant[i]
+        targets = [lay.x(i)] + [lay.x(q - 1) for q in lz.neighbours[i]] + [ti]
+        start = 0
+        for target in targets:
+            width = target.stop - target.start
+            block = k[:, start:start + width]
+            j[xi.start + nx - d:xi.stop, target] += block[:d]
+            j[ti, target] += block[d:]
+            start += width
+    return j, lay
+
+
+def noise_covariance(lz: Linearization, noise: Sequence[float]) -> np.ndarray:
+    """Sigma_w (diagonal) of the measurement noise w of :func:`sampled_map`."""
+    N, nx, d, nu = lz.sizes
+    per_state = np.array([float(noise[c // d]) ** 2 for c in range(nx)])
+    return np.diag(np.concatenate([np.tile(per_state, 1 + len(nb)) for nb in lz.neighbours]))
+
+
+def _null(m: np.ndarray, scale: float) -> np.ndarray:
+    """Orthonormal basis of the (numerical) null space of m, singular values below
+    SEEN_TOL * scale counting as zero."""
+    if m.shape[1] == 0:
+        return np.zeros((0, 0))
+    if m.shape[0] == 0:
+        return np.eye(m.shape[1])
+    _, s, vt = np.linalg.svd(m, full_matrices=True)
+    rank = int(np.sum(s > SEEN_TOL * scale))
+    return vt[rank:].T.copy()
+
+
+def common_motion(lay: Layout, order: int, dim: int) -> np.ndarray:
+    """The candidates for modes no edge error sees, as exact orthonormal columns: per delay
+    slot, order q and axis, every agent's x_{.,q} moving together; and every estimate."""
+    cols = []
+    for slot in range(lay.delay + 1):
+        for q in range(order):
+            for a in range(dim):
+                v = np.zeros(lay.size)
+                for i in range(lay.agents):
+                    v[lay.x(i, slot).start + q * dim + a] = 1.0
+                cols.append(v / math.sqrt(lay.agents))
+    for i in range(lay.agents):
+        for p in range(lay.nu):
+            v = np.zeros(lay.size)
+            v[lay.theta(i).start + p] = 1.0
+            cols.append(v)
+    return np.array(cols).T if cols else np.zeros((lay.size, 0))
+
+
+def unseen_subspace(a: np.ndarray, c: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of the largest a-invariant subspace of span(candidates) inside
+    ker c (the unobservable modes of (a, c) among the candidates), by the fixed point
+    V <- {v in V : a v in V} from V = ker c within the candidates' span."""
+    scale = max(1.0, float(np.linalg.norm(a, 1)))
+    v = candidates @ _null(c @ candidates, max(1.0, float(np.linalg.norm(c, 1))))
+    while v.shape[1]:
+        av = a @ v
+        w = _null(av - v @ (v.T @ av), scale)
+        if w.shape[1] == v.shape[1]:
+            break
+        v = v @ w
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class Modes:
+    """The map's seen part: Q (orthonormal, complement of the unseen subspace V), the
+    eigenvalues and right eigenvectors of Q^T A Q (the ones an edge error sees), and V; modes
+    of the quotient that no edge error sees either (``hidden``: their eigenvalues) are kept
+    out of ``eigenvalues``."""
+
+    q: np.ndarray
+    v: np.ndarray
+    eigenvalues: np.ndarray
+    vectors: np.ndarray  # in z coordinates (Q w), unit norm
+    reduced: np.ndarray  # Q^T A Q
+    hidden: np.ndarray
+
+
+def modes(a: np.ndarray, c: np.ndarray, candidates: np.ndarray, motion: int) -> Modes:
+    """The seen part of a (candidates: :func:`common_motion`, its first ``motion`` columns
+    the team moving together). A quotient mode counts as unseen too when its edge errors
+    vanish, or when it is the team moving together (COMMON_SHARE of its states): a spanning
+    tree root's own unforced motion, which its followers track, or the common motion of a
+    team whose estimates differ (its edge errors are a small by-product)."""
+    unseen = unseen_subspace(a, c, candidates)
+    q = _null(unseen.T, 1.0) if unseen.shape[1] else np.eye(a.shape[0])
+    reduced = q.T @ a @ q
+    values, vectors = np.linalg.eig(reduced)
+    full = q @ vectors
+    seen = np.linalg.norm(c @ full, axis=0) > HIDDEN_TOL * np.linalg.norm(c, 2)
+    xs = slice(0, a.shape[0] - (candidates.shape[1] - motion))  # the x part of z
+    together = candidates[xs, :motion]
+    states = full[xs]
+    share = (np.sum(np.abs(together.T @ states) ** 2, axis=0)
+             / np.maximum(np.sum(np.abs(states) ** 2, axis=0), 1e-300))
+    seen &= share < COMMON_SHARE
+    return Modes(q, unseen, values[seen], full[:, seen], reduced, values[~seen])
+
+
+def describe_unseen(m: Modes, lay: Layout, a: np.ndarray, sampled: bool) -> dict:
+    """The excluded modes: how many are the formation's common motion (translation and its
+    derivatives, moving together), estimates, or other modes of the quotient no edge error
+    sees, with the largest growth among them (|lambda| sampled, Re lambda continuous)."""
+    v = m.v
+    xs = (lay.delay + 1) * lay.agents * lay.nx
+    # an orthonormal basis of (motion) + (estimates): its estimate part has rank n_theta
+    n_th = int(np.sum(np.linalg.svd(v[xs:], compute_uv=False) > 1 - 1e-6)) if v.size else 0
+    n_motion = v.shape[1] - n_th
+    values = np.concatenate([np.linalg.eigvals(v.T @ a @ v) if v.shape[1] else np.zeros(0),
+                             m.hidden])
+    growth = np.abs(values) if sampled else values.real
+    parts = []
+    if n_motion:
+        parts.append(f"the formation's common motion ({n_motion}: translation and its "
+                     "derivatives, every agent alike)")
+    if n_th:
+        parts.append(f"estimates the regressor does not feed at the operating point ({n_th})")
+    if len(m.hidden):
+        parts.append(f"the team moving together with its followers, or modes no edge error "
+                     f"sees ({len(m.hidden)}: a tree root's own unforced motion, common motion "
+                     "under unequal estimates)")
+    return {"count": int(v.shape[1] + len(m.hidden)), "common_motion": n_motion,
+            "theta_hat": n_th, "other": len(m.hidden),
+            "largest_growth": float(np.max(growth)) if len(values) else None,
+            "description": "; ".join(parts) if parts else "none"}
+
+
+def _dominant(m: Modes, lay: Layout, scn: Scenario, c: np.ndarray, rate: float | None
+              ) -> dict:
+    """The mode that decides: its eigenvalue, the agents and edges it lives on."""
+    if len(m.eigenvalues) == 0:
+        return {"agents": [], "edges": [], "growth_per_sample": None}
+    if rate is None:
+        k = int(np.argmax(m.eigenvalues.real))
+    else:
+        k = int(np.argmax(np.abs(m.eigenvalues)))
+    lam = complex(m.eigenvalues[k])
+    vec = m.vectors[:, k]
+    agent_share = np.array([np.linalg.norm(vec[lay.x(i)]) for i in range(lay.agents)])
+    edge_share = np.linalg.norm((c @ vec).reshape(scn.graph.m, scn.dim), axis=1)
+
+    def named(share: np.ndarray) -> list[int]:
+        top = float(np.max(share)) if share.size else 0.0
+        order = np.argsort(-share)
+        return [int(i) + 1 for i in order if top > 0 and share[i] >= PARTICIPATION * top]
+
+    out = {"agents": named(agent_share), "edges": named(edge_share)}
+    if rate is None:
+        out |= {"eigenvalue": [lam.real, lam.imag],
+                "frequency_hz": abs(lam.imag) / (2 * math.pi)}
+    else:
+        out |= {"growth_per_sample": abs(lam), "eigenvalue": [lam.real, lam.imag],
+                "frequency_hz": abs(math.atan2(lam.imag, lam.real)) * rate / (2 * math.pi)}
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Verdict:
+    """The loop at one rate (None: continuous time) and operating point."""
+
+    rate: float | None
+    value: float  # spectral radius (sampled) or max real eigenvalue (continuous)
+    modes: Modes
+    layout: Layout
+    edges: np.ndarray  # C
+    matrix: np.ndarray  # Phi or the continuous Jacobian
+    gamma: np.ndarray | None
+
+    @property
+    def stable(self) -> bool:
+        return self.value < 1.0 if self.rate is not None else self.value < 0.0
+
+
+def verdict(lz: Linearization, rate: float | None, delay: int = 0) -> Verdict:
+    """The seen part's spectral radius at ``rate`` (continuous: max real eigenvalue)."""
+    if rate is None:
+        a, lay = continuous_matrix(lz)
+        gamma = None
+    else:
+        a, gamma, lay = sampled_map(lz, rate, delay)
+    c = edge_map(lz.scenario, lay)
+    scn = lz.scenario
+    m = modes(a, c, common_motion(lay, scn.order, scn.dim),
+              (delay + 1) * scn.order * scn.dim if rate is not None else scn.order * scn.dim)
+    if len(m.eigenvalues) == 0:
+        value = 0.0 if rate is not None else -math.inf
+    else:
+        value = (float(np.max(np.abs(m.eigenvalues))) if rate is not None
+                 else float(np.max(m.eigenvalues.real)))
+    return Verdict(rate, value, m, lay, c, a, gamma)
+
+
+@dataclass(frozen=True)
+class RateBound:
+    """The smallest rate with spectral radius < 1 (None: not even HIGHEST_HZ)."""
+
+    rate_hz: float | None
+    below_range: bool  # stable at LOWEST_HZ already: the rate is at most LOWEST_HZ
+    unstable_hz: float | None  # the bracket's unstable end
+    radius_below: float | None  # the spectral radius there
+    evaluations: int
+
+
+def steady_rate(lz: Linearization, delay: int = 0,
+                radius: Callable[[float], float] | None = None) -> RateBound:
+    """Scan GRID_POINTS log-spaced rates down from HIGHEST_HZ to the first whose spectral
+    radius is >= 1, then bisect (geometrically) to RATE_RTOL: the rate above which every
+    scanned rate is stable."""
+    def rho(rate: float) -> float:
+        return radius(rate) if radius is not None else verdict(lz, rate, delay).value
+
+    grid = np.geomspace(HIGHEST_HZ, LOWEST_HZ, GRID_POINTS)
+    count = 0
+    stable_at = None
+    for rate in grid:
+        r = rho(float(rate))
+        count += 1
+        if r >= 1.0:
+            if stable_at is None:
+                return RateBound(None, False, float(rate), r, count)
+            low, high, r_low = float(rate), stable_at, r
+            while high / low > 1 + RATE_RTOL:
+                mid = math.sqrt(low * high)
+                r_mid = rho(mid)
+                count += 1
+                if r_mid >= 1.0:
+                    low, r_low = mid, r_mid
+                else:
+                    high = mid
+            return RateBound(high, False, low, r_low, count)
+        stable_at = float(rate)
+    return RateBound(LOWEST_HZ, True, None, None, count)
+
+
+def _gaussian_tail(z: np.ndarray) -> np.ndarray:
+    """P(X > z) for a standard normal X, accurate far in the tail."""
+    return scipy.special.ndtr(-z)
+
+
+@dataclass(frozen=True, eq=False)
+class NoisePrediction:
+    """Stationary edge-error statistics under the deployment's measurement noise."""
+
+    std: np.ndarray  # (m, d)
+    margin_in_std: float
+    at: dict  # edge, axis, side
+    exceedance_per_sample: float
+    expected_first_exit_s: float  # inf when the crossing rate underflows
+
+    def to_dict(self) -> dict:
+        return {"predicted_std": self.std.tolist(), "margin_in_std": self.margin_in_std,
+                "margin_in_std_at": self.at,
+                "exceedance_per_sample": self.exceedance_per_sample,
+                "expected_first_exit_s": self.expected_first_exit_s}
+
+
+def final_bounds(scn: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) at t -> infinity per edge (m,)."""
+    t = steady_time(scn)
+    pairs = [p.bounds(t) for p in scn.performance]
+    return (np.array([float(lo) for lo, _ in pairs]), np.array([float(up) for _, up in pairs]))
+
+
+def _exceedance(mean: np.ndarray, std: np.ndarray, lower: np.ndarray, upper: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per edge and axis (..., m, d): the margins to each bound in standard deviations
+    (lower side, upper side) and the probability of being outside at one sample."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_low = np.where(std > 0, (mean - lower[..., None]) / std, np.inf)
+        z_up = np.where(std > 0, (upper[..., None] - mean) / std, np.inf)
+    return z_low, z_up, _gaussian_tail(z_low) + _gaussian_tail(z_up)
+
+
+def stationary_noise(v: Verdict, lz: Linearization, noise: Sequence[float]) -> NoisePrediction:
+    """The stationary covariance of the seen part under the noise, its edge errors' standard
+    deviations, the final funnel margin in them, the per-sample probability of being outside
+    (union over edges, axes and sides) and the expected time to the first exit (Rice's
+    up-crossing rate of a Gaussian sequence, with the derivative variance from the lag-one
+    covariance, summed over every edge, axis and side: a Poisson approximation for rare
+    exits)."""
+    assert v.rate is not None and v.gamma is not None
+    scn = lz.scenario
+    q = v.modes.q
+    noise_in = q.T @ v.gamma @ noise_covariance(lz, noise) @ v.gamma.T @ q
+    p = scipy.linalg.solve_discrete_lyapunov(v.modes.reduced, noise_in)
+    cq = v.edges @ q
+    cov = cq @ p @ cq.T
+    lag = cq @ v.modes.reduced @ p @ cq.T
+    var = np.clip(np.diag(cov), 0.0, None)
+    std = np.sqrt(var).reshape(scn.graph.m, scn.dim)
+    lower, upper = final_bounds(scn)
+    zeros = np.zeros_like(std)
+    z_low, z_up, outside = _exceedance(zeros, std, lower, upper)
+    sides = np.stack([z_low, z_up])
+    k = int(np.argmin(sides))
+    side, edge, axis = np.unravel_index(k, sides.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho1 = np.where(var > 0, np.diag(lag) / var, 1.0).reshape(scn.graph.m, scn.dim)
+    # up-crossings per second of level z sigma: sqrt(2 (1 - rho1)) rate / (2 pi) exp(-z^2/2)
+    base = np.sqrt(np.clip(2 * (1 - rho1), 0.0, None)) * v.rate / (2 * math.pi)
+    with np.errstate(over="ignore", under="ignore"):
+        crossings = float(np.sum(base * (np.exp(-0.5 * np.minimum(z_low, 1e3) ** 2)
+                                         + np.exp(-0.5 * np.minimum(z_up, 1e3) ** 2))))
+    return NoisePrediction(std, float(sides.flat[k]),
+                           {"edge": int(edge) + 1, "axis": int(axis) + 1,
+                            "side": "lower" if side == 0 else "upper"},
+                           float(np.sum(outside)),
+                           1.0 / crossings if crossings > 0 else math.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class TransientNoise:
+    """The covariance propagated along a noise-free sampled run (EKF prediction step)."""
+
+    t: np.ndarray  # (K,)
+    std: np.ndarray  # (K, m, d)
+    margin_in_std: np.ndarray  # (K,) min over edges, axes and sides
+    exceedance: np.ndarray  # (K,) per-sample probability of being outside (union)
+
+    def summary(self, steady: NoisePrediction | None) -> dict:
+        """The worst point, where leaving first becomes likely, and which regime decides."""
+        k = int(np.argmin(self.margin_in_std))
+        likely = np.nonzero(self.exceedance >= LIKELY)[0]
+        out = {"min_margin_in_std": float(self.margin_in_std[k]), "at_t": float(self.t[k]),
+               "max_exceedance_per_sample": float(np.max(self.exceedance)),
+               "first_likely_t": float(self.t[likely[0]]) if likely.size else None,
+               "expected_samples_outside": float(np.sum(self.exceedance))}
+        if steady is not None:
+            out["decided_by"] = ("transient" if self.margin_in_std[k] < 0.9 * steady.margin_in_std
+                                 else "steady_state")
+        return out
+
+
+def propagate_noise(lin: Linearizer, times: np.ndarray, x: np.ndarray, theta_hat: np.ndarray,
+                    theta: np.ndarray, rate: float, noise: Sequence[float], delay: int = 0,
+                    progress: Callable[[float], None] | None = None) -> TransientNoise:
+    """The covariance of the sampled loop's state along a noise-free run recorded at every
+    sample: times (K,), x (K, N, n*d), theta_hat (K, N, nu); P_0 = 0 (the start is known),
+    P_{k+1} = Phi_k P_k Phi_k^T + Gamma_k Sigma Gamma_k^T with the Jacobians at sample k."""
+    with threadpool_limits(1):
+        return _propagate(lin, times, x, theta_hat, theta, rate, noise, delay, progress)
+
+
+def _propagate(lin: Linearizer, times: np.ndarray, x: np.ndarray, theta_hat: np.ndarray,
+               theta: np.ndarray, rate: float, noise: Sequence[float], delay: int,
+               progress: Callable[[float], None] | None) -> TransientNoise:
+    scn = lin.scenario
+    lzs = linearize_at(lin, times, x, theta_hat, theta, delay)
+    first = sampled_map(lzs[0], rate, delay)
+    lay = first[2]
+    c = edge_map(scn, lay)
+    sigma = noise_covariance(lzs[0], noise)
+    cov = np.zeros((lay.size, lay.size))
+    var = np.zeros((len(times), scn.graph.m * scn.dim))
+    for k in range(len(times) - 1):
+        a, g, _ = first if k == 0 else sampled_map(lzs[k], rate, delay)
+        cov = a @ cov @ a.T + g @ sigma @ g.T
+        var[k + 1] = np.einsum("ij,jk,ik->i", c, cov, c)
+        if progress is not None and k % 500 == 0:
+            progress(k / len(times))
+    std = np.sqrt(np.clip(var, 0.0, None)).reshape(len(times), scn.graph.m, scn.dim)
+    errors = scn.edge_errors(x[:, :, :scn.dim])
+    lower = np.empty((len(times), scn.graph.m))
+    upper = np.empty_like(lower)
+    for k, perf in enumerate(scn.performance):
+        lower[:, k], upper[:, k] = perf.bounds(times)
+    z_low, z_up, outside = _exceedance(errors, std, lower, upper)
+    margin = np.minimum(z_low, z_up).reshape(len(times), -1).min(axis=1)
+    return TransientNoise(times, std, margin, outside.reshape(len(times), -1).sum(axis=1))
+
+
+@dataclass(frozen=True, eq=False)
+class Certificate:
+    """The steady-state verdict of one deployment (rate None: continuous time) over a set of
+    estimates at the operating point: the worst one decides and is named."""
+
+    rate: float | None
+    delay: int
+    value: float  # spectral radius (sampled) or max real eigenvalue (continuous), worst
+    theta_hat_used: str
+    candidates: tuple[dict, ...]  # per estimate: label, value, rate_hz
+    rate_bound: RateBound | None
+    dominant: dict
+    excluded: dict
+    noise: NoisePrediction | None = None
+    transient: dict | None = None
+
+    @property
+    def stable(self) -> bool:
+        return self.value < 1.0 if self.rate is not None else self.value < 0.0
+
+    @property
+    def rate_hz(self) -> float | None:
+        return self.rate_bound.rate_hz if self.rate_bound is not None else None
+
+    def to_dict(self) -> dict:
+        """report.json's ``steady_state`` (SPEC section 4)."""
+        out: dict = {"stable": self.stable, "theta_hat_used": self.theta_hat_used,
+                     "candidates": list(self.candidates), "dominant_mode": self.dominant,
+                     "excluded_modes": self.excluded, "delay": self.delay}
+        if self.rate is not None:
+            out |= {"rate": self.rate, "spectral_radius": self.value}
+        else:
+            out |= {"max_real_eigenvalue": self.value}
+        if self.rate_bound is not None:
+            out |= {"rate_hz": self.rate_bound.rate_hz,
+                    "rate_below_range": self.rate_bound.below_range,
+                    "rate_bracket": [self.rate_bound.unstable_hz, self.rate_bound.rate_hz]}
+        if self.noise is not None:
+            out |= self.noise.to_dict()
+        if self.transient is not None:
+            out["transient"] = self.transient
+        return out
+
+    def detail(self) -> str:
+        """The steady_state check's one line."""
+        what = (f"spectral radius {self.value:.6g} at {self.rate:g} Hz" if self.rate is not None
+                else f"max real eigenvalue {self.value:.6g}")
+        others = [f"{c['label']} {c['value']:.6g}" for c in self.candidates
+                  if c["label"] != self.theta_hat_used]
+        text = (f"the loop linearized at the converged formation (beta = beta_inf): {what} "
+                f"with theta_hat = {self.theta_hat_used}"
+                + (f" ({', '.join(others)})" if others else "")
+                + f"; {self.excluded['count']} unseen mode(s) excluded")
+        if self.rate_hz is not None:
+            text += (f"; stable from {self.rate_hz:.5g} Hz" if not self.rate_bound.below_range
+                     else f"; stable down to {LOWEST_HZ:g} Hz")
+        elif self.rate_bound is not None:
+            text += f"; unstable even at {HIGHEST_HZ:g} Hz"
+        if not self.stable and self.dominant.get("edges"):
+            text += (f"; growing mode on edge(s) {self.dominant['edges'][:4]}, agent(s) "
+                     f"{self.dominant['agents'][:4]}")
+        growth = self.excluded.get("largest_growth")
+        if growth is not None and (growth > 1.0 + 1e-9 if self.rate is not None else growth > 1e-9):
+            text += (f"; note: an unseen mode grows ({growth:.4g}"
+                     f"{' per sample' if self.rate is not None else ' /s'}): the team drifts "
+                     "together, which no edge error shows")
+        return text
+
+
+def estimates(scn: Scenario, final: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+    """The estimates a certificate covers: the run's final estimate (when given), its initial
+    one and the true theta (where a converging estimate would go); duplicates once."""
+    items = ([("final", np.asarray(final, dtype=float))] if final is not None else []) + [
+        ("initial", np.asarray(scn.initial_theta_hat, dtype=float)),
+        ("true", np.asarray(scn.theta, dtype=float))]
+    out: list[tuple[str, np.ndarray]] = []
+    for label, value in items:
+        value = value.reshape(scn.agents, scn.nu)
+        if not any(np.array_equal(value, v) for _, v in out):
+            out.append((label, value))
+    return out
+
+
+def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int = 0,
+            theta_hats: Sequence[tuple[str, np.ndarray]] = (), find_rate: bool = True,
+            noise: Sequence[float] | None = None) -> Certificate:
+    """The steady-state certificate with true theta (N, nu) over the estimates
+    ``theta_hats`` (label, (N, nu)); the worst decides. ``find_rate``: also the smallest
+    stable rate (the largest over the estimates); ``noise`` (sampled, nonzero): the
+    stationary prediction at the first estimate (the run's own operating point)."""
+    scn = lin.scenario
+    theta = np.asarray(theta, dtype=float).reshape(scn.agents, scn.nu)
+    with threadpool_limits(1):  # small dense matrices: threads only contend
+        rows = []
+        for label, th in theta_hats:
+            lz = operating_point(lin, th, theta)
+            v = verdict(lz, rate, delay)
+            bound = steady_rate(lz, delay) if find_rate else None
+            rows.append((label, lz, v, bound))
+        worst = max(rows, key=lambda r: r[2].value)
+        label, lz, v, _ = worst
+        bounds = [r[3] for r in rows if r[3] is not None]
+        bound = None
+        if bounds:
+            bound = (next((b for b in bounds if b.rate_hz is None), None)
+                     or max(bounds, key=lambda b: b.rate_hz))
+        prediction = None
+        own = rows[0][2]
+        if noise is not None and rate is not None and any(noise) and own.stable:
+            prediction = stationary_noise(own, rows[0][1], noise)
+        return Certificate(
+            rate, delay, v.value, label,
+            tuple({"label": r[0], "value": r[2].value,
+                   **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})} for r in rows),
+            bound, _dominant(v.modes, v.layout, scn, v.edges, rate),
+            describe_unseen(v.modes, v.layout, v.matrix, rate is not None), prediction)
+
+
+def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
+                find_rate: bool = False,
+                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> Certificate:
+    """The certificate of one run of scn on the harness's controllers: at the run's rate
+    (continuous: eigenvalues), over its final estimate, its initial one and the true theta;
+    with the deployment's noise, the stationary prediction, and along ``noise_free`` (times,
+    x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
+    propagated one."""
+    dep = scn.deployment
+    final = None
+    if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
+        final = final_theta_hat
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    lin = harness.linearizer()
+    cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
+                   estimates(scn, final), find_rate, dep.noise if dep else None)
+    if noise_free is not None and dep is not None and any(dep.noise):
+        times, x, theta_hat = noise_free
+        transient = propagate_noise(lin, times, x, theta_hat, theta, dep.rate, dep.noise,
+                                    dep.delay)
+        cert = dataclasses.replace(cert, transient=transient.summary(cert.noise))
+    return cert
+
+
+def radius_curves(harness, scn: Scenario, final_theta_hat: np.ndarray | None,
+                  rates: Sequence[float]) -> dict[str, list[float]]:
+    """The seen spectral radius against the rate for each estimate of :func:`estimates`
+    (for the rate figure)."""
+    lin = harness.linearizer()
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    delay = scn.deployment.delay if scn.deployment else 0
+    out = {}
+    with threadpool_limits(1):
+        for label, th in estimates(scn, final_theta_hat):
+            lz = operating_point(lin, th, theta)
+            out[label] = [verdict(lz, float(r), delay).value for r in rates]
+    return out
