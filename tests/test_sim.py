@@ -102,7 +102,9 @@ def test_too_small_gains_fail_with_exit_3_and_the_edge_named(tmp_path: Path) -> 
     scn = parse(raw, "weak")
     result = simulate(scn, tmp_path)
     failed = [c for c in result.checks if not c.passed]
-    assert [c.name for c in failed] == ["convergence"]
+    # too weak a c_2 for the friction's slope at rest (k2 - k1) theta: the converged
+    # formation is not even locally stable (issue 17's steady_state check says so too)
+    assert [c.name for c in failed] == ["convergence", "steady_state"]
     k, a = np.unravel_index(np.argmax(np.abs(result.errors[-1])), result.errors[-1].shape)
     assert f"edge {k + 1} axis {a + 1}" in failed[0].detail
 
