@@ -41,6 +41,11 @@ def _noise(text: str) -> list[float]:
                                          f"(one std per order), got {text!r}") from None
 
 
+def _workers(text: str) -> int:
+    from .campaign.__main__ import workers
+    return workers(text)
+
+
 def parser() -> Parser:
     """The command line of python -m sim."""
     p = Parser(prog="python -m sim", description=__doc__.split("\n\n")[0],
@@ -74,7 +79,23 @@ def parser() -> Parser:
                      help="continuous time even if the file has a [deployment] table")
     dep.add_argument("--find-rate", action="store_true",
                      help="search the smallest rate in 10 Hz..100 kHz at which every check "
-                          "passes; writes OUT/<name>/rate.json and rate.png")
+                          "passes, for the simulated window and for ever (the larger of the "
+                          "transient and the steady-state rate); writes OUT/<name>/rate.json "
+                          "and rate.png")
+    ens = p.add_argument_group("ensemble rate (--find-rate --campaign)")
+    ens.add_argument("--campaign", type=Path, metavar="CAMPAIGN.toml",
+                     help="also find the smallest rate at which every start of this "
+                          "campaign passes (each search step one campaign on Dask; the "
+                          "campaign's scenario must have FILE's controllers)")
+    ens.add_argument("--fraction", type=number("--fraction", maximum=1.0), default=1.0,
+                     metavar="F",
+                     help="with --campaign: a rate holds when the 95%% Wilson lower bound of "
+                          "its pass fraction is >= F (default 1: every run passes)")
+    where = ens.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_workers, metavar="K",
+                       help="with --campaign: local worker processes (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="with --campaign: an existing Dask scheduler")
     ver = p.add_argument_group("verification")
     ver.add_argument("--controller", choices=tuple(export.CONTROLLERS), default="edge",
                      help="edge: the paper's controller (default); consensus: the "
@@ -136,6 +157,14 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
             return [], [ScenarioError("command line", "--rate", "--find-rate searches the rate; "
                                                                "leave out --rate")]
         flags["rate"] = 1.0  # validated now, replaced by every rate the search tries
+    ensemble = (args.campaign, args.workers, args.scheduler, args.fraction != 1.0)
+    if any(v not in (None, False) for v in ensemble) and not (args.find_rate and args.campaign):
+        return [], [ScenarioError("command line", "--campaign", "--campaign, --fraction, "
+                                  "--workers and --scheduler go with --find-rate --campaign "
+                                  "CAMPAIGN.toml")]
+    if args.campaign is not None and len(args.files) != 1:
+        return [], [ScenarioError("command line", "--campaign", "the ensemble rate is searched "
+                                  "for one scenario: give one FILE.toml")]
     scenarios: list[Scenario] = []
     errors: list[ScenarioError] = []
     errors += folder_errors(args.generated if args.explicit_generated else None, args.build)
@@ -154,6 +183,21 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
         except ScenarioError as exc:
             errors.append(exc)
     errors += duplicate_names(scenarios)
+    args.campaign_spec = None
+    if args.campaign is not None and scenarios:
+        from .campaign.spec import load as load_campaign
+        try:
+            c = load_campaign(args.campaign)
+            mine = export.ExportOptions(controller=args.controller)
+            if export.controller_key(c.scenario, mine) != export.controller_key(scenarios[0],
+                                                                              mine):
+                raise ScenarioError(str(args.campaign), "scenario",
+                                    f"its scenario {c.scenario.name!r} ({c.scenario.path}) has "
+                                    f"other controllers than {scenarios[0].name!r}: the "
+                                    "ensemble rate is searched for the controllers of FILE")
+            args.campaign_spec = c
+        except ScenarioError as exc:
+            errors.append(exc)
     try:  # --out once: --compare writes two folders into it
         check_writable(args.out, "--out")
     except ScenarioError as exc:
@@ -246,11 +290,23 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
               f"  {detail}  ({t.wall_time_s * 1e3:.0f} ms)", flush=True)
 
     search = find_rate(scn, scn.deployment, settings, harness, progress)
+    record = search.as_dict(scn.deployment)
+    if args.campaign_spec is not None:
+        record = _ensemble(scn, args, settings, search, record)
     folder = Path(args.out) / scn.name
     check_output(args.out, scn.name, RESULTS)
     folder.mkdir(parents=True, exist_ok=True)
-    write_file(folder / "rate.json", (json.dumps(search.as_dict(scn.deployment), indent=2,
-                                                 allow_nan=False) + "\n").encode())
+    write_file(folder / "rate.json", (json.dumps(record, indent=2, allow_nan=False)
+                                      + "\n").encode())
+    if args.campaign_spec is not None:
+        print(f"  ensemble rate ({args.campaign_spec.name}, {args.campaign_spec.runs} starts, "
+              f"fraction {args.fraction:g}): "
+              + (f"{record['ensemble']['rate_hz']:.4g} Hz" if record['ensemble']['rate_hz']
+                 else "none up to 100 kHz")
+              + f"; minimum safe rate {record['min_rate_hz']} Hz, decided by "
+              f"{record['decided_by']}")
+        if record["min_rate_hz"] is None:
+            return 3
     if not args.no_figures:
         fig = rate_figure(search)
         fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
@@ -292,6 +348,36 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     args.rows.append([scn.name, f"{search.min_rate_hz:.4g}", f"{search.bracket[0]}",
                       f"{len(search.tried)}"])
     return 0
+
+
+def _ensemble(scn: Scenario, args: argparse.Namespace, settings: Settings, search,
+              record: dict) -> dict:
+    """The ensemble search (sim.ensemble) after the single-start one: rate.json's
+    ``ensemble``, and the reported rate the largest of the three."""
+    from .ensemble import find_ensemble_rate
+
+    c = args.campaign_spec
+    print(f"  ensemble: {c.runs} starts of campaign {c.name} per rate, on Dask:", flush=True)
+
+    def progress(step) -> None:
+        print(f"    {step.rate_hz:>10.5g} Hz  {'holds' if step.holds else 'FAILS':6} "
+              f"{step.passed}/{step.runs} passed (Wilson lower {step.wilson_lower:.3f}"
+              + (f", {step.infeasible} infeasible starts" if step.infeasible else "")
+              + (f", failed runs {list(step.failed_runs)[:8]}" if step.failed_runs else "")
+              + f")  ({step.wall_time_s:.1f} s)", flush=True)
+
+    ens = find_ensemble_rate(c, scn.deployment, settings, args.fraction, args.generated,
+                             args.build, args.workers, args.scheduler, progress)
+    record["ensemble"] = ens.to_dict()
+    rates = {"transient": search.transient_rate_hz, "steady_state": search.steady_state_rate_hz,
+             "ensemble": ens.rate_hz}
+    if search.min_rate_hz is None or ens.rate_hz is None:
+        record["min_rate_hz"] = None
+        record["decided_by"] = "ensemble" if ens.rate_hz is None else search.decided_by
+    else:
+        record["decided_by"] = max(rates, key=lambda k: rates[k] or 0.0)
+        record["min_rate_hz"] = max(search.min_rate_hz, ens.rate_hz)
+    return record
 
 
 def main(argv: list[str] | None = None) -> int:

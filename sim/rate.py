@@ -10,7 +10,7 @@ Two rates, and the larger is reported (``decided_by`` says which):
   passing rate;
 * the steady-state rate (:mod:`sim.steady`): the smallest rate at which the loop
   linearized at the converged formation is stable, over the estimate the run at the
-  transient rate ends with, the initial one and the true theta -- exact, no simulation.
+  transient rate ends with and the true theta -- exact, no simulation.
 
 Rates between the two hold the transient but not the steady state, and never pass. The
 reported rate is run as well; pass/fail need not be monotone in the rate (noise drawn at other

@@ -25,7 +25,7 @@ result. All must hold for ``passed``:
   comparison cannot see, is the sign of a loop that is locally unstable at its rate);
 * ``steady_state``: the loop linearized at the converged formation (:mod:`sim.steady`) is
   stable at the run's rate (spectral radius < 1; continuous: every seen eigenvalue in the
-  left half-plane), over the run's final estimate, its initial one and the true theta: a run
+  left half-plane), over the run's final estimate and the true theta: a run
   that is still inside its funnels at ``duration`` but would leave them later is not passed.
 
 A run's ``outcome`` is ``passed``, ``failed`` (a funnel left, divergence, no convergence) or

@@ -42,7 +42,7 @@ from codegen.scenario import Scenario
 
 LOWEST_HZ = 10.0
 HIGHEST_HZ = 100_000.0
-GRID_POINTS = 41  # log-spaced rates scanned from the top before the bisection (ratio 1.26)
+GRID_POINTS = 21  # log-spaced rates scanned from the top before the bisection (ratio 1.58)
 RATE_RTOL = 1e-4  # the bisection stops when the bracket's ratio is below 1 + this
 SEEN_TOL = 1e-9  # singular values below this (relative to the map's norm) count as zero
 HIDDEN_TOL = 1e-10  # a quotient eigenvector whose edge errors are below this is unseen too
@@ -338,14 +338,28 @@ class Modes:
     hidden: np.ndarray
 
 
-def modes(a: np.ndarray, c: np.ndarray, candidates: np.ndarray, motion: int) -> Modes:
+def _still_invariant(a: np.ndarray, c: np.ndarray, v: np.ndarray) -> bool:
+    """Whether basis v (of an earlier rate) is still a-invariant inside ker c."""
+    if v.shape[1] == 0:
+        return True
+    av = a @ v
+    scale = max(1.0, float(np.linalg.norm(a, 1)))
+    return bool(np.linalg.norm(c @ v, 1) <= SEEN_TOL * max(1.0, float(np.linalg.norm(c, 1)))
+                and np.linalg.norm(av - v @ (v.T @ av), 1) <= SEEN_TOL * scale)
+
+
+def modes(a: np.ndarray, c: np.ndarray, candidates: np.ndarray, motion: int,
+          basis: tuple[np.ndarray, np.ndarray] | None = None) -> Modes:
     """The seen part of a (candidates: :func:`common_motion`, its first ``motion`` columns
     the team moving together). A quotient mode counts as unseen too when its edge errors
     vanish, or when it is the team moving together (COMMON_SHARE of its states): a spanning
     tree root's own unforced motion, which its followers track, or the common motion of a
     team whose estimates differ (its edge errors are a small by-product)."""
-    unseen = unseen_subspace(a, c, candidates)
-    q = _null(unseen.T, 1.0) if unseen.shape[1] else np.eye(a.shape[0])
+    if basis is not None and _still_invariant(a, c, basis[0]):
+        unseen, q = basis
+    else:
+        unseen = unseen_subspace(a, c, candidates)
+        q = _null(unseen.T, 1.0) if unseen.shape[1] else np.eye(a.shape[0])
     reduced = q.T @ a @ q
     values, vectors = np.linalg.eig(reduced)
     full = q @ vectors
@@ -433,8 +447,10 @@ class Verdict:
         return self.value < 1.0 if self.rate is not None else self.value < 0.0
 
 
-def verdict(lz: Linearization, rate: float | None, delay: int = 0) -> Verdict:
-    """The seen part's spectral radius at ``rate`` (continuous: max real eigenvalue)."""
+def verdict(lz: Linearization, rate: float | None, delay: int = 0,
+            basis: tuple[np.ndarray, np.ndarray] | None = None) -> Verdict:
+    """The seen part's spectral radius at ``rate`` (continuous: max real eigenvalue);
+    ``basis``: (V, Q) of an earlier rate, reused while V stays invariant."""
     if rate is None:
         a, lay = continuous_matrix(lz)
         gamma = None
@@ -443,7 +459,8 @@ def verdict(lz: Linearization, rate: float | None, delay: int = 0) -> Verdict:
     c = edge_map(lz.scenario, lay)
     scn = lz.scenario
     m = modes(a, c, common_motion(lay, scn.order, scn.dim),
-              (delay + 1) * scn.order * scn.dim if rate is not None else scn.order * scn.dim)
+              (delay + 1) * scn.order * scn.dim if rate is not None else scn.order * scn.dim,
+              basis)
     if len(m.eigenvalues) == 0:
         value = 0.0 if rate is not None else -math.inf
     else:
@@ -468,8 +485,14 @@ def steady_rate(lz: Linearization, delay: int = 0,
     """Scan GRID_POINTS log-spaced rates down from HIGHEST_HZ to the first whose spectral
     radius is >= 1, then bisect (geometrically) to RATE_RTOL: the rate above which every
     scanned rate is stable."""
+    basis: list = [None]
+
     def rho(rate: float) -> float:
-        return radius(rate) if radius is not None else verdict(lz, rate, delay).value
+        if radius is not None:
+            return radius(rate)
+        v = verdict(lz, rate, delay, basis[0])
+        basis[0] = (v.modes.v, v.modes.q)
+        return v.value
 
     grid = np.geomspace(HIGHEST_HZ, LOWEST_HZ, GRID_POINTS)
     count = 0
@@ -701,10 +724,11 @@ class Certificate:
 
 
 def estimates(scn: Scenario, final: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
-    """The estimates a certificate covers: the run's final estimate (when given), its initial
-    one and the true theta (where a converging estimate would go); duplicates once."""
+    """The estimates a certificate covers: the run's final estimate (when given: where the
+    run converged to) and the true theta (where an estimate that goes on converging would
+    go); duplicates once. (The initial estimate is not an operating point: the run leaves it
+    while the formation is far from converged.)"""
     items = ([("final", np.asarray(final, dtype=float))] if final is not None else []) + [
-        ("initial", np.asarray(scn.initial_theta_hat, dtype=float)),
         ("true", np.asarray(scn.theta, dtype=float))]
     out: list[tuple[str, np.ndarray]] = []
     for label, value in items:
@@ -754,7 +778,7 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
                 noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                 ) -> Certificate:
     """The certificate of one run of scn on the harness's controllers: at the run's rate
-    (continuous: eigenvalues), over its final estimate, its initial one and the true theta;
+    (continuous: eigenvalues), over its final estimate and the true theta;
     with the deployment's noise, the stationary prediction, and along ``noise_free`` (times,
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
     propagated one."""

@@ -371,3 +371,33 @@ def test_one_edge_error_equilibrium_for_every_performance_function() -> None:
                                    np.zeros(scn.nu))
             assert np.max(np.abs(np.asarray(u))) < 1e-9
             assert np.max(np.abs(np.asarray(thd)), initial=0.0) < 1e-9
+
+
+def test_ensemble_rate_on_a_small_campaign(tmp_path: Path, build_root: Path) -> None:
+    """--find-rate --campaign: every start passes at the reported ensemble rate (rerun here
+    one by one, outside Dask), and at the bracket's lower end at least one fails."""
+    from sim.campaign.draw import draw, run_scenario
+    from sim.campaign.spec import load as load_campaign
+
+    campaign = tmp_path / "nearby.toml"
+    campaign.write_text(f'name = "tree_nearby"\nscenario = "{SCENARIOS / "paper_tree_global.toml"}"'
+                        '\nruns = 6\nseed = 3\n\n[initial.positions]\naround = "scenario"\n'
+                        'distribution = "uniform"\nscale = 0.3\n')
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "sim", str(SCENARIOS / "paper_tree_global.toml"),
+                           "--find-rate", "--campaign", str(campaign), "--workers", "2",
+                           "--out", str(out), "--build", str(build_root), "--no-figures"],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    record = json.loads((out / "paper_tree_global" / "rate.json").read_text())
+    ens = record["ensemble"]
+    assert ens["runs"] == 6 and ens["fraction"] == 1.0 and ens["passed_fraction"] == 1.0
+    assert record["min_rate_hz"] >= ens["rate_hz"]
+    by_rate = {t["rate_hz"]: t for t in ens["tried"]}
+    low = ens["bracket"][0]
+    assert by_rate[low]["passed"] < by_rate[low]["runs"]
+    c = load_campaign(campaign)
+    h = harness_of(c.scenario, build_root)
+    for k in range(c.runs):
+        scn = run_scenario(draw(c, k), Deployment(rate=ens["rate_hz"], noise=(0.0, 0.0)))
+        assert run(scn, Settings(), harness=h, record=False).passed, k
