@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import alpha_dot, campaign, report, sampled, simulation
+from . import alpha_dot, campaign, certificate, report, sampled, simulation
 from .common import OUT, elapsed, load_text, machine, progress
 
 
@@ -21,9 +21,10 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2,3,4",
+    p.add_argument("--sections", default="1,2,3,4,5",
                    help="which tables: 1 (alpha-dot), 2 (closed loop), 3 (sampled loop), "
-                        "4 (campaigns), comma-separated (default 1,2,3,4)")
+                        "4 (campaigns), 5 (the certified rate), comma-separated (default "
+                        "1,2,3,4,5)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")
@@ -101,6 +102,16 @@ def main(argv: list[str] | None = None) -> int:
         results["table4"] = campaign.as_dict(rows4, big)
         tables += campaign.tables(rows4, big)
         targets += campaign.targets(rows4, big)
+
+    if "5" in sections:
+        progress("table 5: the certified rate (certificate timing, rates, sensors, ensemble)")
+        timing = certificate.run_timing(OUT)
+        rates5 = certificate.run_rates(OUT)
+        sensors = certificate.run_sensors(OUT, rates5)
+        ensemble = certificate.run_ensemble(OUT)
+        results["table5"] = certificate.as_dict(timing, rates5, sensors, ensemble)
+        tables += certificate.tables(timing, rates5, sensors, ensemble)
+        targets += certificate.targets(timing, rates5, ensemble)
 
     end_load = load_text()
     results["load_end"] = end_load

@@ -41,6 +41,10 @@ def _noise(text: str) -> list[float]:
                                          f"(one std per order), got {text!r}") from None
 
 
+def _hz(value: float | None) -> str:
+    return "-" if value is None else f"{value:.6g}"
+
+
 def _workers(text: str) -> int:
     from .campaign.__main__ import workers
     return workers(text)
@@ -333,8 +337,9 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
         return 3
     print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz, decided by the "
           f"{search.decided_by.replace('_', ' ')} (transient {search.transient_rate_hz:.4g} Hz, "
-          f"steady state {search.steady_state_rate_hz:.4g} Hz; bracket {search.bracket[0]} .. "
-          f"{search.bracket[1]} Hz); wrote {folder / 'rate.json'}"
+          f"steady state {search.steady_state_rate_hz:.4g} Hz; bracket "
+          f"{_hz(search.bracket[0])} .. {_hz(search.bracket[1])} Hz); wrote "
+          f"{folder / 'rate.json'}"
           + ("" if args.no_figures else " and rate.png"))
     if search.steady_state_rate_hz > search.transient_rate_hz:
         print(f"  between {search.transient_rate_hz:.4g} and {search.steady_state_rate_hz:.4g} "

@@ -41,6 +41,7 @@ BRACKET = 1.05  # stop when highest passing / lowest failing <= this
 PROBES = (1_000.0, 10_000.0, HIGHEST_HZ)
 CONFIRM = (1.5, 2.0)
 CURVE_POINTS = 61  # rates of the spectral-radius curve of rate.png
+STEADY_ITERATIONS = 5  # certificate -> run at its rate -> certificate ... at most this often
 
 
 @dataclass(frozen=True)
@@ -159,23 +160,31 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
         else:
             low = float(f"{mid:.6g}")
     transient = high
-    at = results[float(f"{transient:.6g}")]
-    s = dataclasses.replace(scn, deployment=dataclasses.replace(deployment, rate=transient))
-    final = harness.theta_hat(at.states[-1])
-    cert = certificate(harness, s, final, find_rate=True)
-    steady_hz = cert.rate_hz
+    # the steady-state rate depends on the estimate the run ends with, which depends on the
+    # rate: certify at the run of the transient rate, then again at the run of each rate it
+    # moves to, until the chosen rate's own run is certified (a fixed point in a few steps)
+    chosen, at_rate = transient, transient
+    for _ in range(STEADY_ITERATIONS):
+        at = results[float(f"{at_rate:.6g}")]
+        s = dataclasses.replace(scn, deployment=dataclasses.replace(deployment, rate=at_rate))
+        final = harness.theta_hat(at.states[-1])
+        cert = certificate(harness, s, final, find_rate=True)
+        steady_hz = cert.rate_hz
+        if steady_hz is None or steady_hz <= chosen:
+            break
+        chosen = float(f"{steady_hz * (1 + 1e-5):.6g}")
+        attempt(chosen)  # the reported rate is run too
+        at_rate = chosen
     rates = np.geomspace(LOWEST_HZ, HIGHEST_HZ, CURVE_POINTS)
     curves = {"rates": rates.tolist(), **radius_curves(harness, s, final, rates)}
     if steady_hz is None:  # unstable at every rate: nothing is safe for ever
         return RateSearch(scn.name, None, (low, None), tuple(trials.values()), (), transient,
                           None, "steady_state", cert.to_dict(), key, curves)
-    if steady_hz > transient:
-        chosen, decided = float(f"{steady_hz * (1 + 1e-5):.6g}"), "steady_state"
-        attempt(chosen)  # the reported rate is run too
-        bracket = (float(f"{cert.rate_bound.unstable_hz:.6g}")
-                   if cert.rate_bound.unstable_hz is not None else low, chosen)
+    if chosen > transient:  # [the certificate's unstable end, the rate reported]
+        decided = "steady_state"
+        bracket = (cert.rate_bound.unstable_hz, chosen)
     else:
-        chosen, decided, bracket = transient, "transient", (low, high)
+        decided, bracket = "transient", (low, high)
     failing = tuple(float(f"{chosen * f:.6g}") for f in (1.0, *CONFIRM)
                     if not (attempt(chosen * f) and trials[float(f"{chosen * f:.6g}")].passed))
     return RateSearch(scn.name, chosen, bracket, tuple(trials.values()), failing, transient,

@@ -93,8 +93,8 @@ def linearizer(scn: Scenario, controller: str = "edge", method: str = "taylor") 
     ctrls = export.CONTROLLERS[controller](scn, method, "", smooth=True)
     jacobians = []
     for c in ctrls:
-        f = c.function
-        args = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+        f = c.function if c.function.is_a("SXFunction") else c.function.expand()
+        args = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
         out = f(*args)
         jac = ca.jacobian(ca.vertcat(out[0], out[1]), ca.vertcat(*args[1:]))
         jacobians.append(ca.Function(f"{f.name()}_jacobian", args, [ca.densify(jac)]))

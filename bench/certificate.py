@@ -1,0 +1,233 @@
+"""Table 5: the certified rate (issue 17).
+
+* certificate timing: :func:`sim.steady.certificate` with the rate search (Jacobian functions
+  built from scratch, the final estimate of a sampled run and the true theta) on every
+  feasible paper preset and on a directed ring of 100 agents (n = 2, d = 2);
+* the rate table: ``sim.rate.find_rate`` on every feasible preset in double, float32 and
+  double with 1 mm (and 1 mm/s ...) noise: transient, steady-state and reported rate, which
+  decided, and a 30 s run at the reported rate (all checks);
+* the sensor accuracy each preset needs: the linearization's spread scales with the noise, so
+  at 1.5x the reported double rate the largest std s (on every measured order) that keeps
+  the steady state's final margin and the transient's worst margin at 5 standard deviations
+  is s_ref * margin_in_std(s_ref) / 5, from one noisy run at s_ref = 1 mm;
+* the ensemble rate of a 100-start campaign of paper_cycle_global on 2 local workers, wall
+  time of the whole ``--find-rate --campaign`` command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from codegen import export
+from codegen.scenario import Deployment, load
+from sim import steady
+from sim.harness import build
+from sim.rate import find_rate
+from sim.simulate import Settings, run
+
+from .common import ROOT, progress
+from .report import Table, Target
+from .scenarios import ring
+from .simulation import paper_scenarios
+
+REFERENCE_NOISE = 1e-3
+SIGMAS = 5.0
+MODES = {"double": ("double", 0.0), "float32": ("float", 0.0),
+         "1 mm noise": ("double", REFERENCE_NOISE)}
+
+
+@dataclass
+class TimingRow:
+    scenario: str
+    agents: int
+    build_s: float
+    certify_s: float
+    rate_hz: float | None
+
+
+@dataclass
+class RateRow:
+    scenario: str
+    mode: str
+    transient_hz: float | None
+    steady_hz: float | None
+    reported_hz: float | None
+    decided_by: str | None
+    long_run_passed: bool | None
+    search_s: float
+
+
+@dataclass
+class SensorRow:
+    scenario: str
+    rate_hz: float
+    steady_margin: float | None  # in std at REFERENCE_NOISE
+    transient_margin: float | None
+    decided_by: str | None
+    max_noise: float | None  # std keeping SIGMAS in both
+
+
+def _deployment(scn, real: str, noise: float, rate: float = 1.0) -> Deployment:
+    return Deployment(rate=rate, real=real, noise=(noise,) * scn.order)
+
+
+def feasible_presets() -> list[Path]:
+    return [p for p in paper_scenarios() if not load(p).initial_violations()] + [
+        ROOT / "scenarios" / f"{n}.toml" for n in ("ring4_order3_tan", "line4_order4",
+                                                   "octahedron_3d")]
+
+
+def run_timing(out: Path) -> list[TimingRow]:
+    rows = []
+    cases = [(load(p), p.stem) for p in feasible_presets()] + [(ring(100), "ring N = 100")]
+    for scn, label in cases:
+        h = build(scn, out / "no-generated", out, export.ExportOptions())
+        sampled = dataclasses.replace(scn, deployment=_deployment(scn, "double", 0.0, 1000.0))
+        final = h.theta_hat(run(sampled.replace(duration=min(scn.duration, 5.0)), Settings(),
+                                harness=h, record=False, steady_rate=False).states[-1])
+        fresh = dataclasses.replace(h, memo={})  # the Jacobian functions built from scratch
+        start = time.perf_counter()
+        fresh.linearizer()
+        built = time.perf_counter() - start
+        cert = steady.certificate(fresh, sampled, final, find_rate=True)
+        rows.append(TimingRow(label, scn.agents, built, time.perf_counter() - start - built,
+                              cert.rate_hz))
+        progress(f"  certificate {label}: build {built:.2f} s, certify "
+                 f"{rows[-1].certify_s:.2f} s, rate {cert.rate_hz}")
+    return rows
+
+
+def run_rates(out: Path) -> list[RateRow]:
+    rows = []
+    for path in feasible_presets():
+        scn = load(path)
+        for mode, (real, noise) in MODES.items():
+            h = build(scn, out / "no-generated", out, export.ExportOptions(real=real))
+            start = time.perf_counter()
+            search = find_rate(scn, _deployment(scn, real, noise), Settings(), h)
+            took = time.perf_counter() - start
+            passed = None
+            if search.min_rate_hz is not None:
+                long = scn.replace(duration=30.0)
+                long = dataclasses.replace(long, deployment=_deployment(
+                    scn, real, noise, search.min_rate_hz))
+                passed = run(long, Settings(), harness=h, record=False).passed
+            rows.append(RateRow(scn.name, mode, search.transient_rate_hz,
+                                search.steady_state_rate_hz, search.min_rate_hz,
+                                search.decided_by, passed, took))
+            progress(f"  rate {scn.name} {mode}: {rows[-1]}")
+    return rows
+
+
+def run_sensors(out: Path, rates: list[RateRow]) -> list[SensorRow]:
+    rows = []
+    for path in feasible_presets():
+        scn = load(path)
+        double = next(r for r in rates if r.scenario == scn.name and r.mode == "double")
+        if double.reported_hz is None:
+            continue
+        rate = 1.5 * double.reported_hz
+        h = build(scn, out / "no-generated", out, export.ExportOptions())
+        noisy = dataclasses.replace(scn, deployment=_deployment(scn, "double", REFERENCE_NOISE,
+                                                                rate))
+        ss = run(noisy, Settings(), harness=h).summary["steady_state"]
+        steady_m = ss.get("margin_in_std")
+        transient = ss.get("transient") or {}
+        trans_m = transient.get("min_margin_in_std")
+        worst = min(v for v in (steady_m, trans_m) if v is not None) if (
+            steady_m or trans_m) else None
+        rows.append(SensorRow(scn.name, rate, steady_m, trans_m, transient.get("decided_by"),
+                              REFERENCE_NOISE * worst / SIGMAS if worst else None))
+        progress(f"  sensors {scn.name}: {rows[-1]}")
+    return rows
+
+
+def run_ensemble(out: Path) -> dict:
+    campaign = out / "cycle_global_nearby_100.toml"
+    campaign.write_text(
+        'name = "cycle_global_nearby_100"\n'
+        f'scenario = "{ROOT / "scenarios" / "paper_cycle_global.toml"}"\n'
+        "runs = 100\nseed = 1\n\n[initial.positions]\naround = \"scenario\"\n"
+        'distribution = "uniform"\nscale = 0.2\n')
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "sim",
+                           str(ROOT / "scenarios" / "paper_cycle_global.toml"), "--find-rate",
+                           "--campaign", str(campaign), "--workers", "2", "--out",
+                           str(out / "ensemble"), "--build", str(out), "--no-figures"],
+                          capture_output=True, text=True, cwd=out)
+    wall = time.perf_counter() - start
+    record = {}
+    rate_json = out / "ensemble" / "paper_cycle_global" / "rate.json"
+    if rate_json.exists():
+        record = json.loads(rate_json.read_text())
+    progress(f"  ensemble: exit {proc.returncode}, {wall:.1f} s")
+    return {"wall_s": wall, "exit": proc.returncode, "rate": record.get("ensemble"),
+            "min_rate_hz": record.get("min_rate_hz"), "decided_by": record.get("decided_by")}
+
+
+def _hz(v: float | None) -> str:
+    return f"{v:.4g}" if v is not None else "-"
+
+
+def tables(timing: list[TimingRow], rates: list[RateRow], sensors: list[SensorRow],
+           ensemble: dict) -> list[Table]:
+    t1 = Table("Table 5a: steady-state certificate (Jacobians built, then the rate search over "
+               "the final and the true estimate)",
+               ["scenario", "N", "build [s]", "certify [s]", "steady-state rate [Hz]"],
+               [[r.scenario, str(r.agents), f"{r.build_s:.2f}", f"{r.certify_s:.2f}",
+                 _hz(r.rate_hz)] for r in timing], [])
+    t2 = Table("Table 5b: minimum safe rate per preset (transient, steady state, reported; "
+               "a 30 s run at the reported rate)",
+               ["scenario", "mode", "transient [Hz]", "steady state [Hz]", "reported [Hz]",
+                "decided by", "30 s run"],
+               [[r.scenario, r.mode, _hz(r.transient_hz), _hz(r.steady_hz), _hz(r.reported_hz),
+                 r.decided_by or "-", {True: "passed", False: "FAILED", None: "-"}[
+                     r.long_run_passed]] for r in rates],
+               ["1 mm noise: std 1e-3 on every measured order (positions, velocities, ...)"])
+    t3 = Table(f"Table 5c: sensor accuracy for {SIGMAS:g} standard deviations of margin, at "
+               "1.5x the reported double rate (linear prediction from one noisy run at 1 mm)",
+               ["scenario", "rate [Hz]", "steady margin [std @1mm]",
+                "transient margin [std @1mm]", "decided by", "max noise std"],
+               [[r.scenario, f"{r.rate_hz:.4g}", _hz(r.steady_margin), _hz(r.transient_margin),
+                 r.decided_by or "-", f"{r.max_noise:.3g}" if r.max_noise else "-"]
+                for r in sensors], [])
+    ens = ensemble.get("rate") or {}
+    t4 = Table("Table 5d: ensemble rate, 100 starts of paper_cycle_global (+-0.2 around the "
+               "printed start), 2 workers",
+               ["wall [s]", "ensemble rate [Hz]", "reported [Hz]", "decided by", "steps"],
+               [[f"{ensemble['wall_s']:.1f}", _hz(ens.get("rate_hz")),
+                 _hz(ensemble.get("min_rate_hz")), str(ensemble.get("decided_by")),
+                 str(len(ens.get("tried", [])))]], [])
+    return [t1, t2, t3, t4]
+
+
+def targets(timing: list[TimingRow], rates: list[RateRow], ensemble: dict) -> list[Target]:
+    paper = [r for r in timing if r.scenario.startswith("paper_")]
+    worst = max(paper, key=lambda r: r.build_s + r.certify_s)
+    ringrow = next(r for r in timing if r.agents == 100)
+    ring_s = ringrow.build_s + ringrow.certify_s
+    out = [Target("steady-state certificate of a paper preset <= 0.5 s",
+                  "PASS" if worst.build_s + worst.certify_s <= 0.5 else "FAIL",
+                  f"max {worst.build_s + worst.certify_s:.2f} s ({worst.scenario})"),
+           Target("steady-state certificate of a 100-agent ring <= 10 s",
+                  "PASS" if ring_s <= 10 else "FAIL", f"{ring_s:.1f} s"),
+           Target("ensemble rate of a 100-start paper_cycle_global campaign <= 60 s on 2 "
+                  "workers", "PASS" if ensemble["wall_s"] <= 60 and ensemble["exit"] == 0
+                  else "FAIL", f"{ensemble['wall_s']:.1f} s (exit {ensemble['exit']})")]
+    long = [r for r in rates if r.long_run_passed is not None]
+    out.append(Target("a 30 s run at every reported rate passes",
+                      "PASS" if all(r.long_run_passed for r in long) else "FAIL",
+                      f"{sum(bool(r.long_run_passed) for r in long)} of {len(long)}"))
+    return out
+
+
+def as_dict(timing, rates, sensors, ensemble) -> dict:
+    return {"timing": [dataclasses.asdict(r) for r in timing],
+            "rates": [dataclasses.asdict(r) for r in rates],
+            "sensors": [dataclasses.asdict(r) for r in sensors], "ensemble": ensemble}
