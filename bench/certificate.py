@@ -37,6 +37,7 @@ from .scenarios import ring
 from .simulation import paper_scenarios
 
 REFERENCE_NOISE = 1e-3
+NOISES = (1e-3, 1e-2)  # the sensor table's noise levels (std on every measured order)
 SIGMAS = 5.0
 MODES = {"double": ("double", 0.0), "float32": ("float", 0.0),
          "1 mm noise": ("double", REFERENCE_NOISE)}
@@ -67,10 +68,14 @@ class RateRow:
 class SensorRow:
     scenario: str
     rate_hz: float
-    steady_margin: float | None  # in std at REFERENCE_NOISE
+    noise: float
+    steady_margin: float | None  # in std at this noise
     transient_margin: float | None
+    first_likely_t: float | None  # predicted: first sample with exceedance >= 1%
     decided_by: str | None
-    max_noise: float | None  # std keeping SIGMAS in both
+    max_noise: float | None  # std keeping SIGMAS in both (linear in the noise)
+    run_passed: bool  # the noisy run itself
+    run_failed_at: float | None  # where it first left a funnel (or the stop cue fired)
 
 
 def _deployment(scn, real: str, noise: float, rate: float = 1.0) -> Deployment:
@@ -109,8 +114,10 @@ def run_rates(out: Path) -> list[RateRow]:
         scn = load(path)
         for mode, (real, noise) in MODES.items():
             h = build(scn, out / "no-generated", out, export.ExportOptions(real=real))
+            # with noise the estimate drifts: search on the 30 s run itself
+            searched = scn.replace(duration=30.0) if noise else scn
             start = time.perf_counter()
-            search = find_rate(scn, _deployment(scn, real, noise), Settings(), h)
+            search = find_rate(searched, _deployment(scn, real, noise), Settings(), h)
             took = time.perf_counter() - start
             passed = None
             if search.min_rate_hz is not None:
@@ -134,17 +141,22 @@ def run_sensors(out: Path, rates: list[RateRow]) -> list[SensorRow]:
             continue
         rate = 1.5 * double.reported_hz
         h = build(scn, out / "no-generated", out, export.ExportOptions())
-        noisy = dataclasses.replace(scn, deployment=_deployment(scn, "double", REFERENCE_NOISE,
-                                                                rate))
-        ss = run(noisy, Settings(), harness=h).summary["steady_state"]
-        steady_m = ss.get("margin_in_std")
-        transient = ss.get("transient") or {}
-        trans_m = transient.get("min_margin_in_std")
-        worst = min(v for v in (steady_m, trans_m) if v is not None) if (
-            steady_m or trans_m) else None
-        rows.append(SensorRow(scn.name, rate, steady_m, trans_m, transient.get("decided_by"),
-                              REFERENCE_NOISE * worst / SIGMAS if worst else None))
-        progress(f"  sensors {scn.name}: {rows[-1]}")
+        for noise in NOISES:
+            noisy = dataclasses.replace(scn, deployment=_deployment(scn, "double", noise,
+                                                                    rate))
+            result = run(noisy, Settings(), harness=h)
+            ss = result.summary["steady_state"]
+            steady_m = ss.get("margin_in_std")
+            transient = ss.get("transient") or {}
+            trans_m = transient.get("min_margin_in_std")
+            known = [v for v in (steady_m, trans_m) if v is not None]
+            failed = result.summary["first_violation"] or (
+                result.summary["min_measured_at"] if result.summary.get("stop_cues") else None)
+            rows.append(SensorRow(scn.name, rate, noise, steady_m, trans_m,
+                                  transient.get("first_likely_t"), transient.get("decided_by"),
+                                  noise * min(known) / SIGMAS if known else None,
+                                  result.passed, failed["t"] if failed else None))
+            progress(f"  sensors {scn.name}: {rows[-1]}")
     return rows
 
 
@@ -189,13 +201,18 @@ def tables(timing: list[TimingRow], rates: list[RateRow], sensors: list[SensorRo
                [[r.scenario, r.mode, _hz(r.transient_hz), _hz(r.steady_hz), _hz(r.reported_hz),
                  r.decided_by or "-", {True: "passed", False: "FAILED", None: "-"}[
                      r.long_run_passed]] for r in rates],
-               ["1 mm noise: std 1e-3 on every measured order (positions, velocities, ...)"])
-    t3 = Table(f"Table 5c: sensor accuracy for {SIGMAS:g} standard deviations of margin, at "
-               "1.5x the reported double rate (linear prediction from one noisy run at 1 mm)",
-               ["scenario", "rate [Hz]", "steady margin [std @1mm]",
-                "transient margin [std @1mm]", "decided by", "max noise std"],
-               [[r.scenario, f"{r.rate_hz:.4g}", _hz(r.steady_margin), _hz(r.transient_margin),
-                 r.decided_by or "-", f"{r.max_noise:.3g}" if r.max_noise else "-"]
+               ["1 mm noise: std 1e-3 on every measured order (positions, velocities, ...); "
+                "searched on the 30 s run (the estimate drifts under noise: see the "
+                "certificate's drifting estimate)"])
+    t3 = Table(f"Table 5c: noise, predicted (linearization) against the run, at 1.5x the "
+               f"reported double rate; max noise keeps {SIGMAS:g} std of margin in both regimes",
+               ["scenario", "rate [Hz]", "noise", "steady margin [std]",
+                "transient margin [std]", "likely exit from [s]", "decided by",
+                "max noise std", "run", "run left at [s]"],
+               [[r.scenario, f"{r.rate_hz:.4g}", f"{r.noise:g}", _hz(r.steady_margin),
+                 _hz(r.transient_margin), _hz(r.first_likely_t), r.decided_by or "-",
+                 f"{r.max_noise:.3g}" if r.max_noise else "-",
+                 "passed" if r.run_passed else "FAILED", _hz(r.run_failed_at)]
                 for r in sensors], [])
     ens = ensemble.get("rate") or {}
     t4 = Table("Table 5d: ensemble rate, 100 starts of paper_cycle_global (+-0.2 around the "

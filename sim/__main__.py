@@ -31,6 +31,7 @@ from codegen.errors import ScenarioError
 from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
 
 from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
+from .timeseries import json_safe
 
 
 def _noise(text: str) -> list[float]:
@@ -300,7 +301,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     folder = Path(args.out) / scn.name
     check_output(args.out, scn.name, RESULTS)
     folder.mkdir(parents=True, exist_ok=True)
-    write_file(folder / "rate.json", (json.dumps(record, indent=2, allow_nan=False)
+    write_file(folder / "rate.json", (json.dumps(json_safe(record), indent=2, allow_nan=False)
                                       + "\n").encode())
     if args.campaign_spec is not None:
         print(f"  ensemble rate ({args.campaign_spec.name}, {args.campaign_spec.runs} starts, "

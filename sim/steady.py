@@ -49,6 +49,9 @@ HIDDEN_TOL = 1e-10  # a quotient eigenvector whose edge errors are below this is
 COMMON_SHARE = 0.99  # ... and one whose states are this much the team moving together
 PARTICIPATION = 0.1  # agents and edges named in a mode: at least this share of the largest
 LIKELY = 0.01  # a per-sample exceedance probability from which leaving is "likely"
+NOISE_SIGMAS = 5.0  # with noise, the steady-state rate keeps this final margin (in std)
+DRIFT_HALVES = 4.0  # the second half's drift of theta_hat continued this many halves more
+DRIFT_FLOOR = 1e-6  # ... when it exceeds this (relative): a converged estimate does not drift
 EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at decay * t >= this
 
 
@@ -478,41 +481,50 @@ class RateBound:
     unstable_hz: float | None  # the bracket's unstable end
     radius_below: float | None  # the spectral radius there
     evaluations: int
+    limited_by: str = "stability"  # what fails at the unstable end: "stability" or "noise"
 
 
 def steady_rate(lz: Linearization, delay: int = 0,
-                radius: Callable[[float], float] | None = None) -> RateBound:
-    """Scan GRID_POINTS log-spaced rates down from HIGHEST_HZ to the first whose spectral
-    radius is >= 1, then bisect (geometrically) to RATE_RTOL: the rate above which every
-    scanned rate is stable."""
+                radius: Callable[[float], float] | None = None,
+                noise: Sequence[float] | None = None) -> RateBound:
+    """Scan GRID_POINTS log-spaced rates down from HIGHEST_HZ to the first that fails, then
+    bisect (geometrically) to RATE_RTOL: the rate above which every scanned rate holds. A
+    rate holds when the spectral radius is < 1 and, with ``noise``, the predicted final
+    margin is at least NOISE_SIGMAS standard deviations of the measured edge error."""
     basis: list = [None]
 
-    def rho(rate: float) -> float:
+    def check(rate: float) -> tuple[bool, float, str]:
         if radius is not None:
-            return radius(rate)
+            r = radius(rate)
+            return r < 1.0, r, "stability"
         v = verdict(lz, rate, delay, basis[0])
         basis[0] = (v.modes.v, v.modes.q)
-        return v.value
+        if v.value >= 1.0:
+            return False, v.value, "stability"
+        if noise is not None and any(noise):
+            if stationary_noise(v, lz, noise).margin_in_std < NOISE_SIGMAS:
+                return False, v.value, "noise"
+        return True, v.value, "stability"
 
     grid = np.geomspace(HIGHEST_HZ, LOWEST_HZ, GRID_POINTS)
     count = 0
     stable_at = None
     for rate in grid:
-        r = rho(float(rate))
+        ok, r, why = check(float(rate))
         count += 1
-        if r >= 1.0:
+        if not ok:
             if stable_at is None:
-                return RateBound(None, False, float(rate), r, count)
+                return RateBound(None, False, float(rate), r, count, why)
             low, high, r_low = float(rate), stable_at, r
             while high / low > 1 + RATE_RTOL:
                 mid = math.sqrt(low * high)
-                r_mid = rho(mid)
+                ok_mid, r_mid, why_mid = check(mid)
                 count += 1
-                if r_mid >= 1.0:
-                    low, r_low = mid, r_mid
+                if not ok_mid:
+                    low, r_low, why = mid, r_mid, why_mid
                 else:
                     high = mid
-            return RateBound(high, False, low, r_low, count)
+            return RateBound(high, False, low, r_low, count, why)
         stable_at = float(rate)
     return RateBound(LOWEST_HZ, True, None, None, count)
 
@@ -526,14 +538,17 @@ def _gaussian_tail(z: np.ndarray) -> np.ndarray:
 class NoisePrediction:
     """Stationary edge-error statistics under the deployment's measurement noise."""
 
-    std: np.ndarray  # (m, d)
-    margin_in_std: float
+    std: np.ndarray  # (m, d) of the true edge errors
+    measured_std: np.ndarray  # (m, d) of an agent's measurement of them (+ 2 noise[0]^2)
+    margin_in_std: float  # the final margin in measured_std (the stop cue fires there)
     at: dict  # edge, axis, side
     exceedance_per_sample: float
     expected_first_exit_s: float  # inf when the crossing rate underflows
 
     def to_dict(self) -> dict:
-        return {"predicted_std": self.std.tolist(), "margin_in_std": self.margin_in_std,
+        return {"predicted_std": self.std.tolist(),
+                "predicted_measured_std": self.measured_std.tolist(),
+                "margin_in_std": self.margin_in_std,
                 "margin_in_std_at": self.at,
                 "exceedance_per_sample": self.exceedance_per_sample,
                 "expected_first_exit_s": self.expected_first_exit_s}
@@ -573,20 +588,24 @@ def stationary_noise(v: Verdict, lz: Linearization, noise: Sequence[float]) -> N
     lag = cq @ v.modes.reduced @ p @ cq.T
     var = np.clip(np.diag(cov), 0.0, None)
     std = np.sqrt(var).reshape(scn.graph.m, scn.dim)
+    # what an agent measures of an edge: the true error plus its two position readings' noise
+    var_measured = var + 2 * float(noise[0]) ** 2
+    measured = np.sqrt(var_measured).reshape(scn.graph.m, scn.dim)
     lower, upper = final_bounds(scn)
     zeros = np.zeros_like(std)
-    z_low, z_up, outside = _exceedance(zeros, std, lower, upper)
+    z_low, z_up, outside = _exceedance(zeros, measured, lower, upper)
     sides = np.stack([z_low, z_up])
     k = int(np.argmin(sides))
     side, edge, axis = np.unravel_index(k, sides.shape)
     with np.errstate(divide="ignore", invalid="ignore"):
-        rho1 = np.where(var > 0, np.diag(lag) / var, 1.0).reshape(scn.graph.m, scn.dim)
+        rho1 = np.where(var_measured > 0, np.diag(lag) / var_measured, 1.0).reshape(
+            scn.graph.m, scn.dim)
     # up-crossings per second of level z sigma: sqrt(2 (1 - rho1)) rate / (2 pi) exp(-z^2/2)
     base = np.sqrt(np.clip(2 * (1 - rho1), 0.0, None)) * v.rate / (2 * math.pi)
     with np.errstate(over="ignore", under="ignore"):
         crossings = float(np.sum(base * (np.exp(-0.5 * np.minimum(z_low, 1e3) ** 2)
                                          + np.exp(-0.5 * np.minimum(z_up, 1e3) ** 2))))
-    return NoisePrediction(std, float(sides.flat[k]),
+    return NoisePrediction(std, measured, float(sides.flat[k]),
                            {"edge": int(edge) + 1, "axis": int(axis) + 1,
                             "side": "lower" if side == 0 else "upper"},
                            float(np.sum(outside)),
@@ -689,6 +708,7 @@ class Certificate:
             out |= {"max_real_eigenvalue": self.value}
         if self.rate_bound is not None:
             out |= {"rate_hz": self.rate_bound.rate_hz,
+                    "rate_limited_by": self.rate_bound.limited_by,
                     "rate_below_range": self.rate_bound.below_range,
                     "rate_bracket": [self.rate_bound.unstable_hz, self.rate_bound.rate_hz]}
         if self.noise is not None:
@@ -710,6 +730,9 @@ class Certificate:
         if self.rate_hz is not None:
             text += (f"; stable from {self.rate_hz:.5g} Hz" if not self.rate_bound.below_range
                      else f"; stable down to {LOWEST_HZ:g} Hz")
+            if self.rate_bound.limited_by == "noise":
+                text += (f" (with this noise: the final margin >= {NOISE_SIGMAS:g} standard "
+                         "deviations of the measured edge error from there)")
         elif self.rate_bound is not None:
             text += f"; unstable even at {HIGHEST_HZ:g} Hz"
         if not self.stable and self.dominant.get("edges"):
@@ -723,13 +746,21 @@ class Certificate:
         return text
 
 
-def estimates(scn: Scenario, final: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+def estimates(scn: Scenario, final: np.ndarray | None, half: np.ndarray | None = None
+              ) -> list[tuple[str, np.ndarray]]:
     """The estimates a certificate covers: the run's final estimate (when given: where the
-    run converged to) and the true theta (where an estimate that goes on converging would
-    go); duplicates once. (The initial estimate is not an operating point: the run leaves it
-    while the formation is far from converged.)"""
+    run converged to), the true theta (where an estimate that goes on converging would go)
+    and, given the estimate half-way through the run and a drift since then, the drift of
+    the second half continued for DRIFT_HALVES more halves ("drifting": the paper's gradient
+    law has no leakage, and measurement noise moves it); duplicates once. The initial
+    estimate is not an operating point: the run leaves it while the formation is far from
+    converged."""
     items = ([("final", np.asarray(final, dtype=float))] if final is not None else []) + [
         ("true", np.asarray(scn.theta, dtype=float))]
+    if final is not None and half is not None:
+        drift = np.asarray(final, dtype=float) - np.asarray(half, dtype=float)
+        if np.any(np.abs(drift) > DRIFT_FLOOR * (1 + np.abs(np.asarray(final)))):
+            items.append(("drifting", np.asarray(final, dtype=float) + DRIFT_HALVES * drift))
     out: list[tuple[str, np.ndarray]] = []
     for label, value in items:
         value = value.reshape(scn.agents, scn.nu)
@@ -752,7 +783,8 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
         for label, th in theta_hats:
             lz = operating_point(lin, th, theta)
             v = verdict(lz, rate, delay)
-            bound = steady_rate(lz, delay) if find_rate else None
+            bound = (steady_rate(lz, delay, noise=noise if rate is not None else None)
+                     if find_rate else None)
             rows.append((label, lz, v, bound))
         worst = max(rows, key=lambda r: r[2].value)
         label, lz, v, _ = worst
@@ -775,21 +807,23 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
 
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
                 find_rate: bool = False,
-                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                ) -> Certificate:
+                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                half_theta_hat: np.ndarray | None = None) -> Certificate:
     """The certificate of one run of scn on the harness's controllers: at the run's rate
     (continuous: eigenvalues), over its final estimate and the true theta;
     with the deployment's noise, the stationary prediction, and along ``noise_free`` (times,
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
     propagated one."""
     dep = scn.deployment
-    final = None
+    final = half = None
     if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
         final = final_theta_hat
+        if half_theta_hat is not None and np.all(np.isfinite(half_theta_hat)):
+            half = half_theta_hat
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     lin = harness.linearizer()
     cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
-                   estimates(scn, final), find_rate, dep.noise if dep else None)
+                   estimates(scn, final, half), find_rate, dep.noise if dep else None)
     if noise_free is not None and dep is not None and any(dep.noise):
         times, x, theta_hat = noise_free
         transient = propagate_noise(lin, times, x, theta_hat, theta, dep.rate, dep.noise,
