@@ -401,3 +401,37 @@ def test_ensemble_rate_on_a_small_campaign(tmp_path: Path, build_root: Path) -> 
     for k in range(c.runs):
         scn = run_scenario(draw(c, k), Deployment(rate=ens["rate_hz"], noise=(0.0, 0.0)))
         assert run(scn, Settings(), harness=h, record=False).passed, k
+
+
+def test_noise_raises_the_steady_state_rate_to_keep_five_sigmas() -> None:
+    """With measurement noise the certified rate also keeps NOISE_SIGMAS of final margin in
+    the measured edge error. The spread is linear in the noise, so pick the noise that
+    leaves 1.04 NOISE_SIGMAS at twice the stability rate: near the stability rate the
+    near-unstable mode widens the spread, the noise decides, and the rate found has
+    NOISE_SIGMAS while the bracket's lower end has not."""
+    scn = preset("paper_cycle_global")
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float)
+    lz = steady.operating_point(lin, theta, theta)
+    quiet = steady.steady_rate(lz)
+    reference = (1e-3, 1e-3)
+    far = steady.stationary_noise(steady.verdict(lz, 2 * quiet.rate_hz), lz, reference)
+    scale = far.margin_in_std / (1.04 * steady.NOISE_SIGMAS)
+    noise = (1e-3 * scale, 1e-3 * scale)
+    noisy = steady.steady_rate(lz, noise=noise)
+    assert quiet.limited_by == "stability" and noisy.limited_by == "noise"
+    assert quiet.rate_hz < noisy.rate_hz < 2 * quiet.rate_hz
+    at = steady.stationary_noise(steady.verdict(lz, noisy.rate_hz), lz, noise)
+    below = steady.stationary_noise(steady.verdict(lz, noisy.unstable_hz), lz, noise)
+    assert below.margin_in_std < steady.NOISE_SIGMAS <= at.margin_in_std
+    assert np.all(at.measured_std > at.std)
+
+
+def test_a_drifting_estimate_is_certified_too() -> None:
+    """estimates(): a converged estimate adds nothing; one that moved over the second half
+    adds the drift continued DRIFT_HALVES more halves."""
+    scn = preset("paper_tree_global")
+    final = np.full((scn.agents, scn.nu), 0.1)
+    assert [k for k, _ in steady.estimates(scn, final, final)] == ["final", "true"]
+    labels = dict(steady.estimates(scn, final, final - 0.01))
+    assert np.allclose(labels["drifting"], final + steady.DRIFT_HALVES * 0.01)
