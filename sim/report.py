@@ -56,6 +56,7 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
         f"| tolerances | rtol {s['rtol']:g}, atol {s['atol']:g} |",
         "",
     ]
+    lines += steady_lines(s.get("steady_state"))
     if s["violations"]:
         lines += ["Initial-constraint violations:", "",
                   "| edge | axis | error | lower | upper |", "| --- | --- | --- | --- | --- |",
@@ -63,6 +64,43 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
                     f"{v['upper']:.6g} |" for v in s["violations"]], ""]
     lines += [f"![{Path(f).stem}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
+
+
+def steady_lines(ss: dict | None) -> list[str]:
+    """report.md's steady-state section (docs/rate-certificate.md): the verdict at the run's
+    rate, the certified rate, the excluded modes and, with noise, the prediction."""
+    if not ss:
+        return []
+    value = (f"spectral radius {_fmt(ss['spectral_radius'], '.6g')} at {ss['rate']:g} Hz"
+             if "spectral_radius" in ss else
+             f"max real eigenvalue {_fmt(ss['max_real_eigenvalue'], '.6g')}")
+    lines = ["## Steady state (linearized at the converged formation, beta = beta_inf)", "",
+             f"- {'stable' if ss['stable'] else 'NOT stable'}: {value}, estimate "
+             f"`{ss['theta_hat_used']}` (of {', '.join(c['label'] for c in ss['candidates'])})",
+             f"- excluded: {ss['excluded_modes']['description']}"]
+    if "rate_hz" in ss:
+        rate = (f"{ss['rate_hz']:.6g} Hz" if ss["rate_hz"] is not None else
+                "none up to 100 kHz")
+        lines.append(f"- smallest rate that holds: {rate} (limited by "
+                     f"{ss.get('rate_limited_by', 'stability')})")
+    dom = ss["dominant_mode"]
+    if dom.get("edges"):
+        lines.append(f"- dominant mode: edges {dom['edges']}, agents {dom['agents']}"
+                     + (f", growth {dom['growth_per_sample']:.6g} per sample"
+                        if dom.get("growth_per_sample") is not None else ""))
+    if "margin_in_std" in ss:
+        lines.append(f"- noise: final margin {_fmt(ss['margin_in_std'], '.4g')} standard "
+                     "deviations of the measured edge error; "
+                     f"{_fmt(ss['exceedance_per_sample'], '.3g')} exceedance per sample; "
+                     "expected first exit after "
+                     f"{_fmt(ss['expected_first_exit_s'], '.3g')} s")
+    tr = ss.get("transient")
+    if tr:
+        lines.append(f"- along the run: min margin {_fmt(tr['min_margin_in_std'], '.4g')} std at "
+                     f"t = {tr['at_t']:.4g} s; leaving likely from "
+                     f"{_fmt(tr['first_likely_t'], '.4g')} s; decided by "
+                     f"{tr.get('decided_by', '-')}")
+    return lines + [""]
 
 
 def write_series(series: TimeSeries, folder: Path, gif: bool = True, figures: bool = True

@@ -580,7 +580,7 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                         + ("" if finite else " (non-finite)")))
     half = int(np.argmin(np.abs(times - 0.5 * times[-1])))
     cert = certificate(h, scn, h.theta_hat(states[-1]), facts["steady_rate"],
-                       facts.get("noise_free"), h.theta_hat(states[half]))
+                       facts.get("noise_free"), h.theta_hat(states[half]) if ok else None)
     checks.append(Check("steady_state", cert.stable, cert.detail()))
     passed = all(c.passed for c in checks)
     failed_for_sure = (not inside or facts["status"] in ("left_funnel", "nonfinite")

@@ -733,6 +733,9 @@ class Certificate:
             if self.rate_bound.limited_by == "noise":
                 text += (f" (with this noise: the final margin >= {NOISE_SIGMAS:g} standard "
                          "deviations of the measured edge error from there)")
+        elif self.rate_bound is not None and self.rate_bound.limited_by == "noise":
+            text += (f"; with this noise no rate up to {HIGHEST_HZ:g} Hz keeps "
+                     f"{NOISE_SIGMAS:g} standard deviations of final margin")
         elif self.rate_bound is not None:
             text += f"; unstable even at {HIGHEST_HZ:g} Hz"
         if not self.stable and self.dominant.get("edges"):

@@ -38,8 +38,9 @@ from .spec import Campaign
 RUNS = "runs.csv"
 PROGRESS = "progress.json"
 COPY = "campaign.toml"
-CHECKS_CONTINUOUS = ("integration", "bounds", "convergence", "boundedness")
-CHECKS_SAMPLED = ("integration", "bounds", "measured_margin", "convergence", "boundedness")
+CHECKS_CONTINUOUS = ("integration", "bounds", "convergence", "boundedness", "steady_state")
+CHECKS_SAMPLED = ("integration", "bounds", "measured_margin", "convergence", "boundedness",
+                  "steady_state")
 OUTCOMES = ("passed", "failed", "undecided", "infeasible")
 TIMING = ("workers", "batch_size", "rows_run", "run_s", "rows_per_s")  # progress.json
 _WHERE = ("t", "edge", "axis")
