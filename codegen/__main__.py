@@ -1,4 +1,4 @@
-"""python -m codegen: one C controller per agent from edgeform scenario files (SPEC section 3).
+"""python -m codegen: one C controller per agent from edgeform scenario files (docs/commands.md).
 
 Writes OUT/<name>/ for each file (OUT/<name>_consensus/ for the baseline): agent_<i>.c/.h, the
 manifest, a Makefile (host and cortex-m4f libraries) and a firmware example. --check prints
@@ -24,10 +24,12 @@ from .scenario import load
 def parser() -> Parser:
     """The command line of python -m codegen."""
     p = Parser(prog="python -m codegen", description=__doc__.split("\n\n")[0],
-               epilog="See README.md and SPEC sections 1-3 and 5.")
+               epilog="The scenario file: docs/scenario-file.md; the commands and exit "
+                      "codes: docs/commands.md (in the edgeform repository).")
     p.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
     p.add_argument("--out", type=folder("--out"), default=None,
-                   help="parent folder; writes OUT/<name>/ (default: the project's generated/)")
+                   help="parent folder; writes OUT/<name>/ (default: generated/ in the working "
+                        "folder)")
     p.add_argument("--alpha-dot", choices=METHODS, default="taylor",
                    help="time-derivative method for the virtual controls (default: taylor)")
     p.add_argument("--real", choices=export.REALS, default="double",

@@ -22,13 +22,12 @@ from .errors import ScenarioError
 from .scenario import Scenario
 from .signals import Terminated
 
-PROJECT = Path(__file__).resolve().parent.parent
-
 
 def project_folder(name: str) -> Path:
-    """The project's own generated/, results/ or build/ when edgeform runs from its checkout
-    (an editable install), else the folder of that name in the working directory."""
-    return PROJECT / name if (PROJECT / "pyproject.toml").is_file() else Path(name)
+    """The default output folder ``name`` (generated/, results/ or build/): always the one in
+    the current working folder, wherever edgeform is installed (the Makefile passes the
+    checkout's folders explicitly)."""
+    return Path(name)
 
 
 class Parser(argparse.ArgumentParser):

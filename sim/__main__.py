@@ -31,6 +31,7 @@ from codegen.errors import ScenarioError
 from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
 
 from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
+from .timeseries import SAVED_POINTS
 
 
 def _noise(text: str) -> list[float]:
@@ -45,19 +46,21 @@ def parser() -> Parser:
     """The command line of python -m sim."""
     p = Parser(prog="python -m sim", description=__doc__.split("\n\n")[0],
                epilog="Exit codes: 0 every check passed; 2 bad input, nothing written; 3 a "
-                      "verification check failed, report written. See README.md and "
-                      "SPEC sections 3-5.")
+                      "verification check failed, report written. The scenario file: "
+                      "docs/scenario-file.md; the commands and outputs: docs/commands.md and "
+                      "docs/outputs.md (in the edgeform repository).")
     p.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
     out = p.add_argument_group("folders")
     out.add_argument("--out", type=folder("--out"), default=None,
-                     help="parent folder; writes OUT/<name>/ (default: the project's results/)")
+                     help="parent folder; writes OUT/<name>/ (default: results/ in the working "
+                          "folder)")
     out.add_argument("--generated", type=folder("--generated"), default=None,
                      help="generated C to use when it is current for the scenario; given "
-                          "explicitly, it must be (default: the project's generated/, else a "
-                          "fresh export)")
+                          "explicitly, it must be (default: generated/ in the working folder, "
+                          "else a fresh export)")
     out.add_argument("--build", type=folder("--build"), default=None,
                      help="cache of exported C and compiled closed-loop libraries, keyed by "
-                          "content (default: the project's build/)")
+                          "content (default: build/ in the working folder)")
     dep = p.add_argument_group("deployment (sampled runs; flags override the file's "
                                "[deployment] table)")
     dep.add_argument("--rate", type=number("--rate"), metavar="HZ",
@@ -85,6 +88,11 @@ def parser() -> Parser:
     ver.add_argument("--no-figures", action="store_true",
                      help="write the report and timeseries.npz only (python -m sim.plot "
                           "draws the figures later)")
+    ver.add_argument("--gif", action="store_true",
+                     help="also draw formation.gif (slower than every other figure together)")
+    ver.add_argument("--full-timeseries", action="store_true",
+                     help="keep every integrator output point in timeseries.npz (default: "
+                          f"{SAVED_POINTS} evenly spaced points plus every extreme)")
     ver.add_argument("--skip-infeasible", action="store_true",
                      help="in a batch, list files whose initial state is infeasible as "
                           "refused and run the others (default: any bad file stops the batch "
@@ -147,7 +155,8 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
                 refusal = ScenarioError(scn.path, "initial.positions", why)
                 if not args.skip_infeasible:
                     raise refusal
-                print_errors([refusal])
+                # refused on purpose: not an error (the batch exits 0 if the rest pass)
+                print(f"refused: {refusal}", file=sys.stderr)
                 args.refused.append(scn.name)
                 continue
             scenarios.append(scn)
@@ -181,7 +190,9 @@ def _compare(scn: Scenario, args: argparse.Namespace, settings: Settings, harnes
     print(" writing the reports and the comparison ...", flush=True)
     for result in c.results.values():
         if result is not None:
-            print(f"  {report.write(result, args.out, figures=not args.no_figures)}")
+            written = report.write(result, args.out, figures=not args.no_figures,
+                                   gif=args.gif, full_timeseries=args.full_timeseries)
+            print(f"  {written}")
     folder = compare.write(c, args.out, figures=not args.no_figures)
     for row in (c.row(k) for k in compare.CONTROLLERS):
         if not row["simulated"]:
@@ -216,15 +227,30 @@ def _simulate(scn: Scenario, args: argparse.Namespace, settings: Settings, harne
     s = result.summary
     print(f" {s['wall_time_s'] * 1e3:.1f} ms, {s['rhs_evals']} rhs; writing the report"
           f"{'' if args.no_figures else ' and figures'} ...", end="", flush=True)
-    folder = report.write(result, args.out, figures=not args.no_figures)
+    folder = report.write(result, args.out, figures=not args.no_figures, gif=args.gif,
+                              full_timeseries=args.full_timeseries)
     print(f" {folder}  {'PASSED' if result.passed else 'FAILED'} ({s['outcome']})")
     for c in result.checks:
         print(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.detail}")
+    if scn.deployment is not None and scn.deployment.u_max is not None:
+        print(f"  saturated fraction {s['saturated_fraction']:.3g} (share of control samples "
+              f"where |u| <= {scn.deployment.u_max:g} clipped an axis)")
     args.rows.append([scn.name, "yes" if s["feasible"] else "no (forced)",
                       "yes" if result.passed else "NO", f"{s['min_margin']:.4g}",
                       f"{s['min_normalized_margin']:.3g}", f"{s['final_max_abs_error']:.3g}",
                       f"{s['max_abs_u']:.4g}", f"{s['wall_time_s'] * 1e3:.1f}"])
     return 0 if result.passed else 3
+
+
+def failure_text(where: dict | None) -> str:
+    """A failed check as a phrase: "bounds failed at t = 4.987 s, edge 1 axis 2" ("" if none)."""
+    if not where:
+        return ""
+    text = f"{where.get('name', 'a check')} failed"
+    if isinstance(where.get("t"), float | int):
+        text += f" at t = {where['t']:.4g} s"
+    place = " ".join(f"{k} {where[k]}" for k in ("agent", "edge", "axis") if k in where)
+    return text + (f", {place}" if place else "")
 
 
 def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harness) -> int:
@@ -233,14 +259,13 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     from .rate import find_rate, rate_figure
 
     assert scn.deployment is not None
+    u_max = scn.deployment.u_max
     print(f"  searching the smallest safe rate in 10 Hz..100 kHz ({scn.deployment.real}, "
-          f"noise {list(scn.deployment.noise)}, delay {scn.deployment.delay}, u_max "
-          f"{scn.deployment.u_max}):")
+          f"noise {list(scn.deployment.noise)}, delay {scn.deployment.delay}, "
+          f"{'no saturation' if u_max is None else f'u_max {u_max:g}'}):")
 
     def progress(t) -> None:
-        where = t.failed_check or {}
-        detail = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
-                           for k, v in where.items())
+        detail = failure_text(t.failed_check)
         print(f"    {t.rate_hz:>10.5g} Hz  {'passed' if t.passed else 'FAILED':7}  min "
               f"normalized margin {t.min_normalized_margin:8.4f}  max |u| {t.max_abs_u:9.4g}"
               f"  {detail}  ({t.wall_time_s * 1e3:.0f} ms)", flush=True)

@@ -3,8 +3,8 @@
 Every function validates like the command line: a bad value raises
 :class:`~codegen.errors.ScenarioError` (a ``ValueError`` naming the file or ``<api>``, the key
 and what is allowed), an infeasible start raises :class:`~sim.simulate.InfeasibleStart` unless
-``force=True``. Outputs go where the command lines put them by default (the project's
-``generated/``, ``results/``, ``build/`` when run from its checkout).
+``force=True``. Outputs go where the command lines put them by default (``generated/``,
+``results/`` and ``build/`` in the current working folder).
 
 Example (see ``examples/quickstart.py``)::
 
@@ -92,8 +92,8 @@ def check(scn: Scenario | str | Path) -> DesignReport:
 
 def generate(scn: Scenario, out: Path | None = None, *, real: str = "double",
              alpha_dot: str = "taylor", prefix: str = "", controller: str = "edge") -> Written:
-    """Write the scenario's C into ``out/<name>/`` (default: the project's generated/), as
-    ``python -m codegen`` does; returns the folder and the files written."""
+    """Write the scenario's C into ``out/<name>/`` (default: generated/ in the working
+    folder), as ``python -m codegen`` does; returns the folder and the files written."""
     options = ExportOptions(alpha_dot, real, prefix, controller)
     return export.write(export.generate(_scenario(scn, "generate"), options),
                         out or project_folder("generated"))
@@ -186,13 +186,16 @@ def compare(scn: Scenario, *, settings: Settings | None = None) -> Comparison:
                                 for c in ("edge", "consensus")})
 
 
-def save(result: Result, out: Path | None = None, figures: bool = True) -> Path:
-    """Write the run's report, time series and figures into ``out/<name>/`` (default: the
-    project's results/); returns the folder."""
+def save(result: Result, out: Path | None = None, figures: bool = True, gif: bool = False,
+         full_timeseries: bool = False) -> Path:
+    """Write the run's report, time series and figures into ``out/<name>/`` (default: results/
+    in the working folder), as ``python -m sim`` does: the formation GIF only with ``gif``,
+    every point of the time series only with ``full_timeseries``; returns the folder."""
     from . import report
 
     if not isinstance(result, Result):
         raise TypeError(f"save() takes the Result of api.simulate(), got "
                         f"{type(result).__name__}")
-    return report.write(result, out or project_folder("results"), figures=figures)
+    return report.write(result, out or project_folder("results"), figures=figures, gif=gif,
+                        full_timeseries=full_timeseries)
 

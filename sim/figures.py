@@ -24,6 +24,8 @@ MAX_AGENT_LINES = 20
 MAX_LEGEND = 10
 GIF_FRAMES = 60
 AXES = "xyz"
+MARGIN_STYLES = ("-", (0, (5, 2)), (0, (2, 2)), (0, (6, 2, 1, 2)), (0, (1, 1)))
+MARGIN_WIDTHS = (3.0, 2.2, 1.6, 1.2, 0.9)
 BOUND_LIMIT_FACTOR = 3.0  # y range: the bounds where finite, else this times the largest error
 
 
@@ -164,8 +166,17 @@ def edge_errors_figure(series: TimeSeries) -> Figure:
     return fig
 
 
+def component_label(label: str, c: int, cols: int, per_axis: bool = True) -> str:
+    """A panel's y label: ``u_x`` for an axis of u (``u_3`` beyond 3-D), ``theta_hat[2]``
+    for an entry of theta_hat (whose entries need not be axes)."""
+    if not per_axis:
+        return f"{label}[{c + 1}]"
+    return f"{label}_{_axis_name(c, cols)}" if cols <= 3 else f"{label}_{c + 1}"
+
+
 def _per_agent(series: TimeSeries, values: np.ndarray, label: str, title: str,
-               stairs: bool = False, reference: np.ndarray | None = None) -> Figure:
+               stairs: bool = False, reference: np.ndarray | None = None,
+               per_axis: bool = True) -> Figure:
     """One panel per component, one line per agent; ``reference`` (N, components): dashed
     true values; the legend sits outside the panels so that it hides no curve."""
     scn = series.scenario
@@ -184,7 +195,7 @@ def _per_agent(series: TimeSeries, values: np.ndarray, label: str, title: str,
             if reference is not None:
                 ax.axhline(reference[i, c], color=colours[i], ls="--", lw=0.9,
                            label=("true theta" if i == 0 else None))
-        ax.set_ylabel(f"{label}{_axis_name(c, cols)}" if cols <= 3 else f"{label}{c + 1}")
+        ax.set_ylabel(component_label(label, c, cols, per_axis))
         magnitude = np.abs(values[:, :, c])
         peak = float(np.nanmax(magnitude)) if magnitude.size else 0.0
         later = magnitude[t > 0.1 * t[-1]]
@@ -215,7 +226,8 @@ def theta_hat_figure(series: TimeSeries) -> Figure:
     """theta_hat of every agent, the true theta dashed in the same colour."""
     true = np.asarray(series.scenario.theta, dtype=float)
     return _per_agent(series, series.theta_hat, "theta_hat",
-                      "parameter estimates (dashed: true theta)", reference=true)
+                      "parameter estimates (dashed: true theta)", reference=true,
+                      per_axis=False)
 
 
 def agent_margins(series: TimeSeries) -> np.ndarray:
@@ -240,7 +252,11 @@ def margin_figure(series: TimeSeries) -> Figure:
     for i in range(min(scn.agents, MAX_AGENT_LINES)):
         if np.all(np.isnan(margins[:, i])):
             continue
-        ax.plot(series.t[idx], margins[idx, i], lw=1.1, color=colours[i],
+        # symmetric agents have equal margins: a line style and width per agent keep every
+        # curve visible where they coincide (wide solid under narrow dashed)
+        ax.plot(series.t[idx], margins[idx, i], color=colours[i],
+                lw=MARGIN_WIDTHS[i % len(MARGIN_WIDTHS)],
+                ls=MARGIN_STYLES[i % len(MARGIN_STYLES)],
                 label=f"agent {i + 1}" if scn.agents <= MAX_LEGEND else None)
     ax.axhline(0.0, color="k", lw=1.2, label="bound")
     ax.axhline(0.5, color="0.5", lw=0.8, ls=":", label="middle of the funnel")
@@ -260,42 +276,51 @@ def margin_figure(series: TimeSeries) -> Figure:
 
 def animation_figure(series: TimeSeries) -> tuple[Figure, Callable[[int], list], np.ndarray]:
     """The formation GIF's figure, its frame-drawing function and frame indices: agents
-    (numbered, in the trajectory plot's colours), sensing edges, time in the title."""
+    (numbered, in the trajectory plot's colours), sensing edges, time in the title; a 3-D
+    scenario in its three coordinate planes, as its trajectory figure."""
     scn = series.scenario
     pos = series.positions
     frames = np.unique(np.searchsorted(series.t, np.linspace(0, series.t[-1], GIF_FRAMES)))
     frames = np.clip(frames, 0, len(series.t) - 1)
-    fig, ax = plt.subplots(figsize=(4.8, 4.8))
-    xy = pos[..., :2] if scn.dim >= 2 else np.stack([pos[..., 0], np.zeros_like(pos[..., 0])],
-                                                    -1)
-    finite = xy.reshape(-1, 2)[np.all(np.isfinite(xy.reshape(-1, 2)), axis=1)]
-    lo, hi = (finite.min(0), finite.max(0)) if finite.size else (np.zeros(2), np.ones(2))
-    pad = 0.12 * max(float((hi - lo).max()), 1e-3)
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y" if scn.dim >= 2 else "")
-    ax.grid(alpha=0.3)
+    planes = [(0, 1), (0, 2), (1, 2)] if scn.dim == 3 else [(0, 1)]
+    fig, axes = plt.subplots(1, len(planes), figsize=(4.8 * len(planes), 4.8), squeeze=False)
     colours = agent_colours(scn.agents)
-    edge_lines = [ax.plot([], [], "k-", lw=0.8)[0] for _ in scn.edges]
-    dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], c=colours, s=36, zorder=3)
-    labels = [ax.annotate(str(i + 1), xy[0, i], xytext=(4, 4), textcoords="offset points",
-                          fontsize=8, color=colours[i]) for i in range(scn.agents)
-              ] if scn.agents <= 30 else []
-    title = ax.set_title("")
+    panels = []
+    for ax, (h, v) in zip(axes[0], planes, strict=True):
+        xy = (np.stack([pos[..., h], pos[..., v]], -1) if scn.dim >= 2 else
+              np.stack([pos[..., 0], np.zeros_like(pos[..., 0])], -1))
+        finite = xy.reshape(-1, 2)[np.all(np.isfinite(xy.reshape(-1, 2)), axis=1)]
+        lo, hi = (finite.min(0), finite.max(0)) if finite.size else (np.zeros(2), np.ones(2))
+        pad = 0.12 * max(float((hi - lo).max()), 1e-3)
+        ax.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal")
+        ax.set_xlabel(AXES[h])
+        ax.set_ylabel(AXES[v] if scn.dim >= 2 else "")
+        ax.grid(alpha=0.3)
+        edge_lines = [ax.plot([], [], "k-", lw=0.8)[0] for _ in scn.edges]
+        dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], c=colours, s=36, zorder=3)
+        labels = [ax.annotate(str(i + 1), xy[0, i], xytext=(4, 4), textcoords="offset points",
+                              fontsize=8, color=colours[i]) for i in range(scn.agents)
+                  ] if scn.agents <= 30 else []
+        panels.append((xy, edge_lines, dots, labels))
+    title = fig.suptitle("", fontsize=10)
 
     def draw(f: int) -> list:
-        p = xy[f]
-        for line, (a, b) in zip(edge_lines, scn.edges, strict=True):
-            line.set_data([p[a - 1, 0], p[b - 1, 0]], [p[a - 1, 1], p[b - 1, 1]])
-        dots.set_offsets(p)
-        for i, text in enumerate(labels):
-            text.xy = p[i]
+        artists: list = [title]
+        for xy, edge_lines, dots, labels in panels:
+            p = xy[f]
+            for line, (a, b) in zip(edge_lines, scn.edges, strict=True):
+                line.set_data([p[a - 1, 0], p[b - 1, 0]], [p[a - 1, 1], p[b - 1, 1]])
+            dots.set_offsets(p)
+            for i, text in enumerate(labels):
+                text.xy = p[i]
+            artists += [*edge_lines, dots, *labels]
         title.set_text(f"{scn.name}  t = {series.t[f]:.2f} s")
-        return [*edge_lines, dots, *labels, title]
+        return artists
 
     draw(int(frames[0]))
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     return fig, draw, frames
 
 
@@ -316,8 +341,9 @@ FIGURES: dict[str, Callable[[TimeSeries], Figure]] = {
 }
 
 
-def make_figures(series: TimeSeries, folder: Path, gif: bool = True) -> list[Path]:
-    """Every figure of one run, written into folder; returns their paths."""
+def make_figures(series: TimeSeries, folder: Path, gif: bool = False) -> list[Path]:
+    """Every figure of one run (the formation GIF only with ``gif``: it takes longer than
+    the rest together), written into folder; returns their paths."""
     folder = Path(folder)
     out = []
     for name, build in FIGURES.items():

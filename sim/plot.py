@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     """Redraw the figures of every given results folder; returns the exit code."""
     p = Parser(prog="python -m sim.plot", description=__doc__.split("\n\n")[0])
     p.add_argument("folders", nargs="+", type=Path, metavar="results/<name>")
-    p.add_argument("--no-gif", action="store_true", help="skip the formation GIF (slowest)")
+    p.add_argument("--gif", action="store_true",
+                   help="also draw the formation GIF (slower than every other figure together)")
     args = p.parse_args(argv)
     from .timeseries import TimeSeries
 
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
 
     for folder, series in loaded:
         with tempfile.TemporaryDirectory(prefix=f".plot-{os.getpid()}-", dir=folder) as tmp:
-            written = make_figures(series, Path(tmp), gif=not args.no_gif)
+            written = make_figures(series, Path(tmp), gif=args.gif)
             names = [q.name for q in written]
             (Path(tmp) / "report.md").write_text(markdown(series, names), encoding="utf-8")
             for path in [*written, Path(tmp) / "report.md"]:

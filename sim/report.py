@@ -1,4 +1,4 @@
-"""results/<name>/: report.json (SPEC section 4), report.md, timeseries.npz and the figures,
+"""results/<name>/: report.json (docs/outputs.md), report.md, timeseries.npz and the figures,
 written into a temporary folder and swapped into place (:mod:`codegen.atomic`)."""
 
 from __future__ import annotations
@@ -65,22 +65,25 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_series(series: TimeSeries, folder: Path, gif: bool = True, figures: bool = True
-                 ) -> list[str]:
-    """Figures, report.json, report.md and timeseries.npz of one run into folder."""
+def write_series(series: TimeSeries, folder: Path, gif: bool = False, figures: bool = True,
+                 full_timeseries: bool = False) -> list[str]:
+    """Figures (the GIF only with ``gif``), report.json, report.md and timeseries.npz (every
+    point only with ``full_timeseries``) of one run into folder."""
     figures = [p.name for p in make_figures(series, folder, gif=gif)] if figures else []
     summary = dict(series.summary, figures=figures)
     (folder / "report.json").write_text(json.dumps(json_safe(summary), indent=2,
                                                    allow_nan=False) + "\n", encoding="utf-8")
     (folder / "report.md").write_text(markdown(series, figures), encoding="utf-8")
-    series.save(folder / "timeseries.npz")
+    series.save(folder / "timeseries.npz", full=full_timeseries)
     return figures
 
 
-def write(result: Result, out: Path, figures: bool = True) -> Path:
+def write(result: Result, out: Path, figures: bool = True, gif: bool = False,
+          full_timeseries: bool = False) -> Path:
     """Write results/<name>/ (results/<name>_consensus/ for the baseline) into a temporary
     folder, then swap it into place."""
     name = result.harness.options.folder(result.scenario)
     with replace_directory(Path(out), name, RESULTS) as tmp:
-        write_series(result.series(), tmp, figures=figures)
+        write_series(result.series(), tmp, gif=gif, figures=figures,
+                     full_timeseries=full_timeseries)
     return Path(out) / name

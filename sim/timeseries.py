@@ -20,6 +20,10 @@ from codegen.errors import ScenarioError
 from codegen.scenario import Scenario, parse
 
 ARRAYS = ("t", "x", "theta_hat", "u", "errors", "lower", "upper", "agent_margin", "normalized")
+# timeseries.npz keeps at most this many evenly spaced points of time (plus the extremes
+# below), in single precision: a 1,000-pixel-wide figure shows fewer, and a run's numbers come
+# from the full series and are in report.json. full=True keeps every point in double.
+SAVED_POINTS = 2000
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,11 +52,36 @@ class TimeSeries:
     def positions(self) -> np.ndarray:
         return self.x[:, :, 0, :]
 
-    def save(self, path: Path) -> None:
-        """Write the npz (compressed)."""
+    def kept(self) -> np.ndarray:
+        """The time indices :meth:`save` keeps by default: :data:`SAVED_POINTS` evenly spaced
+        in time, the first and last, and where each edge and axis came closest to a bound (its
+        min normalized margin and min distance), each agent's smallest C margin and each agent
+        and axis's largest |u|, so that the saved series shows every extreme the report names."""
+        n = len(self.t)
+        if n <= SAVED_POINTS:
+            return np.arange(n)
+        even = np.searchsorted(self.t, np.linspace(self.t[0], self.t[-1], SAVED_POINTS))
+        with np.errstate(invalid="ignore"):
+            gap = np.minimum(self.errors - self.lower[..., None], self.upper[..., None]
+                             - self.errors)
+        extremes = [np.nanargmin(np.where(np.isnan(a), -np.inf, a), axis=0).ravel()
+                    for a in (self.normalized, gap, self.agent_margin)
+                    if a.size and not np.all(np.isnan(a))]
+        if self.u.size:
+            extremes.append(np.nanargmax(np.abs(np.nan_to_num(self.u, nan=np.inf)),
+                                         axis=0).ravel())
+        return np.unique(np.concatenate([even, [0, n - 1], *extremes]).clip(0, n - 1))
+
+    def save(self, path: Path, full: bool = False) -> None:
+        """Write the npz (compressed): every point in double with ``full``, else
+        :meth:`kept`'s in single precision (time stays double)."""
+        keep = slice(None) if full else self.kept()
+        arrays = {k: getattr(self, k)[keep] for k in ARRAYS}
+        if not full:
+            arrays = {k: v if k == "t" else v.astype(np.float32) for k, v in arrays.items()}
         buffer = io.BytesIO()
         np.savez_compressed(
-            buffer, **{k: getattr(self, k) for k in ARRAYS},
+            buffer, **arrays,
             scenario=np.array(self.scenario.to_toml()),
             summary=np.array(json.dumps(json_safe(self.summary))))
         Path(path).write_bytes(buffer.getvalue())

@@ -214,6 +214,9 @@ def test_cli_batch_prints_a_summary_table(tmp_path: Path) -> None:
     proc = subprocess.run([*argv, "--skip-infeasible"], capture_output=True, text=True,
                           cwd=tmp_path, check=False)
     assert proc.returncode == 0, proc.stderr
+    # refused on purpose and exit 0: said as "refused:", not as an error (issue 20)
+    assert "error:" not in proc.stderr and proc.stderr.startswith("refused: ")
+    assert "paper_tree_asymmetric" in proc.stderr
     table = proc.stdout[proc.stdout.index("scenario "):]
     for col in ("feasible", "passed", "min margin", "min normalized", "final error", "max |u|",
                 "wall [ms]"):

@@ -42,7 +42,8 @@ def parser() -> Parser:
     p = Parser(prog="python -m sim.campaign", description=__doc__.split("\n\n")[0],
                epilog="Exit codes: 0 every run passed; 3 some run failed, was undecided or "
                       "infeasible; 2 bad input, nothing run; 130 interrupted (--resume "
-                      "continues). See SPEC section 8 and README.md.")
+                      "continues). The campaign file: "
+                      "docs/campaigns.md (in the edgeform repository).")
     p.add_argument("file", type=Path, metavar="CAMPAIGN.toml")
     p.add_argument("--runs", type=integer("--runs", 1), metavar="N",
                    help="number of runs (default: the file's runs); run k keeps its draws")
@@ -64,13 +65,14 @@ def parser() -> Parser:
                    help="integrator step attempts before a run is given up as undecided "
                         f"(default {Settings.max_steps}, as python -m sim)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="parent folder; writes OUT/<name>/ (default: the project's results/)")
+                   help="parent folder; writes OUT/<name>/ (default: results/ in the working "
+                        "folder)")
     p.add_argument("--generated", type=Path, default=None, metavar="DIR",
-                   help="generated C to use when it is current (default: the project's "
-                        "generated/, else a fresh export)")
+                   help="generated C to use when it is current (default: generated/ in "
+                        "the working folder, else a fresh export)")
     p.add_argument("--build", type=Path, default=None, metavar="DIR",
-                   help="cache of exported C and compiled libraries (default: the project's "
-                        "build/)")
+                   help="cache of exported C and compiled libraries (default: build/ in the "
+                        "working folder)")
     return p
 
 

@@ -1,6 +1,6 @@
 """python -m sim.firmware FILE.toml... [--out DIR] [--build DIR] [--agents I,J] [--real R]:
 every agent cross-compiled for an Arm Cortex-M4F, run on QEMU's mps2-an386, checked against
-the host, sized (SPEC section 7); writes DIR/<name>/firmware.json and firmware.md.
+the host, sized (docs/firmware.md); writes DIR/<name>/firmware.json and firmware.md.
 
 Exit codes: 0 every check passed; 2 bad input, or the toolchain is missing and cannot be
 installed here (the message gives the command); 3 a check failed (files written).
@@ -30,16 +30,17 @@ from . import toolchain
 def main(argv: list[str] | None = None) -> int:
     """Check every given scenario on the emulated board; returns the exit code."""
     parser = Parser(prog="python -m sim.firmware", description=__doc__.split("\n\n")[0],
-                    epilog="See README.md and SPEC section 7.")
+                    epilog="See docs/firmware.md and docs/c-interface.md (in the "
+                           "edgeform repository).")
     parser.add_argument("files", nargs="+", type=Path, metavar="FILE.toml")
     parser.add_argument("--out", type=folder("--out"), default=None,
                         help="parent folder; writes OUT/<name>/firmware.{json,md} "
-                             "(default: the project's results/)")
+                             "(default: results/ in the working folder)")
     parser.add_argument("--build", type=folder("--build"), default=None,
-                        help="folder for the builds (default: the project's build/)")
+                        help="folder for the builds (default: build/ in the working folder)")
     parser.add_argument("--generated", type=folder("--generated"), default=None,
-                        help="generated C the closed-loop run may reuse (default: the "
-                             "project's generated/)")
+                        help="generated C the closed-loop run may reuse (default: "
+                             "generated/ in the working folder)")
     parser.add_argument("--agents", type=str, default=None,
                         help="comma-separated agent ids (default: every agent)")
     parser.add_argument("--real", choices=("double", "float"), action="append",
