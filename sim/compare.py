@@ -90,12 +90,23 @@ def _cell(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
+def mode_text(scn: Scenario) -> str:
+    """How the runs ran: "continuous time", or the sampled settings in full."""
+    dep = scn.deployment
+    if dep is None:
+        return "continuous time"
+    return (f"sampled at {dep.rate:g} Hz in {dep.real}, measurement noise std "
+            f"{list(dep.noise)} (per order), neighbours {dep.delay} sample(s) late, "
+            + ("no saturation" if dep.u_max is None else f"|u| <= {dep.u_max:g}")
+            + f", noise seed {dep.seed}")
+
+
 def markdown(c: Comparison) -> str:
     """comparison.md: the side-by-side table and every edge funnel left."""
     scn = c.scenario
     lines = [f"# {scn.name}: edge controller vs consensus-error baseline", "",
              f"{scn.graph.kind}, N = {scn.agents}, n = {scn.order}, d = {scn.dim}; "
-             f"{'continuous time' if scn.deployment is None else 'sampled'}.", "",
+             f"{mode_text(scn)}.", "",
              "| controller | edge funnels | consensus funnels | min margin | min normalized "
              "| max abs u | final error |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for row in (c.row(k) for k in CONTROLLERS):

@@ -24,7 +24,9 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
     dep = s.get("deployment")
     mode = ("continuous time" if dep is None else
             f"sampled at {dep['rate']:g} Hz, {dep['real']}, noise {dep['noise']}, delay "
-            f"{dep['delay']}, u_max {dep['u_max']}, seed {dep['seed']}")
+            f"{dep['delay']}, "
+            + ("no saturation" if dep["u_max"] is None else f"u_max {dep['u_max']:g}")
+            + f", seed {dep['seed']}")
     lines = [
         f"# {scn.name}",
         "",

@@ -105,8 +105,8 @@ def document(result: ScenarioFirmware, tools: Tools) -> dict:
 def table(result: ScenarioFirmware) -> str:
     """The per-agent table the command prints and firmware.md holds."""
     head = ["agent", "real", "nbrs", "flash B", "(agent)", "RAM B", "stack B static",
-            "stack B measured", "instr/call min", "mean", "max", "us/call >=", "max diff u",
-            "of bound", "__aeabi_d*", "passed"]
+            "stack B measured", "instr/call min", "mean", "max", "us/call >=",
+            "max diff to host (u)", "of bound", "__aeabi_d*", "passed"]
     rows = []
     for a in result.agents:
         agent_bytes = sum(v for k, v in a.footprint.by_part.get("agent", {}).items()
