@@ -38,6 +38,34 @@ SECTIONS = {
 REALS = ("double", "float")
 DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
 
+# Every table the loader reads and its keys: True required, False optional, NU required when
+# the regressor has parameters (nu > 0; optional and unused otherwise). [model] also takes
+# the regressor's own parameters (REGRESSORS[name].parameters). The loader checks each table
+# against this, and docs/scenario-file.md documents every key (tests/test_docs.py walks it).
+NU = "when nu > 0"
+SCHEMA: dict[str, dict[str, bool | str]] = {
+    "": SECTIONS,
+    "system": {"agents": True, "order": True, "dim": True},
+    "graph": {"directed": True, "edges": True},
+    "formation": {"positions": False, "offsets": False},  # exactly one of them
+    "performance": {k: True for k in PERFORMANCE_KEYS} | {"edges": False},
+    "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS},
+    "control": {"gains": True, "adaptation": NU},
+    "model": {"regressor": True, "theta": NU},
+    "initial": {"positions": True, "velocities": False, "theta_hat": False},
+    "simulation": {"duration": True},
+    "deployment": {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]},
+}
+
+
+def allowed_keys(table: str, nu: int = 0, regressor: str | None = None) -> dict[str, bool]:
+    """SCHEMA[table] with NU resolved for a regressor of ``nu`` parameters (and, for
+    [model], that regressor's parameters added as optional keys)."""
+    keys = {k: (nu > 0 if v == NU else bool(v)) for k, v in SCHEMA[table].items()}
+    if table == "model" and regressor is not None:
+        keys |= {k: False for k in REGRESSORS[regressor].parameters}
+    return keys
+
 # Sizes edgeform can build: each limit says why (the loader refuses larger inputs).
 MAX_NAME = 64  # output folders, temporary folders and library names stay under 255 bytes
 MAX_AGENTS = 1000  # one C function per agent is generated and compiled; dense N x m matrices
@@ -449,7 +477,7 @@ def load(path: str | Path) -> Scenario:
 def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario:
     """Validate an already parsed TOML document (see :func:`load`)."""
     r = r or _Reader(file)
-    r.table(data, "", SECTIONS)
+    r.table(data, "", allowed_keys(""))
 
     name = data["name"]
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
@@ -462,7 +490,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         raise r.fail("description", f"must be a string, got {description!r}")
 
     system = r.section(data, "system")
-    r.table(system, "system.", {"agents": True, "order": True, "dim": True})
+    r.table(system, "system.", allowed_keys("system"))
     N = r.integer(system["agents"], "system.agents", 2, MAX_AGENTS,
                   " (edgeform compiles one C function per agent)")
     n = r.integer(system["order"], "system.order", 2, MAX_ORDER,
@@ -471,7 +499,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     d = r.integer(system["dim"], "system.dim", 1)
 
     graph_t = r.section(data, "graph")
-    r.table(graph_t, "graph.", {"directed": True, "edges": True})
+    r.table(graph_t, "graph.", allowed_keys("graph"))
     directed = graph_t["directed"]
     if not isinstance(directed, bool):
         raise r.fail("graph.directed", f"must be true or false, got {directed!r}")
@@ -486,7 +514,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
                                     "for the dense graph analysis (m * max(N, m) * d <= 4e8)")
 
     formation = r.section(data, "formation")
-    r.table(formation, "formation.", {"positions": False, "offsets": False})
+    r.table(formation, "formation.", allowed_keys("formation"))
     if ("positions" in formation) == ("offsets" in formation):
         raise r.fail("formation", "give exactly one of positions (N rows of d) or offsets "
                                   "(m rows of d)")
@@ -516,15 +544,14 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
                                         f"{', '.join(REGRESSORS)}")
     reg = REGRESSORS[reg_name]
     nu = reg.nu(d)
-    r.table(model, "model.", {"regressor": True, "theta": nu > 0,
-                              **{k: False for k in reg.parameters}})
+    r.table(model, "model.", allowed_keys("model", nu, reg_name))
     reg_params = tuple((k, r.positive(model.get(k, v), f"model.{k}"))
                        for k, v in reg.parameters.items())
     theta = _per_agent(r, model.get("theta", []), "model.theta", N, nu)
 
     control = r.section(data, "control")
     # Gamma is optional (and ignored) when the regressor has no parameters
-    r.table(control, "control.", {"gains": True, "adaptation": nu > 0})
+    r.table(control, "control.", allowed_keys("control", nu))
     gains_raw = control["gains"]
     if not isinstance(gains_raw, list) or len(gains_raw) != n:
         got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
@@ -544,7 +571,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
             adaptation = (r.positive(adaptation_raw, "control.adaptation"),) * nu
 
     initial = r.section(data, "initial")
-    r.table(initial, "initial.", {"positions": True, "velocities": False, "theta_hat": False})
+    r.table(initial, "initial.", allowed_keys("initial"))
     x0 = r.matrix(initial["positions"], "initial.positions", N, d, f"{N} agents")
     with np.errstate(over="ignore", invalid="ignore"):
         e0 = np.asarray([np.asarray(x0[i - 1]) - np.asarray(x0[j - 1]) - np.asarray(o)
@@ -559,14 +586,14 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     theta_hat0 = _per_agent(r, initial.get("theta_hat", [0.0] * nu), "initial.theta_hat", N, nu)
 
     simulation = r.section(data, "simulation")
-    r.table(simulation, "simulation.", {"duration": True})
+    r.table(simulation, "simulation.", allowed_keys("simulation"))
     duration = r.positive(simulation["duration"], "simulation.duration", MAX_DURATION,
                           " s of simulated time")
 
     deployment = None
     if "deployment" in data:
         table = r.section(data, "deployment")
-        r.table(table, "deployment.", {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]})
+        r.table(table, "deployment.", allowed_keys("deployment"))
         deployment = deployment_from(r, {k: (v, f"deployment.{k}") for k, v in table.items()},
                                      n, duration)
 
@@ -716,8 +743,7 @@ def _performance(r: _Reader, table: dict, m: int
                  ) -> tuple[tuple[EdgePerformance, ...], tuple[tuple[str, ...], ...]]:
     """Per-edge bounds: the defaults, then [[performance.edges]] overrides; each value is
     checked under the key it was written at (returned too, per edge)."""
-    allowed = {k: True for k in PERFORMANCE_KEYS} | {"edges": False}
-    r.table(table, "performance.", allowed)
+    r.table(table, "performance.", allowed_keys("performance"))
     defaults = {k: (table[k], f"performance.{k}") for k in PERFORMANCE_KEYS}
     _edge_performance(r, defaults)  # the defaults must be valid even if every edge overrides
     per_edge = [dict(defaults) for _ in range(m)]
@@ -729,7 +755,7 @@ def _performance(r: _Reader, table: dict, m: int
         key = f"performance.edges[{idx}]"
         if not isinstance(o, dict):
             raise r.fail(key, "must be a table with edge = k and keys to override")
-        r.table(o, key + ".", {"edge": True} | {k: False for k in PERFORMANCE_KEYS})
+        r.table(o, key + ".", allowed_keys("performance.edges"))
         k = o["edge"]
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= m:
             raise r.fail(key + ".edge", f"must name an existing edge 1..{m}, got {k!r}")
