@@ -267,7 +267,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     def progress(t) -> None:
         detail = failure_text(t.failed_check)
         print(f"    {t.rate_hz:>10.5g} Hz  {'passed' if t.passed else 'FAILED':7}  min "
-              f"normalized margin {t.min_normalized_margin:8.4f}  max |u| {t.max_abs_u:9.4g}"
+              f"normalized margin {t.min_normalized_margin:9.4g}  max |u| {t.max_abs_u:9.4g}"
               f"  {detail}  ({t.wall_time_s * 1e3:.0f} ms)", flush=True)
 
     search = find_rate(scn, scn.deployment, settings, harness, progress)

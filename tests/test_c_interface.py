@@ -1,6 +1,6 @@
 """The C interface as a firmware developer meets it (issue 9 item 5, issue 12 item 8):
-the README's calling code compiles for every kind of agent, every size has one truth, two
-scenarios with different symbol prefixes link into one binary, and --real float writes C
+the calling code of docs/c-interface.md compiles for every kind of agent, every size has one
+truth, two scenarios with different symbol prefixes link into one binary, and --real float writes C
 that compiles with -Werror over the whole range the loader accepts, or refuses (exit 2)."""
 
 from __future__ import annotations
@@ -33,15 +33,15 @@ def compile_c(sources: list[Path], out: Path, *flags: str, link: bool = False) -
 
 
 def readme_snippet() -> str:
-    """The README's C calling example (the block that includes agent_3.h)."""
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    """The C calling example of docs/c-interface.md (the block that includes agent_3.h)."""
+    text = (ROOT / "docs" / "c-interface.md").read_text(encoding="utf-8")
     blocks = re.findall(r"```c\n(.*?)```", text, re.S)
     found = [b for b in blocks if '#include "agent_3.h"' in b]
-    assert len(found) == 1, "the README has one C calling example"
+    assert len(found) == 1, "docs/c-interface.md has one C calling example"
     return found[0]
 
 
-# ---------------------------------------------------------------------- the README snippet
+# ---------------------------------------------------------------------- the docs' snippet
 @pytest.mark.parametrize(("preset", "agent", "what"), [
     ("paper_tree_global", 5, "a tree's root: x_nbr of size 0"),
     ("line4_order4", 1, "a root with nu = 0: x_nbr and theta_hat of size 0"),
@@ -51,7 +51,7 @@ def readme_snippet() -> str:
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_readme_snippet_compiles(tmp_path: Path, preset: str, agent: int, what: str,
                                  real: str) -> None:
-    """The README's snippet, with agent_3 renamed to the agent, compiles with the project's
+    """The docs' snippet, with agent_3 renamed to the agent, compiles with the project's
     own strict flags (ISO C has no zero-size arrays: the _BUF_ macros are never 0)."""
     gen = export.generate(load(SCENARIOS / f"{preset}.toml"), export.ExportOptions(real=real))
     folder = export.write(gen, tmp_path).directory

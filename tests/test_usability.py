@@ -194,22 +194,22 @@ def test_sim_help_ends_with_a_sentence_and_lists_every_flag() -> None:
                           text=True, check=False)
     assert proc.returncode == 0
     assert proc.stdout.rstrip().endswith(".")
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "commands.md").read_text()
     for action in sim_parser()._actions:
         for flag in action.option_strings:
             if flag.startswith("--") and flag != "--help":
                 assert flag in proc.stdout, flag
-                assert flag in readme, f"{flag} is not in README.md"
+                assert flag in readme, f"{flag} is not in docs/commands.md"
 
 
 def test_codegen_help_lists_every_flag() -> None:
     proc = subprocess.run([sys.executable, "-m", "codegen", "--help"], capture_output=True,
                           text=True, check=False)
     assert proc.returncode == 0 and proc.stdout.rstrip().endswith(".")
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "commands.md").read_text()
     for flag in re.findall(r"(--[a-z][a-z-]+)", proc.stdout):
         if flag != "--help":
-            assert flag in readme, f"{flag} is not in README.md"
+            assert flag in readme, f"{flag} is not in docs/commands.md"
 
 
 # ---------------------------------------------------------------------- messages
