@@ -19,12 +19,20 @@ Example (see ``examples/quickstart.py``)::
     series = sampled.series()                        # t, x, u, errors, bounds, margins
     search = api.find_rate(stiffer)                  # the smallest safe sample rate
     api.save(sampled)                                # results/<name>/ with figures
+    api.save(search)                                 # results/<name>/rate.json, rate.png
+    both = api.compare(stiffer, rate=500)            # both controllers, sampled
+    api.save(both)                                   # both reports and comparison.*
+    board = api.firmware(stiffer, real="float")      # the Cortex-M4F (Arm toolchain, QEMU)
+    api.save(board)                                  # results/<name>/firmware.json, .md
+    runs = api.campaign("campaigns/tree_global_anywhere.toml", runs=40)   # writes as it runs
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +43,7 @@ from codegen.cli import project_folder
 from codegen.design import DesignReport, design_report
 from codegen.errors import ScenarioError
 from codegen.export import ExportOptions, Written
-from codegen.scenario import Scenario, parse, with_deployment
+from codegen.scenario import Deployment, Scenario, parse, with_deployment
 
 from .compare import Comparison
 from .harness import Harness, build
@@ -43,9 +51,50 @@ from .rate import RateSearch
 from .simulate import InfeasibleStart, Result, Settings
 from .timeseries import TimeSeries
 
-__all__ = ["InfeasibleStart", "Result", "Scenario", "Settings", "TimeSeries", "check",
-           "compare", "from_dict", "find_rate", "generate", "harness", "load", "save",
-           "simulate"]
+__all__ = ["CampaignRun", "Firmware", "InfeasibleStart", "RateResult", "Result", "Scenario",
+           "Settings", "TimeSeries", "campaign", "check", "compare", "firmware", "from_dict",
+           "find_rate", "generate", "harness", "load", "save", "simulate"]
+
+
+@dataclass(frozen=True)
+class RateResult(RateSearch):
+    """:class:`~sim.rate.RateSearch` with the deployment it searched with (what rate.json
+    records beside the rates), so that :func:`save` writes the same rate.json as the command."""
+
+    deployment: Deployment | None = None
+
+
+@dataclass(frozen=True)
+class Firmware:
+    """The Cortex-M4F measurement of one scenario (``python -m sim.firmware``): ``result``
+    (per agent and precision), the tools used; :func:`save` writes firmware.json and .md."""
+
+    result: Any  # sim.firmware.pil.ScenarioFirmware
+    tools: Any  # sim.firmware.toolchain.Tools
+
+    @property
+    def passed(self) -> bool:
+        return self.result.passed
+
+    def table(self) -> str:
+        """The per-agent table the command prints (firmware.md's)."""
+        from .firmware.report import table
+        return table(self.result)
+
+
+@dataclass(frozen=True)
+class CampaignRun:
+    """A finished campaign (``python -m sim.campaign``): its folder (runs.csv, summary.json,
+    summary.md, worst/, figures: written while it ran), the summary and the exit code the
+    command would return (0 every run passed, 3 some did not)."""
+
+    folder: Path
+    summary: dict
+    exit_code: int
+
+    @property
+    def passed(self) -> bool:
+        return self.exit_code == 0
 
 
 def load(path: str | Path) -> Scenario:
@@ -75,7 +124,7 @@ def _settings(settings: Any, function: str) -> Settings:
 
 
 def from_dict(data: dict[str, Any], name: str = "<api>") -> Scenario:
-    """A Scenario from a TOML-shaped dict (SPEC section 1), validated like a file; ``name``
+    """A Scenario from a TOML-shaped dict (docs/scenario-file.md), validated like a file; ``name``
     stands in for the file name in errors."""
     if not isinstance(data, dict):
         raise TypeError(f"from_dict() takes a dict shaped like a scenario file, got "
@@ -169,16 +218,26 @@ def find_rate(scn: Scenario, *, real: str | None = None, noise: tuple[float, ...
     if scn.initial_violations() and not settings.force:
         raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
     compiled = harness(scn, real=scn.deployment.real)
-    return search(scn, scn.deployment, settings, compiled)
+    found = search(scn, scn.deployment, settings, compiled)
+    return RateResult(**{f.name: getattr(found, f.name) for f in dataclasses.fields(found)},
+                      deployment=scn.deployment)
 
 
-def compare(scn: Scenario, *, settings: Settings | None = None) -> Comparison:
-    """Both controllers on the scenario (``python -m sim --compare``); ``.as_dict()`` is
-    comparison.json."""
+def compare(scn: Scenario, *, rate: float | None = None, real: str | None = None,
+            noise: tuple[float, ...] | None = None, delay: int | None = None,
+            u_max: float | None = None, seed: int | None = None, continuous: bool = False,
+            settings: Settings | None = None) -> Comparison:
+    """Both controllers on the scenario (``python -m sim --compare``), in continuous time or
+    sampled like :func:`simulate` (the scenario's [deployment], overridden by the deployment
+    arguments); ``.as_dict()`` is comparison.json, :func:`save` writes both reports and the
+    comparison."""
     from .compare import compare as both
     from .simulate import infeasible_message
 
-    scn = _scenario(scn, "compare")
+    if not isinstance(continuous, bool):
+        raise TypeError(f"compare(continuous=...) takes True or False, got {continuous!r}")
+    scn = _deployed(_scenario(scn, "compare"), continuous, rate=rate, real=real, noise=noise,
+                    delay=delay, u_max=u_max, seed=seed)
     settings = _settings(settings, "compare")
     if scn.initial_violations() and not settings.force:
         raise InfeasibleStart(scn.path, "initial.positions", infeasible_message(scn))
@@ -186,16 +245,126 @@ def compare(scn: Scenario, *, settings: Settings | None = None) -> Comparison:
                                 for c in ("edge", "consensus")})
 
 
-def save(result: Result, out: Path | None = None, figures: bool = True, gif: bool = False,
+def firmware(scn: Scenario, *, agents: list[int] | None = None, real: str | None = None,
+             build_root: Path | None = None, generated_root: Path | None = None) -> Firmware:
+    """Every agent (or ``agents``) cross-compiled for a Cortex-M4F, run on QEMU's emulated
+    board, checked against the host and sized (``python -m sim.firmware``), in both precisions
+    or in ``real``. Needs the GNU Arm toolchain and QEMU (RuntimeError saying which are
+    missing, with the install command)."""
+    from .firmware import pil, toolchain
+
+    scn = _scenario(scn, "firmware")
+    if real is not None and real not in pil.REALS:
+        raise ScenarioError("<api>", "real=", f"must be one of {', '.join(pil.REALS)}, got "
+                                             f"{real!r}")
+    if agents is not None:
+        if (not isinstance(agents, list | tuple)
+                or not all(isinstance(a, int) and not isinstance(a, bool) for a in agents)):
+            raise TypeError(f"firmware(agents=...) takes a list of agent numbers, got "
+                            f"{agents!r}")
+        wrong = [a for a in agents if not 1 <= a <= scn.agents]
+        if wrong:
+            raise ScenarioError(scn.path, "agents=", f"agent(s) {wrong} out of range; agents "
+                                                     f"are 1..{scn.agents}")
+        agents = sorted(set(agents))
+    build_root = check_writable(build_root or project_folder("build"), "build_root=")
+    generated_root = generated_root or project_folder("generated")
+    try:
+        tools = toolchain.ensure(log=lambda _message: None)
+    except toolchain.ToolchainMissing as exc:
+        raise RuntimeError(str(exc)) from None
+    recording = pil.closed_loop(scn, generated_root, build_root)
+    result = pil.measure(scn, tools, build_root, recording, agents,
+                         (real,) if real else tuple(pil.REALS))
+    return Firmware(result, tools)
+
+
+def campaign(file: str | Path, *, runs: int | None = None, workers: int | None = None,
+             scheduler: str | None = None, out: Path | None = None,
+             generated_root: Path | None = None, build_root: Path | None = None,
+             resume: bool = False) -> CampaignRun:
+    """A Monte-Carlo campaign (``python -m sim.campaign``), run to its end: it writes
+    ``out/<name>/`` as it runs (so that an interrupted one can ``resume``), exactly the files
+    of the command. Bad input raises ScenarioError before anything runs; an interrupt
+    KeyboardInterrupt (the rows done are kept)."""
+    from .campaign.__main__ import main
+    from .campaign.spec import load as load_campaign
+
+    if not isinstance(file, str | os.PathLike):
+        raise TypeError(f"campaign() takes the path of a campaign file, got "
+                        f"{type(file).__name__}")
+    argv = [str(file)]
+    for flag, value in (("--runs", runs), ("--workers", workers), ("--scheduler", scheduler),
+                        ("--out", out), ("--generated", generated_root),
+                        ("--build", build_root)):
+        if value is not None:
+            argv += [flag, str(value)]
+    if resume:
+        argv.append("--resume")
+    name = load_campaign(file).name  # validates the file first (ScenarioError)
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # an argument argparse refuses (e.g. runs=0)
+        raise ScenarioError("<api>", "campaign()", f"a bad argument in {argv[1:]}") from exc
+    if code == 130:
+        raise KeyboardInterrupt
+    folder = Path(out or project_folder("results")) / name
+    if code not in (0, 3):
+        raise RuntimeError(f"the campaign stopped (exit {code}); the rows done are in "
+                           f"{folder / 'runs.csv'}")
+    summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    return CampaignRun(folder, summary, code)
+
+
+def save(result: Result | Comparison | RateResult | Firmware | CampaignRun,
+         out: Path | None = None, figures: bool = True, gif: bool = False,
          full_timeseries: bool = False) -> Path:
     """Write the run's report, time series and figures into ``out/<name>/`` (default: results/
     in the working folder), as ``python -m sim`` does: the formation GIF only with ``gif``,
     every point of the time series only with ``full_timeseries``; returns the folder."""
     from . import report
 
-    if not isinstance(result, Result):
-        raise TypeError(f"save() takes the Result of api.simulate(), got "
-                        f"{type(result).__name__}")
-    return report.write(result, out or project_folder("results"), figures=figures, gif=gif,
-                        full_timeseries=full_timeseries)
+    out = Path(out or project_folder("results"))
+    if isinstance(result, Result):
+        return report.write(result, out, figures=figures, gif=gif,
+                            full_timeseries=full_timeseries)
+    if isinstance(result, Comparison):
+        from . import compare as comparison
+
+        for run in result.results.values():
+            if run is not None:
+                report.write(run, out, figures=figures, gif=gif,
+                             full_timeseries=full_timeseries)
+        return comparison.write(result, out, figures=figures)
+    if isinstance(result, RateResult) and result.deployment is not None:
+        return _save_rate(result, out, figures)
+    if isinstance(result, Firmware):
+        from .firmware import report as firmware_report
+
+        return firmware_report.write(result.result, result.tools, out)
+    if isinstance(result, CampaignRun):
+        return result.folder  # written while it ran
+    raise TypeError(f"save() takes what api.simulate, compare, find_rate, firmware or "
+                    f"campaign returned, got {type(result).__name__}")
+
+
+def _save_rate(search: RateResult, out: Path, figures: bool) -> Path:
+    """rate.json (and rate.png) into out/<name>/, as ``python -m sim --find-rate`` does."""
+    from codegen.atomic import RESULTS, check_output, write_file
+
+    check_output(out, search.scenario, RESULTS)
+    folder = out / search.scenario
+    folder.mkdir(parents=True, exist_ok=True)
+    write_file(folder / "rate.json", (json.dumps(search.as_dict(search.deployment), indent=2,
+                                                 allow_nan=False) + "\n").encode())
+    if figures:
+        import matplotlib.pyplot as plt
+
+        from .rate import rate_figure
+
+        fig = rate_figure(search)
+        fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
+        plt.close(fig)
+        (folder / ".rate.png.tmp").replace(folder / "rate.png")
+    return folder
 
