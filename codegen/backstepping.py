@@ -22,7 +22,7 @@ from .signals import deferred
 # Above this many instructions of the straight-line function (about 45 kB of x86 code, more
 # than a 32 kB instruction cache holds), taylor emits alpha_1's jet as one Taylor kernel per
 # performance function, called in a loop over the edges (all d axes per call), instead
-# (see the README benchmarks: n = 8).
+# (see docs/benchmarks.md: n = 8).
 KERNEL_THRESHOLD_OPS = 3000
 
 INPUTS = ("t", "x", "x_nbr", "theta_hat")

@@ -256,3 +256,18 @@ def test_api_campaign_runs_and_returns_its_summary(tmp_path: Path) -> None:
     assert api.save(run) == run.folder
     with pytest.raises(ScenarioError):
         api.campaign(tmp_path / "missing.toml", out=tmp_path / "r")
+
+
+def test_a_campaign_histogram_has_no_negative_zero_tick() -> None:
+    """A tick a rounding below zero read "-0.00" under the histogram's zero line."""
+    from sim.campaign.figures import SignedZeroFormatter
+
+    fig, ax = plt.subplots()
+    ax.set_xlim(-0.01, 0.19)
+    plain, fixed = ax.xaxis.get_major_formatter(), SignedZeroFormatter()
+    fixed.set_axis(ax.xaxis)
+    for f in (plain, fixed):
+        f.set_locs([0.0, 0.06, 0.12, 0.18])
+    assert plain(-0.001) == "\u22120.00"  # what the figure showed
+    assert fixed(-0.001) == "0.00" and fixed(-0.06) == "\u22120.06" and fixed(0.12) == "0.12"
+    plt.close(fig)

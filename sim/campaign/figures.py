@@ -16,7 +16,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
+from matplotlib.ticker import MaxNLocator, ScalarFormatter  # noqa: E402
+
+
+class SignedZeroFormatter(ScalarFormatter):
+    """Matplotlib's tick labels without a negative zero: a tick a rounding below 0 read
+    "-0.00" under a histogram's zero line (issue 20)."""
+
+    def __call__(self, x, pos=None) -> str:
+        text = super().__call__(x, pos)
+        digits = text.lstrip("\u2212-")
+        return digits if digits != text and not digits.strip("0.$") else text
 
 MAX_PANELS = 12  # grid points drawn as panels (the rest are in summary.md)
 COLOURS = {"passed": "tab:green", "failed": "tab:red", "undecided": "tab:orange"}
@@ -69,6 +79,7 @@ def margin_histogram_figure(summary: dict[str, Any], rows: list[dict[str, Any]])
                     color=colours, label=labels)
             ax.legend(fontsize=7)
         ax.xaxis.set_major_locator(MaxNLocator(4))
+        ax.xaxis.set_major_formatter(SignedZeroFormatter())
         lo, hi = ax.get_xlim()
         if lo <= 0.0 <= hi:
             ax.axvline(0.0, color="k", lw=0.8)
