@@ -344,8 +344,8 @@ def save(result: Result | Comparison | RateResult | Firmware | CampaignRun,
         return firmware_report.write(result.result, result.tools, out)
     if isinstance(result, CampaignRun):
         return result.folder  # written while it ran
-    raise TypeError(f"save() takes what api.simulate, compare, find_rate, firmware or "
-                    f"campaign returned, got {type(result).__name__}")
+    raise TypeError(f"save() takes the Result of api.simulate(), or what api.compare, "
+                    f"find_rate, firmware or campaign returned, got {type(result).__name__}")
 
 
 def _save_rate(search: RateResult, out: Path, figures: bool) -> Path:

@@ -28,9 +28,11 @@ def sim(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def cancellation(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """--compare on the constructed case: results folder."""
+    """--compare on the constructed case: results folder (every point of the time series kept:
+    a test recomputes the report's numbers from it)."""
     tmp = tmp_path_factory.mktemp("cancel")
-    proc = sim(tmp, str(SCENARIOS / "path4_cancellation.toml"), "--compare")
+    proc = sim(tmp, str(SCENARIOS / "path4_cancellation.toml"), "--compare",
+               "--full-timeseries")
     assert proc.returncode == 0, proc.stderr
     return tmp / "r"
 
