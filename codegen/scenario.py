@@ -141,6 +141,10 @@ class Scenario:
     # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
     performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
                                                            repr=False)
+    # the file's formation.positions when it gave them (the offsets derive from them), so that
+    # to_dict writes the formation as the user wrote it; ignored once the offsets differ
+    formation_positions: tuple[tuple[float, ...], ...] | None = field(default=None,
+                                                                       compare=False, repr=False)
 
     @cached_property
     def graph(self) -> SensingGraph:
@@ -263,10 +267,21 @@ class Scenario:
             "deployment": self.deployment.as_dict() if self.deployment else None,
         }
 
+    def _formation(self) -> dict[str, Any]:
+        """[formation] as written: the positions when the file gave them and they still give
+        this scenario's offsets exactly, else the offsets."""
+        p = self.formation_positions
+        if p is not None and len(p) == self.agents:
+            derived = tuple(tuple(float(v) for v in np.asarray(p[i - 1]) - np.asarray(p[j - 1]))
+                            for i, j in self.edges)
+            if derived == tuple(tuple(o) for o in self.offsets):
+                return {"positions": [list(row) for row in p]}
+        return {"offsets": [list(o) for o in self.offsets]}
+
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a TOML-shaped dict that :func:`parse` reads back to an equal
-        Scenario (formation as offsets, every per-edge bound that differs from edge 1's as an
-        override, per-agent lists)."""
+        Scenario (the formation as the file gave it, positions or offsets; every per-edge
+        bound that differs from edge 1's as an override, per-agent lists)."""
         first = self.performance[0]
         fields = dict(zip(PERFORMANCE_KEYS, (first.function, first.delta_lower, first.delta_upper,
                                              first.beta0, first.beta_inf, first.decay),
@@ -283,7 +298,7 @@ class Scenario:
             "description": self.description,
             "system": {"agents": self.agents, "order": self.order, "dim": self.dim},
             "graph": {"directed": self.directed, "edges": [list(e) for e in self.edges]},
-            "formation": {"offsets": [list(o) for o in self.offsets]},
+            "formation": self._formation(),
             "performance": fields | ({"edges": overrides} if overrides else {}),
             "control": {"gains": list(self.gains)}
             | ({"adaptation": list(self.adaptation)} if self.nu else {}),
@@ -306,7 +321,8 @@ class Scenario:
     def replace(self, **changes: Any) -> Scenario:
         """A copy with ``changes`` applied to its fields, validated like a loaded file (the
         checked counterpart of ``dataclasses.replace``; ScenarioError names the field)."""
-        fields = {f.name for f in dataclasses.fields(self)} - {"path", "performance_keys"}
+        fields = {f.name for f in dataclasses.fields(self)} - {"path", "performance_keys",
+                                                               "formation_positions"}
         for key in changes:
             if key not in fields:
                 raise ScenarioError(self.path, key, f"not a field of a Scenario; fields: "
@@ -529,7 +545,9 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
                 raise r.fail("formation.positions", f"p_{i} - p_{j} (edge {k}) overflows; "
                                                     "positions must differ by a finite number")
         offsets = tuple(tuple(float(v) for v in row) for row in rows)
+        formation_positions = tuple(tuple(float(v) for v in row) for row in p)
     else:
+        formation_positions = None
         offsets = r.matrix(formation["offsets"], "formation.offsets", m, d, f"{m} edges")
         _check_reachable(r, edges, offsets)
 
@@ -603,6 +621,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         adaptation=adaptation, regressor=reg_name, regressor_parameters=reg_params, theta=theta,
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
         duration=duration, deployment=deployment, performance_keys=performance_keys,
+        formation_positions=formation_positions,
     )
 
 

@@ -271,3 +271,28 @@ def test_a_campaign_histogram_has_no_negative_zero_tick() -> None:
     assert plain(-0.001) == "\u22120.00"  # what the figure showed
     assert fixed(-0.001) == "0.00" and fixed(-0.06) == "\u22120.06" and fixed(0.12) == "0.12"
     plt.close(fig)
+
+
+def test_a_written_scenario_keeps_the_formation_as_the_user_gave_it() -> None:
+    """worst/*.toml and Scenario.to_toml wrote a file's formation.positions as offsets; they
+    keep the positions, and write offsets once the offsets no longer derive from them."""
+    import dataclasses
+    import tomllib
+
+    from codegen.scenario import parse
+
+    scn = load(SCENARIOS / "paper_cycle_global.toml")
+    data = tomllib.loads(scn.to_toml())
+    assert list(data["formation"]) == ["positions"]
+    assert data["formation"]["positions"] == tomllib.loads(
+        (SCENARIOS / "paper_cycle_global.toml").read_text())["formation"]["positions"]
+    assert parse(data, scn.path) == scn
+    moved = dataclasses.replace(scn, initial_positions=tuple((x + 0.01, y)
+                                                             for x, y in scn.initial_positions))
+    assert "positions" in tomllib.loads(moved.to_toml())["formation"]  # as a worst/ file
+    other = dataclasses.replace(scn, offsets=tuple((a * 2, b * 2) for a, b in scn.offsets))
+    assert list(tomllib.loads(other.to_toml())["formation"]) == ["offsets"]
+    given = load(SCENARIOS / "path4_cancellation.toml")
+    written = tomllib.loads(given.to_toml())["formation"]
+    source = tomllib.loads((SCENARIOS / "path4_cancellation.toml").read_text())["formation"]
+    assert list(written) == list(source)
