@@ -249,3 +249,16 @@ def test_a_make_sim_like_run_of_two_presets_stays_under_the_documented_size(
     size = sum(p.stat().st_size for p in (tmp_path / "results").rglob("*") if p.is_file())
     assert size < TWO_PRESETS_MAX_BYTES, f"results/ is {size / 2**20:.1f} MB"
     assert not list((tmp_path / "results").rglob("formation.gif"))
+
+
+def test_the_campaign_file_example_loads(tmp_path: Path) -> None:
+    """docs/campaigns.md's example, placed where its relative scenario path points (a folder
+    beside scenarios/, as campaigns/ is)."""
+    from sim.campaign.spec import load
+
+    [block] = re.findall(r"```toml\n(.*?)```", (DOCS / "campaigns.md").read_text(), re.S)
+    (tmp_path / "scenarios").symlink_to(ROOT / "scenarios")
+    (tmp_path / "campaigns").mkdir()
+    (tmp_path / "campaigns" / "example.toml").write_text(block, encoding="utf-8")
+    c = load(tmp_path / "campaigns" / "example.toml")
+    assert c.runs == 1000 and len(c.grid) == 2 * 2 * 2
