@@ -9,6 +9,7 @@ edgeform's results or cannot be written).
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import tempfile
@@ -25,6 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("folders", nargs="+", type=Path, metavar="results/<name>")
     p.add_argument("--gif", action="store_true",
                    help="also draw the formation GIF (slower than every other figure together)")
+    # the GIF used to be drawn unless --no-gif; the flag is still accepted, and does nothing
+    p.add_argument("--no-gif", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     from .timeseries import TimeSeries
 

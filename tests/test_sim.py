@@ -165,9 +165,9 @@ def test_halving_tolerances_changes_the_results_by_under_one_percent(name: str,
 
 def test_cli_writes_the_report_and_figures(tmp_path: Path) -> None:
     out = tmp_path / "results"
-    proc = subprocess.run(
+    proc = subprocess.run(  # the GIF only when asked (issue 20)
         [sys.executable, "-m", "sim", str(SCENARIOS / "paper_cycle_global.toml"), "--out",
-         str(out), "--build", str(tmp_path / "build")],
+         str(out), "--build", str(tmp_path / "build"), "--gif"],
         capture_output=True, text=True, cwd=tmp_path, check=False)
     assert proc.returncode == 0, proc.stderr
     folder = out / "paper_cycle_global"
