@@ -167,9 +167,9 @@ def test_halving_tolerances_changes_the_results_by_under_one_percent(name: str,
 
 def test_cli_writes_the_report_and_figures(tmp_path: Path) -> None:
     out = tmp_path / "results"
-    proc = subprocess.run(
+    proc = subprocess.run(  # the GIF only when asked (issue 20)
         [sys.executable, "-m", "sim", str(SCENARIOS / "paper_cycle_global.toml"), "--out",
-         str(out), "--build", str(tmp_path / "build")],
+         str(out), "--build", str(tmp_path / "build"), "--gif"],
         capture_output=True, text=True, cwd=tmp_path, check=False)
     assert proc.returncode == 0, proc.stderr
     folder = out / "paper_cycle_global"
@@ -216,6 +216,9 @@ def test_cli_batch_prints_a_summary_table(tmp_path: Path) -> None:
     proc = subprocess.run([*argv, "--skip-infeasible"], capture_output=True, text=True,
                           cwd=tmp_path, check=False)
     assert proc.returncode == 0, proc.stderr
+    # refused on purpose and exit 0: said as "refused:", not as an error (issue 20)
+    assert "error:" not in proc.stderr and proc.stderr.startswith("refused: ")
+    assert "paper_tree_asymmetric" in proc.stderr
     table = proc.stdout[proc.stdout.index("scenario "):]
     for col in ("feasible", "passed", "min margin", "min normalized", "final error", "max |u|",
                 "wall [ms]"):
