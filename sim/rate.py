@@ -34,6 +34,7 @@ from codegen.scenario import Deployment, Scenario
 from .harness import Harness
 from .simulate import Result, Settings, run
 from .steady import certificate, radius_curves
+from .timeseries import json_safe
 
 LOWEST_HZ = 10.0
 HIGHEST_HZ = 100_000.0
@@ -76,8 +77,8 @@ class RateSearch:
     radius: dict | None = None  # {"rates": [...], estimate label: spectral radii} (figure)
 
     def as_dict(self, deployment: Deployment) -> dict:
-        """rate.json (SPEC section 3)."""
-        return {"scenario": self.scenario, "min_rate_hz": self.min_rate_hz,
+        """rate.json (SPEC section 3), without infinities (:func:`sim.timeseries.json_safe`)."""
+        return json_safe({"scenario": self.scenario, "min_rate_hz": self.min_rate_hz,
                 "transient_rate_hz": self.transient_rate_hz,
                 "steady_state_rate_hz": self.steady_state_rate_hz,
                 "decided_by": self.decided_by,
@@ -86,7 +87,7 @@ class RateSearch:
                 "deployment": {k: v for k, v in deployment.as_dict().items() if k != "rate"},
                 "steady_state": self.steady_state,
                 "tried": [dataclasses.asdict(t) for t in sorted(self.tried,
-                                                                  key=lambda t: t.rate_hz)]}
+                                                                  key=lambda t: t.rate_hz)]})
 
 
 def failed_check(result: Result) -> dict | None:
