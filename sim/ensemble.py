@@ -13,7 +13,6 @@ every step is the same start (drawn from (seed, k)), so the steps differ only in
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from codegen.scenario import Deployment
 
 from .campaign.spec import Campaign
 from .campaign.summary import wilson
-from .rate import BRACKET, LOWEST_HZ, PROBES
+from .rate import bracket_search
 from .simulate import Settings
 
 
@@ -113,22 +112,6 @@ def find_ensemble_rate(c: Campaign, deployment: Deployment, settings: Settings,
                     progress(steps[rate])
             return steps[rate].holds
 
-        low: float | None = None
-        high: float | None = None
-        if attempt(LOWEST_HZ):
-            high = LOWEST_HZ
-        else:
-            low = LOWEST_HZ
-            for probe in PROBES:
-                if attempt(probe):
-                    high = probe
-                    break
-                low = probe
-        while high is not None and low is not None and high / low > BRACKET:
-            mid = float(f"{math.sqrt(low * high):.6g}")
-            if attempt(mid):
-                high = mid
-            else:
-                low = mid
+        low, high = bracket_search(attempt)
     return EnsembleSearch(c.name, c.path, c.runs, fraction, high, (low, high),
                           tuple(steps.values()))

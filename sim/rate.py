@@ -114,6 +114,29 @@ def failed_check(result: Result) -> dict | None:
     return None
 
 
+def bracket_search(attempt: Callable[[float], bool]) -> tuple[float | None, float | None]:
+    """(highest failing, lowest passing) rate of the geometric search: LOWEST_HZ (holding
+    there ends it), then PROBES until one holds, then bisection to a BRACKET ratio; rates
+    are rounded to 6 significant digits."""
+    low: float | None = None
+    high: float | None = None
+    if attempt(LOWEST_HZ):
+        return None, LOWEST_HZ
+    low = LOWEST_HZ
+    for probe in PROBES:
+        if attempt(probe):
+            high = probe
+            break
+        low = probe
+    while high is not None and high / low > BRACKET:
+        mid = float(f"{math.sqrt(low * high):.6g}")
+        if attempt(mid):
+            high = mid
+        else:
+            low = mid
+    return low, high
+
+
 def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness: Harness,
               progress: Callable[[Trial], None] | None = None) -> RateSearch:
     """The search; ``deployment`` gives every setting but the rate."""
@@ -139,27 +162,11 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
                 progress(trial)
         return trials[rate].transient_passed
 
-    low: float | None = None  # highest failing
-    high: float | None = None  # lowest passing
-    if attempt(LOWEST_HZ):
-        high = LOWEST_HZ
-    else:
-        low = LOWEST_HZ
-        for probe in PROBES:
-            if attempt(probe):
-                high = probe
-                break
-            low = probe
+    low, high = bracket_search(attempt)
     key = harness.key
     if high is None:
         return RateSearch(scn.name, None, (low, None), tuple(trials.values()), (),
                           controller_sha256=key)
-    while low is not None and high / low > BRACKET:
-        mid = math.sqrt(low * high)
-        if attempt(mid):
-            high = float(f"{mid:.6g}")
-        else:
-            low = float(f"{mid:.6g}")
     transient = high
     # the steady-state rate depends on the estimate the run ends with, which depends on the
     # rate: certify at the run of the transient rate, then again at the run of each rate it

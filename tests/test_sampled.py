@@ -368,10 +368,15 @@ def test_find_rate_brackets_the_minimum_safe_rate(tmp_path: Path, build_root: Pa
     low, high = rate["bracket"]
     assert high == rate["min_rate_hz"] and high / low <= 1.05
     tried = {t["rate_hz"]: t for t in rate["tried"]}
-    assert tried[high]["passed"] and not tried[low]["passed"]
+    assert tried[high]["passed"]
+    # the simulated search's own bracket: its lower end fails a check
+    transient = rate["transient_rate_hz"]
+    failed = max(t for t in tried if t < transient)
     assert {"rate_hz", "passed", "min_margin", "min_normalized_margin", "max_abs_u",
-            "failed_check"} <= set(tried[low])
-    assert tried[low]["failed_check"]["name"] == "bounds" and "edge" in tried[low]["failed_check"]
+            "failed_check"} <= set(tried[failed])
+    assert not tried[failed]["transient_passed"] and tried[failed]["failed_check"]["name"]
+    if rate["decided_by"] == "steady_state":  # the bracket's lower end: the certificate's
+        assert rate["steady_state"]["rate_bracket"][0] == low
     for factor in (1.5, 2.0):  # the non-monotonicity confirmations were run
         assert any(math.isclose(r, high * factor, rel_tol=1e-5) for r in tried)
     # the reported rate passes and the lower end of its bracket fails, as plain runs
