@@ -15,7 +15,6 @@ import casadi as ca
 
 from .derivatives import jet_kernel, time_jet
 from .performance import CASADI, EdgePerformance
-from .regressors import phi
 from .scenario import Scenario
 from .signals import deferred
 
@@ -61,6 +60,48 @@ def guarded_margin(margin: ca.SX, t: ca.SX, outputs: list[ca.SX]) -> ca.SX:
     magnitude = ca.sum1(ca.fabs(ca.vertcat(*outputs))) if outputs else ca.SX(0)
     finite = ca.logic_or(0.5 * magnitude < magnitude, magnitude == 0)
     return ca.if_else(ca.logic_and(t >= 0, finite), margin, ca.SX(float("nan")))
+
+
+#: the projection's boundary layer, as a fraction of each bound's width theta_max - theta_min:
+#: inside [theta_min + w, theta_max - w] the law is the paper's; across the layer the outward
+#: rate falls smoothly to 0 at the bound (docs/adaptation.md). 10% keeps the layer wide
+#: against a sampled loop's Euler step and leaves 80% of the box to the paper's law.
+PROJECTION_LAYER = 0.1
+
+
+def _smoothstep(s: ca.SX) -> ca.SX:
+    """0 for s <= 0, 1 for s >= 1, 3 s^2 - 2 s^3 between: C^1, nondecreasing."""
+    s = ca.fmin(ca.fmax(s, 0), 1)
+    return s * s * (3 - 2 * s)
+
+
+def projection(tau: ca.SX, theta_hat: ca.SX, lower: ca.DM, upper: ca.DM) -> ca.SX:
+    """The smooth projection of tau onto the box [lower, upper] (componentwise; with a
+    diagonal Gamma, Proj(Gamma tau) = Gamma Proj(tau)): the outward part of tau_j is scaled
+    by 1 - c_j, c_j rising from 0 at the inner edge of the boundary layer to 1 at the bound.
+
+    Krstic, Kanellakopoulos and Kokotovic, Nonlinear and Adaptive Control Design (1995),
+    Appendix E (Lemma E.1), with c(theta) made C^1 as in Cai, de Queiroz and Dawson, "A
+    sufficiently smooth projection operator", IEEE TAC 51(1), 2006: theta_hat stays in the
+    box, and -theta~^T Gamma^-1 Gamma (Proj(tau) - tau) <= 0 (theta~ = theta - theta_hat)
+    whenever the true theta lies in the inner box, so the paper's V-dot bound survives."""
+    width = PROJECTION_LAYER * (upper - lower)
+    c_up = _smoothstep((theta_hat - (upper - width)) / width)
+    c_low = _smoothstep(((lower + width) - theta_hat) / width)
+    return tau - c_up * ca.fmax(tau, 0) - c_low * ca.fmin(tau, 0)
+
+
+def adaptive_law(scn: Scenario, agent: int, theta_hat: ca.SX, tau: ca.SX) -> ca.SX:
+    """theta_hat_dot of agent i from tau = phi_i z_{i,n}: eq. (adaptive) Gamma tau (the
+    paper's "gradient", built exactly as before), or its projection, or with leakage
+    Gamma (tau - sigma theta_hat) (SPEC 1a)."""
+    gamma = ca.DM(scn.adaptation)
+    if scn.adaptation_law == "projection":
+        return gamma * projection(tau, theta_hat, ca.DM(scn.theta_min[agent - 1]),
+                                  ca.DM(scn.theta_max[agent - 1]))
+    if scn.adaptation_law == "leakage":
+        return gamma * (tau - scn.sigma * theta_hat)  # sigma-modification
+    return gamma * tau  # eq. (adaptive)
 
 
 def _edge_weighted_s(function: str):
@@ -152,12 +193,12 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
             alpha = nxt
             alphas.append(alpha)
         state = ca.reshape(x, d, n).T  # rows x_{i,1}..x_{i,n}
-        regressor = phi(scn.regressor, state, scn.parameters)  # nu x d
+        regressor = scn.phi(state)  # nu x d
         z_n = zs[-1][0]
         u = -c[n - 1] * z_n + alpha[1] - ca.mtimes(regressor.T, theta_hat)  # eq. (u)
         if n >= 3:
             u = u - zs[-2][0]
-        theta_hat_dot = ca.DM(scn.adaptation) * ca.mtimes(regressor, z_n)  # eq. (adaptive)
+        theta_hat_dot = adaptive_law(scn, agent, theta_hat, ca.mtimes(regressor, z_n))
         return alphas, zs, u, theta_hat_dot
 
     if used:

@@ -23,10 +23,11 @@ import networkx as nx
 import numpy as np
 import tomli_w
 
+from . import expressions, regressors
 from .errors import ScenarioError
 from .graph import GraphError, SensingGraph
 from .performance import FUNCTIONS, NUMPY, EdgePerformance
-from .regressors import REGRESSORS
+from .regressors import EXPR, REGRESSORS
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*")
 PERFORMANCE_KEYS = ("function", "delta_lower", "delta_upper", "beta0", "beta_inf", "decay")
@@ -37,6 +38,9 @@ SECTIONS = {
 }
 REALS = ("double", "float")
 DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
+#: [control] adaptation_law (SPEC 1a); the first is the paper's and the default
+ADAPTATION_LAWS = ("gradient", "projection", "leakage")
+MAX_TERMS = 64  # formulas of an expr regressor (nu = terms * d unknowns per agent)
 
 # Sizes edgeform can build: each limit says why (the loader refuses larger inputs).
 MAX_NAME = 64  # output folders, temporary folders and library names stay under 255 bytes
@@ -109,6 +113,13 @@ class Scenario:
     initial_theta_hat: tuple[tuple[float, ...], ...]
     duration: float
     deployment: Deployment | None = None
+    # SPEC 1a: an expr regressor's formulas, and the adaptation law with its settings
+    regressor_terms: tuple[str, ...] = ()
+    adaptation_law: str = "gradient"
+    theta_min: tuple[tuple[float, ...], ...] = ()  # projection bounds, N rows of nu
+    theta_max: tuple[tuple[float, ...], ...] = ()
+    sigma: float = 0.0  # leakage gain
+    anti_windup: bool = False  # the sampled loop stops adaptation that saturation blocks
     # where each edge's bound parameters were written (PERFORMANCE_KEYS order), for messages
     # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
     performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
@@ -121,7 +132,32 @@ class Scenario:
 
     @property
     def nu(self) -> int:
-        return REGRESSORS[self.regressor].nu(self.dim)
+        return regressors.nu(self.regressor, self.dim, self.regressor_terms)
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        """The formulas of an expression regressor (the scenario's, or its preset's); empty
+        for one written in Python."""
+        return self.regressor_terms if self.regressor == EXPR else REGRESSORS[
+            self.regressor].terms
+
+    def phi(self, state: Any) -> Any:
+        """phi_i (nu x d) at one agent's state (n x d CasADi): the controller's and the
+        plant's regressor (both call this)."""
+        return regressors.phi(self.regressor, state, self.parameters, self.regressor_terms)
+
+    def adaptation_content(self) -> dict[str, Any]:
+        """The adaptation law's settings as plain data; empty for the paper's law (so every
+        existing scenario's content, hash and manifest stay as they were)."""
+        out: dict[str, Any] = {}
+        if self.adaptation_law != "gradient":
+            out["adaptation_law"] = self.adaptation_law
+        if self.adaptation_law == "projection":
+            out |= {"theta_min": [list(r) for r in self.theta_min],
+                    "theta_max": [list(r) for r in self.theta_max]}
+        if self.adaptation_law == "leakage":
+            out["sigma"] = self.sigma
+        return out
 
     @property
     def parameters(self) -> dict[str, float]:
@@ -213,7 +249,9 @@ class Scenario:
         c = self.canonical()
         keep = ("name", "agents", "order", "dim", "directed", "edges", "offsets", "performance",
                 "gains", "regressor", "regressor_parameters")
-        return {k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
+        extra = {"regressor_terms": list(self.terms)} if self.terms else {}
+        return ({k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
+                | extra | self.adaptation_content())
 
     def canonical(self) -> dict[str, Any]:
         """The scenario's content as plain data (for the manifest)."""
@@ -233,7 +271,8 @@ class Scenario:
             "initial_theta_hat": [list(t) for t in self.initial_theta_hat],
             "duration": self.duration,
             "deployment": self.deployment.as_dict() if self.deployment else None,
-        }
+        } | ({"regressor_terms": list(self.regressor_terms)} if self.regressor_terms else {}) \
+            | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {})
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a TOML-shaped dict that :func:`parse` reads back to an equal
@@ -258,8 +297,10 @@ class Scenario:
             "formation": {"offsets": [list(o) for o in self.offsets]},
             "performance": fields | ({"edges": overrides} if overrides else {}),
             "control": {"gains": list(self.gains)}
-            | ({"adaptation": list(self.adaptation)} if self.nu else {}),
+            | ({"adaptation": list(self.adaptation)} if self.nu else {})
+            | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {}),
             "model": {"regressor": self.regressor, **dict(self.regressor_parameters)}
+            | ({"phi": list(self.regressor_terms)} if self.regressor == EXPR else {})
             | ({"theta": [list(t) for t in self.theta]} if self.nu else {}),
             "initial": {"positions": [list(p) for p in self.initial_positions],
                         "velocities": [list(v) for v in self.initial_velocities]}
@@ -508,23 +549,15 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     performance, performance_keys = _performance(r, r.section(data, "performance"), m)
 
     model = r.section(data, "model")
-    reg_name = model.get("regressor")
-    if not isinstance(reg_name, str) or reg_name not in REGRESSORS:
-        if "regressor" not in model:
-            raise r.fail("model.regressor", "missing required key")
-        raise r.fail("model.regressor", f"unknown regressor {reg_name!r}; known: "
-                                        f"{', '.join(REGRESSORS)}")
-    reg = REGRESSORS[reg_name]
-    nu = reg.nu(d)
-    r.table(model, "model.", {"regressor": True, "theta": nu > 0,
-                              **{k: False for k in reg.parameters}})
-    reg_params = tuple((k, r.positive(model.get(k, v), f"model.{k}"))
-                       for k, v in reg.parameters.items())
+    reg_name, terms, reg_params = _model(r, model, n)
+    nu = regressors.nu(reg_name, d, terms)
     theta = _per_agent(r, model.get("theta", []), "model.theta", N, nu)
 
     control = r.section(data, "control")
     # Gamma is optional (and ignored) when the regressor has no parameters
-    r.table(control, "control.", {"gains": True, "adaptation": nu > 0})
+    r.table(control, "control.", {"gains": True, "adaptation": nu > 0, "adaptation_law": False,
+                                  "theta_min": False, "theta_max": False, "sigma": False,
+                                  "anti_windup": False})
     gains_raw = control["gains"]
     if not isinstance(gains_raw, list) or len(gains_raw) != n:
         got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
@@ -557,6 +590,8 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     v0 = (r.matrix(initial["velocities"], "initial.velocities", N, d, f"{N} agents")
           if "velocities" in initial else ((0.0,) * d,) * N)
     theta_hat0 = _per_agent(r, initial.get("theta_hat", [0.0] * nu), "initial.theta_hat", N, nu)
+    law, theta_min, theta_max, sigma, anti_windup = _adaptation_law(r, control, N, nu,
+                                                                    theta_hat0)
 
     simulation = r.section(data, "simulation")
     r.table(simulation, "simulation.", {"duration": True})
@@ -576,7 +611,109 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         adaptation=adaptation, regressor=reg_name, regressor_parameters=reg_params, theta=theta,
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
         duration=duration, deployment=deployment, performance_keys=performance_keys,
+        regressor_terms=terms, adaptation_law=law, theta_min=theta_min, theta_max=theta_max,
+        sigma=sigma, anti_windup=anti_windup,
     )
+
+
+def _model(r: _Reader, model: dict, order: int
+           ) -> tuple[str, tuple[str, ...], tuple[tuple[str, float], ...]]:
+    """[model]: the regressor's name, an expr regressor's formulas (checked against the
+    grammar at this order) and the parameters (name, value), in file or registry order."""
+    reg_name = model.get("regressor")
+    if not isinstance(reg_name, str) or reg_name not in regressors.known():
+        if "regressor" not in model:
+            raise r.fail("model.regressor", "missing required key")
+        raise r.fail("model.regressor", f"unknown regressor {reg_name!r}; known: "
+                                        f"{', '.join(regressors.known())}")
+    if reg_name != EXPR:
+        reg = REGRESSORS[reg_name]
+        nu = reg.nu(1)
+        r.table(model, "model.", {"regressor": True, "theta": nu > 0,
+                                  **{k: False for k in reg.parameters}})
+        number = r.real if reg.terms else r.positive  # friction's k1, k2 are rates > 0
+        params = tuple((k, number(model.get(k, v), f"model.{k}"))
+                       for k, v in reg.parameters.items())
+        try:
+            regressors.check_terms(reg.terms, dict(params), order)
+        except expressions.ExpressionError as exc:
+            raise r.fail("model.regressor", f"the preset {reg_name!r} does not fit this "
+                                            f"scenario (order n = {order}): {exc}") from None
+        return reg_name, (), params
+    raw = model.get("phi")
+    if raw is None:
+        raise r.fail("model.phi", "missing required key (regressor = \"expr\" needs its "
+                                  "formulas, e.g. phi = [\"-v\", \"1\"])")
+    if (not isinstance(raw, list) or not raw or len(raw) > MAX_TERMS
+            or not all(isinstance(t, str) for t in raw)):
+        raise r.fail("model.phi", f"must be a list of 1..{MAX_TERMS} formulas (strings), "
+                                  f"got {raw!r}")
+    params: list[tuple[str, float]] = []
+    for key, value in model.items():
+        if key in ("regressor", "phi", "theta"):
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise r.fail(f"model.{key}", "unknown key; allowed here: regressor, phi, theta "
+                                         "and numbers (named parameters of the formulas)")
+        params.append((key, r.real(value, f"model.{key}")))
+    if "theta" not in model:
+        raise r.fail("model.theta", "missing required key")
+    terms = tuple(raw)
+    try:
+        regressors.check_terms(terms, dict(params), order)
+    except expressions.ExpressionError as exc:
+        raise r.fail(f"model.phi[{getattr(exc, 'term', 0) + 1}]", str(exc)) from None
+    except ValueError as exc:
+        raise r.fail(f"model.{getattr(exc, 'parameter', 'phi')}", str(exc)) from None
+    return EXPR, terms, tuple(params)
+
+
+def _adaptation_law(r: _Reader, control: dict, N: int, nu: int,
+                    theta_hat0: tuple[tuple[float, ...], ...]
+                    ) -> tuple[str, tuple, tuple, float, bool]:
+    """[control] adaptation_law and its settings (SPEC 1a): (law, theta_min, theta_max,
+    sigma, anti_windup); each setting only with the law that uses it."""
+    law = control.get("adaptation_law", "gradient")
+    if law not in ADAPTATION_LAWS:
+        raise r.fail("control.adaptation_law", f"must be one of {', '.join(ADAPTATION_LAWS)}, "
+                                               f"got {law!r}")
+    if law != "gradient" and nu == 0:
+        raise r.fail("control.adaptation_law", f"{law!r} needs unknown parameters; the "
+                                               "regressor has none (nu = 0)")
+    for key, owner in (("theta_min", "projection"), ("theta_max", "projection"),
+                       ("sigma", "leakage")):
+        if law == owner and key not in control:
+            raise r.fail(f"control.{key}", f"missing required key (adaptation_law = "
+                                           f"\"{owner}\")")
+        if law != owner and key in control:
+            raise r.fail(f"control.{key}", f"applies to adaptation_law = \"{owner}\" only "
+                                           f"(this scenario's law is \"{law}\")")
+    theta_min: tuple = ()
+    theta_max: tuple = ()
+    sigma = 0.0
+    if law == "projection":
+        theta_min = _per_agent(r, control["theta_min"], "control.theta_min", N, nu)
+        theta_max = _per_agent(r, control["theta_max"], "control.theta_max", N, nu)
+        for i in range(N):
+            for j in range(nu):
+                lo, hi = theta_min[i][j], theta_max[i][j]
+                if not lo < hi:
+                    raise r.fail("control.theta_max", f"agent {i + 1} entry {j + 1}: must "
+                                                      f"exceed theta_min = {lo!r}, got {hi!r}")
+                if not lo <= theta_hat0[i][j] <= hi:
+                    raise r.fail("initial.theta_hat", f"agent {i + 1} entry {j + 1}: "
+                                                      f"{theta_hat0[i][j]!r} is outside the "
+                                                      f"projection bounds [{lo!r}, {hi!r}]; "
+                                                      "the estimate must start inside them")
+    if law == "leakage":
+        sigma = r.positive(control["sigma"], "control.sigma")
+    anti_windup = control.get("anti_windup", False)
+    if not isinstance(anti_windup, bool):
+        raise r.fail("control.anti_windup", f"must be true or false, got {anti_windup!r}")
+    if anti_windup and nu == 0:
+        raise r.fail("control.anti_windup", "needs unknown parameters; the regressor has "
+                                            "none (nu = 0)")
+    return law, theta_min, theta_max, sigma, anti_windup
 
 
 def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, duration: float

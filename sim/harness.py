@@ -35,7 +35,6 @@ import numpy as np
 from codegen import export
 from codegen.atomic import temporary_folder
 from codegen.errors import ScenarioError
-from codegen.regressors import phi
 from codegen.scenario import Scenario
 from codegen.signals import deferred
 
@@ -147,7 +146,7 @@ def plant_function(scn: Scenario) -> ca.Function:
     """phi_i(x_i)^T theta_i for one agent: the plant's uncertain term (not the controller)."""
     x = ca.SX.sym("x", scn.order * scn.dim)
     theta = ca.SX.sym("theta", scn.nu)
-    w = ca.mtimes(phi(scn.regressor, ca.reshape(x, scn.dim, scn.order).T, scn.parameters).T,
+    w = ca.mtimes(scn.phi(ca.reshape(x, scn.dim, scn.order).T).T,
                   theta)
     # dense: a structurally zero output (no regressor) must still be written as zeros
     return ca.Function(PLANT, [x, theta], [ca.densify(w)], ["x", "theta"], ["w"])
@@ -162,10 +161,21 @@ def plant_block_function(scn: Scenario) -> ca.Function:
     w = []
     for i in range(N):
         state = ca.vertcat(*[y[q * N * d + i * d:q * N * d + (i + 1) * d].T for q in range(n)])
-        w.append(ca.mtimes(phi(scn.regressor, state, scn.parameters).T,
+        w.append(ca.mtimes(scn.phi(state).T,
                            theta[i * nu:(i + 1) * nu]) if nu else ca.SX.zeros(d))
     return ca.Function(PLANT_BLOCK, [y, theta], [ca.densify(ca.cse(ca.vertcat(*w)))],
                        ["y", "theta"], ["w"])
+
+
+def theta_axes(scn: Scenario) -> list[int]:
+    """For each component j of theta_i, the one axis (0-based) its column of phi_i^T acts
+    on, or -1 when it acts on several (from phi's sparsity): the anti-windup's table."""
+    pattern = ca.DM(scn.phi(ca.SX.sym("x", scn.order, scn.dim)).sparsity(), 1)
+    axes = []
+    for j in range(scn.nu):
+        used = [a for a in range(scn.dim) if float(pattern[j, a]) != 0.0]
+        axes.append(used[0] if len(used) == 1 else -1)
+    return axes
 
 
 def _array(name: str, ctype: str, values: list) -> str:
@@ -205,6 +215,7 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         flat += [j - 1 for j in a["neighbours"]]
     offsets.append(len(flat))
     functions = {"sqrt": 0, "tan": 1}
+    projection = scn.adaptation_law == "projection"
     bounds = [v for p in scn.performance
               for v in (p.delta_lower, p.delta_upper, p.beta0, p.beta_inf, p.decay)]
     lines = [
@@ -234,6 +245,9 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         _array("ef_edge_function", "int", [functions[p.function] for p in scn.performance]),
         _array("ef_edge_offset", "double", [v for row in scn.offsets for v in row]),
         _array("ef_edge_bound", "double", bounds),
+        _array("ef_theta_lower", "double", [v for row in scn.theta_min for v in row]),
+        _array("ef_theta_upper", "double", [v for row in scn.theta_max for v in row]),
+        _array("ef_theta_axis", "int", theta_axes(scn)),
         "",
         "/* agent i in its own precision, double at the interface */",
         "static int ef_agent(int i, double t, const double *x, const double *x_nbr,",
@@ -281,7 +295,8 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         f"  {N}, {n}, {d}, {nu}, {scn.graph.m}, {int(single)}, {max_nbr}, ef_agent, ef_plant,",
         "  ef_plant_all,",
         "  ef_nbr_start, ef_nbr, ef_edge_tail, ef_edge_head, ef_edge_function, ef_edge_offset,",
-        "  ef_edge_bound};",
+        "  ef_edge_bound, " + ("ef_theta_lower, ef_theta_upper" if projection else "0, 0")
+        + ", ef_theta_axis};",
         "",
         "const ef_model *edgeform_model(void) { return &ef_the_model; }",
         "",

@@ -45,7 +45,7 @@ class _Options(ctypes.Structure):
         ("u_max", ctypes.c_double), ("seed", ctypes.c_uint64), ("enforce", ctypes.c_int),
         ("max_steps", ctypes.c_long), ("points_per_step", ctypes.c_int),
         ("record_stride", ctypes.c_long), ("record_cap", ctypes.c_long),
-        ("cancel", ctypes.c_void_p),
+        ("cancel", ctypes.c_void_p), ("anti_windup", ctypes.c_int),
     ]
 
 
@@ -111,7 +111,8 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
                    _ptr(noise), int(deployment.delay),
                    float(deployment.u_max) if deployment.u_max is not None else 0.0,
                    int(deployment.seed), int(enforce), int(max_steps), int(points_per_step),
-                   int(stride), int(cap), ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p))
+                   int(stride), int(cap), ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p),
+                   int(scn.anti_windup))
     size_fn = lib.edgeform_sampled_work_size
     size_fn.restype = ctypes.c_long
     size_fn.argtypes = [ctypes.POINTER(_Options)]

@@ -29,7 +29,6 @@ from scipy.integrate import solve_ivp
 
 from codegen import backstepping
 from codegen.backstepping import AgentController
-from codegen.regressors import phi
 from codegen.scenario import Scenario
 
 #: integration tolerances of :meth:`ClosedLoop.simulate` (DOP853): near the double-precision
@@ -84,7 +83,7 @@ class ClosedLoop:
             u, theta_hat_dot, margin = ctrl.function(*args)
             internals = ctrl.internals(*args)
             state = ca.reshape(xs[i], d, n).T  # rows x_{i,1}..x_{i,n}
-            regressor = phi(scn.regressor, state, scn.parameters)  # nu x d
+            regressor = scn.phi(state)  # nu x d
             theta = ca.DM(list(scn.theta[i])) if nu else ca.DM(0, 1)
             accel = u + ca.mtimes(regressor.T, theta) if nu else u
             xdot.append(ca.vertcat(xs[i][d:], accel))

@@ -402,6 +402,34 @@ static int ef_finite(const double *v, long count)
     return 1;
 }
 
+/* Anti-windup of agent i at one sample: u is affine in theta_hat (u = ... - phi^T theta_hat),
+   so one probe call at theta_hat + thd gives the change adaptation makes to u; on every axis
+   clipped in direction blocked[a] (+1 / -1) where that change points further into the clip,
+   the components of thd acting on that axis (or on several) are set to 0. */
+static int ef_anti_windup(const ef_model *m, int i, double t, const double *meas,
+                          const double *nbr, const double *theta_hat, const double *u_raw,
+                          const int *blocked, double *thd)
+{
+    double probe[EF_MAX_THD], u2[EF_MAX_DIM], thd2[EF_MAX_THD], m2;
+    int a, j;
+    for (j = 0; j < m->nu; ++j) {
+        probe[j] = theta_hat[j] + thd[j];
+    }
+    if (m->agent(i, t, meas, nbr, probe, u2, thd2, &m2)) {
+        return 1;
+    }
+    for (a = 0; a < m->dim; ++a) {
+        if (blocked[a] != 0 && (double)blocked[a] * (u2[a] - u_raw[a]) > 0.0) {
+            for (j = 0; j < m->nu; ++j) {
+                if (m->theta_axis[j] == a || m->theta_axis[j] < 0) {
+                    thd[j] = 0.0;
+                }
+            }
+        }
+    }
+    return 0;
+}
+
 int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const double *theta,
                      double *rec_t, double *rec_y, double *rec_u, double *rec_margin,
                      double *work, long work_size, ef_sampled_stats *st)
@@ -524,18 +552,30 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 st->min_measured_agent = i + 1;
             }
             if (saturate) {
-                int clipped = 0;
+                int clipped = 0, blocked[EF_MAX_DIM];
+                double u_raw[EF_MAX_DIM];
+                memcpy(u_raw, u + i * d, (size_t)d * sizeof(double));
                 for (a = 0; a < d; ++a) {
                     double *v = u + i * d + a;
+                    blocked[a] = 0;
                     if (*v > opt->u_max) {
                         *v = opt->u_max;
                         clipped = 1;
+                        blocked[a] = 1;
                     } else if (*v < -opt->u_max) {
                         *v = -opt->u_max;
                         clipped = 1;
+                        blocked[a] = -1;
                     }
                 }
                 st->saturated += clipped;
+                if (clipped && opt->anti_windup && nu > 0
+                    && ef_anti_windup(m, i, tk, meas, nbr, theta_hat + i * nu, u_raw, blocked,
+                                      thd + i * nu)) {
+                    status = EF_RUN_ERROR;
+                    stopped = 1;
+                    break;
+                }
             }
         }
         if (stopped) {
@@ -577,6 +617,11 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         for (c = 0; c < nth && k + 1 < K; ++c) {
             const double next = theta_hat[c] + thd[c] * interval;
             theta_hat[c] = m->single ? (double)(float)next : next;
+            if (m->theta_lower != NULL) {  /* projection: the Euler step clamped to the box */
+                theta_hat[c] = theta_hat[c] < m->theta_lower[c] ? m->theta_lower[c]
+                               : theta_hat[c] > m->theta_upper[c] ? m->theta_upper[c]
+                               : theta_hat[c];
+            }
         }
         /* the plant with u held over [t_k, t_{k+1}], bounds checked on dense output */
         {

@@ -46,6 +46,10 @@ typedef struct {
     const int *edge_function;  /* [edges] 0: sqrt P(y) = y / sqrt(1 - y^2); 1: tan */
     const double *edge_offset; /* [edges * dim] e^d_k */
     const double *edge_bound;  /* [edges * 5] delta_lower, delta_upper, beta0, beta_inf, decay */
+    /* adaptation_law = "projection": [agents * nu] bounds the sampled loop clamps the Euler
+       step of theta_hat to (the continuous law keeps them by itself); NULL: no bounds */
+    const double *theta_lower, *theta_upper;
+    const int *theta_axis;     /* [nu] the one axis component j of theta_i acts on, -1: several */
 } ef_model;
 
 const ef_model *edgeform_model(void);
@@ -97,6 +101,8 @@ typedef struct {
     long record_stride;   /* record every record_stride-th sample (>= 1) */
     long record_cap;      /* capacity of the record buffers */
     const volatile int *cancel; /* nonzero: stop (SIGINT) */
+    int anti_windup;      /* 1: where u_max clips an axis, no adaptation that pushes u further
+                             into the clip (docs/adaptation.md) */
 } ef_sampled_options;
 
 enum {
