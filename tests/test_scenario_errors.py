@@ -203,7 +203,7 @@ CASES = [
          setting("formation", {})),
     # model
     Case("unknown_regressor", "model.regressor", "known: none, friction",
-         setting("model.regressor", "drag")),
+         setting("model.regressor", "quadratic_drag")),
     Case("theta_wrong_length", "model.theta", f"must have {DIM} entries",
          setting("model.theta", [0.25] * (DIM + 1))),
     # the file itself
