@@ -34,7 +34,7 @@ PERFORMANCE_KEYS = ("function", "delta_lower", "delta_upper", "beta0", "beta_inf
 SECTIONS = {
     "name": True, "description": False, "system": True, "graph": True, "formation": True,
     "performance": True, "control": True, "model": True, "initial": True, "simulation": True,
-    "deployment": False,
+    "deployment": False, "plant": False,
 }
 REALS = ("double", "float")
 DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
@@ -89,6 +89,50 @@ class Deployment:
         return {k: v for k, v in self.as_dict().items() if k != "u_max" or v is not None}
 
 
+PLANT_KEYS = ("bias", "amplitude", "frequency", "noise", "bandwidth", "seed", "actuator_lag")
+
+
+@dataclass(frozen=True)
+class Plant:
+    """What the simulated plant has and the controller does not know (``[plant]``; never in
+    the controller or its C): an acceleration disturbance on every agent's x_{i,n}' per axis,
+    bias + amplitude sin(2 pi frequency t) + band-limited noise (std ``noise``, spectrum flat
+    on (0, bandwidth] Hz, stream ``seed``), and a first-order actuator lag of time constant
+    ``actuator_lag`` s between the commanded and the applied u (sampled runs). A parameter
+    mismatch is ``[model] theta`` itself (the plant's true theta), e.g. outside the
+    projection's bounds."""
+
+    bias: tuple[tuple[float, ...], ...]  # N rows of d
+    amplitude: tuple[tuple[float, ...], ...]
+    frequency: float = 1.0
+    noise: float = 0.0
+    bandwidth: float = 1.0
+    seed: int = 0
+    actuator_lag: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        """What was injected, as the report writes it (and the file's table)."""
+        return {"bias": [list(r) for r in self.bias],
+                "amplitude": [list(r) for r in self.amplitude], "frequency": self.frequency,
+                "noise": self.noise, "bandwidth": self.bandwidth, "seed": self.seed,
+                "actuator_lag": self.actuator_lag}
+
+    def describe(self) -> str:
+        """One line for the console: what the plant adds to the model."""
+        parts = []
+        if any(any(r) for r in self.bias):
+            parts.append(f"bias up to {max(abs(v) for r in self.bias for v in r):g}")
+        if any(any(r) for r in self.amplitude):
+            parts.append(f"sinusoid up to {max(abs(v) for r in self.amplitude for v in r):g} "
+                         f"at {self.frequency:g} Hz")
+        if self.noise:
+            parts.append(f"band-limited noise std {self.noise:g} on (0, {self.bandwidth:g}] Hz "
+                         f"(seed {self.seed})")
+        if self.actuator_lag:
+            parts.append(f"actuator lag {self.actuator_lag:g} s")
+        return ", ".join(parts) or "nothing"
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One multi-agent problem, validated. Agents and edges are 1-based, as in the paper."""
@@ -120,6 +164,7 @@ class Scenario:
     theta_max: tuple[tuple[float, ...], ...] = ()
     sigma: float = 0.0  # leakage gain
     anti_windup: bool = False  # the sampled loop stops adaptation that saturation blocks
+    plant: Plant | None = None  # the simulation's disturbances (never the controller's)
     # where each edge's bound parameters were written (PERFORMANCE_KEYS order), for messages
     # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
     performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
@@ -272,7 +317,8 @@ class Scenario:
             "duration": self.duration,
             "deployment": self.deployment.as_dict() if self.deployment else None,
         } | ({"regressor_terms": list(self.regressor_terms)} if self.regressor_terms else {}) \
-            | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {})
+            | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {}) \
+            | ({"plant": self.plant.as_dict()} if self.plant is not None else {})
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a TOML-shaped dict that :func:`parse` reads back to an equal
@@ -309,6 +355,8 @@ class Scenario:
         }
         if self.deployment is not None:
             data["deployment"] = self.deployment.table()
+        if self.plant is not None:
+            data["plant"] = self.plant.as_dict()
         return data
 
     def to_toml(self) -> str:
@@ -613,7 +661,26 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         duration=duration, deployment=deployment, performance_keys=performance_keys,
         regressor_terms=terms, adaptation_law=law, theta_min=theta_min, theta_max=theta_max,
         sigma=sigma, anti_windup=anti_windup,
+        plant=_plant(r, r.section(data, "plant"), N, d) if "plant" in data else None,
     )
+
+
+def _plant(r: _Reader, table: dict, N: int, d: int) -> Plant:
+    """[plant]: every key optional; lists per axis (one for all agents, or N lists)."""
+    r.table(table, "plant.", {k: False for k in PLANT_KEYS})
+    zero = [0.0] * d
+    bias = _per_agent(r, table.get("bias", zero), "plant.bias", N, d)
+    amplitude = _per_agent(r, table.get("amplitude", zero), "plant.amplitude", N, d)
+    frequency = r.positive(table.get("frequency", 1.0), "plant.frequency", MAX_RATE, " Hz")
+    noise = r.real(table.get("noise", 0.0), "plant.noise")
+    if noise < 0:
+        raise r.fail("plant.noise", f"must be >= 0 (a standard deviation), got {noise}")
+    bandwidth = r.positive(table.get("bandwidth", 1.0), "plant.bandwidth", MAX_RATE, " Hz")
+    seed = r.integer(table.get("seed", 0), "plant.seed", 0, 2**63 - 1)
+    lag = r.real(table.get("actuator_lag", 0.0), "plant.actuator_lag")
+    if lag < 0:
+        raise r.fail("plant.actuator_lag", f"must be >= 0 (a time constant in s), got {lag}")
+    return Plant(bias, amplitude, frequency, noise, bandwidth, seed, lag)
 
 
 def _model(r: _Reader, model: dict, order: int

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from codegen.scenario import Deployment, Scenario
 
+from . import plant
 from .harness import Harness
 from .integrate import run_cancellable
 
@@ -46,6 +47,7 @@ class _Options(ctypes.Structure):
         ("max_steps", ctypes.c_long), ("points_per_step", ctypes.c_int),
         ("record_stride", ctypes.c_long), ("record_cap", ctypes.c_long),
         ("cancel", ctypes.c_void_p), ("anti_windup", ctypes.c_int),
+        ("disturbance", ctypes.c_void_p), ("actuator_lag", ctypes.c_double),
     ]
 
 
@@ -107,12 +109,14 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
     N, d = scn.agents, scn.dim
     noise = np.ascontiguousarray(deployment.noise, dtype=float)
     cancel = ctypes.c_int(0)
+    extra = plant.disturbance(scn)  # kept alive over the run (opt points into it)
     opt = _Options(float(deployment.rate), float(scn.duration), float(rtol), float(atol),
                    _ptr(noise), int(deployment.delay),
                    float(deployment.u_max) if deployment.u_max is not None else 0.0,
                    int(deployment.seed), int(enforce), int(max_steps), int(points_per_step),
                    int(stride), int(cap), ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p),
-                   int(scn.anti_windup))
+                   int(scn.anti_windup), extra.pointer() if extra is not None else None,
+                   plant.actuator_lag(scn))
     size_fn = lib.edgeform_sampled_work_size
     size_fn.restype = ctypes.c_long
     size_fn.argtypes = [ctypes.POINTER(_Options)]

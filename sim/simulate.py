@@ -42,6 +42,7 @@ from codegen.export import ExportOptions
 from codegen.performance import NUMPY
 from codegen.scenario import Scenario
 
+from . import plant
 from .harness import Harness, build
 from .integrate import Status, Trajectory, integrate, run_cancellable
 from .sampled import RunStatus, SampledRun, run_sampled
@@ -198,7 +199,9 @@ class _Context(ctypes.Structure):
     """ef_context of loop.h."""
 
     _fields_ = [("theta", ctypes.c_void_p), ("enforce", ctypes.c_int),
-                ("u_held", ctypes.c_void_p)]
+                ("u_held", ctypes.c_void_p), ("disturbance", ctypes.c_void_p),
+                ("lag", ctypes.c_double), ("u_start", ctypes.c_void_p),
+                ("t_start", ctypes.c_double)]
 
 
 def integrate_scenario(h: Harness, settings: Settings, scn: Scenario | None = None
@@ -207,7 +210,10 @@ def integrate_scenario(h: Harness, settings: Settings, scn: Scenario | None = No
     duration; (trajectory, wall seconds). The barrier test is off only for a forced run."""
     scn = scn or h.scenario
     theta = h.theta(scn)
-    ctx = _Context(ctypes.c_void_p(theta.ctypes.data), 0 if settings.force else 1, None)
+    plant.check_continuous(scn)
+    extra = plant.disturbance(scn)  # kept alive over the integration (ctx points into it)
+    ctx = _Context(ctypes.c_void_p(theta.ctypes.data), 0 if settings.force else 1, None,
+                   extra.pointer() if extra is not None else None, 0.0, None, 0.0)
     cancel = ctypes.c_int(0)
     start = time.perf_counter()
     traj = run_cancellable(lambda: integrate(
@@ -531,6 +537,7 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
         "controller": h.options.controller,
         "controller_sha256": h.key,
         "deployment": dep.as_dict() if dep is not None else None,
+        **({"plant": scn.plant.as_dict()} if scn.plant is not None else {}),
         "min_margin": min_margin,
         "min_margin_at": at,
         "min_normalized_margin": min_norm,

@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
+import shutil
+import subprocess
 import tomllib
 from pathlib import Path
 
@@ -250,3 +253,26 @@ def test_laws_round_trip_and_leave_existing_content_alone():
         assert scn.controller_content()["adaptation_law"] == control["adaptation_law"]
         assert export.controller_key(scn, export.ExportOptions()) != export.controller_key(
             paper, export.ExportOptions())
+
+
+# ---------------------------------------------------------------------- generated C
+@pytest.mark.parametrize("real", ["double", "float"])
+def test_new_laws_and_expr_regressors_compile_strictly(real, tmp_path: Path):
+    """Each law with a user regressor, generated into the per-agent C and compiled with the
+    strict C99 flags of SPEC section 2 (float: no silent promotion to double either)."""
+    model = {"regressor": "expr", "phi": ["-(tanh(k1*v) - tanh(k2*v))", "1", "sqrt(1 + p^2)"],
+             "k1": 10.0, "k2": 100.0, "theta": [0.1] * 6}
+    flags = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+    flags += ["-Wdouble-promotion"] if real == "float" else []
+    for control in ({"adaptation_law": "projection", "theta_min": [-1.0] * 6,
+                     "theta_max": [1.0] * 6}, {"adaptation_law": "leakage", "sigma": 0.1}):
+        scn = _scenario("paper_cycle_asymmetric", control, model=model)
+        files = export.generate(scn, export.ExportOptions(real=real)).files
+        folder = tmp_path / control["adaptation_law"]
+        folder.mkdir()
+        for name, text in files.items():
+            (folder / name).write_text(text)
+        for source in sorted(folder.glob("agent_*.c")):
+            done = subprocess.run([shutil.which("gcc") or "cc", *flags, "-c", str(source), "-o",
+                                   os.devnull], capture_output=True, text=True)
+            assert done.returncode == 0, done.stderr

@@ -147,6 +147,24 @@ static int ef_all_agents(const ef_model *m, double t, const double *x, const dou
     return 0;
 }
 
+/* the disturbance on agent i, axis a at t (0 without one) */
+static double ef_disturbance_at(const ef_disturbance *D, int d, int i, int a, double t)
+{
+    const long ia = (long)i * d + a;
+    const double two_pi = 6.283185307179586;
+    double w;
+    int k;
+    if (D == NULL) {
+        return 0.0;
+    }
+    w = D->bias[ia] + D->amplitude[ia] * sin(two_pi * D->frequency * t);
+    for (k = 0; k < D->components; ++k) {
+        w += D->weight[k] * sin(two_pi * D->noise_frequency[k] * t
+                                + D->phase[ia * D->components + k]);
+    }
+    return w;
+}
+
 int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin)
 {
     const ef_model *m = edgeform_model();
@@ -177,7 +195,8 @@ int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *mar
             return 1;
         }
         for (a = 0; a < d; ++a) {
-            dx[(n - 1) * d + a] = u[i * d + a] + w[a];
+            dx[(n - 1) * d + a] = u[i * d + a] + w[a]
+                                  + ef_disturbance_at(c->disturbance, d, i, a, t);
         }
     }
     for (i = 0; i < m->agents * m->nu; ++i) {
@@ -192,15 +211,18 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     const ef_context *c = (const ef_context *)ctx;
     const int n = m->order;
     const long block = (long)m->agents * m->dim;
+    const double fade = c->lag > 0.0 ? exp(-(t - c->t_start) / c->lag) : 0.0;
     long k;
-    (void)t;
     *margin = 1.0;
     memcpy(dydt, y + block, (size_t)((n - 1) * block) * sizeof(double));
     if (m->plant_all(y, c->theta, dydt + (n - 1) * block)) {
         return 1;
     }
     for (k = 0; k < block; ++k) {
-        dydt[(n - 1) * block + k] += c->u_held[k];
+        const double u = fade > 0.0 ? c->u_held[k] + (c->u_start[k] - c->u_held[k]) * fade
+                                    : c->u_held[k];
+        dydt[(n - 1) * block + k] += u
+            + ef_disturbance_at(c->disturbance, m->dim, (int)(k / m->dim), (int)(k % m->dim), t);
     }
     return 0;
 }
@@ -447,7 +469,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     const long K = intervals < 1.0 ? 1 : (long)intervals;
     double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
-    double theta_hat[EF_MAX_THD];
+    double theta_hat[EF_MAX_THD], u_applied[EF_MAX_U];
     double h_next = 0.0, t_stop = 0.0, squares[2] = {0.0, 0.0};
     long counts[2] = {0, 0};
     ef_context ctx;
@@ -482,6 +504,11 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     ctx.theta = theta;
     ctx.enforce = 0;
     ctx.u_held = u;
+    ctx.disturbance = opt->disturbance;
+    ctx.lag = opt->actuator_lag > 0.0 ? opt->actuator_lag : 0.0;
+    ctx.u_start = u_applied;
+    ctx.t_start = 0.0;
+    memset(u_applied, 0, sizeof(u_applied)); /* the actuator starts at rest */
     io.rtol = opt->rtol;
     io.atol = opt->atol;
     io.hmax = 0.0;
@@ -624,6 +651,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             }
         }
         /* the plant with u held over [t_k, t_{k+1}], bounds checked on dense output */
+        ctx.t_start = tk;
         {
             double t = tk;
             while (t < tk1 && !stopped) {
@@ -675,6 +703,12 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                          : rc == EF_STATUS_MAX_STEPS ? EF_RUN_MAX_STEPS
                          : rc == EF_STATUS_STEP_UNDERFLOW ? EF_RUN_UNDERFLOW
                          : rc == EF_STATUS_CANCELLED ? EF_RUN_CANCELLED : EF_RUN_ERROR;
+            }
+        }
+        if (ctx.lag > 0.0) {  /* the actuator's output at t_{k+1}: where the next one starts */
+            const double fade = exp(-(tk1 - tk) / ctx.lag);
+            for (c = 0; c < (long)N * d; ++c) {
+                u_applied[c] = u[c] + (u_applied[c] - u[c]) * fade;
             }
         }
     }

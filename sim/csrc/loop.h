@@ -54,11 +54,29 @@ typedef struct {
 
 const ef_model *edgeform_model(void);
 
+/* The plant's acceleration disturbance ([plant], never seen by the controller): on agent i,
+ * axis a (index i * dim + a),
+ *   bias[ia] + amplitude[ia] sin(2 pi frequency t)
+ *   + sum_k weight[k] sin(2 pi noise_frequency[k] t + phase[ia * components + k]). */
+typedef struct {
+    const double *bias, *amplitude;   /* [agents * dim] */
+    double frequency;                 /* Hz */
+    int components;                   /* sinusoids of the band-limited noise (may be 0) */
+    const double *noise_frequency;    /* [components] Hz */
+    const double *weight;             /* [components] */
+    const double *phase;              /* [agents * dim * components] rad */
+} ef_disturbance;
+
 /* Run-time data shared by the right-hand sides (the ctx argument of ef_integrate). */
 typedef struct {
     const double *theta;       /* [agents * nu] true theta_i, for the plant only */
     int enforce;               /* 1: margin <= 0 stops (barrier); 0: a forced run goes on */
     const double *u_held;      /* [agents * dim] zero-order-hold control (sampled loop) */
+    const ef_disturbance *disturbance; /* NULL: none */
+    double lag;                /* sampled loop: actuator time constant (s), 0: none; the applied
+                                  u is u_held + (u_start - u_held) exp(-(t - t_start) / lag) */
+    const double *u_start;     /* [agents * dim] the applied u at t_start */
+    double t_start;
 } ef_context;
 
 /* Continuous time: y = [x_1..x_N (order-major, n*d each); theta_hat_1..theta_hat_N]. The
@@ -103,6 +121,8 @@ typedef struct {
     const volatile int *cancel; /* nonzero: stop (SIGINT) */
     int anti_windup;      /* 1: where u_max clips an axis, no adaptation that pushes u further
                              into the clip (docs/adaptation.md) */
+    const ef_disturbance *disturbance; /* the plant's disturbance; NULL: none */
+    double actuator_lag;  /* s, first-order lag from the held u to the applied u; 0: none */
 } ef_sampled_options;
 
 enum {
