@@ -43,12 +43,13 @@ INACTIVE_RTOL = 1e-12
 #: how far a continuous run's states may read beyond a bound: the exact solution stays
 #: inside (the outward rate vanishes at the bound), but the integrator's dense output is not
 #: error-controlled and the right-hand side has a kink where c_j clamps at the bound
-#: (measured 1.3e-8 at the lower bound theta_hat starts on); a projection that did not hold
+#: (measured 1.3e-8 beyond the lower bound in a run starting on it; this run stays 6e-5
+#: inside both bounds); a projection that did not hold
 #: would leave by Gamma tau h, orders above 1e-6 (the unbounded run passes 0.15 by > 0.05).
 CONTINUOUS_BOUND_ATOL = 1e-6
 
 #: leakage vs the paper's law over the second half of a 120 s run with velocity noise: the
-#: paper's estimate drifts by ~0.7 there (measured 0.69), leakage's settles (measured 0.015);
+#: paper's estimate drifts by ~0.7 there (measured 0.69), leakage's settles (measured 0.014);
 #: 0.1 separates them with a wide margin on both sides.
 DRIFT_LIMIT = 0.1
 

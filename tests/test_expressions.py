@@ -29,7 +29,7 @@ from codegen.scenario import parse as parse_scenario
 from sim.harness import plant_function
 
 #: CasADi double evaluation vs numpy of the same formula: a few roundings of O(1) values
-#: through at most ~10 operations (measured <= 4e-16 relative).
+#: through at most ~10 operations.
 EVAL_RTOL = 1e-13
 
 #: a regressor's CasADi Jacobian vs its hand derivative: both exact, rounding only.

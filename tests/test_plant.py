@@ -32,11 +32,11 @@ from sim.simulate import Settings, run
 ROOT = Path(__file__).resolve().parents[1]
 
 #: the C loop (DOPRI5, rtol 1e-10) vs scipy's DOP853 (rtol 1e-11) over 5 s of the same ODE:
-#: both within ~1e-9 of the exact solution at these tolerances (measured difference 2e-10).
+#: both within ~1e-9 of the exact solution at these tolerances (measured difference 1.1e-11).
 REFERENCE_ATOL = 1e-7
 
 #: sampled states vs the exact solution between samples: the plant integrator's tolerance
-#: (rtol 1e-10) over 100 samples of O(1) states (measured 1e-12).
+#: (rtol 1e-10) over 100 samples of O(1) states (measured 5e-12).
 EXACT_ATOL = 1e-8
 
 #: the noise's std over 2000 s vs the requested one: the time average of K sinusoids' squares
