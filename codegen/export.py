@@ -323,6 +323,7 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, real: str,
         "  mem: pass 0 (the code keeps no state between calls; calls are reentrant).",
         *([] if uses_work or work["W"] == 0 else
           ["  (this code keeps its temporaries in stack locals and never touches iw or w)"]),
+        *_law_rows(scn, i),
     ]
     doc = "\n".join(f" * {r}".rstrip() for r in rows)
     lines = [f"#define {fname}_N_{k} {v}" for k, v in sizes.items()]
@@ -332,6 +333,22 @@ def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, real: str,
         "banner": banner(scn), "doc": doc, "guard": f"EDGEFORM_{fname.upper()}_H",
         "macros": "\n".join(lines) + "\n", "casadi_header": casadi_header, "fn": fname,
         "real": real})
+
+
+def _law_rows(scn: Scenario, agent: int) -> list[str]:
+    """The header's note on an adaptation law other than the paper's (docs/adaptation.md):
+    what theta_hat_dot is, and what a firmware must do around it."""
+    if scn.adaptation_law == "projection":
+        lo = ", ".join(f"{v!r}" for v in scn.theta_min[agent - 1])
+        hi = ", ".join(f"{v!r}" for v in scn.theta_max[agent - 1])
+        return ["Adaptation law: projection. theta_hat_dot keeps theta_hat inside",
+                f"  theta_min = [{lo}]", f"  theta_max = [{hi}];",
+                "after the firmware's Euler step theta_hat += theta_hat_dot / rate, clamp",
+                "theta_hat to these bounds (one step can cross a bound)."]
+    if scn.adaptation_law == "leakage":
+        return [f"Adaptation law: leakage, theta_hat_dot = Gamma (phi z_n - sigma theta_hat), "
+                f"sigma = {scn.sigma!r}."]
+    return []
 
 
 def library_name(scn: Scenario, options: ExportOptions) -> str:
