@@ -277,3 +277,16 @@ def test_new_laws_and_expr_regressors_compile_strictly(real, tmp_path: Path):
             done = subprocess.run([shutil.which("gcc") or "cc", *flags, "-c", str(source), "-o",
                                    os.devnull], capture_output=True, text=True)
             assert done.returncode == 0, done.stderr
+
+
+def test_headers_note_the_law_for_the_firmware():
+    scn = _scenario("paper_tree_global", {"adaptation_law": "projection",
+                                          "theta_min": [[0.0, -1.0]] * 5,
+                                          "theta_max": [[1.0, 0.5]] * 5})
+    header = export.generate(scn).files["agent_2.h"]
+    assert "theta_min = [0.0, -1.0]" in header and "theta_max = [1.0, 0.5]" in header
+    assert "clamp" in header
+    leak = _scenario("paper_tree_global", {"adaptation_law": "leakage", "sigma": 0.25})
+    assert "sigma = 0.25" in export.generate(leak).files["agent_1.h"]
+    assert "Adaptation law" not in export.generate(_scenario("paper_tree_global")).files[
+        "agent_1.h"]
