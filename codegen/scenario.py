@@ -669,8 +669,8 @@ def _plant(r: _Reader, table: dict, N: int, d: int) -> Plant:
     """[plant]: every key optional; lists per axis (one for all agents, or N lists)."""
     r.table(table, "plant.", {k: False for k in PLANT_KEYS})
     zero = [0.0] * d
-    bias = _per_agent(r, table.get("bias", zero), "plant.bias", N, d)
-    amplitude = _per_agent(r, table.get("amplitude", zero), "plant.amplitude", N, d)
+    bias = _per_agent(r, table.get("bias", zero), "plant.bias", N, d, "d")
+    amplitude = _per_agent(r, table.get("amplitude", zero), "plant.amplitude", N, d, "d")
     frequency = r.positive(table.get("frequency", 1.0), "plant.frequency", MAX_RATE, " Hz")
     noise = r.real(table.get("noise", 0.0), "plant.noise")
     if noise < 0:
@@ -969,8 +969,10 @@ def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]]) -> EdgePerforma
                            num["beta_inf"], num["decay"])
 
 
-def _per_agent(r: _Reader, raw: Any, key: str, N: int, nu: int) -> tuple[tuple[float, ...], ...]:
-    """One list of nu numbers for all agents, or N such lists."""
+def _per_agent(r: _Reader, raw: Any, key: str, N: int, nu: int, size: str = "nu"
+               ) -> tuple[tuple[float, ...], ...]:
+    """One list of nu numbers for all agents, or N such lists (``size`` names the length in
+    messages: nu, or d for per-axis values)."""
     if isinstance(raw, list) and raw and all(isinstance(row, list) for row in raw):
-        return r.matrix(raw, key, N, nu, f"{N} agents, nu = {nu} each")
-    return (r.vector(raw, key, nu, f"nu = {nu}, or {N} lists of {nu}"),) * N
+        return r.matrix(raw, key, N, nu, f"{N} agents, {size} = {nu} each")
+    return (r.vector(raw, key, nu, f"{size} = {nu}, or {N} lists of {nu}"),) * N

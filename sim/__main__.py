@@ -309,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
         mode = ("continuous time" if scn.deployment is None else
                 f"sampled at {scn.deployment.rate:g} Hz ({real})" if not args.find_rate else
                 f"sampled ({real})")
+        if scn.plant is not None:
+            mode += f"; the plant adds {scn.plant.describe()}"
         print(f"sim {scn.name}: {mode}; compiling {scn.agents} controllers ...", end="",
               flush=True)
         harness = build(scn, args.generated, args.build, opts, explicit_generated)

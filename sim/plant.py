@@ -47,6 +47,7 @@ class Disturbance:
     struct: _Disturbance
 
     def pointer(self) -> ctypes.c_void_p:
+        """The address of the ef_disturbance struct, for ef_context and the loop's options."""
         return ctypes.c_void_p(ctypes.addressof(self.struct))
 
     def values(self, t: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -25,6 +25,11 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
     mode = ("continuous time" if dep is None else
             f"sampled at {dep['rate']:g} Hz, {dep['real']}, noise {dep['noise']}, delay "
             f"{dep['delay']}, u_max {dep['u_max']}, seed {dep['seed']}")
+    if scn.adaptation_law != "gradient" or scn.anti_windup:
+        mode += f"; adaptation {scn.adaptation_law}" + (" with anti-windup"
+                                                        if scn.anti_windup else "")
+    if scn.plant is not None:
+        mode += f"; the plant adds {scn.plant.describe()}"
     lines = [
         f"# {scn.name}",
         "",
