@@ -95,7 +95,7 @@ def adaptive_law(scn: Scenario, agent: int, theta_hat: ca.SX, tau: ca.SX) -> ca.
     """theta_hat_dot of agent i from tau = phi_i z_{i,n}: eq. (adaptive) Gamma tau (the
     paper's "gradient", built exactly as before), or its projection, or with leakage
     Gamma (tau - sigma theta_hat) (SPEC 1a)."""
-    gamma = ca.DM(scn.adaptation)
+    gamma = ca.DM(scn.adaptation_of(agent))
     if scn.adaptation_law == "projection":
         return gamma * projection(tau, theta_hat, ca.DM(scn.theta_min[agent - 1]),
                                   ca.DM(scn.theta_max[agent - 1]))
@@ -111,8 +111,9 @@ def _edge_weighted_s(function: str):
     return f
 
 
-def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: dict,
-                       coefficient: dict, t: ca.MX, x: ca.MX, x_nbr: ca.MX) -> ca.MX:
+def _kernel_alpha1_jet(scn: Scenario, agent: int, fname: str, used: tuple[int, ...],
+                       local: dict, coefficient: dict, t: ca.MX, x: ca.MX, x_nbr: ca.MX
+                       ) -> ca.MX:
     """alpha_1's jet [alpha_1; alpha_1'; ...; alpha_1^(n-1)] (n*d) of eq. (alpha1) as MX,
     -c_1 sum_k M_ik (W s)_k, each edge's (W s)_k jet (all d axes) from a Taylor kernel mapped
     over the edges.
@@ -138,8 +139,9 @@ def _kernel_alpha1_jet(scn: Scenario, fname: str, used: tuple[int, ...], local: 
                            perf.decay])
         kernel = jet_kernel(f"{fname}_jet_{fn}", _edge_weighted_s(fn), n - 1, d, 5)
         values = kernel.map(len(edges))(t, ca.horzcat(*blocks), ca.DM(params).T)
+        c1 = scn.gains_of(agent)[0]
         for e_idx, k in enumerate(edges):  # n x (d * edges): edge e_idx in columns e_idx*d..
-            jet = jet - scn.gains[0] * coefficient[k] * values[:, e_idx * d:(e_idx + 1) * d]
+            jet = jet - c1 * coefficient[k] * values[:, e_idx * d:(e_idx + 1) * d]
     return ca.vec(jet.T)
 
 
@@ -159,7 +161,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     states = [x] + [x_nbr[p * n * d:(p + 1) * n * d] for p in range(len(nbrs))]
     chains = [[s[q * d:(q + 1) * d] for q in range(n)] for s in states]
 
-    c = scn.gains
+    c = scn.gains_of(agent)
     coefficient = {k: float(graph.alpha_matrix[agent - 1, k]) for k in used}
 
     def edge_error(positions, k):
@@ -228,7 +230,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
     if method == "taylor" and used and function.n_instructions() > KERNEL_THRESHOLD_OPS:
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
-        jet = _kernel_alpha1_jet(scn, fname, used, local, coefficient, *mx[:3])
+        jet = _kernel_alpha1_jet(scn, agent, fname, used, local, coefficient, *mx[:3])
         # the rest of the design, one straight-line function of alpha_1's jet
         jet_in = ca.SX.sym("alpha1_jet", n * d)
         _, _, u_k, thd_k = recursion([jet_in[p * d:(p + 1) * d] for p in range(n)])

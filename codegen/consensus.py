@@ -122,7 +122,7 @@ def build_agent(scn: Scenario, agent: int, name: str | None = None) -> AgentCont
     used = graph.used_edges(agent)
     local = {agent: 0} | {j: p + 1 for p, j in enumerate(nbrs)}
     first, later = consensus_performance(scn), xi_performance(scn)
-    k = scn.gains
+    k = scn.gains_of(agent)
 
     t = ca.SX.sym("t")
     x = ca.SX.sym("x", n * d)

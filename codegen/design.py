@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .graph import DIRECTED_TREE
+from .graph import DIRECTED_CYCLE, DIRECTED_TREE
 from .scenario import Scenario
 
 
@@ -40,6 +40,42 @@ def fixes_text(scn: Scenario) -> str:
     return "smallest single change that makes it feasible: " + " or ".join(parts)
 
 
+def per_agent_gain_condition(scn: Scenario) -> tuple[float, str, float, str]:
+    """The proof's sufficient condition for per-agent gains: (smallest min_i c_{2,i}, what it
+    is, min_i c_{2,i}, the report's line without its verdict).
+
+    alpha_1 = -C_1 M W z_1 with C_1 = diag(c_{1,i}) turns the paper's c_1 z^T W E^T M W z
+    into z^T W E^T C_1 M W z; the c_{2,i} enter through -sum_i c_{2,i} |z_{2,i}|^2 >=
+    -min_i c_{2,i} |z_2|^2, and c_{q,i} (q >= 3) only in agent i's own terms (any > 0 will do).
+    Directed tree: c_1 lambda_min(L_e^s) becomes lambda_min of the symmetric part of
+    E^T C_1 E_odot (exactly). Undirected: E^T C_1 E >= min_i c_{1,i} E^T E, so min_i c_{1,i}
+    stands in for c_1. Directed cycle: the proof's identity for E^T E_odot holds for a
+    scalar c_1 only, so unequal c_{1,i} are not covered (inf)."""
+    g = scn.graph
+    c1 = np.array([scn.gains_of(i)[0] for i in range(1, scn.agents + 1)])
+    c2 = min(scn.gains_of(i)[1] for i in range(1, scn.agents + 1))
+    Et = g.tree_incidence
+    lam_max = float(np.linalg.eigvalsh(Et.T @ Et)[-1])
+    if g.kind == DIRECTED_TREE:
+        weighted = g.incidence.T @ np.diag(c1) @ g.in_incidence
+        lam = float(np.linalg.eigvalsh(0.5 * (weighted + weighted.T))[0])
+        needed = lam_max / (4 * lam) if lam > 1e-12 else float("inf")
+        formula = "lambda_max(Et'Et) / (4 lambda_min(sym(E' C_1 E_odot)))"
+        if lam <= 1e-12:  # Lemma 1 with these weights fails: no c_2 satisfies the proof
+            formula = (f"{formula}, but lambda_min(sym(E' C_1 E_odot)) = {lam:.6g} <= 0 for "
+                       "these c_{1,i} (Lemma 1 fails; more equal c_1 restore it)")
+    elif g.kind == DIRECTED_CYCLE and np.ptp(c1) > 0:
+        needed = float("inf")
+        formula = ("unequal c_1 on a directed cycle are not covered by the proof (give every "
+                   "agent the same c_1)")
+    else:
+        needed, formula = g.gain_condition(float(c1.min()))
+        formula = formula.replace("c1", "min_i c_{1,i}")
+    line = (f"  gain condition (sufficient, per agent): min_i c_{{2,i}} > {formula} = "
+            f"{needed:.6g}; min_i c_{{2,i}} = {c2:g}: ")
+    return needed, formula, c2, line
+
+
 def design_report(scn: Scenario) -> DesignReport:
     """Check the design of one scenario; the text is what ``--check`` prints."""
     g = scn.graph
@@ -65,11 +101,16 @@ def design_report(scn: Scenario) -> DesignReport:
     else:
         lines.append("  initial constraint: holds on every edge and axis")
 
-    c1, c2 = scn.gains[0], scn.gains[1]
-    needed, formula = g.gain_condition(c1)
-    holds = bool(c2 > needed)
-    lines.append(f"  gain condition (sufficient): c_2 > {formula} = {needed:.6g}; "
-                 f"c_2 = {c2:g}: {'holds' if holds else 'FAILS'}")
+    if scn.agent_gains:
+        needed, formula, c2, line = per_agent_gain_condition(scn)
+        holds = bool(c2 > needed)
+        lines.append(line + f"{'holds' if holds else 'FAILS'}")
+    else:
+        c1, c2 = scn.gains[0], scn.gains[1]
+        needed, formula = g.gain_condition(c1)
+        holds = bool(c2 > needed)
+        lines.append(f"  gain condition (sufficient): c_2 > {formula} = {needed:.6g}; "
+                     f"c_2 = {c2:g}: {'holds' if holds else 'FAILS'}")
     ev = g.lemma1_eigenvalues()
     lemma_ok = bool(ev[0] > 1e-12)
     which = "L_e^s" if g.kind == DIRECTED_TREE else "E_t^T E_t"
@@ -82,6 +123,9 @@ def design_report(scn: Scenario) -> DesignReport:
         warnings.append(f"{scn.path}: graph.edges: {which} is not positive definite for this "
                         f"{g.kind} (lambda_min = {ev[0]:.6g}), so Lemma 1 and the proof's gain "
                         "condition do not cover it; the controller is still built")
+    elif not holds and scn.agent_gains:
+        warnings.append(f"{scn.path}: control.gains: {formula}; the proof does not guarantee "
+                        "stability here (it may still hold)")
     elif not holds:
         warnings.append(f"{scn.path}: control.gains: c_2 = {c2:g} does not satisfy the "
                         f"sufficient gain condition c_2 > {needed:.6g} (stability is not "

@@ -191,8 +191,17 @@ def _single_precision(code: str) -> str:
 def _scenario_constants(scn: Scenario) -> list[tuple[str, float]]:
     """(key, value) of every scenario number that enters the controller's C; list indices
     count from 1, as the loader's keys do."""
-    out = [(f"control.gains[{i}]", g) for i, g in enumerate(scn.gains, start=1)]
-    out += [(f"control.adaptation[{i}]", g) for i, g in enumerate(scn.adaptation, start=1)]
+    if scn.agent_gains:
+        out = [(f"control.gains[{a}][{i}]", g) for a in range(1, scn.agents + 1)
+               for i, g in enumerate(scn.gains_of(a), start=1)]
+    else:
+        out = [(f"control.gains[{i}]", g) for i, g in enumerate(scn.gains, start=1)]
+    if scn.agent_adaptation:
+        out += [(f"control.adaptation[{a}][{i}]", g) for a in range(1, scn.agents + 1)
+                for i, g in enumerate(scn.adaptation_of(a), start=1)]
+    else:
+        out += [(f"control.adaptation[{i}]", g) for i, g in enumerate(scn.adaptation,
+                                                                      start=1)]
     out += [(f"model.{k}", v) for k, v in scn.regressor_parameters]
     out += [(f"formation (edge {k + 1} axis {a + 1} offset)", v)
             for k, row in enumerate(scn.offsets) for a, v in enumerate(row)]

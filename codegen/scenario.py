@@ -165,6 +165,10 @@ class Scenario:
     sigma: float = 0.0  # leakage gain
     anti_windup: bool = False  # the sampled loop stops adaptation that saturation blocks
     plant: Plant | None = None  # the simulation's disturbances (never the controller's)
+    # per-agent design (N rows) when the agents differ; then gains / adaptation are agent 1's
+    # and every consumer asks gains_of(i) / adaptation_of(i)
+    agent_gains: tuple[tuple[float, ...], ...] = ()
+    agent_adaptation: tuple[tuple[float, ...], ...] = ()
     # where each edge's bound parameters were written (PERFORMANCE_KEYS order), for messages
     # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
     performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
@@ -178,6 +182,14 @@ class Scenario:
     @property
     def nu(self) -> int:
         return regressors.nu(self.regressor, self.dim, self.regressor_terms)
+
+    def gains_of(self, agent: int) -> tuple[float, ...]:
+        """c_1..c_n of agent i (1-based)."""
+        return self.agent_gains[agent - 1] if self.agent_gains else self.gains
+
+    def adaptation_of(self, agent: int) -> tuple[float, ...]:
+        """Gamma_i's diagonal (nu entries) of agent i (1-based)."""
+        return self.agent_adaptation[agent - 1] if self.agent_adaptation else self.adaptation
 
     @property
     def terms(self) -> tuple[str, ...]:
@@ -295,6 +307,7 @@ class Scenario:
         keep = ("name", "agents", "order", "dim", "directed", "edges", "offsets", "performance",
                 "gains", "regressor", "regressor_parameters")
         extra = {"regressor_terms": list(self.terms)} if self.terms else {}
+        extra |= {k: c[k] for k in ("agent_gains", "agent_adaptation") if k in c}
         return ({k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
                 | extra | self.adaptation_content())
 
@@ -318,7 +331,11 @@ class Scenario:
             "deployment": self.deployment.as_dict() if self.deployment else None,
         } | ({"regressor_terms": list(self.regressor_terms)} if self.regressor_terms else {}) \
             | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {}) \
-            | ({"plant": self.plant.as_dict()} if self.plant is not None else {})
+            | ({"plant": self.plant.as_dict()} if self.plant is not None else {}) \
+            | ({"agent_gains": [list(g) for g in self.agent_gains]} if self.agent_gains
+               else {}) \
+            | ({"agent_adaptation": [list(g) for g in self.agent_adaptation]}
+               if self.agent_adaptation else {})
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a TOML-shaped dict that :func:`parse` reads back to an equal
@@ -342,8 +359,10 @@ class Scenario:
             "graph": {"directed": self.directed, "edges": [list(e) for e in self.edges]},
             "formation": {"offsets": [list(o) for o in self.offsets]},
             "performance": fields | ({"edges": overrides} if overrides else {}),
-            "control": {"gains": list(self.gains)}
-            | ({"adaptation": list(self.adaptation)} if self.nu else {})
+            "control": {"gains": [list(self.gains_of(i)) for i in range(1, self.agents + 1)]
+                        if self.agent_gains else list(self.gains)}
+            | ({"adaptation": [list(self.adaptation_of(i)) for i in range(1, self.agents + 1)]
+                if self.agent_adaptation else list(self.adaptation)} if self.nu else {})
             | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {}),
             "model": {"regressor": self.regressor, **dict(self.regressor_parameters)}
             | ({"phi": list(self.regressor_terms)} if self.regressor == EXPR else {})
@@ -607,22 +626,36 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
                                   "theta_min": False, "theta_max": False, "sigma": False,
                                   "anti_windup": False})
     gains_raw = control["gains"]
-    if not isinstance(gains_raw, list) or len(gains_raw) != n:
-        got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
-        raise r.fail("control.gains", f"must be a list of exactly n = {n} gains c_1..c_n > 0, "
-                                      f"got {got}")
-    gains = tuple(r.positive(g, f"control.gains[{i}]") for i, g in enumerate(gains_raw, 1))
-    adaptation: tuple[float, ...] = ()
+    per_agent = (isinstance(gains_raw, list) and bool(gains_raw)
+                 and all(isinstance(row, list) for row in gains_raw))
+    if per_agent and len(gains_raw) != N:
+        raise r.fail("control.gains", f"per-agent gains need N = {N} lists of n = {n} gains, "
+                                      f"got {len(gains_raw)} lists")
+    rows_raw = gains_raw if per_agent else [gains_raw]
+    gain_rows = []
+    for a, row in enumerate(rows_raw, start=1):
+        key = f"control.gains[{a}]" if per_agent else "control.gains"
+        if not isinstance(row, list) or len(row) != n:
+            got = f"{len(row)} entries" if isinstance(row, list) else repr(row)
+            raise r.fail(key, f"must be a list of exactly n = {n} gains c_1..c_n > 0 (or "
+                              f"N = {N} such lists, one per agent), got {got}")
+        gain_rows.append(tuple(r.positive(g, f"{key}[{i}]") for i, g in enumerate(row, 1)))
+    adaptation_rows: list[tuple[float, ...]] = [()]
     if nu:
         adaptation_raw = control["adaptation"]
-        if isinstance(adaptation_raw, list):
-            adaptation = r.vector(adaptation_raw, "control.adaptation", nu,
-                                  f"nu = {nu} entries")
-            for i, g in enumerate(adaptation, start=1):
-                if g <= 0:
-                    raise r.fail(f"control.adaptation[{i}]", f"must be > 0, got {g}")
+        if (isinstance(adaptation_raw, list) and adaptation_raw
+                and all(isinstance(row, list) for row in adaptation_raw)):
+            if len(adaptation_raw) != N:
+                raise r.fail("control.adaptation", f"per-agent rates need N = {N} lists of "
+                                                   f"nu = {nu}, got {len(adaptation_raw)} lists")
+            adaptation_rows = [_adaptation(r, row, f"control.adaptation[{a}]", nu)
+                               for a, row in enumerate(adaptation_raw, start=1)]
         else:
-            adaptation = (r.positive(adaptation_raw, "control.adaptation"),) * nu
+            adaptation_rows = [_adaptation(r, adaptation_raw, "control.adaptation", nu)]
+    # per agent only where the agents differ: a uniform design keeps its content as before
+    gains, adaptation = gain_rows[0], adaptation_rows[0]
+    agent_gains = tuple(gain_rows) if len(set(gain_rows)) > 1 else ()
+    agent_adaptation = tuple(adaptation_rows) if len(set(adaptation_rows)) > 1 else ()
 
     initial = r.section(data, "initial")
     r.table(initial, "initial.", {"positions": True, "velocities": False, "theta_hat": False})
@@ -660,7 +693,8 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
         duration=duration, deployment=deployment, performance_keys=performance_keys,
         regressor_terms=terms, adaptation_law=law, theta_min=theta_min, theta_max=theta_max,
-        sigma=sigma, anti_windup=anti_windup,
+        sigma=sigma, anti_windup=anti_windup, agent_gains=agent_gains,
+        agent_adaptation=agent_adaptation,
         plant=_plant(r, r.section(data, "plant"), N, d) if "plant" in data else None,
     )
 
@@ -681,6 +715,17 @@ def _plant(r: _Reader, table: dict, N: int, d: int) -> Plant:
     if lag < 0:
         raise r.fail("plant.actuator_lag", f"must be >= 0 (a time constant in s), got {lag}")
     return Plant(bias, amplitude, frequency, noise, bandwidth, seed, lag)
+
+
+def _adaptation(r: _Reader, raw: Any, key: str, nu: int) -> tuple[float, ...]:
+    """Gamma's diagonal: one number for every entry, or a list of nu numbers > 0."""
+    if not isinstance(raw, list):
+        return (r.positive(raw, key),) * nu
+    values = r.vector(raw, key, nu, f"nu = {nu} entries")
+    for i, g in enumerate(values, start=1):
+        if g <= 0:
+            raise r.fail(f"{key}[{i}]", f"must be > 0, got {g}")
+    return values
 
 
 def _model(r: _Reader, model: dict, order: int
