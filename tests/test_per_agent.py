@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from codegen import backstepping
 from codegen.backstepping import build_agent
 from codegen.design import design_report, per_agent_gain_condition
 from codegen.errors import ScenarioError
@@ -59,8 +60,11 @@ def test_row_errors(control, key, words):
     assert info.value.key == key and words in str(info.value)
 
 
+@pytest.mark.parametrize("kernel", [False, True])
 @pytest.mark.parametrize("name", ["paper_tree_global", "paper_undirected_asymmetric"])
-def test_each_agent_is_the_uniform_design_with_its_gains(name):
+def test_each_agent_is_the_uniform_design_with_its_gains(name, kernel, monkeypatch):
+    if kernel:  # the Taylor-kernel layout of large agents carries c_1 separately
+        monkeypatch.setattr(backstepping, "KERNEL_THRESHOLD_OPS", 0)
     team = _scenario(name, gains=GAINS, adaptation=RATES)
     rng = np.random.default_rng(11)
     for agent in (1, 3, 5):
