@@ -71,8 +71,11 @@ def per_agent_gain_condition(scn: Scenario) -> tuple[float, str, float, str]:
     else:
         needed, formula = g.gain_condition(float(c1.min()))
         formula = formula.replace("c1", "min_i c_{1,i}")
-    line = (f"  gain condition (sufficient, per agent): min_i c_{{2,i}} > {formula} = "
-            f"{needed:.6g}; min_i c_{{2,i}} = {c2:g}: ")
+    head = "  gain condition (sufficient, per agent): "
+    if np.isfinite(needed):
+        line = head + f"min_i c_{{2,i}} > {formula} = {needed:.6g}; min_i c_{{2,i}} = {c2:g}: "
+    else:
+        line = head + f"none ({formula}): "
     return needed, formula, c2, line
 
 
