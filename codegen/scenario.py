@@ -23,20 +23,25 @@ import networkx as nx
 import numpy as np
 import tomli_w
 
+from . import expressions, regressors
 from .errors import ScenarioError
 from .graph import GraphError, SensingGraph
 from .performance import FUNCTIONS, NUMPY, EdgePerformance
-from .regressors import REGRESSORS
+from .regressors import EXPR, REGRESSORS
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*")
 PERFORMANCE_KEYS = ("function", "delta_lower", "delta_upper", "beta0", "beta_inf", "decay")
 SECTIONS = {
     "name": True, "description": False, "system": True, "graph": True, "formation": True,
     "performance": True, "control": True, "model": True, "initial": True, "simulation": True,
-    "deployment": False,
+    "deployment": False, "plant": False,
 }
 REALS = ("double", "float")
 DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
+#: [control] adaptation_law (SPEC 1a); the first is the paper's and the default
+ADAPTATION_LAWS = ("gradient", "projection", "leakage")
+MAX_TERMS = 64  # formulas of an expr regressor (nu = terms * d unknowns per agent)
+PLANT_KEYS = ("bias", "amplitude", "frequency", "noise", "bandwidth", "seed", "actuator_lag")
 
 # Every table the loader reads and its keys: True required, False optional, NU required when
 # the regressor has parameters (nu > 0; optional and unused otherwise). [model] also takes
@@ -50,11 +55,14 @@ SCHEMA: dict[str, dict[str, bool | str]] = {
     "formation": {"positions": False, "offsets": False},  # exactly one of them
     "performance": {k: True for k in PERFORMANCE_KEYS} | {"edges": False},
     "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS},
-    "control": {"gains": True, "adaptation": NU},
-    "model": {"regressor": True, "theta": NU},
+    "control": {"gains": True, "adaptation": NU, "adaptation_law": False, "theta_min": False,
+                "theta_max": False, "sigma": False, "anti_windup": False},
+    # phi only with regressor = "expr", whose other numbers are the formulas' parameters
+    "model": {"regressor": True, "theta": NU, "phi": False},
     "initial": {"positions": True, "velocities": False, "theta_hat": False},
     "simulation": {"duration": True},
     "deployment": {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]},
+    "plant": {k: False for k in PLANT_KEYS},
 }
 
 
@@ -114,6 +122,47 @@ class Deployment:
 
 
 @dataclass(frozen=True)
+class Plant:
+    """What the simulated plant has and the controller does not know (``[plant]``; never in
+    the controller or its C): an acceleration disturbance on every agent's x_{i,n}' per axis,
+    bias + amplitude sin(2 pi frequency t) + band-limited noise (std ``noise``, spectrum flat
+    on (0, bandwidth] Hz, stream ``seed``), and a first-order actuator lag of time constant
+    ``actuator_lag`` s between the commanded and the applied u (sampled runs). A parameter
+    mismatch is ``[model] theta`` itself (the plant's true theta), e.g. outside the
+    projection's bounds."""
+
+    bias: tuple[tuple[float, ...], ...]  # N rows of d
+    amplitude: tuple[tuple[float, ...], ...]
+    frequency: float = 1.0
+    noise: float = 0.0
+    bandwidth: float = 1.0
+    seed: int = 0
+    actuator_lag: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        """What was injected, as the report writes it (and the file's table)."""
+        return {"bias": [list(r) for r in self.bias],
+                "amplitude": [list(r) for r in self.amplitude], "frequency": self.frequency,
+                "noise": self.noise, "bandwidth": self.bandwidth, "seed": self.seed,
+                "actuator_lag": self.actuator_lag}
+
+    def describe(self) -> str:
+        """One line for the console: what the plant adds to the model."""
+        parts = []
+        if any(any(r) for r in self.bias):
+            parts.append(f"bias up to {max(abs(v) for r in self.bias for v in r):g}")
+        if any(any(r) for r in self.amplitude):
+            parts.append(f"sinusoid up to {max(abs(v) for r in self.amplitude for v in r):g} "
+                         f"at {self.frequency:g} Hz")
+        if self.noise:
+            parts.append(f"band-limited noise std {self.noise:g} on (0, {self.bandwidth:g}] Hz "
+                         f"(seed {self.seed})")
+        if self.actuator_lag:
+            parts.append(f"actuator lag {self.actuator_lag:g} s")
+        return ", ".join(parts) or "nothing"
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One multi-agent problem, validated. Agents and edges are 1-based, as in the paper."""
 
@@ -137,6 +186,18 @@ class Scenario:
     initial_theta_hat: tuple[tuple[float, ...], ...]
     duration: float
     deployment: Deployment | None = None
+    # SPEC 1a: an expr regressor's formulas, and the adaptation law with its settings
+    regressor_terms: tuple[str, ...] = ()
+    adaptation_law: str = "gradient"
+    theta_min: tuple[tuple[float, ...], ...] = ()  # projection bounds, N rows of nu
+    theta_max: tuple[tuple[float, ...], ...] = ()
+    sigma: float = 0.0  # leakage gain
+    anti_windup: bool = False  # the sampled loop stops adaptation that saturation blocks
+    plant: Plant | None = None  # the simulation's disturbances (never the controller's)
+    # per-agent design (N rows) when the agents differ; then gains / adaptation are agent 1's
+    # and every consumer asks gains_of(i) / adaptation_of(i)
+    agent_gains: tuple[tuple[float, ...], ...] = ()
+    agent_adaptation: tuple[tuple[float, ...], ...] = ()
     # where each edge's bound parameters were written (PERFORMANCE_KEYS order), for messages
     # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
     performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
@@ -153,7 +214,42 @@ class Scenario:
 
     @property
     def nu(self) -> int:
-        return REGRESSORS[self.regressor].nu(self.dim)
+        return regressors.nu(self.regressor, self.dim, self.regressor_terms)
+
+    def gains_of(self, agent: int) -> tuple[float, ...]:
+        """c_1..c_n of agent i (1-based)."""
+        return self.agent_gains[agent - 1] if self.agent_gains else self.gains
+
+    def adaptation_of(self, agent: int) -> tuple[float, ...]:
+        """Gamma_i's diagonal (nu entries) of agent i (1-based)."""
+        return self.agent_adaptation[agent - 1] if self.agent_adaptation else self.adaptation
+
+    @property
+    def terms(self) -> tuple[str, ...]:
+        """The formulas of an expression regressor (the scenario's, or its preset's); empty
+        for one written in Python."""
+        return self.regressor_terms if self.regressor == EXPR else REGRESSORS[
+            self.regressor].terms
+
+    def phi(self, state: Any, smooth: bool = False) -> Any:
+        """phi_i (nu x d) at one agent's state (n x d CasADi): the controller's and the
+        plant's regressor (both call this); ``smooth``: the formulation with exact automatic
+        derivatives everywhere (:func:`codegen.regressors.phi`), for linearizations."""
+        return regressors.phi(self.regressor, state, self.parameters, self.regressor_terms,
+                              smooth)
+
+    def adaptation_content(self) -> dict[str, Any]:
+        """The adaptation law's settings as plain data; empty for the paper's law (so every
+        existing scenario's content, hash and manifest stay as they were)."""
+        out: dict[str, Any] = {}
+        if self.adaptation_law != "gradient":
+            out["adaptation_law"] = self.adaptation_law
+        if self.adaptation_law == "projection":
+            out |= {"theta_min": [list(r) for r in self.theta_min],
+                    "theta_max": [list(r) for r in self.theta_max]}
+        if self.adaptation_law == "leakage":
+            out["sigma"] = self.sigma
+        return out
 
     @property
     def parameters(self) -> dict[str, float]:
@@ -245,7 +341,10 @@ class Scenario:
         c = self.canonical()
         keep = ("name", "agents", "order", "dim", "directed", "edges", "offsets", "performance",
                 "gains", "regressor", "regressor_parameters")
-        return {k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
+        extra = {"regressor_terms": list(self.terms)} if self.terms else {}
+        extra |= {k: c[k] for k in ("agent_gains", "agent_adaptation") if k in c}
+        return ({k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
+                | extra | self.adaptation_content())
 
     def canonical(self) -> dict[str, Any]:
         """The scenario's content as plain data (for the manifest)."""
@@ -265,7 +364,13 @@ class Scenario:
             "initial_theta_hat": [list(t) for t in self.initial_theta_hat],
             "duration": self.duration,
             "deployment": self.deployment.as_dict() if self.deployment else None,
-        }
+        } | ({"regressor_terms": list(self.regressor_terms)} if self.regressor_terms else {}) \
+            | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {}) \
+            | ({"plant": self.plant.as_dict()} if self.plant is not None else {}) \
+            | ({"agent_gains": [list(g) for g in self.agent_gains]} if self.agent_gains
+               else {}) \
+            | ({"agent_adaptation": [list(g) for g in self.agent_adaptation]}
+               if self.agent_adaptation else {})
 
     def _formation(self) -> dict[str, Any]:
         """[formation] as written: the positions when the file gave them and they still give
@@ -300,9 +405,13 @@ class Scenario:
             "graph": {"directed": self.directed, "edges": [list(e) for e in self.edges]},
             "formation": self._formation(),
             "performance": fields | ({"edges": overrides} if overrides else {}),
-            "control": {"gains": list(self.gains)}
-            | ({"adaptation": list(self.adaptation)} if self.nu else {}),
+            "control": {"gains": [list(self.gains_of(i)) for i in range(1, self.agents + 1)]
+                        if self.agent_gains else list(self.gains)}
+            | ({"adaptation": [list(self.adaptation_of(i)) for i in range(1, self.agents + 1)]
+                if self.agent_adaptation else list(self.adaptation)} if self.nu else {})
+            | self.adaptation_content() | ({"anti_windup": True} if self.anti_windup else {}),
             "model": {"regressor": self.regressor, **dict(self.regressor_parameters)}
+            | ({"phi": list(self.regressor_terms)} if self.regressor == EXPR else {})
             | ({"theta": [list(t) for t in self.theta]} if self.nu else {}),
             "initial": {"positions": [list(p) for p in self.initial_positions],
                         "velocities": [list(v) for v in self.initial_velocities]}
@@ -311,6 +420,8 @@ class Scenario:
         }
         if self.deployment is not None:
             data["deployment"] = self.deployment.table()
+        if self.plant is not None:
+            data["plant"] = self.plant.as_dict()
         return data
 
     def to_toml(self) -> str:
@@ -554,39 +665,44 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     performance, performance_keys = _performance(r, r.section(data, "performance"), m)
 
     model = r.section(data, "model")
-    reg_name = model.get("regressor")
-    if not isinstance(reg_name, str) or reg_name not in REGRESSORS:
-        if "regressor" not in model:
-            raise r.fail("model.regressor", "missing required key")
-        raise r.fail("model.regressor", f"unknown regressor {reg_name!r}; known: "
-                                        f"{', '.join(REGRESSORS)}")
-    reg = REGRESSORS[reg_name]
-    nu = reg.nu(d)
-    r.table(model, "model.", allowed_keys("model", nu, reg_name))
-    reg_params = tuple((k, r.positive(model.get(k, v), f"model.{k}"))
-                       for k, v in reg.parameters.items())
+    reg_name, terms, reg_params = _model(r, model, n)
+    nu = regressors.nu(reg_name, d, terms)
     theta = _per_agent(r, model.get("theta", []), "model.theta", N, nu)
 
     control = r.section(data, "control")
     # Gamma is optional (and ignored) when the regressor has no parameters
     r.table(control, "control.", allowed_keys("control", nu))
     gains_raw = control["gains"]
-    if not isinstance(gains_raw, list) or len(gains_raw) != n:
-        got = f"{len(gains_raw)} entries" if isinstance(gains_raw, list) else repr(gains_raw)
-        raise r.fail("control.gains", f"must be a list of exactly n = {n} gains c_1..c_n > 0, "
-                                      f"got {got}")
-    gains = tuple(r.positive(g, f"control.gains[{i}]") for i, g in enumerate(gains_raw, 1))
-    adaptation: tuple[float, ...] = ()
+    per_agent = (isinstance(gains_raw, list) and bool(gains_raw)
+                 and all(isinstance(row, list) for row in gains_raw))
+    if per_agent and len(gains_raw) != N:
+        raise r.fail("control.gains", f"per-agent gains need N = {N} lists of n = {n} gains, "
+                                      f"got {len(gains_raw)} lists")
+    rows_raw = gains_raw if per_agent else [gains_raw]
+    gain_rows = []
+    for a, row in enumerate(rows_raw, start=1):
+        key = f"control.gains[{a}]" if per_agent else "control.gains"
+        if not isinstance(row, list) or len(row) != n:
+            got = f"{len(row)} entries" if isinstance(row, list) else repr(row)
+            raise r.fail(key, f"must be a list of exactly n = {n} gains c_1..c_n > 0 (or "
+                              f"N = {N} such lists, one per agent), got {got}")
+        gain_rows.append(tuple(r.positive(g, f"{key}[{i}]") for i, g in enumerate(row, 1)))
+    adaptation_rows: list[tuple[float, ...]] = [()]
     if nu:
         adaptation_raw = control["adaptation"]
-        if isinstance(adaptation_raw, list):
-            adaptation = r.vector(adaptation_raw, "control.adaptation", nu,
-                                  f"nu = {nu} entries")
-            for i, g in enumerate(adaptation, start=1):
-                if g <= 0:
-                    raise r.fail(f"control.adaptation[{i}]", f"must be > 0, got {g}")
+        if (isinstance(adaptation_raw, list) and adaptation_raw
+                and all(isinstance(row, list) for row in adaptation_raw)):
+            if len(adaptation_raw) != N:
+                raise r.fail("control.adaptation", f"per-agent rates need N = {N} lists of "
+                                                   f"nu = {nu}, got {len(adaptation_raw)} lists")
+            adaptation_rows = [_adaptation(r, row, f"control.adaptation[{a}]", nu)
+                               for a, row in enumerate(adaptation_raw, start=1)]
         else:
-            adaptation = (r.positive(adaptation_raw, "control.adaptation"),) * nu
+            adaptation_rows = [_adaptation(r, adaptation_raw, "control.adaptation", nu)]
+    # per agent only where the agents differ: a uniform design keeps its content as before
+    gains, adaptation = gain_rows[0], adaptation_rows[0]
+    agent_gains = tuple(gain_rows) if len(set(gain_rows)) > 1 else ()
+    agent_adaptation = tuple(adaptation_rows) if len(set(adaptation_rows)) > 1 else ()
 
     initial = r.section(data, "initial")
     r.table(initial, "initial.", allowed_keys("initial"))
@@ -602,6 +718,8 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     v0 = (r.matrix(initial["velocities"], "initial.velocities", N, d, f"{N} agents")
           if "velocities" in initial else ((0.0,) * d,) * N)
     theta_hat0 = _per_agent(r, initial.get("theta_hat", [0.0] * nu), "initial.theta_hat", N, nu)
+    law, theta_min, theta_max, sigma, anti_windup = _adaptation_law(r, control, N, nu,
+                                                                    theta_hat0)
 
     simulation = r.section(data, "simulation")
     r.table(simulation, "simulation.", allowed_keys("simulation"))
@@ -622,7 +740,140 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
         duration=duration, deployment=deployment, performance_keys=performance_keys,
         formation_positions=formation_positions,
+        regressor_terms=terms, adaptation_law=law, theta_min=theta_min, theta_max=theta_max,
+        sigma=sigma, anti_windup=anti_windup, agent_gains=agent_gains,
+        agent_adaptation=agent_adaptation,
+        plant=_plant(r, r.section(data, "plant"), N, d) if "plant" in data else None,
     )
+
+
+def _plant(r: _Reader, table: dict, N: int, d: int) -> Plant:
+    """[plant]: every key optional; lists per axis (one for all agents, or N lists)."""
+    r.table(table, "plant.", allowed_keys("plant"))
+    zero = [0.0] * d
+    bias = _per_agent(r, table.get("bias", zero), "plant.bias", N, d, "d")
+    amplitude = _per_agent(r, table.get("amplitude", zero), "plant.amplitude", N, d, "d")
+    frequency = r.positive(table.get("frequency", 1.0), "plant.frequency", MAX_RATE, " Hz")
+    noise = r.real(table.get("noise", 0.0), "plant.noise")
+    if noise < 0:
+        raise r.fail("plant.noise", f"must be >= 0 (a standard deviation), got {noise}")
+    bandwidth = r.positive(table.get("bandwidth", 1.0), "plant.bandwidth", MAX_RATE, " Hz")
+    seed = r.integer(table.get("seed", 0), "plant.seed", 0, 2**63 - 1)
+    lag = r.real(table.get("actuator_lag", 0.0), "plant.actuator_lag")
+    if lag < 0:
+        raise r.fail("plant.actuator_lag", f"must be >= 0 (a time constant in s), got {lag}")
+    return Plant(bias, amplitude, frequency, noise, bandwidth, seed, lag)
+
+
+def _adaptation(r: _Reader, raw: Any, key: str, nu: int) -> tuple[float, ...]:
+    """Gamma's diagonal: one number for every entry, or a list of nu numbers > 0."""
+    if not isinstance(raw, list):
+        return (r.positive(raw, key),) * nu
+    values = r.vector(raw, key, nu, f"nu = {nu} entries")
+    for i, g in enumerate(values, start=1):
+        if g <= 0:
+            raise r.fail(f"{key}[{i}]", f"must be > 0, got {g}")
+    return values
+
+
+def _model(r: _Reader, model: dict, order: int
+           ) -> tuple[str, tuple[str, ...], tuple[tuple[str, float], ...]]:
+    """[model]: the regressor's name, an expr regressor's formulas (checked against the
+    grammar at this order) and the parameters (name, value), in file or registry order."""
+    reg_name = model.get("regressor")
+    if not isinstance(reg_name, str) or reg_name not in regressors.known():
+        if "regressor" not in model:
+            raise r.fail("model.regressor", "missing required key")
+        raise r.fail("model.regressor", f"unknown regressor {reg_name!r}; known: "
+                                        f"{', '.join(regressors.known())}")
+    if reg_name != EXPR:
+        reg = REGRESSORS[reg_name]
+        nu = reg.nu(1)
+        r.table(model, "model.", {"regressor": True, "theta": nu > 0,
+                                  **{k: False for k in reg.parameters}})
+        number = r.real if reg.terms else r.positive  # friction's k1, k2 are rates > 0
+        params = tuple((k, number(model.get(k, v), f"model.{k}"))
+                       for k, v in reg.parameters.items())
+        try:
+            regressors.check_terms(reg.terms, dict(params), order)
+        except expressions.ExpressionError as exc:
+            raise r.fail("model.regressor", f"the preset {reg_name!r} does not fit this "
+                                            f"scenario (order n = {order}): {exc}") from None
+        return reg_name, (), params
+    raw = model.get("phi")
+    if raw is None:
+        raise r.fail("model.phi", "missing required key (regressor = \"expr\" needs its "
+                                  "formulas, e.g. phi = [\"-v\", \"1\"])")
+    if (not isinstance(raw, list) or not raw or len(raw) > MAX_TERMS
+            or not all(isinstance(t, str) for t in raw)):
+        raise r.fail("model.phi", f"must be a list of 1..{MAX_TERMS} formulas (strings), "
+                                  f"got {raw!r}")
+    params: list[tuple[str, float]] = []
+    for key, value in model.items():
+        if key in ("regressor", "phi", "theta"):
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise r.fail(f"model.{key}", "unknown key; allowed here: regressor, phi, theta "
+                                         "and numbers (named parameters of the formulas)")
+        params.append((key, r.real(value, f"model.{key}")))
+    if "theta" not in model:
+        raise r.fail("model.theta", "missing required key")
+    terms = tuple(raw)
+    try:
+        regressors.check_terms(terms, dict(params), order)
+    except expressions.ExpressionError as exc:
+        raise r.fail(f"model.phi[{getattr(exc, 'term', 0) + 1}]", str(exc)) from None
+    except ValueError as exc:
+        raise r.fail(f"model.{getattr(exc, 'parameter', 'phi')}", str(exc)) from None
+    return EXPR, terms, tuple(params)
+
+
+def _adaptation_law(r: _Reader, control: dict, N: int, nu: int,
+                    theta_hat0: tuple[tuple[float, ...], ...]
+                    ) -> tuple[str, tuple, tuple, float, bool]:
+    """[control] adaptation_law and its settings (SPEC 1a): (law, theta_min, theta_max,
+    sigma, anti_windup); each setting only with the law that uses it."""
+    law = control.get("adaptation_law", "gradient")
+    if law not in ADAPTATION_LAWS:
+        raise r.fail("control.adaptation_law", f"must be one of {', '.join(ADAPTATION_LAWS)}, "
+                                               f"got {law!r}")
+    if law != "gradient" and nu == 0:
+        raise r.fail("control.adaptation_law", f"{law!r} needs unknown parameters; the "
+                                               "regressor has none (nu = 0)")
+    for key, owner in (("theta_min", "projection"), ("theta_max", "projection"),
+                       ("sigma", "leakage")):
+        if law == owner and key not in control:
+            raise r.fail(f"control.{key}", f"missing required key (adaptation_law = "
+                                           f"\"{owner}\")")
+        if law != owner and key in control:
+            raise r.fail(f"control.{key}", f"applies to adaptation_law = \"{owner}\" only "
+                                           f"(this scenario's law is \"{law}\")")
+    theta_min: tuple = ()
+    theta_max: tuple = ()
+    sigma = 0.0
+    if law == "projection":
+        theta_min = _per_agent(r, control["theta_min"], "control.theta_min", N, nu)
+        theta_max = _per_agent(r, control["theta_max"], "control.theta_max", N, nu)
+        for i in range(N):
+            for j in range(nu):
+                lo, hi = theta_min[i][j], theta_max[i][j]
+                if not lo < hi:
+                    raise r.fail("control.theta_max", f"agent {i + 1} entry {j + 1}: must "
+                                                      f"exceed theta_min = {lo!r}, got {hi!r}")
+                if not lo <= theta_hat0[i][j] <= hi:
+                    raise r.fail("initial.theta_hat", f"agent {i + 1} entry {j + 1}: "
+                                                      f"{theta_hat0[i][j]!r} is outside the "
+                                                      f"projection bounds [{lo!r}, {hi!r}]; "
+                                                      "the estimate must start inside them")
+    if law == "leakage":
+        sigma = r.positive(control["sigma"], "control.sigma")
+    anti_windup = control.get("anti_windup", False)
+    if not isinstance(anti_windup, bool):
+        raise r.fail("control.anti_windup", f"must be true or false, got {anti_windup!r}")
+    if anti_windup and nu == 0:
+        raise r.fail("control.anti_windup", "needs unknown parameters; the regressor has "
+                                            "none (nu = 0)")
+    return law, theta_min, theta_max, sigma, anti_windup
 
 
 def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, duration: float
@@ -810,8 +1061,10 @@ def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]]) -> EdgePerforma
                            num["beta_inf"], num["decay"])
 
 
-def _per_agent(r: _Reader, raw: Any, key: str, N: int, nu: int) -> tuple[tuple[float, ...], ...]:
-    """One list of nu numbers for all agents, or N such lists."""
+def _per_agent(r: _Reader, raw: Any, key: str, N: int, nu: int, size: str = "nu"
+               ) -> tuple[tuple[float, ...], ...]:
+    """One list of nu numbers for all agents, or N such lists (``size`` names the length in
+    messages: nu, or d for per-axis values)."""
     if isinstance(raw, list) and raw and all(isinstance(row, list) for row in raw):
-        return r.matrix(raw, key, N, nu, f"{N} agents, nu = {nu} each")
-    return (r.vector(raw, key, nu, f"nu = {nu}, or {N} lists of {nu}"),) * N
+        return r.matrix(raw, key, N, nu, f"{N} agents, {size} = {nu} each")
+    return (r.vector(raw, key, nu, f"{size} = {nu}, or {N} lists of {nu}"),) * N

@@ -27,6 +27,11 @@ def markdown(series: TimeSeries, figures: list[str]) -> str:
             f"{dep['delay']}, "
             + ("no saturation" if dep["u_max"] is None else f"u_max {dep['u_max']:g}")
             + f", seed {dep['seed']}")
+    if scn.adaptation_law != "gradient" or scn.anti_windup:
+        mode += f"; adaptation {scn.adaptation_law}" + (" with anti-windup"
+                                                        if scn.anti_windup else "")
+    if scn.plant is not None:
+        mode += f"; the plant adds {scn.plant.describe()}"
     lines = [
         f"# {scn.name}",
         "",

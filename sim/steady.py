@@ -37,7 +37,6 @@ import scipy.special
 from threadpoolctl import threadpool_limits
 
 from codegen import export
-from codegen.regressors import phi
 from codegen.scenario import Scenario
 
 LOWEST_HZ = 10.0
@@ -104,8 +103,8 @@ def linearizer(scn: Scenario, controller: str = "edge", method: str = "taylor") 
     n, d = scn.order, scn.dim
     x = ca.SX.sym("x", n * d)
     theta = ca.SX.sym("theta", scn.nu)
-    w = ca.mtimes(phi(scn.regressor, ca.reshape(x, d, n).T, scn.parameters, smooth=True).T,
-                  theta) if scn.nu else ca.SX.zeros(d)
+    w = ca.mtimes(scn.phi(ca.reshape(x, d, n).T, smooth=True).T, theta) if scn.nu \
+        else ca.SX.zeros(d)
     plant = ca.Function("plant_jacobian", [x, theta], [ca.densify(ca.jacobian(w, x))])
     return Linearizer(scn, tuple(c.neighbours for c in ctrls), tuple(jacobians), plant)
 
@@ -755,15 +754,24 @@ def estimates(scn: Scenario, final: np.ndarray | None, half: np.ndarray | None =
     run converged to), the true theta (where an estimate that goes on converging would go)
     and, given the estimate half-way through the run and a drift since then, the drift of
     the second half continued for DRIFT_HALVES more halves ("drifting": the paper's gradient
-    law has no leakage, and measurement noise moves it); duplicates once. The initial
+    law has no leakage, and measurement noise moves it); with the projection law also its
+    bounds' two corners theta_min and theta_max (and the drift clipped to them); duplicates
+    once. The initial
     estimate is not an operating point: the run leaves it while the formation is far from
     converged."""
     items = ([("final", np.asarray(final, dtype=float))] if final is not None else []) + [
         ("true", np.asarray(scn.theta, dtype=float))]
+    bounded = scn.adaptation_law == "projection"
     if final is not None and half is not None:
         drift = np.asarray(final, dtype=float) - np.asarray(half, dtype=float)
         if np.any(np.abs(drift) > DRIFT_FLOOR * (1 + np.abs(np.asarray(final)))):
-            items.append(("drifting", np.asarray(final, dtype=float) + DRIFT_HALVES * drift))
+            ahead = np.asarray(final, dtype=float) + DRIFT_HALVES * drift
+            if bounded:  # a projected estimate drifts no further than its bounds
+                ahead = np.clip(ahead, np.asarray(scn.theta_min), np.asarray(scn.theta_max))
+            items.append(("drifting", ahead))
+    if bounded:  # every estimate the projection allows lies between these corners
+        items += [("theta_min", np.asarray(scn.theta_min, dtype=float)),
+                  ("theta_max", np.asarray(scn.theta_max, dtype=float))]
     out: list[tuple[str, np.ndarray]] = []
     for label, value in items:
         value = value.reshape(scn.agents, scn.nu)

@@ -147,6 +147,24 @@ static int ef_all_agents(const ef_model *m, double t, const double *x, const dou
     return 0;
 }
 
+/* the disturbance on agent i, axis a at t (0 without one) */
+static double ef_disturbance_at(const ef_disturbance *D, int d, int i, int a, double t)
+{
+    const long ia = (long)i * d + a;
+    const double two_pi = 6.283185307179586;
+    double w;
+    int k;
+    if (D == NULL) {
+        return 0.0;
+    }
+    w = D->bias[ia] + D->amplitude[ia] * sin(two_pi * D->frequency * t);
+    for (k = 0; k < D->components; ++k) {
+        w += D->weight[k] * sin(two_pi * D->noise_frequency[k] * t
+                                + D->phase[ia * D->components + k]);
+    }
+    return w;
+}
+
 int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin)
 {
     const ef_model *m = edgeform_model();
@@ -177,7 +195,8 @@ int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *mar
             return 1;
         }
         for (a = 0; a < d; ++a) {
-            dx[(n - 1) * d + a] = u[i * d + a] + w[a];
+            dx[(n - 1) * d + a] = u[i * d + a] + w[a]
+                                  + ef_disturbance_at(c->disturbance, d, i, a, t);
         }
     }
     for (i = 0; i < m->agents * m->nu; ++i) {
@@ -192,15 +211,18 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     const ef_context *c = (const ef_context *)ctx;
     const int n = m->order;
     const long block = (long)m->agents * m->dim;
+    const double fade = c->lag > 0.0 ? exp(-(t - c->t_start) / c->lag) : 0.0;
     long k;
-    (void)t;
     *margin = 1.0;
     memcpy(dydt, y + block, (size_t)((n - 1) * block) * sizeof(double));
     if (m->plant_all(y, c->theta, dydt + (n - 1) * block)) {
         return 1;
     }
     for (k = 0; k < block; ++k) {
-        dydt[(n - 1) * block + k] += c->u_held[k];
+        const double u = fade > 0.0 ? c->u_held[k] + (c->u_start[k] - c->u_held[k]) * fade
+                                    : c->u_held[k];
+        dydt[(n - 1) * block + k] += u
+            + ef_disturbance_at(c->disturbance, m->dim, (int)(k / m->dim), (int)(k % m->dim), t);
     }
     return 0;
 }
@@ -402,6 +424,34 @@ static int ef_finite(const double *v, long count)
     return 1;
 }
 
+/* Anti-windup of agent i at one sample: u is affine in theta_hat (u = ... - phi^T theta_hat),
+   so one probe call at theta_hat + thd gives the change adaptation makes to u; on every axis
+   clipped in direction blocked[a] (+1 / -1) where that change points further into the clip,
+   the components of thd acting on that axis (or on several) are set to 0. */
+static int ef_anti_windup(const ef_model *m, int i, double t, const double *meas,
+                          const double *nbr, const double *theta_hat, const double *u_raw,
+                          const int *blocked, double *thd)
+{
+    double probe[EF_MAX_THD], u2[EF_MAX_DIM], thd2[EF_MAX_THD], m2;
+    int a, j;
+    for (j = 0; j < m->nu; ++j) {
+        probe[j] = theta_hat[j] + thd[j];
+    }
+    if (m->agent(i, t, meas, nbr, probe, u2, thd2, &m2)) {
+        return 1;
+    }
+    for (a = 0; a < m->dim; ++a) {
+        if (blocked[a] != 0 && (double)blocked[a] * (u2[a] - u_raw[a]) > 0.0) {
+            for (j = 0; j < m->nu; ++j) {
+                if (m->theta_axis[j] == a || m->theta_axis[j] < 0) {
+                    thd[j] = 0.0;
+                }
+            }
+        }
+    }
+    return 0;
+}
+
 int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const double *theta,
                      double *rec_t, double *rec_y, double *rec_u, double *rec_margin,
                      double *work, long work_size, ef_sampled_stats *st)
@@ -419,7 +469,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     const long K = intervals < 1.0 ? 1 : (long)intervals;
     double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
-    double theta_hat[EF_MAX_THD];
+    double theta_hat[EF_MAX_THD], u_applied[EF_MAX_U];
     double h_next = 0.0, t_stop = 0.0, squares[2] = {0.0, 0.0};
     long counts[2] = {0, 0};
     ef_context ctx;
@@ -457,6 +507,11 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     ctx.theta = theta;
     ctx.enforce = 0;
     ctx.u_held = u;
+    ctx.disturbance = opt->disturbance;
+    ctx.lag = opt->actuator_lag > 0.0 ? opt->actuator_lag : 0.0;
+    ctx.u_start = u_applied;
+    ctx.t_start = 0.0;
+    memset(u_applied, 0, sizeof(u_applied)); /* the actuator starts at rest */
     io.rtol = opt->rtol;
     io.atol = opt->atol;
     io.hmax = 0.0;
@@ -527,18 +582,30 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 st->min_measured_agent = i + 1;
             }
             if (saturate) {
-                int clipped = 0;
+                int clipped = 0, blocked[EF_MAX_DIM];
+                double u_raw[EF_MAX_DIM];
+                memcpy(u_raw, u + i * d, (size_t)d * sizeof(double));
                 for (a = 0; a < d; ++a) {
                     double *v = u + i * d + a;
+                    blocked[a] = 0;
                     if (*v > opt->u_max) {
                         *v = opt->u_max;
                         clipped = 1;
+                        blocked[a] = 1;
                     } else if (*v < -opt->u_max) {
                         *v = -opt->u_max;
                         clipped = 1;
+                        blocked[a] = -1;
                     }
                 }
                 st->saturated += clipped;
+                if (clipped && opt->anti_windup && nu > 0
+                    && ef_anti_windup(m, i, tk, meas, nbr, theta_hat + i * nu, u_raw, blocked,
+                                      thd + i * nu)) {
+                    status = EF_RUN_ERROR;
+                    stopped = 1;
+                    break;
+                }
             }
         }
         if (stopped) {
@@ -592,8 +659,14 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         for (c = 0; c < nth && k + 1 < K; ++c) {
             const double next = theta_hat[c] + thd[c] * interval;
             theta_hat[c] = m->single ? (double)(float)next : next;
+            if (m->theta_lower != NULL) {  /* projection: the Euler step clamped to the box */
+                theta_hat[c] = theta_hat[c] < m->theta_lower[c] ? m->theta_lower[c]
+                               : theta_hat[c] > m->theta_upper[c] ? m->theta_upper[c]
+                               : theta_hat[c];
+            }
         }
         /* the plant with u held over [t_k, t_{k+1}], bounds checked on dense output */
+        ctx.t_start = tk;
         {
             double t = tk;
             while (t < tk1 && !stopped) {
@@ -645,6 +718,12 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                          : rc == EF_STATUS_MAX_STEPS ? EF_RUN_MAX_STEPS
                          : rc == EF_STATUS_STEP_UNDERFLOW ? EF_RUN_UNDERFLOW
                          : rc == EF_STATUS_CANCELLED ? EF_RUN_CANCELLED : EF_RUN_ERROR;
+            }
+        }
+        if (ctx.lag > 0.0) {  /* the actuator's output at t_{k+1}: where the next one starts */
+            const double fade = exp(-(tk1 - tk) / ctx.lag);
+            for (c = 0; c < (long)N * d; ++c) {
+                u_applied[c] = u[c] + (u_applied[c] - u[c]) * fade;
             }
         }
     }

@@ -46,15 +46,37 @@ typedef struct {
     const int *edge_function;  /* [edges] 0: sqrt P(y) = y / sqrt(1 - y^2); 1: tan */
     const double *edge_offset; /* [edges * dim] e^d_k */
     const double *edge_bound;  /* [edges * 5] delta_lower, delta_upper, beta0, beta_inf, decay */
+    /* adaptation_law = "projection": [agents * nu] bounds the sampled loop clamps the Euler
+       step of theta_hat to (the continuous law keeps them by itself); NULL: no bounds */
+    const double *theta_lower, *theta_upper;
+    const int *theta_axis;     /* [nu] the one axis component j of theta_i acts on, -1: several */
 } ef_model;
 
 const ef_model *edgeform_model(void);
+
+/* The plant's acceleration disturbance ([plant], never seen by the controller): on agent i,
+ * axis a (index i * dim + a),
+ *   bias[ia] + amplitude[ia] sin(2 pi frequency t)
+ *   + sum_k weight[k] sin(2 pi noise_frequency[k] t + phase[ia * components + k]). */
+typedef struct {
+    const double *bias, *amplitude;   /* [agents * dim] */
+    double frequency;                 /* Hz */
+    int components;                   /* sinusoids of the band-limited noise (may be 0) */
+    const double *noise_frequency;    /* [components] Hz */
+    const double *weight;             /* [components] */
+    const double *phase;              /* [agents * dim * components] rad */
+} ef_disturbance;
 
 /* Run-time data shared by the right-hand sides (the ctx argument of ef_integrate). */
 typedef struct {
     const double *theta;       /* [agents * nu] true theta_i, for the plant only */
     int enforce;               /* 1: margin <= 0 stops (barrier); 0: a forced run goes on */
     const double *u_held;      /* [agents * dim] zero-order-hold control (sampled loop) */
+    const ef_disturbance *disturbance; /* NULL: none */
+    double lag;                /* sampled loop: actuator time constant (s), 0: none; the applied
+                                  u is u_held + (u_start - u_held) exp(-(t - t_start) / lag) */
+    const double *u_start;     /* [agents * dim] the applied u at t_start */
+    double t_start;
 } ef_context;
 
 /* Continuous time: y = [x_1..x_N (order-major, n*d each); theta_hat_1..theta_hat_N]. The
@@ -97,6 +119,10 @@ typedef struct {
     long record_stride;   /* record every record_stride-th sample (>= 1) */
     long record_cap;      /* capacity of the record buffers */
     const volatile int *cancel; /* nonzero: stop (SIGINT) */
+    int anti_windup;      /* 1: where u_max clips an axis, no adaptation that pushes u further
+                             into the clip (docs/adaptation.md) */
+    const ef_disturbance *disturbance; /* the plant's disturbance; NULL: none */
+    double actuator_lag;  /* s, first-order lag from the held u to the applied u; 0: none */
 } ef_sampled_options;
 
 enum {
