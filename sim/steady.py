@@ -375,17 +375,20 @@ def modes(a: np.ndarray, c: np.ndarray, candidates: np.ndarray, motion: int,
     return Modes(q, unseen, values[seen], full[:, seen], reduced, values[~seen])
 
 
-def describe_unseen(m: Modes, lay: Layout, a: np.ndarray, sampled: bool) -> dict:
+def describe_unseen(v: Verdict) -> dict:
     """The excluded modes: how many are the formation's common motion (translation and its
-    derivatives, moving together), estimates, or other modes of the quotient no edge error
-    sees, with the largest growth among them (|lambda| sampled, Re lambda continuous)."""
-    v = m.v
-    xs = (lay.delay + 1) * lay.agents * lay.nx
-    # an orthonormal basis of (motion) + (estimates): its estimate part has rank n_theta
-    n_th = int(np.sum(np.linalg.svd(v[xs:], compute_uv=False) > 1 - 1e-6)) if v.size else 0
-    n_motion = v.shape[1] - n_th
-    values = np.concatenate([np.linalg.eigvals(v.T @ a @ v) if v.shape[1] else np.zeros(0),
-                             m.hidden])
+    derivatives, moving together), estimates, a tree root's own motion, or other modes of
+    the quotient no edge error sees, with the largest growth among them (|lambda| sampled,
+    Re lambda continuous)."""
+    m, lay, sampled = v.modes, v.layout, v.rate is not None
+    basis = m.v
+    # the kept estimate coordinates come after the kept x coordinates
+    xs = int(np.sum(v.keep < (lay.delay + 1) * lay.agents * lay.nx))
+    n_th = (int(np.sum(np.linalg.svd(basis[xs:], compute_uv=False) > 1 - 1e-6))
+            if basis.size else 0)
+    n_motion = basis.shape[1] - n_th
+    values = np.concatenate([np.linalg.eigvals(basis.T @ v.matrix @ basis)
+                             if basis.shape[1] else np.zeros(0), m.hidden, v.roots])
     growth = np.abs(values) if sampled else values.real
     parts = []
     if n_motion:
@@ -393,19 +396,22 @@ def describe_unseen(m: Modes, lay: Layout, a: np.ndarray, sampled: bool) -> dict
                      "derivatives, every agent alike)")
     if n_th:
         parts.append(f"estimates the regressor does not feed at the operating point ({n_th})")
+    if len(v.roots):
+        parts.append(f"a tree root's own unforced motion ({len(v.roots)}: it sees no one, its "
+                     "followers track it)")
     if len(m.hidden):
-        parts.append(f"the team moving together with its followers, or modes no edge error "
-                     f"sees ({len(m.hidden)}: a tree root's own unforced motion, common motion "
-                     "under unequal estimates)")
-    return {"count": int(v.shape[1] + len(m.hidden)), "common_motion": n_motion,
-            "theta_hat": n_th, "other": len(m.hidden),
+        parts.append(f"the team moving together ({len(m.hidden)}: common motion under unequal "
+                     "estimates, its edge errors a small by-product)")
+    return {"count": int(basis.shape[1] + len(m.hidden) + len(v.roots)),
+            "common_motion": n_motion, "theta_hat": n_th, "root": len(v.roots),
+            "other": len(m.hidden),
             "largest_growth": float(np.max(growth)) if len(values) else None,
             "description": "; ".join(parts) if parts else "none"}
 
 
-def _dominant(m: Modes, lay: Layout, scn: Scenario, c: np.ndarray, rate: float | None
-              ) -> dict:
+def _dominant(v: Verdict, scn: Scenario) -> dict:
     """The mode that decides: its eigenvalue, the agents and edges it lives on."""
+    m, lay, rate = v.modes, v.layout, v.rate
     if len(m.eigenvalues) == 0:
         return {"agents": [], "edges": [], "growth_per_sample": None}
     if rate is None:
@@ -413,9 +419,10 @@ def _dominant(m: Modes, lay: Layout, scn: Scenario, c: np.ndarray, rate: float |
     else:
         k = int(np.argmax(np.abs(m.eigenvalues)))
     lam = complex(m.eigenvalues[k])
-    vec = m.vectors[:, k]
+    vec = v.full(m.vectors[:, k])
     agent_share = np.array([np.linalg.norm(vec[lay.x(i)]) for i in range(lay.agents)])
-    edge_share = np.linalg.norm((c @ vec).reshape(scn.graph.m, scn.dim), axis=1)
+    edge_share = np.linalg.norm((v.edges @ m.vectors[:, k]).reshape(scn.graph.m, scn.dim),
+                                axis=1)
 
     def named(share: np.ndarray) -> list[int]:
         top = float(np.max(share)) if share.size else 0.0
@@ -440,13 +447,34 @@ class Verdict:
     value: float  # spectral radius (sampled) or max real eigenvalue (continuous)
     modes: Modes
     layout: Layout
-    edges: np.ndarray  # C
-    matrix: np.ndarray  # Phi or the continuous Jacobian
-    gamma: np.ndarray | None
+    edges: np.ndarray  # C, on the kept coordinates
+    matrix: np.ndarray  # Phi or the continuous Jacobian, on the kept coordinates
+    gamma: np.ndarray | None  # the noise input, on the kept coordinates
+    keep: np.ndarray  # the layout's coordinates kept: every agent's but a tree root's
+    roots: np.ndarray  # the eigenvalues of the roots' own (autonomous) block
 
     @property
     def stable(self) -> bool:
         return self.value < 1.0 if self.rate is not None else self.value < 0.0
+
+    def full(self, vectors: np.ndarray) -> np.ndarray:
+        """Vectors on the kept coordinates laid out on every coordinate (roots' 0)."""
+        out = np.zeros((self.layout.size,) + vectors.shape[1:], dtype=vectors.dtype)
+        out[self.keep] = vectors
+        return out
+
+
+def root_coordinates(lay: Layout, neighbours: Sequence[Sequence[int]]) -> np.ndarray:
+    """The coordinates of agents that see no one (a directed tree's root): their block of
+    the map is autonomous (no other agent enters it), so its eigenvalues are the root's own
+    unforced motion, which its followers track; the certificate is on the others."""
+    idx: list[int] = []
+    for i, nbrs in enumerate(neighbours):
+        if not nbrs:
+            for slot in range(lay.delay + 1):
+                idx += range(lay.x(i, slot).start, lay.x(i, slot).stop)
+            idx += range(lay.theta(i).start, lay.theta(i).stop)
+    return np.array(sorted(idx), dtype=int)
 
 
 def verdict(lz: Linearization, rate: float | None, delay: int = 0,
@@ -460,15 +488,23 @@ def verdict(lz: Linearization, rate: float | None, delay: int = 0,
         a, gamma, lay = sampled_map(lz, rate, delay)
     c = edge_map(lz.scenario, lay)
     scn = lz.scenario
-    m = modes(a, c, common_motion(lay, scn.order, scn.dim),
-              (delay + 1) * scn.order * scn.dim if rate is not None else scn.order * scn.dim,
-              basis)
+    roots = root_coordinates(lay, lz.neighbours)
+    keep = np.setdiff1d(np.arange(lay.size), roots)
+    root_values = np.linalg.eigvals(a[np.ix_(roots, roots)]) if roots.size else np.zeros(0)
+    a, c = a[np.ix_(keep, keep)], c[:, keep]
+    gamma = gamma[keep] if gamma is not None else None
+    candidates = common_motion(lay, scn.order, scn.dim)[keep]
+    motion = (delay + 1) * scn.order * scn.dim if rate is not None else scn.order * scn.dim
+    if roots.size:  # with the root held, the team no longer moves together
+        candidates, motion = candidates[:, motion:], 0
+    candidates = candidates[:, np.linalg.norm(candidates, axis=0) > 0]
+    m = modes(a, c, candidates, motion, basis)
     if len(m.eigenvalues) == 0:
         value = 0.0 if rate is not None else -math.inf
     else:
         value = (float(np.max(np.abs(m.eigenvalues))) if rate is not None
                  else float(np.max(m.eigenvalues.real)))
-    return Verdict(rate, value, m, lay, c, a, gamma)
+    return Verdict(rate, value, m, lay, c, a, gamma, keep, root_values)
 
 
 @dataclass(frozen=True)
@@ -616,8 +652,8 @@ class TransientNoise:
     """The covariance propagated along a noise-free sampled run (EKF prediction step)."""
 
     t: np.ndarray  # (K,)
-    std: np.ndarray  # (K, m, d)
-    margin_in_std: np.ndarray  # (K,) min over edges, axes and sides
+    std: np.ndarray  # (K, m, d) of the true edge errors
+    margin_in_std: np.ndarray  # (K,) min over edges, axes and sides, in the measured std
     exceedance: np.ndarray  # (K,) per-sample probability of being outside (union)
 
     def summary(self, steady: NoisePrediction | None) -> dict:
@@ -651,23 +687,35 @@ def _propagate(lin: Linearizer, times: np.ndarray, x: np.ndarray, theta_hat: np.
     lzs = linearize_at(lin, times, x, theta_hat, theta, delay)
     first = sampled_map(lzs[0], rate, delay)
     lay = first[2]
-    c = edge_map(scn, lay)
+    # without a tree root's own motion, or else the team's common motion (as the steady
+    # state excludes them): where it is unstable (the friction's negative slope at rest
+    # under an estimate below theta) its linear prediction grows without bound while the
+    # edge errors see little or nothing of it
+    roots = root_coordinates(lay, lzs[0].neighbours)
+    if roots.size:
+        q = np.eye(lay.size)[:, np.setdiff1d(np.arange(lay.size), roots)]
+    else:
+        motion = common_motion(lay, scn.order, scn.dim)[:, :(delay + 1) * scn.order * scn.dim]
+        q = _null(motion.T, 1.0)
+    c = edge_map(scn, lay) @ q
     sigma = noise_covariance(lzs[0], noise)
-    cov = np.zeros((lay.size, lay.size))
+    cov = np.zeros((q.shape[1], q.shape[1]))
     var = np.zeros((len(times), scn.graph.m * scn.dim))
     for k in range(len(times) - 1):
         a, g, _ = first if k == 0 else sampled_map(lzs[k], rate, delay)
+        a, g = q.T @ a @ q, q.T @ g
         cov = a @ cov @ a.T + g @ sigma @ g.T
         var[k + 1] = np.einsum("ij,jk,ik->i", c, cov, c)
         if progress is not None and k % 500 == 0:
             progress(k / len(times))
     std = np.sqrt(np.clip(var, 0.0, None)).reshape(len(times), scn.graph.m, scn.dim)
+    measured = np.sqrt(std ** 2 + 2 * float(noise[0]) ** 2)  # as stationary_noise
     errors = scn.edge_errors(x[:, :, :scn.dim])
     lower = np.empty((len(times), scn.graph.m))
     upper = np.empty_like(lower)
     for k, perf in enumerate(scn.performance):
         lower[:, k], upper[:, k] = perf.bounds(times)
-    z_low, z_up, outside = _exceedance(errors, std, lower, upper)
+    z_low, z_up, outside = _exceedance(errors, measured, lower, upper)
     margin = np.minimum(z_low, z_up).reshape(len(times), -1).min(axis=1)
     return TransientNoise(times, std, margin, outside.reshape(len(times), -1).sum(axis=1))
 
@@ -812,8 +860,7 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
             rate, delay, v.value, label,
             tuple({"label": r[0], "value": r[2].value,
                    **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})} for r in rows),
-            bound, _dominant(v.modes, v.layout, scn, v.edges, rate),
-            describe_unseen(v.modes, v.layout, v.matrix, rate is not None), prediction)
+            bound, _dominant(v, scn), describe_unseen(v), prediction)
 
 
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,

@@ -294,7 +294,8 @@ def test_report_and_rate_json_fields(tmp_path: Path, build_root: Path) -> None:
     ss = result.summary["steady_state"]
     for key in ("spectral_radius", "stable", "rate_hz", "dominant_mode", "excluded_modes"):
         assert key in ss
-    assert ss["stable"] and ss["excluded_modes"]["common_motion"] >= scn.dim
+    # a directed tree: the root's own motion is excluded (it sees no one; n d + nu coordinates)
+    assert ss["stable"] and ss["excluded_modes"]["root"] == scn.order * scn.dim + scn.nu
 
 
 def test_noise_fields_in_the_report(build_root: Path) -> None:
@@ -317,7 +318,7 @@ def test_unseen_modes_are_named_and_the_root_excluded() -> None:
     theta = np.asarray(scn.theta, dtype=float)
     theta_hat = np.linspace(0.0, 0.05, scn.agents * scn.nu).reshape(scn.agents, scn.nu)
     cert = steady.certify(lin, theta, None, 0, [("test", theta_hat)], find_rate=False)
-    assert cert.stable and cert.excluded["other"] >= 1 and cert.excluded["largest_growth"] > 0
+    assert cert.stable and cert.excluded["root"] >= 1 and cert.excluded["largest_growth"] > 0
     assert "drifts together" in cert.detail()
     # the same modes at a rate: excluded there too
     sampled_cert = steady.certify(lin, theta, 1000.0, 0, [("test", theta_hat)],
