@@ -876,7 +876,10 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
     final = half = None
     if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
         final = final_theta_hat
-        if half_theta_hat is not None and np.all(np.isfinite(half_theta_hat)):
+        # drift is what noise does to an estimate without leakage; without noise the
+        # estimate converges, and continuing its last change would overshoot
+        noisy = dep is not None and any(dep.noise)
+        if noisy and half_theta_hat is not None and np.all(np.isfinite(half_theta_hat)):
             half = half_theta_hat
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     lin = harness.linearizer()
