@@ -176,8 +176,7 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
         at = results[float(f"{at_rate:.6g}")]
         s = dataclasses.replace(scn, deployment=dataclasses.replace(deployment, rate=at_rate))
         final = harness.theta_hat(at.states[-1])
-        half = harness.theta_hat(at.states[int(np.argmin(np.abs(at.times - 0.5 * at.times[-1])))])
-        cert = certificate(harness, s, final, find_rate=True, half_theta_hat=half)
+        cert = certificate(harness, s, final, find_rate=True)
         steady_hz = cert.rate_hz
         if steady_hz is None or steady_hz <= chosen:
             break

@@ -101,15 +101,13 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
                 points_per_step: int = 8, record: bool = True,
                 max_records: int = MAX_RECORDS) -> SampledRun:
     """One sampled run of scn (its run-time data: initial state, theta, theta_hat(0),
-    duration) on the controllers compiled in h; ``record=False`` keeps only the first sample,
-    the one half-way and the end point."""
+    duration) on the controllers compiled in h; ``record=False`` keeps only the first sample
+    and the end point."""
     if not h.accepts(scn):
         raise ValueError("the harness holds other controllers than this scenario's")
     lib = h.library
     samples = max(1, int(np.ceil(scn.duration * deployment.rate - 1e-9)))  # as loop.c
-    # record=False: the start, the middle (the estimate's drift over the second half) and
-    # the end
-    stride = max(1, -(-samples // max_records)) if record else max(samples // 2, 1)
+    stride = max(1, -(-samples // max_records)) if record else max(samples, 1)
     cap = samples // stride + 2
     N, d = scn.agents, scn.dim
     noise = np.ascontiguousarray(deployment.noise, dtype=float)

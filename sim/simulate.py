@@ -584,9 +584,8 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                            f"(x{growth:.3g}, envelope {facts['tail_error'][0]:.3g} -> "
                            f"{facts['tail_error'][-1]:.3g})" if growth is not None else "")
                         + ("" if finite else " (non-finite)")))
-    half = int(np.argmin(np.abs(times - 0.5 * times[-1])))
     cert = certificate(h, scn, h.theta_hat(states[-1]), facts["steady_rate"],
-                       facts.get("noise_free"), h.theta_hat(states[half]) if ok else None)
+                       facts.get("noise_free"))
     checks.append(Check("steady_state", cert.stable, cert.detail()))
     passed = all(c.passed for c in checks)
     failed_for_sure = (not inside or facts["status"] in ("left_funnel", "nonfinite")

@@ -49,8 +49,6 @@ COMMON_SHARE = 0.99  # ... and one whose states are this much the team moving to
 PARTICIPATION = 0.1  # agents and edges named in a mode: at least this share of the largest
 LIKELY = 0.01  # a per-sample exceedance probability from which leaving is "likely"
 NOISE_SIGMAS = 5.0  # with noise, the steady-state rate keeps this final margin (in std)
-DRIFT_HALVES = 4.0  # the second half's drift of theta_hat continued this many halves more
-DRIFT_FLOOR = 1e-6  # ... when it exceeds this (relative): a converged estimate does not drift
 EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at decay * t >= this
 
 
@@ -796,28 +794,15 @@ class Certificate:
         return text
 
 
-def estimates(scn: Scenario, final: np.ndarray | None, half: np.ndarray | None = None
-              ) -> list[tuple[str, np.ndarray]]:
+def estimates(scn: Scenario, final: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
     """The estimates a certificate covers: the run's final estimate (when given: where the
     run converged to), the true theta (where an estimate that goes on converging would go)
-    and, given the estimate half-way through the run and a drift since then, the drift of
-    the second half continued for DRIFT_HALVES more halves ("drifting": the paper's gradient
-    law has no leakage, and measurement noise moves it); with the projection law also its
-    bounds' two corners theta_min and theta_max (and the drift clipped to them); duplicates
-    once. The initial
-    estimate is not an operating point: the run leaves it while the formation is far from
-    converged."""
+    and, with the projection law, its bounds' two corners theta_min and theta_max;
+    duplicates once. The initial estimate is not an operating point: the run leaves it
+    while the formation is far from converged."""
     items = ([("final", np.asarray(final, dtype=float))] if final is not None else []) + [
         ("true", np.asarray(scn.theta, dtype=float))]
-    bounded = scn.adaptation_law == "projection"
-    if final is not None and half is not None:
-        drift = np.asarray(final, dtype=float) - np.asarray(half, dtype=float)
-        if np.any(np.abs(drift) > DRIFT_FLOOR * (1 + np.abs(np.asarray(final)))):
-            ahead = np.asarray(final, dtype=float) + DRIFT_HALVES * drift
-            if bounded:  # a projected estimate drifts no further than its bounds
-                ahead = np.clip(ahead, np.asarray(scn.theta_min), np.asarray(scn.theta_max))
-            items.append(("drifting", ahead))
-    if bounded:  # every estimate the projection allows lies between these corners
+    if scn.adaptation_law == "projection":  # the estimates the projection allows are inside
         items += [("theta_min", np.asarray(scn.theta_min, dtype=float)),
                   ("theta_max", np.asarray(scn.theta_max, dtype=float))]
     out: list[tuple[str, np.ndarray]] = []
@@ -865,26 +850,21 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
 
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
                 find_rate: bool = False,
-                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                half_theta_hat: np.ndarray | None = None) -> Certificate:
+                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                ) -> Certificate:
     """The certificate of one run of scn on the harness's controllers: at the run's rate
     (continuous: eigenvalues), over its final estimate and the true theta;
     with the deployment's noise, the stationary prediction, and along ``noise_free`` (times,
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
     propagated one."""
     dep = scn.deployment
-    final = half = None
+    final = None
     if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
         final = final_theta_hat
-        # drift is what noise does to an estimate without leakage; without noise the
-        # estimate converges, and continuing its last change would overshoot
-        noisy = dep is not None and any(dep.noise)
-        if noisy and half_theta_hat is not None and np.all(np.isfinite(half_theta_hat)):
-            half = half_theta_hat
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     lin = harness.linearizer()
     cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
-                   estimates(scn, final, half), find_rate, dep.noise if dep else None)
+                   estimates(scn, final), find_rate, dep.noise if dep else None)
     if noise_free is not None and dep is not None and any(dep.noise):
         times, x, theta_hat = noise_free
         transient = propagate_noise(lin, times, x, theta_hat, theta, dep.rate, dep.noise,

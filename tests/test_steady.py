@@ -428,11 +428,15 @@ def test_noise_raises_the_steady_state_rate_to_keep_five_sigmas() -> None:
     assert np.all(at.measured_std > at.std)
 
 
-def test_a_drifting_estimate_is_certified_too() -> None:
-    """estimates(): a converged estimate adds nothing; one that moved over the second half
-    adds the drift continued DRIFT_HALVES more halves."""
+def test_the_estimates_certified() -> None:
+    """estimates(): the final estimate and the true theta, once each; with the projection
+    law also the two corners of its box."""
     scn = preset("paper_tree_global")
     final = np.full((scn.agents, scn.nu), 0.1)
-    assert [k for k, _ in steady.estimates(scn, final, final)] == ["final", "true"]
-    labels = dict(steady.estimates(scn, final, final - 0.01))
-    assert np.allclose(labels["drifting"], final + steady.DRIFT_HALVES * 0.01)
+    assert [k for k, _ in steady.estimates(scn, final)] == ["final", "true"]
+    assert [k for k, _ in steady.estimates(scn, np.asarray(scn.theta))] == ["final"]
+    bounded = scn.replace(adaptation_law="projection", theta_min=((0.0, 0.0),) * scn.agents,
+                          theta_max=((1.0, 1.0),) * scn.agents)
+    labels = dict(steady.estimates(bounded, final))
+    assert set(labels) == {"final", "true", "theta_min", "theta_max"}
+    assert np.all(labels["theta_max"] == 1.0)
