@@ -20,8 +20,8 @@ result. All must hold for ``passed``:
   it follows the noise through a gain that grows as the funnel narrows); an absolute limit on
   |x|, |u| and |theta_hat| applies only when one is given (``bound_limit``); and the edge
   errors not growing exponentially: the envelope max |e~| over each of eight equal windows of
-  the last quarter, fitted by a line in log scale, neither rises by ``GROWTH_RATIO`` nor
-  more with a correlation of at least ``GROWTH_FIT`` (growth at the 1e-12 level, which an RMS
+  the last quarter, fitted by a line in log scale, must not rise by ``GROWTH_RATIO`` or more
+  with a correlation of at least ``GROWTH_FIT`` (growth at the 1e-12 level, which an RMS
   comparison cannot see, is the sign of a loop that is locally unstable at its rate);
 * ``steady_state``: the loop linearized at the converged formation (:mod:`sim.steady`) is
   stable at the run's rate (spectral radius < 1; continuous: every seen eigenvalue in the
