@@ -1,17 +1,20 @@
 """Output folders that never lose a user's file: checked before any work, written into a
 temporary sibling, swapped into place atomically under a lock.
 
-``OUT/<name>/`` is replaced only when everything in it is a file that edgeform itself writes
-there (the :class:`OutputKind`'s patterns: a manifest and generated C, a report and its figures,
-a campaign's tables); anything else in it, or an ``OUT`` that is a file, lies under a file or
-cannot be written, is an :class:`~codegen.errors.ScenarioError` naming the folder (exit 2),
-raised by :func:`check_output` before the expensive work starts.
+``OUT/<name>/`` is replaced only when everything in it is a file that edgeform's own records
+say it wrote there (:class:`OutputKind`: the manifest's agent files and what its Makefile
+builds, the report's figures, a campaign's tables), never judged by a name pattern; anything
+else in it, or an ``OUT`` that is a file, lies under a file or cannot be written, is an
+:class:`~codegen.errors.ScenarioError` naming the folder (exit 2), raised by
+:func:`check_output` before the expensive work starts.
 
 Concurrency: the final swap runs under an exclusive ``flock`` of ``OUT`` itself, and uses
 Linux's ``renameat2(RENAME_EXCHANGE)`` where available, so the target is never absent and two
-processes replacing the same folder both succeed (the last one wins, whole). Temporary
-folders are named ``.<name>.tmp-<pid>-<random>``; those of processes that no longer run (a
-SIGKILL, a power cut) are removed by the next writer into the same ``OUT``.
+processes replacing the same folder both succeed (the last one wins, whole); a folder a
+process holds (:func:`hold`, a running campaign) is never replaced. Every temporary file or
+folder has a marker file beside it, written first and removed last, naming it and the process
+that made it: temporaries are recognised by their marker only, and those of processes that no
+longer run (a SIGKILL, a power cut) are removed by the next writer into the same folder.
 """
 
 from __future__ import annotations
@@ -23,11 +26,11 @@ import fcntl
 import fnmatch
 import json
 import os
-import re
 import secrets
 import shutil
+import socket
 import sys
-import tempfile
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -35,47 +38,122 @@ from pathlib import Path
 
 from .errors import ScenarioError
 
-_TEMP = re.compile(r"^\..+\.(?:tmp|old)-(\d+)-[A-Za-z0-9_]+$")
+MARKER_SUFFIX = ".edgeform-temporary"  # the marker file beside each temporary
+_MARKER_KEY = "edgeform_temporary"  # its JSON key: the name of the temporary it guards
+_MARKER_MAX = 4096  # bytes: a marker is a few dozen; anything larger is not one
 
 
 @dataclass(frozen=True)
 class OutputKind:
-    """What edgeform writes into one kind of output folder: file name patterns (fnmatch),
-    folder name patterns (whose content must match ``folder_files``), and the patterns of
-    other commands' files that a replacement carries over (e.g. firmware.json survives a new
-    simulation report)."""
+    """What edgeform writes into one kind of output folder, from its own records: ``owned``
+    gives the names (relative, "/"-separated) that the folder's records (a manifest, a report)
+    say edgeform wrote there, or None when the folder holds no such record (it is not
+    edgeform's). ``carry``: given the previous and the new folder, the previous files that a
+    replacement carries over (e.g. a firmware.json of the same controller)."""
 
     name: str
-    files: tuple[str, ...]
-    folders: tuple[str, ...] = ()
-    folder_files: tuple[str, ...] = ()
-    # a file matching folder_files is edgeform's only when this says so (None: by name)
-    folder_file_owned: Callable[[Path], bool] | None = None
-    carry: tuple[str, ...] = ()
-    # (file, key): a JSON file with this key marks the folder as edgeform's; a non-empty
-    # folder needs one (file names alone do not tell a user's report.md from edgeform's)
-    markers: tuple[tuple[str, str], ...] = ()
+    owned: Callable[[Path], set[str] | None]
+    carry: Callable[[Path, Path], list[str]] | None = None
 
 
-GENERATED = OutputKind("generated C", files=(
-    "manifest.json", "Makefile", "firmware_example.c", "*agent_*.c", "*agent_*.h", "*.o",
-    "lib*.a", "lib*.so", "example", "*.su", "*.map", "*.elf"),
-    markers=(("manifest.json", "generator"),))
-RESULTS = OutputKind("simulation results", files=(
-    "report.json", "report.md", "*.png", "*.gif", "timeseries.npz", "rate.json",
-    "firmware.json", "firmware.md", "comparison.json", "comparison.md"),
-    carry=("rate.json", "rate.png", "firmware.json", "firmware.md"),
-    markers=(("report.json", "scenario"), ("rate.json", "scenario"),
-             ("firmware.json", "scenario"), ("comparison.json", "scenario")))
+def _json(path: Path) -> dict | None:
+    try:
+        if path.is_symlink() or not path.is_file():
+            return None
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _names(values: object) -> set[str]:
+    """The plain file names of a record's list (anything else is not a name)."""
+    if not isinstance(values, list):
+        return set()
+    return {v for v in values if isinstance(v, str) and v and "/" not in v and v not in (".", "..")}
+
+
+def generated_files(manifest: dict) -> set[str]:
+    """Every file of a generated folder that edgeform wrote (its manifest's agents, the
+    Makefile, the firmware example) or that the Makefile it wrote builds (objects,
+    libraries, the example, the Arm objects' stack-usage files)."""
+    out = {"manifest.json", "Makefile", "firmware_example.c", "example"}
+    agents = manifest.get("agents")
+    for a in agents if isinstance(agents, list) else []:
+        if not isinstance(a, dict):
+            continue
+        names = _names([a.get("source"), a.get("header")])
+        out |= names
+        for source in names:
+            if source.endswith(".c"):
+                stem = source[:-2]
+                out |= {f"{stem}.o", f"{stem}.cortex-m4f.o", f"{stem}.cortex-m4f.su"}
+    options = manifest.get("options") if isinstance(manifest.get("options"), dict) else {}
+    prefix, scenario = options.get("prefix", ""), manifest.get("scenario")
+    if isinstance(prefix, str) and isinstance(scenario, str):
+        lib = f"{prefix}{scenario}"
+        out |= _names([f"lib{lib}.a", f"lib{lib}.so", f"lib{lib}_cortex-m4f.a"])
+    return out
+
+
+def _generated_owned(folder: Path) -> set[str] | None:
+    manifest = _json(folder / "manifest.json")
+    if manifest is None or not str(manifest.get("generator", "")).startswith("edgeform"):
+        return None
+    return generated_files(manifest)
+
+
+#: the files each results record stands for besides itself: written with it, by name
+RESULT_RECORDS = {
+    "report.json": ("report.md", "timeseries.npz"),  # + its "figures"
+    "rate.json": ("rate.png",),
+    "firmware.json": ("firmware.md",),
+    "comparison.json": ("comparison.md", "comparison_edges.png", "comparison_consensus.png"),
+}
+
+
+def _results_owned(folder: Path) -> set[str] | None:
+    owned: set[str] | None = None
+    for record, companions in RESULT_RECORDS.items():
+        data = _json(folder / record)
+        if data is None or "scenario" not in data:
+            continue
+        owned = (owned or set()) | {record, *companions} | _names(data.get("files"))
+        if record == "report.json":
+            owned |= _names(data.get("figures"))
+    return owned
+
+
+#: results files that belong to one controller: kept beside a new report only when the
+#: record's controller_sha256 is the new report's (a stale rate or firmware verdict is dropped)
+CONTROLLER_RECORDS = {"rate.json": ("rate.json", "rate.png"),
+                      "firmware.json": ("firmware.json", "firmware.md")}
+
+
+def _results_carry(previous: Path, new: Path) -> list[str]:
+    report = _json(new / "report.json") or {}
+    key = report.get("controller_sha256")
+    out = []
+    for record, files in CONTROLLER_RECORDS.items():
+        data = _json(previous / record)
+        if key is not None and data is not None and data.get("controller_sha256") == key:
+            out += [f for f in files if not (new / f).exists()]
+    return out
+
+
+GENERATED = OutputKind("generated C", _generated_owned)
+RESULTS = OutputKind("simulation results", _results_owned, _results_carry)
 
 WORST_FILES = "*_run[0-9]*.toml"  # <campaign>[_g<grid>]_run<k>.toml (sim.campaign.summary)
+CAMPAIGN_FILES = ("runs.csv", "summary.json", "summary.md", "campaign.toml", "progress.json",
+                  "margin_histogram.png", "pass_rate_vs_rate.png", "start_vs_min_margin.png")
 
 
 def worst_file(path: Path) -> bool:
     """Whether path is a worst/ scenario file a campaign wrote (its name line and the
     description sim.campaign.summary gives it), not a user's file of a similar name."""
-    if fnmatch.fnmatchcase(path.name, ".*.tmp-*"):
-        return True
+    if path.is_symlink() or not fnmatch.fnmatchcase(path.name, WORST_FILES):
+        return False
     try:
         with open(path, encoding="utf-8") as fh:
             head = [fh.readline(), fh.readline(64)]
@@ -85,46 +163,169 @@ def worst_file(path: Path) -> bool:
             and head[1].startswith('description = "campaign '))
 
 
-CAMPAIGN = OutputKind("campaign results", files=(
-    "runs.csv", "summary.json", "summary.md", "campaign.toml", "*.png", "progress.json",
-    ".*.tmp-*"), folders=("worst",), folder_files=(WORST_FILES, ".*.tmp-*"),  # tmp: write_file's
-    folder_file_owned=worst_file,
-    markers=(("summary.json", "campaign"), ("progress.json", "campaign")))
+def _campaign_owned(folder: Path) -> set[str] | None:
+    if not any(_json(folder / f) is not None and "campaign" in _json(folder / f)
+               for f in ("summary.json", "progress.json")):
+        return None
+    owned = {*CAMPAIGN_FILES, "worst/"}
+    worst = folder / "worst"
+    if worst.is_dir() and not worst.is_symlink():
+        owned |= {f"worst/{e.name}" for e in os.scandir(worst) if worst_file(Path(e.path))}
+    return owned
 
 
-def _marked(folder: Path, kind: OutputKind) -> bool:
-    """Whether folder holds one of kind's marker files: edgeform's JSON with its key."""
-    for name, key in kind.markers:
-        try:
-            data = json.loads((folder / name).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError):
+CAMPAIGN = OutputKind("campaign results", _campaign_owned)
+
+
+# ---------------------------------------------------------------------- temporaries
+def _marker_of(path: Path) -> Path:
+    return path.parent / f".{path.name}{MARKER_SUFFIX}"
+
+
+def _read_marker(entry: os.DirEntry) -> dict | None:
+    """The record of a temporary's marker file, or None when entry is not one."""
+    if not entry.name.endswith(MARKER_SUFFIX) or not entry.is_file(follow_symlinks=False):
+        return None
+    try:
+        with open(entry.path, "rb") as fh:
+            data = json.loads(fh.read(_MARKER_MAX + 1)[:_MARKER_MAX])
+    except (OSError, ValueError):
+        return None
+    if (not isinstance(data, dict) or not isinstance(data.get(_MARKER_KEY), str)
+            or not isinstance(data.get("pid"), int)
+            or entry.name != f".{data[_MARKER_KEY]}{MARKER_SUFFIX}"
+            or "/" in data[_MARKER_KEY]):
+        return None
+    return data
+
+
+def _alive(record: dict) -> bool:
+    """Whether the process that made a temporary may still run (another machine's, or
+    another user's: assumed so)."""
+    if record.get("host") != socket.gethostname():
+        return True
+    try:
+        os.kill(record["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def temporaries(folder: Path) -> dict[str, bool]:
+    """The names in folder that are edgeform's temporaries (each marked by a marker file
+    edgeform wrote beside it, never recognised by its name), markers included, mapped to
+    whether the process that made it may still run."""
+    out: dict[str, bool] = {}
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return out
+    for entry in entries:
+        record = _read_marker(entry)
+        if record is not None:
+            alive = _alive(record)
+            out[entry.name] = out[record[_MARKER_KEY]] = alive
+    return out
+
+
+def remove_stale_temporaries(parent: Path) -> None:
+    """Remove the temporaries (and their markers) left in parent by processes that no
+    longer run: only what a marker names, never an entry recognised by its name."""
+    for name, alive in temporaries(parent).items():
+        if alive or name.endswith(MARKER_SUFFIX):
             continue
-        if isinstance(data, dict) and key in data and (
-                key != "generator" or str(data[key]).startswith("edgeform")):
-            return True
-    return False
+        path = Path(parent) / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        if not os.path.lexists(path):
+            _marker_of(path).unlink(missing_ok=True)
+    for name, alive in temporaries(parent).items():  # markers whose temporary is gone
+        if not alive and name.endswith(MARKER_SUFFIX):
+            guarded = Path(parent) / name[1:-len(MARKER_SUFFIX)]
+            if not os.path.lexists(guarded):
+                (Path(parent) / name).unlink(missing_ok=True)
+
+
+def _mark(parent: Path, prefix: str) -> tuple[Path, Path]:
+    """(marker, name) of a new temporary in parent: the marker is written first, so a
+    temporary never exists unmarked."""
+    record = {_MARKER_KEY: "", "pid": os.getpid(), "host": socket.gethostname()}
+    for _ in range(100):
+        name = f"{prefix}{secrets.token_hex(6)}"
+        marker = Path(parent) / f".{name}{MARKER_SUFFIX}"
+        try:
+            fd = os.open(marker, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            continue
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            try:
+                fh.write(json.dumps(record | {_MARKER_KEY: name}))
+            except BaseException:
+                marker.unlink(missing_ok=True)
+                raise
+        return marker, Path(parent) / name
+    raise FileExistsError(errno.EEXIST, "no free temporary name", str(parent))
+
+
+def _discard(path: Path) -> None:
+    """Remove a temporary (if still there) and then its marker."""
+    if path.is_dir() and not path.is_symlink():
+        for _ in range(3):  # again if another process's probe appeared in it meanwhile
+            shutil.rmtree(path, ignore_errors=True)
+            if not os.path.lexists(path):
+                break
+    elif os.path.lexists(path):
+        path.unlink(missing_ok=True)
+    if not os.path.lexists(path):
+        _marker_of(path).unlink(missing_ok=True)
+
+
+@contextmanager
+def temporary(parent: Path, prefix: str, mode: int | None = None) -> Iterator[Path]:
+    """A new marked folder in parent (``mode``, default a mkdir folder's permissions, since it
+    may become an output folder by a rename); removed with its marker on leaving the block,
+    whatever happens (renamed away, only the marker is removed)."""
+    marker, path = _mark(parent, prefix)
+    try:
+        os.mkdir(path, 0o700)
+        os.chmod(path, (0o777 & ~UMASK) if mode is None else mode)
+        yield path
+    finally:
+        _discard(path)
 
 
 def _foreign(folder: Path, kind: OutputKind) -> str | None:
-    """The first entry of folder that ``kind`` does not account for, or None; a folder with
-    files but none of kind's markers is not edgeform's at all (the first file is named)."""
+    """The first entry of folder that is not a file edgeform's records say it wrote there
+    (:attr:`OutputKind.owned`) nor one of its marked temporaries, or None; a folder with files
+    but no record is not edgeform's at all (the first file is named)."""
     # another process's writability probe (there for microseconds) is not an entry
     entries = sorted((e for e in os.scandir(folder) if not e.name.startswith(PROBE_PREFIX)),
                      key=lambda e: e.name)
-    if entries and kind.markers and not _marked(folder, kind):
+    if not entries:
+        return None
+    owned = kind.owned(folder)
+    if owned is None:
         return entries[0].name + ("/" if entries[0].is_dir() else "")
+    temps = temporaries(folder)
     for entry in entries:
+        if entry.name in temps:
+            continue
         if entry.is_dir(follow_symlinks=False):
-            if not any(fnmatch.fnmatchcase(entry.name, p) for p in kind.folders):
+            inner = temporaries(Path(entry.path))
+            subs = sorted(os.scandir(entry.path), key=lambda e: e.name)
+            if f"{entry.name}/" not in owned:
                 return entry.name + "/"
-            for sub in os.scandir(entry.path):
+            for sub in subs:
+                if sub.name in inner:
+                    continue
                 if not (sub.is_file(follow_symlinks=False)
-                        and any(fnmatch.fnmatchcase(sub.name, p) for p in kind.folder_files)
-                        and (kind.folder_file_owned is None
-                             or kind.folder_file_owned(Path(sub.path)))):
+                        and f"{entry.name}/{sub.name}" in owned):
                     return f"{entry.name}/{sub.name}"
-        elif not (entry.is_file(follow_symlinks=False)
-                  and any(fnmatch.fnmatchcase(entry.name, p) for p in kind.files)):
+        elif not (entry.is_file(follow_symlinks=False) and entry.name in owned):
             return entry.name
     return None
 
@@ -161,6 +362,10 @@ def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out")
         raise _fail(target, "exists and is not a folder edgeform wrote; it is left alone "
                             "(remove it or choose another --out)", flag)
     if target.is_dir():
+        if held(target):
+            raise _fail(target, "is in use by another edgeform process (a campaign running "
+                                "into it); it is left alone: wait for it to end, or choose "
+                                "another --out", flag)
         foreign = _foreign(target, kind)
         if foreign is not None:
             raise _fail(target, f"holds {foreign!r}, which is not {kind.name} edgeform "
@@ -173,6 +378,10 @@ def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out")
         except OSError as exc:
             raise _fail(target, f"cannot be replaced or written into: {exc.strerror} (the "
                                 "folder is left as it is)", flag) from None
+        remove_stale_temporaries(target)  # an interrupted run's
+        for entry in os.scandir(target):
+            if entry.is_dir(follow_symlinks=False):
+                remove_stale_temporaries(Path(entry.path))
     return target
 
 
@@ -229,24 +438,6 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()), str(b))
 
 
-def remove_stale_temporaries(parent: Path) -> None:
-    """Remove temporary folders left in parent by processes that no longer run."""
-    try:
-        entries = list(os.scandir(parent))
-    except OSError:
-        return
-    for entry in entries:
-        match = _TEMP.match(entry.name)
-        if not match or int(match.group(1)) == os.getpid():
-            continue
-        try:
-            os.kill(int(match.group(1)), 0)
-        except ProcessLookupError:
-            shutil.rmtree(entry.path, ignore_errors=True)
-        except PermissionError:
-            pass  # alive, another user's
-
-
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -256,48 +447,65 @@ def _umask() -> int:
 UMASK = _umask()  # read once: tempfile creates 0700 folders and 0600 files, outputs follow it
 
 
-def temporary_folder(parent: Path, prefix: str) -> Path:
-    """A new folder in parent, with the permissions of a folder made by mkdir (tempfile's
-    are private), since it becomes an output folder by a rename."""
-    path = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
-    os.chmod(path, 0o777 & ~UMASK)
-    return path
-
-
-def _temporary(parent: Path, name: str, what: str) -> Path:
-    return temporary_folder(parent, f".{name}.{what}-{os.getpid()}-")
-
-
 @contextmanager
 def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> Iterator[Path]:
     """Yield a temporary folder that replaces parent/name, whole, when the block succeeds.
 
     On any exception (a signal turned into one included) the temporary folder is removed
-    and a previous parent/name stays as it was. The previous folder must hold only ``kind``'s
-    files (checked again under the lock); files of ``kind.carry`` that the new folder does
-    not write are carried over.
+    and a previous parent/name stays as it was. The previous folder must hold only files
+    edgeform's records say it wrote (checked again under the lock); the files ``kind.carry``
+    names that the new folder does not write are carried over.
     """
     parent = Path(parent)
     check_output(parent, name, kind)
     parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(parent)
     target = parent / name
-    tmp = _temporary(parent, name, "tmp")
-    try:
+    with temporary(parent, f".{name}.tmp-") as tmp:
         yield tmp
         try:
             _swap(parent, name, kind, tmp)
         except OSError as exc:  # e.g. an immutable folder: the output is refused, not lost
             raise _fail(target, f"cannot be replaced ({exc.strerror}); the previous folder is "
                                 "left as it was") from None
+    if os.path.lexists(tmp):  # e.g. an immutable file in the previous folder: kept, and said
+        print(f"warning: {tmp} (the previous {name}, or an unfinished one) could not be "
+              "removed entirely; what is left of it is there", file=sys.stderr)
+
+
+HOLD_ATTEMPTS = 50  # x 20 ms: other processes' held() probes last microseconds
+
+
+def held(folder: Path) -> bool:
+    """Whether another process holds folder's lock (:func:`hold`): a running campaign's. The
+    probe takes a shared lock, so probes never see each other."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
     finally:
-        for _ in range(3):  # again if another process's probe appeared in it meanwhile
-            shutil.rmtree(tmp, ignore_errors=True)
-            if not os.path.lexists(tmp):
-                break
-        else:  # e.g. an immutable file in the previous folder: kept, and said where
-            print(f"warning: {tmp} (the previous {name}, or an unfinished one) could not be "
-                  "removed entirely; what is left of it is there", file=sys.stderr)
+        os.close(fd)  # releases a lock just taken
+    return False
+
+
+def hold(folder: Path) -> int:
+    """Take folder's exclusive lock for as long as this process keeps the returned descriptor
+    open (the lock belongs to the folder itself, so it follows the folder through a rename);
+    a folder another process holds is refused."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    for _ in range(HOLD_ATTEMPTS):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            time.sleep(0.02)
+    os.close(fd)
+    raise _fail(folder, "is in use by another edgeform process (a campaign running into it); "
+                        "wait for it to end, or choose another --out")
 
 
 def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:
@@ -306,34 +514,35 @@ def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:
     with _locked(parent):
         if target.exists():
             check_output(parent, name, kind)
-            for entry in os.scandir(target):
-                keep = any(fnmatch.fnmatchcase(entry.name, p) for p in kind.carry)
-                if keep and entry.is_file() and not (tmp / entry.name).exists():
-                    shutil.copy2(entry.path, tmp / entry.name)
+            if held(target):
+                raise _fail(target, "is in use by another edgeform process (a campaign "
+                                    "running into it); it is left as it is")
+            for carried in (kind.carry(target, tmp) if kind.carry else []):
+                source = target / carried
+                if source.is_file() and not source.is_symlink():
+                    shutil.copy2(source, tmp / carried)
             if _exchange(tmp, target):
                 return  # tmp now holds the previous folder: removed by the caller
-            old = _temporary(parent, name, "old")
-            os.rename(target, old / name)
-            try:
-                os.rename(tmp, target)
-            except BaseException:
-                os.rename(old / name, target)  # put the previous output back
-                raise
-            finally:
-                shutil.rmtree(old, ignore_errors=True)
+            with temporary(parent, f".{name}.old-") as old:
+                os.rename(target, old / name)
+                try:
+                    os.rename(tmp, target)
+                except BaseException:
+                    os.rename(old / name, target)  # put the previous output back
+                    raise
         else:
             os.rename(tmp, target)
 
 
 def write_file(path: Path, data: bytes) -> None:
-    """Replace one file atomically (a temporary sibling, then os.replace)."""
+    """Replace one file atomically (a marked temporary sibling, then os.replace); on any
+    failure the temporary is removed and path is as it was."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-{os.getpid()}-", dir=path.parent)
-    os.chmod(tmp, 0o666 & ~UMASK)  # as open() would create it
+    marker, tmp = _mark(path.parent, f".{path.name}.tmp-")
     try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # as open() would
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    finally:
+        _discard(tmp)

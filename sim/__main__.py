@@ -9,6 +9,7 @@ batch is reported, and nothing is written); 3 a run failed a check (its report i
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 import time
@@ -29,6 +30,7 @@ from codegen.cli import (
 )
 from codegen.errors import ScenarioError
 from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
+from codegen.signals import deferred
 
 from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
 
@@ -248,14 +250,20 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     search = find_rate(scn, scn.deployment, settings, harness, progress)
     folder = Path(args.out) / scn.name
     check_output(args.out, scn.name, RESULTS)
-    folder.mkdir(parents=True, exist_ok=True)
-    write_file(folder / "rate.json", (json.dumps(search.as_dict(scn.deployment), indent=2,
-                                                 allow_nan=False) + "\n").encode())
-    if not args.no_figures:
+    png = None
+    if not args.no_figures:  # drawn first: an interrupt while drawing leaves nothing new
         fig = rate_figure(search)
-        fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
+        buf = io.BytesIO()
+        fig.savefig(buf, dpi=110, format="png")
         plt.close(fig)
-        (folder / ".rate.png.tmp").replace(folder / "rate.png")
+        png = buf.getvalue()
+    record = search.as_dict(scn.deployment) | {"controller_sha256": harness.key}
+    with deferred():  # rate.json and rate.png together, or neither replaced
+        folder.mkdir(parents=True, exist_ok=True)
+        write_file(folder / "rate.json", (json.dumps(record, indent=2, allow_nan=False)
+                                          + "\n").encode())
+        if png is not None:
+            write_file(folder / "rate.png", png)
     tried = sorted(search.tried, key=lambda t: t.rate_hz)
     print(table(["rate [Hz]", "passed", "min margin", "min normalized", "max |u|",
                  "failed check"],

@@ -13,6 +13,7 @@ design cannot start there); the comparison says so.
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -212,10 +213,10 @@ def write(c: Comparison, out: Path, figures: bool = True) -> Path:
     for name, build in (("comparison_edges.png", edges_figure),
                         ("comparison_consensus.png", consensus_figure)) if figures else ():
         fig = build(c)
-        tmp = folder / f".{name}.tmp"
-        fig.savefig(tmp, dpi=110, format="png")
+        buf = io.BytesIO()
+        fig.savefig(buf, dpi=110, format="png")
         plt.close(fig)
-        tmp.replace(folder / name)
+        write_file(folder / name, buf.getvalue())
     write_file(folder / "comparison.json", (json.dumps(json_safe(c.as_dict()), indent=2,
                                                        allow_nan=False) + "\n").encode())
     write_file(folder / "comparison.md", markdown(c).encode())

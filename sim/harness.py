@@ -25,7 +25,8 @@ import ctypes
 import hashlib
 import json
 import os
-import shutil
+import stat
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +34,7 @@ import casadi as ca
 import numpy as np
 
 from codegen import export
-from codegen.atomic import temporary_folder
+from codegen.atomic import temporary
 from codegen.errors import ScenarioError
 from codegen.regressors import phi
 from codegen.scenario import Scenario
@@ -46,6 +47,7 @@ PLANT_BLOCK = "edgeform_plant_block"
 LOOP_SOURCE = CSRC_DIR / "loop.c"
 LOOP_HEADER = CSRC_DIR / "loop.h"
 LIBRARY = "libclosed_loop.so"
+LIBRARY_DIGEST = f"{LIBRARY}.sha256"  # the SHA-256 of the library, recorded when it was built
 KEY_CHARS = 20  # hex digits of a key in a folder name (80 bits)
 
 
@@ -381,23 +383,22 @@ def agent_sources(scn: Scenario, options: export.ExportOptions, generated_root: 
 
 
 def _publish(target: Path, fill) -> None:
-    """Create the immutable folder target once: fill a temporary sibling, rename it into
-    place; if another process got there first, keep theirs."""
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temporary_folder(target.parent, f".{target.name}.tmp-{os.getpid()}-")
-    except OSError as exc:  # a read-only or immutable folder inside --build
-        raise ScenarioError(str(target.parent), "--build", f"cannot write into it: "
-                                                           f"{exc.strerror}") from None
-    try:
+    """Create the immutable folder target once: fill a private temporary sibling, rename it
+    into place; if another process got there first, keep theirs."""
+    with ExitStack() as stack:
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = stack.enter_context(temporary(target.parent, f".{target.name}.tmp-",
+                                                mode=0o700))
+        except OSError as exc:  # a read-only or immutable folder inside --build
+            raise ScenarioError(str(target.parent), "--build", f"cannot write into it: "
+                                                               f"{exc.strerror}") from None
         fill(tmp)
         try:
             os.rename(tmp, target)
         except OSError:
             if not target.is_dir():
                 raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------- the library
@@ -422,15 +423,82 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
           build_root: Path = Path("build"), options: export.ExportOptions | None = None,
           explicit_generated: bool = False) -> Harness:
     """The closed-loop library of scn's controllers, compiled once per distinct source set
-    (``build_root/<folder>/lib-<sha256 of the sources>/``) and loaded."""
+    (``build_root/<folder>/lib-<sha256 of the sources>/``) and loaded (build_root must be a
+    private cache: :func:`private_cache`)."""
     options = options or export.ExportOptions()
+    build_root = private_cache(build_root)
     folder, manifest, note = agent_sources(scn, options, generated_root, build_root,
                                            explicit_generated)
     files = library_sources(scn, manifest, folder)
     lib = compile_library(files, link_order(manifest, files),
                           Path(build_root) / options.folder(scn))
-    return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),
-                   lib, folder, note)
+    return Harness(scn, options, manifest["controller_sha256"], load_library(lib), lib, folder,
+                   note)
+
+
+def private_cache(root: Path, flag: str = "--build") -> Path:
+    """root as a build cache whose code may be loaded: created 0700 when missing; refused
+    (a :class:`~codegen.errors.ScenarioError` naming ``flag``) unless it is a real folder (not
+    a symbolic link) owned by this user that nobody else can write into, since another account
+    could otherwise plant a library that this process would load."""
+    root = Path(root)
+    try:
+        root.parent.mkdir(parents=True, exist_ok=True)
+        os.mkdir(root, 0o700)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise ScenarioError(str(root), flag, f"cannot create the build cache: "
+                                             f"{exc.strerror}") from None
+    _check_ours(root, flag, "build cache")
+    return root
+
+
+def _check_ours(path: Path, flag: str, what: str, folder: bool = True) -> None:
+    """Refuse path unless it is a real folder (or file) of this user that no other user can
+    write (the build cache's trust rule, :func:`private_cache`)."""
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        raise ScenarioError(str(path), flag, f"cannot inspect the {what}: "
+                                             f"{exc.strerror}") from None
+    kind = stat.S_ISDIR(st.st_mode) if folder else stat.S_ISREG(st.st_mode)
+    if not kind:
+        raise ScenarioError(str(path), flag, f"the {what} is not a {'folder' if folder else 'file'}"
+                                             " (a symbolic link or another kind of file); "
+                                             "edgeform loads code only from a private cache: "
+                                             "remove it or choose another build folder")
+    if st.st_uid != os.getuid():
+        raise ScenarioError(str(path), flag, f"the {what} belongs to another user (uid "
+                                             f"{st.st_uid}, this is {os.getuid()}); edgeform "
+                                             "loads code only from a cache of its own user: "
+                                             "choose another build folder")
+    if st.st_mode & 0o022:
+        raise ScenarioError(str(path), flag, f"the {what} can be written by other users (mode "
+                                             f"{stat.S_IMODE(st.st_mode):04o}); edgeform loads "
+                                             f"code only from a private cache: chmod go-w "
+                                             f"{path}, or choose another build folder")
+
+
+def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
+    """Load a library of :func:`compile_library` after checking it is this user's, private,
+    and has the SHA-256 recorded when it was built (a changed or planted file is refused
+    before its code, constructors included, can run)."""
+    for path in (lib.parent.parent, lib.parent):
+        _check_ours(path, flag, "build cache folder")
+    _check_ours(lib, flag, "compiled library", folder=False)
+    try:
+        recorded = (lib.parent / LIBRARY_DIGEST).read_text(encoding="ascii").strip()
+        actual = hashlib.sha256(lib.read_bytes()).hexdigest()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(str(lib), flag, f"cannot verify the compiled library "
+                                            f"({getattr(exc, 'strerror', None) or exc}); it is "
+                                            f"not loaded: delete {lib.parent}") from None
+    if actual != recorded:
+        raise ScenarioError(str(lib), flag, "differs from the SHA-256 recorded when it was "
+                                            "built (changed or planted); it is not loaded: "
+                                            f"delete {lib.parent}")
+    return ctypes.CDLL(str(lib.resolve()))
 
 
 def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
@@ -443,8 +511,9 @@ def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
 def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:
     """``root/lib-<SHA-256>/libclosed_loop.so`` compiled from ``files`` (the C files named in
     ``sources``, in that order), once per distinct source set and toolchain (the key hashes
-    both); its path. A worker of a campaign on another machine compiles the shipped files
-    here too."""
+    both), with the SHA-256 of the library beside it (checked by :func:`load_library`); its
+    path. ``root`` lies in a :func:`private_cache`. A worker of a campaign on another
+    machine compiles the shipped files here too."""
     digest = hashlib.sha256(toolchain().encode() + b"\0")
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
@@ -456,5 +525,7 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
                 (tmp / name).write_bytes(data)
             build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
                                  include_dirs=(tmp,))
+            digest = hashlib.sha256((tmp / LIBRARY).read_bytes()).hexdigest()
+            (tmp / LIBRARY_DIGEST).write_text(digest + "\n", encoding="ascii")
         _publish(lib_dir, fill)
     return lib

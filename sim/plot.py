@@ -9,12 +9,12 @@ edgeform's results or cannot be written).
 
 from __future__ import annotations
 
+import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
-from codegen.atomic import RESULTS, check_output
+from codegen.atomic import RESULTS, check_output, temporary
 from codegen.cli import Parser, print_errors, run_main
 from codegen.errors import ScenarioError
 
@@ -46,11 +46,15 @@ def main(argv: list[str] | None = None) -> int:
     from .report import markdown
 
     for folder, series in loaded:
-        with tempfile.TemporaryDirectory(prefix=f".plot-{os.getpid()}-", dir=folder) as tmp:
+        with temporary(folder, ".plot-") as tmp:
             written = make_figures(series, Path(tmp), gif=not args.no_gif)
             names = [q.name for q in written]
             (Path(tmp) / "report.md").write_text(markdown(series, names), encoding="utf-8")
-            for path in [*written, Path(tmp) / "report.md"]:
+            record = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+            record["figures"] = names  # the list of files edgeform owns in the folder
+            (Path(tmp) / "report.json").write_text(json.dumps(record, indent=2) + "\n",
+                                                   encoding="utf-8")
+            for path in [*written, Path(tmp) / "report.md", Path(tmp) / "report.json"]:
                 try:
                     os.replace(path, folder / path.name)
                 except OSError as exc:  # e.g. an immutable figure: the rest stays redrawn

@@ -176,9 +176,12 @@ def test_an_earlier_output_is_replaced_and_other_commands_files_kept(tmp_path: P
     args = (file, "--out", out, "--build", tmp_path / "b", "--no-figures")
     assert cli("sim", *args, cwd=tmp_path).returncode == 0
     folder = out / "paper_cycle_global"
-    (folder / "firmware.json").write_text('{"kept": true}\n')
+    record = {"scenario": "paper_cycle_global", "kept": True,  # of the same controller
+              "controller_sha256": json.loads((folder / "report.json").read_text())[
+                  "controller_sha256"]}
+    (folder / "firmware.json").write_text(json.dumps(record))
     assert cli("sim", *args, cwd=tmp_path).returncode == 0
-    assert json.loads((folder / "firmware.json").read_text()) == {"kept": True}
+    assert json.loads((folder / "firmware.json").read_text()) == record
     assert (folder / "report.json").exists()
 
 
@@ -225,7 +228,8 @@ from codegen.atomic import replace_directory
 parent, tag, calls = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 for k in range(calls):
     with replace_directory(parent, "shared") as tmp:
-        (tmp / "manifest.json").write_text(f'{{"generator": "edgeform {tag} {k}"}}\n')
+        (tmp / "manifest.json").write_text(f'{{"generator": "edgeform {tag} {k}", "agents": '
+                                           '[{"source": "agent_1.c", "header": "agent_1.h"}]}\n')
         for f in ("agent_1.c", "agent_1.h"):
             (tmp / f).write_text(f"{tag} {k}\n")
 print("ok")
@@ -344,9 +348,12 @@ def _dead_pid() -> int:
 
 def test_stale_temporaries_of_dead_processes_are_removed(tmp_path: Path) -> None:
     out = tmp_path / "r"
-    stale = out / f".paper_cycle_global.tmp-{_dead_pid()}-abc123"
-    stale.mkdir(parents=True)
-    (stale / "report.json").write_text("{}")
+    out.mkdir()
+    killed = ("import os, sys; from codegen.atomic import temporary\n"  # a SIGKILL, in effect
+              "with temporary(sys.argv[1], '.paper_cycle_global.tmp-') as t:\n"
+              "    (t / 'report.json').write_text('{}'); os._exit(0)")
+    subprocess.run([sys.executable, "-c", killed, str(out)], check=True)
+    assert len(list(out.iterdir())) == 2  # the temporary and its marker
     mine = out / "mine.txt"  # not a temporary: left alone
     mine.write_text("keep")
     proc = cli("sim", SCENARIOS / "paper_cycle_global.toml", "--out", out, "--build",
@@ -626,7 +633,8 @@ def test_a_previous_folder_that_cannot_be_removed_is_said(tmp_path: Path, immuta
     immutable(tmp_path / "r" / "line4_order4" / "report.md")
     p = cli("sim", *args, cwd=tmp_path)
     assert p.returncode == 0, p.stderr
-    left = [q for q in (tmp_path / "r").iterdir() if q.name != "line4_order4"]
+    left = [q for q in (tmp_path / "r").iterdir()  # and its marker, beside it
+            if q.name != "line4_order4" and not q.name.endswith(".edgeform-temporary")]
     assert len(left) == 1 and (left[0] / "report.md").exists()
     assert p.stderr.strip() == (f"warning: {left[0]} (the previous line4_order4, or an "
                                 "unfinished one) could not be removed entirely; what is left "

@@ -167,11 +167,23 @@ def print_summary(summary: dict, folder: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run (or resume) every given campaign; returns the exit code."""
+    stores: list[Store] = []  # whose folder locks are released at the end
+    try:
+        return _main(argv, stores)
+    finally:
+        for store in stores:
+            store.close()
+
+
+def _main(argv: list[str] | None, stores: list[Store]) -> int:
     args = parser().parse_args(argv)
     out = args.out or project_folder("results")
     build = args.build or project_folder("build")
     for error in folder_errors(args.generated, build):
         raise error
+    from ..harness import private_cache
+
+    private_cache(build)
     generated = args.generated or project_folder("generated")
     c = load(args.file)
     if args.runs is not None:
@@ -179,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(max_steps=args.max_steps)
     check_output(out, c.name, CAMPAIGN)
     resumed = Store.reopen(out, c, settings) if args.resume else None
+    stores += [resumed] if resumed is not None else []
     if resumed is None:
         previous = Store.state(Path(out) / c.name)
         if previous not in (None, "complete"):
@@ -202,7 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         return summary["exit_code"]
     try:
         with cluster(args.workers, args.scheduler) as cl:
-            store = store or Store.create(out, c, settings)
+            if store is None:
+                store = Store.create(out, c, settings)
+                stores.append(store)
             missing = store.missing()
             size = batch_size(args.batch_size, len(missing), len(c.grid), cl.workers)
             print(f"  {len(missing)} of {c.rows} rows to run on {cl.workers} worker(s) "

@@ -26,6 +26,7 @@ from codegen.atomic import (
     CAMPAIGN,
     WORST_FILES,
     check_output,
+    hold,
     replace_directory,
     worst_file,
     write_file,
@@ -43,18 +44,6 @@ CHECKS_SAMPLED = ("integration", "bounds", "measured_margin", "convergence", "bo
 OUTCOMES = ("passed", "failed", "undecided", "infeasible")
 TIMING = ("workers", "batch_size", "rows_run", "run_s", "rows_per_s")  # progress.json
 _WHERE = ("t", "edge", "axis")
-
-
-def _remove_stale_files(folder: Path) -> None:
-    """write_file's temporary files left by a process that no longer runs (a hard kill
-    while progress.json was being replaced)."""
-    for path in [*folder.glob(".*.tmp-*"), *folder.glob("worst/.*.tmp-*")]:
-        try:
-            os.kill(int(path.name.split(".tmp-")[1].split("-")[0]), 0)
-        except ProcessLookupError:
-            path.unlink(missing_ok=True)
-        except (ValueError, IndexError, PermissionError):
-            pass
 
 
 def columns(c: Campaign) -> list[str]:
@@ -144,6 +133,13 @@ class Store:
         self.rows = done  # (grid, run) -> row
         self.started = time.time()
         self.timing: dict[str, Any] = {}  # of the last execution that ran rows
+        self.lock: int | None = None  # the folder's lock (codegen.atomic.hold), while it runs
+
+    def close(self) -> None:
+        """Release the folder's lock (the process's end does too)."""
+        if self.lock is not None:
+            os.close(self.lock)
+            self.lock = None
 
     @property
     def fingerprint(self) -> str:
@@ -165,18 +161,36 @@ class Store:
     @classmethod
     def create(cls, out: Path, c: Campaign, settings: Settings) -> Store:
         """A fresh folder (replacing a previous campaign's outputs, nothing else)."""
-        with replace_directory(out, c.name, CAMPAIGN) as tmp:
-            (tmp / COPY).write_bytes(Path(c.path).read_bytes())
-            (tmp / RUNS).write_text(csv_text(columns(c), [], header=True))
-            store = cls(Path(out) / c.name, c, settings, {})
-            (tmp / PROGRESS).write_text(store._progress("running"))
+        lock = None
+        try:
+            with replace_directory(out, c.name, CAMPAIGN) as tmp:
+                (tmp / COPY).write_bytes(Path(c.path).read_bytes())
+                (tmp / RUNS).write_text(csv_text(columns(c), [], header=True))
+                store = cls(Path(out) / c.name, c, settings, {})
+                (tmp / PROGRESS).write_text(store._progress("running"))
+                lock = hold(tmp)  # taken before the folder appears: it moves with it
+        except BaseException:
+            if lock is not None:
+                os.close(lock)
+            raise
+        store.lock = lock
         return store
 
     @classmethod
     def reopen(cls, out: Path, c: Campaign, settings: Settings) -> Store:
         """The folder of an interrupted run of the same campaign, with its finished rows."""
         folder = check_output(out, c.name, CAMPAIGN)
-        _remove_stale_files(folder)
+        lock = hold(folder)
+        try:
+            store = cls._reopen(folder, c, settings)
+        except BaseException:
+            os.close(lock)
+            raise
+        store.lock = lock
+        return store
+
+    @classmethod
+    def _reopen(cls, folder: Path, c: Campaign, settings: Settings) -> Store:
         progress = folder / PROGRESS
         try:
             record = json.loads(progress.read_text(encoding="utf-8"))

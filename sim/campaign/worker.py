@@ -9,7 +9,6 @@ the sources, and keeps the loaded library per process for every later batch.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import tempfile
@@ -23,7 +22,7 @@ import numpy as np
 from codegen import export
 from codegen.scenario import Scenario
 
-from ..harness import Harness, compile_library
+from ..harness import Harness, compile_library, load_library, private_cache
 from ..simulate import InfeasibleStart, Result, Settings, run
 from .draw import draw, initial_normalized_margin, run_scenario
 from .spec import Campaign
@@ -66,14 +65,19 @@ def default_build_root() -> Path:
 
 
 def harness(lib: Library, scn: Scenario, build_root: str | None) -> Harness:
-    """The loaded closed-loop library of ``lib`` (compiled here if this cache lacks it)."""
-    root = Path(build_root) if build_root is not None else default_build_root()
+    """The loaded closed-loop library of ``lib`` (compiled here if this cache lacks it), from
+    a private cache only, checked against the SHA-256 recorded when it was built
+    (:func:`sim.harness.load_library`)."""
+    flag = "build_root" if build_root is not None else (
+        f"${BUILD_ENV}" if os.environ.get(BUILD_ENV) else "the worker's build cache")
+    root = private_cache(Path(build_root) if build_root is not None else default_build_root(),
+                         flag)
     if any(Path(name).name != name or name.startswith(".") for name in lib.files):
         raise ValueError("a library source must be a plain file name")  # stays in the cache
     path = compile_library(lib.files, list(lib.sources), root / lib.folder)
     if path not in _LOADED:
-        _LOADED[path] = Harness(scn, lib.options, lib.key, ctypes.CDLL(str(path.resolve())),
-                                path, path.parent, f"campaign library {path.parent}")
+        _LOADED[path] = Harness(scn, lib.options, lib.key, load_library(path, flag), path,
+                                path.parent, f"campaign library {path.parent}")
     return _LOADED[path]
 
 
