@@ -136,7 +136,10 @@ def _results_carry(previous: Path, new: Path) -> list[str]:
     out = []
     for record, files in CONTROLLER_RECORDS.items():
         data = _json(previous / record)
-        if key is not None and data is not None and data.get("controller_sha256") == key:
+        keys = {data.get("controller_sha256")} if data is not None else set()
+        by_real = data.get("controller_sha256_by_real") if data is not None else None
+        keys |= set(by_real.values()) if isinstance(by_real, dict) else set()
+        if key is not None and key in keys:
             out += [f for f in files if not (new / f).exists()]
     return out
 

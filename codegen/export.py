@@ -243,7 +243,44 @@ def c_source(function: ca.Function, real: str, first_line: str) -> tuple[str, st
     return f"/* {first_line} */\n{code}", header
 
 
-def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
+def link_symbol(fname: str, key: str) -> str:
+    """The symbol that ties an agent's header to its own object file: named by the
+    controller's reuse key, defined beside ``fname`` in its .c, referenced by every file that
+    includes its .h (see docs/c-integration-notes.md)."""
+    return f"{fname}_controller_{key[:LINK_KEY_CHARS]}"
+
+
+LINK_KEY_CHARS = 16  # hex digits of the controller key in the link-check symbol (64 bits)
+
+
+def _link_check_definition(fname: str, key: str) -> str:
+    sym = link_symbol(fname, key)
+    return "\n".join([
+        "",
+        f"/* Link-time identity of this controller: {fname}.h references this symbol, so a",
+        f"   program compiled with another controller's {fname}.h (another scenario, other",
+        "   gains or precision) that links this library fails with \"multiple definition of",
+        f"   {fname}\" (or an undefined {fname}_controller_...) instead of calling the wrong",
+        "   controller. Two scenarios in one program need distinct --prefix values. */",
+        f"extern const char {sym};",
+        f"const char {sym} = 1;",
+        ""])
+
+
+def _link_check_reference(fname: str, key: str) -> str:
+    sym = link_symbol(fname, key)
+    return "\n".join([
+        f"/* Link-time check that the {fname} linked is the one this header describes (see the",
+        "   end of its .c): every file including this header references the controller's own",
+        "   symbol. */",
+        f"extern const char {sym};",
+        "#if defined(__GNUC__) && !defined(EDGEFORM_NO_LINK_CHECK)",
+        f"static const char *const {fname}_link_check __attribute__((used)) = &{sym};",
+        "#endif",
+        ""])
+
+
+def _source(scn: Scenario, ctrl: AgentController, real: str, key: str) -> tuple[str, str]:
     try:
         code, header = c_source(ctrl.function, real, banner(scn))
     except FloatRangeError as exc:
@@ -253,7 +290,19 @@ def _source(scn: Scenario, ctrl: AgentController, real: str) -> tuple[str, str]:
                             f"(|x| <= {FLT_MAX:.8g}); use --real double or smaller values"
                             ) from None
     uses_work = bool(re.search(r"\b(?:i?w)\s*[\[+]", code))  # w[k] or w+k
+    fname = ctrl.function.name()
+    code = _before_close(code, _link_check_definition(fname, key))
+    header = _before_close(header, _link_check_reference(fname, key))
     return code, _header(scn, ctrl, header, real, uses_work=uses_work)
+
+
+_CLOSE_EXTERN_C = '#ifdef __cplusplus\n} /* extern "C" */\n#endif'
+
+
+def _before_close(text: str, block: str) -> str:
+    """block inserted before CasADi's closing extern "C" (at the end if there is none)."""
+    at = text.rfind(_CLOSE_EXTERN_C)
+    return text + block if at < 0 else text[:at] + block + "\n" + text[at:]
 
 
 WORK = ("ARG", "RES", "IW", "W")
@@ -416,7 +465,8 @@ def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSe
     for c in ctrls:
         name = c.function.name()
         with deferred():  # CasADi's code generator: see codegen.signals
-            files[f"{name}.c"], files[f"{name}.h"] = _source(scn, c, options.real)
+            files[f"{name}.c"], files[f"{name}.h"] = _source(scn, c, options.real,
+                                                             controller_key(scn, options))
     with deferred():
         files["manifest.json"] = json.dumps(manifest(scn, ctrls, options, files), indent=2,
                                             allow_nan=False) + "\n"

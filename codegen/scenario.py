@@ -10,9 +10,11 @@ import dataclasses
 import hashlib
 import json
 import math
+import numbers
 import os
 import re
 import stat
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -295,6 +297,17 @@ class Scenario:
         return parse(data, self.path)
 
 
+def is_number(value: Any) -> bool:
+    """An int or float, numpy's scalars included (np.float32(100), np.int64(1)); never a
+    bool (True is not 1.0 in a scenario)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+
+
+def is_integer(value: Any) -> bool:
+    """An int, numpy's integer scalars included; never a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_)
+
+
 class _Reader:
     """Type and range checks that raise ScenarioError with the file and a dotted key.
 
@@ -328,8 +341,9 @@ class _Reader:
     def integer(self, value: Any, key: str, minimum: int, maximum: int | None = None,
                 why: str = "") -> int:
         """An integer >= minimum (and <= maximum, with the reason ``why``)."""
-        if isinstance(value, bool) or not isinstance(value, int):
+        if not is_integer(value):
             raise self.fail(key, f"must be an integer >= {minimum}, got {value!r}")
+        value = int(value)
         if value < minimum:
             raise self.fail(key, f"must be >= {minimum}, got {value}")
         if maximum is not None and value > maximum:
@@ -338,7 +352,7 @@ class _Reader:
 
     def real(self, value: Any, key: str) -> float:
         """A finite number (ints accepted)."""
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if not is_number(value):
             raise self.fail(key, f"must be a number, got {value!r}")
         try:
             value = float(value)
@@ -589,6 +603,9 @@ def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, dur
         raise r.fail("--rate", "a sampled run needs a sample rate: give --rate HZ (rate= in "
                                "the Python API) or a [deployment] table with rate")
     rate = r.positive(value["rate"], where["rate"], MAX_RATE, " Hz")
+    if not math.isfinite(1.0 / rate):
+        raise r.fail(where["rate"], f"its sample period 1/rate is not a finite number (rate "
+                                    f"{rate!r} Hz); give a rate > {1 / sys.float_info.max:.3g} Hz")
     if duration * rate > MAX_SAMPLES:
         raise r.fail(where["rate"], f"{rate:g} Hz over {duration:g} s is {duration * rate:.3g} "
                                     f"samples; at most {MAX_SAMPLES:.0e} per run")
@@ -609,6 +626,19 @@ def deployment_from(r: _Reader, raw: dict[str, tuple[Any, str]], order: int, dur
              else None)
     seed = r.integer(value.get("seed", 0), where.get("seed", "seed"), 0, 2**64 - 1)
     return Deployment(rate, real, noise, delay, u_max, seed)
+
+
+def search_errors(scn: Scenario, highest_hz: float, flag: str = "--find-rate"
+                  ) -> list[ScenarioError]:
+    """The sample limit of sampled runs (:data:`MAX_SAMPLES`), for a rate search that may try
+    rates up to ``highest_hz``: refused before anything runs, as ``--rate`` is."""
+    samples = scn.duration * highest_hz
+    if samples <= MAX_SAMPLES:
+        return []
+    return [ScenarioError(scn.path, flag, f"searches rates up to {highest_hz:g} Hz: over the "
+                          f"{scn.duration:g} s duration that is {samples:.3g} samples, at most "
+                          f"{MAX_SAMPLES:.0e} per run; shorten simulation.duration to <= "
+                          f"{MAX_SAMPLES / highest_hz:g} s")]
 
 
 def with_deployment(scn: Scenario, flags: dict[str, Any], continuous: bool = False,
@@ -652,9 +682,9 @@ def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int
     for k, e in enumerate(raw, start=1):
         key = f"graph.edges[{k}]"
         if (not isinstance(e, list) or len(e) != 2
-                or any(isinstance(v, bool) or not isinstance(v, int) for v in e)):
+                or not all(is_integer(v) for v in e)):
             raise r.fail(key, f"must be a pair [i, j] of agent numbers, got {e!r}")
-        i, j = e
+        i, j = (int(v) for v in e)
         for v in (i, j):
             if not 1 <= v <= N:
                 raise r.fail(key, f"agent {v} out of range; agents are 1..{N}")

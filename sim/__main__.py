@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,14 @@ from codegen.cli import (
     run_main,
 )
 from codegen.errors import ScenarioError
-from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
+from codegen.scenario import (
+    DEPLOYMENT_KEYS,
+    REALS,
+    Scenario,
+    load,
+    search_errors,
+    with_deployment,
+)
 from codegen.signals import deferred
 
 from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
@@ -41,6 +49,21 @@ def _noise(text: str) -> list[float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"--noise must be comma-separated numbers S1,..,Sn "
                                          f"(one std per order), got {text!r}") from None
+
+
+_NUMBERS = re.compile(r"-[0-9.eE+-]*(?:,[0-9.eE+-]*)*")
+
+
+def _negative_noise(argv: list[str]) -> list[str]:
+    """``--noise -1,0`` read as ``--noise=-1,0`` (argparse would take -1,0 for an option and
+    say only "expected one argument"); the value is then checked like any other."""
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] == "--noise" and _NUMBERS.fullmatch(arg):
+            out[-1] = f"--noise={arg}"
+        else:
+            out.append(arg)
+    return out
 
 
 def parser() -> Parser:
@@ -144,6 +167,10 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     for f in args.files:
         try:
             scn = with_deployment(load(f), flags, args.continuous)
+            if args.find_rate:
+                from .rate import HIGHEST_HZ
+
+                errors += search_errors(scn, HIGHEST_HZ)
             why = infeasible_message(scn, "edge" if args.compare else args.controller)
             if why and not args.force:
                 refusal = ScenarioError(scn.path, "initial.positions", why)
@@ -161,8 +188,17 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     except ScenarioError as exc:
         return scenarios, [*errors, exc]
     folders = ["edge", "consensus"] if args.compare else [args.controller]
+    writers: dict[str, Scenario] = {}  # output folder -> the scenario writing it
     for scn in scenarios:
         for controller in folders:
+            name = export.ExportOptions(controller=controller).folder(scn)
+            if name in writers and writers[name] is not scn:
+                errors.append(ScenarioError(scn.path, "name", f"its results go to "
+                                            f"{Path(args.out) / name}, which "
+                                            f"{writers[name].path} writes too (--compare "
+                                            f"puts the baseline's in <name>_consensus/); "
+                                            f"rename one scenario"))
+            writers.setdefault(name, scn)
             try:
                 check_output(args.out, export.ExportOptions(controller=controller).folder(scn),
                              RESULTS)
@@ -293,7 +329,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
 
 def main(argv: list[str] | None = None) -> int:
     """Simulate, search rates or compare for every given scenario; returns the exit code."""
-    args = parser().parse_args(argv)
+    args = parser().parse_args(_negative_noise(sys.argv[1:] if argv is None else argv))
     explicit_generated = args.explicit_generated = args.generated is not None
     args.refused = []
     args.out = args.out or project_folder("results")

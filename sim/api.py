@@ -58,11 +58,26 @@ def load(path: str | Path) -> Scenario:
 def _scenario(scn: Any, function: str) -> Scenario:
     """A Scenario, or the one a file path names; TypeError for anything else."""
     if isinstance(scn, Scenario):
-        return scn
+        return _validated(scn)
     if isinstance(scn, str | os.PathLike):
         return load(scn)
     raise TypeError(f"{function}() takes a Scenario (api.load, api.from_dict) or a scenario "
                     f"file path, got {type(scn).__name__}")
+
+
+def _validated(scn: Scenario) -> Scenario:
+    """scn validated again as a loaded file is (a Scenario changed with dataclasses.replace
+    skipped every check: a NaN duration, a wrong agent count, a name with a path in it);
+    the copy that validation returns, equal to scn when scn was valid."""
+    try:
+        return scn.replace()
+    except ScenarioError:
+        raise
+    except (ArithmeticError, AttributeError, LookupError, TypeError, ValueError) as exc:
+        raise ScenarioError(scn.path, "<api>", f"not a valid Scenario ({type(exc).__name__}: "
+                                               f"{exc}); change a Scenario with "
+                                               "scn.replace(...), which validates, not "
+                                               "dataclasses.replace") from None
 
 
 def _settings(settings: Any, function: str) -> Settings:
@@ -163,6 +178,10 @@ def find_rate(scn: Scenario, *, real: str | None = None, noise: tuple[float, ...
     scn = _deployed(_scenario(scn, "find_rate"), False, rate=1.0, real=real, noise=noise,
                     delay=delay, u_max=u_max, seed=seed)
     assert scn.deployment is not None
+    from .rate import HIGHEST_HZ
+
+    for error in _scenario_file.search_errors(scn, HIGHEST_HZ, "find_rate()"):
+        raise error
     settings = _settings(settings, "find_rate")
     from .simulate import infeasible_message
 

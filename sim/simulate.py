@@ -40,7 +40,7 @@ from codegen import consensus
 from codegen.errors import ScenarioError
 from codegen.export import ExportOptions
 from codegen.performance import NUMPY
-from codegen.scenario import Scenario
+from codegen.scenario import Scenario, is_integer, is_number
 
 from .harness import Harness, build
 from .integrate import Status, Trajectory, integrate, run_cancellable
@@ -80,17 +80,20 @@ class Settings:
             v = getattr(self, name)
             if none and v is None:
                 return
-            if (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
-                    or not low <= v <= high):
+            if not is_number(v) or not math.isfinite(v) or not low <= v <= high:
                 within = f"in [{low:g}, {high:g}]" if high < math.inf else f">= {low:g}"
                 raise ScenarioError("<api>", f"Settings.{name}", f"must be a finite number "
                                     f"{within}, got {v!r}")
+            if type(v) not in (int, float):  # numpy's scalars as plain floats
+                object.__setattr__(self, name, float(v))
 
         def integer(name: str) -> None:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_integer(v) or v < 1:
                 raise ScenarioError("<api>", f"Settings.{name}", f"must be an integer >= 1, "
                                     f"got {v!r}")
+            if type(v) is not int:
+                object.__setattr__(self, name, int(v))
 
         number("rtol", *RTOL_RANGE)
         number("atol", ATOL_MIN)

@@ -799,6 +799,15 @@ int agent_6_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 }
 
 
+
+/* Link-time identity of this controller: agent_6.h references this symbol, so a
+   program compiled with another controller's agent_6.h (another scenario, other
+   gains or precision) that links this library fails with "multiple definition of
+   agent_6" (or an undefined agent_6_controller_...) instead of calling the wrong
+   controller. Two scenarios in one program need distinct --prefix values. */
+extern const char agent_6_controller_320ff746960638a9;
+const char agent_6_controller_320ff746960638a9 = 1;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -421,6 +421,15 @@ int agent_1_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 }
 
 
+
+/* Link-time identity of this controller: agent_1.h references this symbol, so a
+   program compiled with another controller's agent_1.h (another scenario, other
+   gains or precision) that links this library fails with "multiple definition of
+   agent_1" (or an undefined agent_1_controller_...) instead of calling the wrong
+   controller. Two scenarios in one program need distinct --prefix values. */
+extern const char agent_1_controller_c2e01f89f41ca17f;
+const char agent_1_controller_c2e01f89f41ca17f = 1;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

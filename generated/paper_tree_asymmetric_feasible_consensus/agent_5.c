@@ -240,6 +240,15 @@ int agent_5_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 }
 
 
+
+/* Link-time identity of this controller: agent_5.h references this symbol, so a
+   program compiled with another controller's agent_5.h (another scenario, other
+   gains or precision) that links this library fails with "multiple definition of
+   agent_5" (or an undefined agent_5_controller_...) instead of calling the wrong
+   controller. Two scenarios in one program need distinct --prefix values. */
+extern const char agent_5_controller_dbd93b459684fed5;
+const char agent_5_controller_dbd93b459684fed5 = 1;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -89,6 +89,14 @@ int agent_5_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 #define agent_5_SZ_RES 3
 #define agent_5_SZ_IW 0
 #define agent_5_SZ_W 0
+/* Link-time check that the agent_5 linked is the one this header describes (see the
+   end of its .c): every file including this header references the controller's own
+   symbol. */
+extern const char agent_5_controller_e826c6e89c1dd27b;
+#if defined(__GNUC__) && !defined(EDGEFORM_NO_LINK_CHECK)
+static const char *const agent_5_link_check __attribute__((used)) = &agent_5_controller_e826c6e89c1dd27b;
+#endif
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

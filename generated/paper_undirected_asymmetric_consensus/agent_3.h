@@ -89,6 +89,14 @@ int agent_3_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 #define agent_3_SZ_RES 3
 #define agent_3_SZ_IW 0
 #define agent_3_SZ_W 0
+/* Link-time check that the agent_3 linked is the one this header describes (see the
+   end of its .c): every file including this header references the controller's own
+   symbol. */
+extern const char agent_3_controller_a4454adc7348a945;
+#if defined(__GNUC__) && !defined(EDGEFORM_NO_LINK_CHECK)
+static const char *const agent_3_link_check __attribute__((used)) = &agent_3_controller_a4454adc7348a945;
+#endif
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -582,6 +582,15 @@ int agent_3_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 }
 
 
+
+/* Link-time identity of this controller: agent_3.h references this symbol, so a
+   program compiled with another controller's agent_3.h (another scenario, other
+   gains or precision) that links this library fails with "multiple definition of
+   agent_3" (or an undefined agent_3_controller_...) instead of calling the wrong
+   controller. Two scenarios in one program need distinct --prefix values. */
+extern const char agent_3_controller_d731c22fe481e768;
+const char agent_3_controller_d731c22fe481e768 = 1;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

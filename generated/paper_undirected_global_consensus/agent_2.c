@@ -344,6 +344,15 @@ int agent_2_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 }
 
 
+
+/* Link-time identity of this controller: agent_2.h references this symbol, so a
+   program compiled with another controller's agent_2.h (another scenario, other
+   gains or precision) that links this library fails with "multiple definition of
+   agent_2" (or an undefined agent_2_controller_...) instead of calling the wrong
+   controller. Two scenarios in one program need distinct --prefix values. */
+extern const char agent_2_controller_a36077f914a77c3c;
+const char agent_2_controller_a36077f914a77c3c = 1;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -279,6 +279,15 @@ int agent_4_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 }
 
 
+
+/* Link-time identity of this controller: agent_4.h references this symbol, so a
+   program compiled with another controller's agent_4.h (another scenario, other
+   gains or precision) that links this library fails with "multiple definition of
+   agent_4" (or an undefined agent_4_controller_...) instead of calling the wrong
+   controller. Two scenarios in one program need distinct --prefix values. */
+extern const char agent_4_controller_c6d60a6dc4a1b4eb;
+const char agent_4_controller_c6d60a6dc4a1b4eb = 1;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

@@ -89,6 +89,14 @@ int agent_4_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw
 #define agent_4_SZ_RES 3
 #define agent_4_SZ_IW 0
 #define agent_4_SZ_W 0
+/* Link-time check that the agent_4 linked is the one this header describes (see the
+   end of its .c): every file including this header references the controller's own
+   symbol. */
+extern const char agent_4_controller_444c5d53317b2bbc;
+#if defined(__GNUC__) && !defined(EDGEFORM_NO_LINK_CHECK)
+static const char *const agent_4_link_check __attribute__((used)) = &agent_4_controller_444c5d53317b2bbc;
+#endif
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

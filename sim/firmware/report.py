@@ -11,7 +11,7 @@ from pathlib import Path
 import casadi as ca
 import unicorn
 
-from codegen import __version__
+from codegen import __version__, export
 from codegen.atomic import write_file
 from codegen.export import ARM_CFLAGS
 
@@ -87,8 +87,14 @@ def agent_entry(a: AgentFirmware) -> dict:
 
 def document(result: ScenarioFirmware, tools: Tools) -> dict:
     """firmware.json: the target, the tools, and every agent's measurements."""
+    keys = {real: export.controller_key(result.scenario, export.ExportOptions(real=real))
+            for real in dict.fromkeys(a.real for a in result.agents)}
     return {
         "scenario": result.scenario.name, "generator": f"edgeform {__version__}",
+        # the controllers measured: a new simulation report keeps this file only beside the
+        # same controller (codegen.atomic.RESULTS)
+        "controller_sha256": keys.get("double", next(iter(keys.values()), None)),
+        "controller_sha256_by_real": keys,
         "passed": result.passed,
         "target": {"board": f"QEMU {BOARD} (Cortex-M4 with FPU)", "flags": ARM_CFLAGS,
                    "clock_hz": CLOCK_HZ, "test_program_stack_bytes": STACK_BYTES},
