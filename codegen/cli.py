@@ -96,6 +96,20 @@ def folder_errors(generated: Path | None, build: Path) -> list[ScenarioError]:
     return errors
 
 
+def overlap_errors(out: Path, build: Path, names: Sequence[str] = ()) -> list[ScenarioError]:
+    """``--out`` and ``--build`` must be apart: results written into the build cache (the same
+    folder, or --out inside it), or a cache inside one of the output folders ``names``, would
+    be refused only after the work, or mix the two."""
+    a, b = Path(out).resolve(), Path(build).resolve()
+    inside = [n for n in names if a / n == b or a / n in b.parents]
+    if a == b or b in a.parents or inside:
+        where = ("is the same folder as" if a == b else "contains" if b in a.parents
+                 else f"lies in the output folder {inside[0]}/ of")
+        return [ScenarioError(str(build), "--build", f"{where} --out {out}; give the build "
+                                                     "cache a folder of its own")]
+    return []
+
+
 def duplicate_names(scenarios: Sequence[Scenario]) -> list[ScenarioError]:
     """One error per name that several of a batch's files use (each names its own output
     folder, so the later would silently replace the earlier)."""
@@ -152,8 +166,9 @@ def _end_line() -> None:
 
 
 def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = None) -> int:
-    """Run a command's main with the shared guards: ScenarioError -> one line, exit 2;
-    SIGINT -> one line, exit 130; SIGTERM/SIGHUP -> one line, exit 128 + signal number;
+    """Run a command's main with the shared guards: ScenarioError -> one line, exit 2; an
+    OSError (disk full, I/O error) -> one line, exit 2; SIGINT -> one line, exit 130;
+    SIGTERM/SIGHUP -> one line, exit 128 + signal number;
     RuntimeWarnings (overflow in a user's extreme numbers) never printed."""
     stdout = sys.stdout
     sys.stdout = _TolerantStdout(stdout)
@@ -164,6 +179,12 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
     except ScenarioError as exc:
         _end_line()
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the disk is full, a quota, an I/O error: said in one line
+        _end_line()
+        where = exc.filename or "output"
+        print(f"error: {where}: {exc.strerror or exc}; no output folder was left half-written "
+              "(what was being written was removed)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         _end_line()

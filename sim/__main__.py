@@ -25,6 +25,7 @@ from codegen.cli import (
     folder_errors,
     integer,
     number,
+    overlap_errors,
     print_errors,
     project_folder,
     run_main,
@@ -183,6 +184,9 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
         except ScenarioError as exc:
             errors.append(exc)
     errors += duplicate_names(scenarios)
+    errors += overlap_errors(args.out, args.build, [
+        export.ExportOptions(controller=c).folder(scn) for scn in scenarios
+        for c in (["edge", "consensus"] if args.compare else [args.controller])])
     try:  # --out once: --compare writes two folders into it
         check_writable(args.out, "--out")
     except ScenarioError as exc:

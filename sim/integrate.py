@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from codegen.errors import ScenarioError
+
 __all__ = [
     "CSRC_DIR",
     "DOPRI5_HEADER",
@@ -208,7 +210,10 @@ def _compiler(compiler: str | None) -> str:
     for cand in candidates:
         if cand and shutil.which(cand):
             return cand
-    raise RuntimeError(f"no C compiler found (tried {[c for c in candidates if c]})")
+    raise ScenarioError("C compiler", "$CC", f"no C compiler found (tried "
+                                             f"{', '.join(c for c in candidates if c)}); "
+                                             "install one (e.g. apt-get install gcc) or set "
+                                             "CC to its path")
 
 
 def build_shared_library(

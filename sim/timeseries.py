@@ -72,7 +72,45 @@ class TimeSeries:
         except tomllib.TOMLDecodeError as exc:
             raise ScenarioError(str(path), "scenario", f"not a scenario ({exc})") from None
         scn = parse(raw, str(path))
+        why = damage(scn, summary, arrays)
+        if why:
+            raise ScenarioError(str(path), "file", f"damaged: {why}; run python -m sim again")
         return cls(scn, summary, **arrays)
+
+
+#: the summary keys the report and the figures read
+SUMMARY_KEYS = ("controller", "controller_sha256", "passed", "outcome", "checks", "forced",
+                "feasible", "violations", "min_margin", "min_normalized_margin",
+                "final_max_abs_error", "max_abs_u", "saturated_fraction", "wall_time_s",
+                "rhs_evals", "steps", "rejected_steps", "rtol", "atol")
+
+
+def damage(scn: Scenario, summary: object, arrays: dict[str, np.ndarray]) -> str | None:
+    """What is wrong with a loaded npz's content (shapes that do not fit its scenario, times
+    that are not finite and increasing, a summary without the report's keys), or None."""
+    if not isinstance(summary, dict):
+        return f"its summary is a {type(summary).__name__}, not a record"
+    missing = [k for k in SUMMARY_KEYS if k not in summary]
+    if missing:
+        return f"its summary lacks {', '.join(missing)}"
+    if not isinstance(summary["checks"], list) or not all(
+            isinstance(c, dict) and {"name", "passed", "detail"} <= set(c)
+            for c in summary["checks"]):
+        return "its summary's checks are not a list of checks"
+    N, n, d, m, nu = scn.agents, scn.order, scn.dim, scn.graph.m, scn.nu
+    t = arrays["t"]
+    if t.ndim != 1 or len(t) < 1:
+        return f"t has shape {t.shape}, not (T,) with T >= 1"
+    T = len(t)
+    if t.dtype.kind not in "fiu" or not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+        return "t is not a finite, non-decreasing time axis"
+    shapes = {"x": (T, N, n, d), "theta_hat": (T, N, nu), "u": (T, N, d), "errors": (T, m, d),
+              "lower": (T, m), "upper": (T, m), "agent_margin": (T, N), "normalized": (T, m, d)}
+    for key, shape in shapes.items():
+        a = arrays[key]
+        if a.shape != shape or a.dtype.kind not in "fiu":
+            return f"{key} has shape {a.shape} ({a.dtype}), the scenario needs {shape} numbers"
+    return None
 
 
 def json_safe(value):

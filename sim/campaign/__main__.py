@@ -11,6 +11,7 @@ undecided or started infeasible; 2 bad input (nothing run, nothing written); 130
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -20,7 +21,14 @@ from pathlib import Path
 
 from codegen import export
 from codegen.atomic import CAMPAIGN, check_output
-from codegen.cli import Parser, Terminated, folder_errors, integer, run_main
+from codegen.cli import (
+    Parser,
+    Terminated,
+    folder_errors,
+    integer,
+    overlap_errors,
+    run_main,
+)
 
 from ..__main__ import project_folder, table
 from ..simulate import Settings
@@ -139,8 +147,13 @@ def finish(store: Store, timing: dict) -> dict:
     rows = store.sorted_rows()
     summary, files = final_files(store.campaign, rows, store.settings)
     files |= pngs(summary, rows)
-    store.write_final(files)
-    store.mark("complete", timing)
+    try:
+        store.write_final(files)
+        store.mark("complete", timing)
+    except OSError:  # a full disk: said in one line by run_main; the record says so if it can
+        with contextlib.suppress(OSError):
+            store.mark("failed")
+        raise
     return summary
 
 
@@ -179,7 +192,7 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
     args = parser().parse_args(argv)
     out = args.out or project_folder("results")
     build = args.build or project_folder("build")
-    for error in folder_errors(args.generated, build):
+    for error in [*folder_errors(args.generated, build), *overlap_errors(out, build)]:
         raise error
     from ..harness import private_cache
 
@@ -239,16 +252,22 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
             timing = {"workers": cl.workers, "batch_size": size, "rows_run": len(missing),
                       "run_s": round(seconds, 3),
                       "rows_per_s": round(len(missing) / seconds, 3) if seconds else None}
-    except CampaignError as exc:
+    except (CampaignError, OSError) as exc:  # OSError: a full disk, an I/O error
         if progress is not None:
             progress.end()
+        code = 1 if isinstance(exc, CampaignError) else 2
+        why = exc if isinstance(exc, CampaignError) else (
+            f"{exc.filename or 'output'}: {exc.strerror or exc}")
         if store is None:
-            print(f"error: {exc}; nothing written", file=sys.stderr)
-            return 1
-        store.mark("failed")
-        print(f"error: {exc}; {len(store.rows)} of {c.rows} rows are in "
+            print(f"error: {why}; nothing written", file=sys.stderr)
+            return code
+        try:
+            store.mark("failed")
+        except OSError:  # the disk is still full: progress.json says running, unlocked
+            pass
+        print(f"error: {why}; {len(store.rows)} of {c.rows} rows are in "
               f"{store.folder / 'runs.csv'} (--resume runs the others)", file=sys.stderr)
-        return 1
+        return code
     except (KeyboardInterrupt, Terminated) as exc:
         if store is not None:
             store.mark("interrupted")

@@ -18,6 +18,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -31,6 +32,7 @@ from codegen.errors import ScenarioError
 from .worker import Batch, run_batch
 
 CONNECT_TIMEOUT_S = 20.0  # --scheduler: connecting to it
+CONNECT_GRACE_S = 5.0  # beyond it: distributed's own timeout had its chance
 WORKER_WAIT_S = 60.0  # --scheduler: waiting for its first worker
 CLOSE_TIMEOUT_S = 30.0  # the local cluster's process closing its workers
 IN_FLIGHT_PER_WORKER = 2  # batches submitted ahead per worker: one running, one queued
@@ -86,6 +88,37 @@ def quiet() -> None:
         tornado.addFilter(_InterruptedSyncFilter())
 
 
+def _connect(client_type: Any, scheduler: str) -> Any:
+    """A client of the scheduler, or a ScenarioError within CONNECT_TIMEOUT_S (+ a grace):
+    distributed's own timeout does not cover a server that accepts the connection and never
+    answers the handshake (an HTTP server on that port waits for ever), so the connection is
+    made in a thread and given up on at the deadline."""
+    box: dict[str, Any] = {}
+
+    def connect() -> None:
+        try:
+            box["client"] = client_type(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+            box["error"] = exc
+
+    thread = threading.Thread(target=connect, name="edgeform-connect", daemon=True)
+    thread.start()
+    thread.join(CONNECT_TIMEOUT_S + CONNECT_GRACE_S)
+    if thread.is_alive():
+        raise ScenarioError("command line", "--scheduler",
+                            f"no Dask scheduler answered at {scheduler} within "
+                            f"{CONNECT_TIMEOUT_S + CONNECT_GRACE_S:g} s (something listens "
+                            "there, but not a Dask scheduler?)")
+    error = box.get("error")
+    if isinstance(error, OSError | TimeoutError | ValueError | TypeError):  # a bad address,
+        # or a scheme that needs more than an address (tls://, ucx://)
+        raise ScenarioError("command line", "--scheduler",
+                            f"cannot connect to {scheduler}: {error}") from None
+    if error is not None:
+        raise error
+    return box["client"]
+
+
 @contextmanager
 def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Cluster]:
     """A local cluster of ``workers`` (default: one per core) single-threaded worker
@@ -96,12 +129,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
     quiet()
     with dask.config.set(CONFIG):
         if scheduler is not None:
-            try:
-                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-            except (OSError, TimeoutError, ValueError, TypeError) as exc:  # a bad address,
-                # or a scheme that needs more than an address (tls://, ucx://)
-                raise ScenarioError("command line", "--scheduler",
-                                    f"cannot connect to {scheduler}: {exc}") from None
+            client = _connect(Client, scheduler)
             try:
                 try:
                     client.wait_for_workers(1, timeout=WORKER_WAIT_S)
@@ -183,6 +211,10 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
             except KilledWorker as exc:
                 raise CampaignError(f"{exc} (out of memory, or a crash in the compiled "
                                     "closed loop for some start)") from None
+            except Exception as exc:  # noqa: BLE001 - a task's own error, said in one line
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                raise CampaignError(f"a batch failed on a worker: {type(exc).__name__}"
+                                    + (f": {first}" if first else "")) from None
             future.release()
             done(rows)
             nxt = next(pending, None)

@@ -3,7 +3,9 @@ every agent cross-compiled for an Arm Cortex-M4F, run on QEMU's mps2-an386, chec
 the host, sized (SPEC section 7); writes DIR/<name>/firmware.json and firmware.md.
 
 Exit codes: 0 every check passed; 2 bad input, or the toolchain is missing and cannot be
-installed here (the message gives the command); 3 a check failed (files written).
+installed here (the message gives the command), or a tool failed (a link that does not fit the
+board's memory, QEMU hanging or printing something else; one line says which, and nothing is
+written); 3 a check failed (files written).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from codegen.cli import (
     duplicate_names,
     folder,
     folder_errors,
+    overlap_errors,
     print_errors,
     project_folder,
     run_main,
@@ -48,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out = args.out or project_folder("results")
     args.build = args.build or project_folder("build")
     scenarios, errors = [], []
-    errors += folder_errors(args.generated, args.build)
+    errors += folder_errors(args.generated, args.build) + overlap_errors(args.out, args.build)
     args.generated = args.generated or project_folder("generated")
     for f in args.files:
         try:
@@ -83,6 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     except toolchain.ToolchainMissing as exc:
         print(f"error: toolchain: {exc}", file=sys.stderr)
         return 2
+
+    try:
+        return _measure(scenarios, args, tools, agents)
+    except toolchain.ToolFailed as exc:  # a hang, a crash, garbage, a link failure: one line
+        print(f"error: {exc}; firmware.json was not written", file=sys.stderr)
+        return 2
+
+
+def _measure(scenarios: list, args, tools: toolchain.Tools, agents: list[int] | None) -> int:
     from . import pil, report
 
     code = 0

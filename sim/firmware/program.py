@@ -23,7 +23,7 @@ from codegen.export import ARM_CFLAGS, ARM_TARGET_FLAGS
 from codegen.templating import render
 
 from .inputs import Inputs
-from .toolchain import Tools, run
+from .toolchain import ToolFailed, Tools, failure_line, run
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 BOARD = "mps2-an386"
@@ -33,7 +33,7 @@ STACK_BYTES = 64 * 1024  # the test program's stack: far above any agent's need 
 #: the link map was pulled in by the agent.
 HARNESS_FLAGS = [*ARM_CFLAGS.split(), "-fno-tree-loop-distribute-patterns", "-fno-builtin"]
 LIBRARIES = ["-Wl,--start-group", "-lm", "-lc", "-lgcc", "-Wl,--end-group"]
-QEMU_TIMEOUT_S = 300
+QEMU_TIMEOUT_S = 120  # one agent's test program (about a second normally); a hang ends the run
 
 
 @dataclass(frozen=True)
@@ -82,7 +82,8 @@ def build_library(generated: Path, lib_name: str, tools: Tools) -> Path:
         proc.wait()
         raise
     if proc.returncode != 0:
-        raise RuntimeError(f"`{' '.join(cmd)}` failed:\n{out[-2000:]}{err[-4000:]}")
+        raise ToolFailed(failure_line(cmd, proc.returncode, f"{out[-2000:]}{err[-4000:]}"),
+                         f"`{' '.join(cmd)}` failed:\n{out[-2000:]}{err[-4000:]}")
     return generated / library_file(lib_name)
 
 
@@ -159,22 +160,29 @@ def _decode(token: str, real: str) -> float:
 def emulate(program: Program, tools: Tools, sizes: tuple[int, int]) -> Emulated:
     """Run the program on the emulated board and decode what it printed; ``sizes``: the
     entries of u and theta_hat_dot."""
-    proc = run(qemu_command(tools, program.elf), timeout=QEMU_TIMEOUT_S)
+    what = f"QEMU running {program.function} ({program.real}, {program.elf})"
+    try:
+        proc = run(qemu_command(tools, program.elf), timeout=QEMU_TIMEOUT_S)
+    except ToolFailed as exc:
+        raise ToolFailed(f"{what}: {exc}", exc.detail) from None
     lines = proc.stdout.splitlines()
     if not lines or lines[0] != f"PIL BEGIN {program.function} {program.real}" or (
             lines[-1] != "PIL END"):
-        raise RuntimeError(f"{program.elf}: unexpected output {proc.stdout[-500:]!r}")
+        raise ToolFailed(f"{what}: not the test program's output (begins "
+                         f"{proc.stdout[:80]!r}, ends {proc.stdout[-80:]!r})", proc.stdout)
     n_u, n_th = sizes
     status, stack, values = [], [], []
     for k, line in enumerate(lines[1:-1]):
-        m = re.fullmatch(r"R (\d+) (\d+) (\d+)((?: [0-9a-f]+)*)", line)
+        m = re.fullmatch(r"R (\d+) (\d+) (\d+)((?: [0-9a-f]{1,16})*)", line)
         if not m or int(m.group(1)) != k:
-            raise RuntimeError(f"{program.elf}: unexpected line {line!r}")
+            raise ToolFailed(f"{what}: unexpected line {k + 2} of its output "
+                             f"{line[:120]!r}", proc.stdout)
         status.append(int(m.group(2)))
         stack.append(int(m.group(3)))
         values.append([_decode(v, program.real) for v in m.group(4).split()])
     if len(values) != program.rows or any(len(v) != n_u + n_th + 1 for v in values):
-        raise RuntimeError(f"{program.elf}: {len(values)} rows of output for {program.rows}")
+        raise ToolFailed(f"{what}: {len(values)} rows of output for {program.rows} inputs "
+                         f"(or rows of the wrong length)", proc.stdout)
     v = np.array(values, dtype=float).reshape(program.rows, n_u + n_th + 1)
     return Emulated(np.array(status), np.array(stack),
                     [v[:, :n_u], v[:, n_u:n_u + n_th], v[:, n_u + n_th:]], proc.stdout)

@@ -4,6 +4,7 @@ Debian packages when this process can (root with apt-get), or say the one comman
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -85,13 +86,58 @@ def ensure(log=print) -> Tools:
     return find()
 
 
+class ToolFailed(RuntimeError):
+    """A tool of the firmware target failed, hung or printed what it must not: one line that
+    says which tool, on what, and why (``detail`` keeps the tool's own output)."""
+
+    def __init__(self, message: str, detail: str = "") -> None:
+        super().__init__(message)
+        self.detail = detail
+
+
+_OVERFLOW = re.compile(r"region [`']?(\w+)'? overflowed by (\d+) bytes")
+_REGION = re.compile(r"^\s*(\w+)\s*\([rwx]+\)\s*:\s*ORIGIN\s*=\s*\w+,\s*LENGTH\s*=\s*(\w+)",
+                     re.M)
+
+
+def region_sizes() -> dict[str, str]:
+    """The memory regions of the test program's linker script (name -> LENGTH as written)."""
+    text = (Path(__file__).parent / "templates" / "link.ld.in").read_text(encoding="utf-8")
+    return dict(_REGION.findall(text))
+
+
+def failure_line(cmd: list, returncode: int, output: str) -> str:
+    """One line for a tool that failed: a memory region overflow with its sizes, else the
+    tool's first error line, else its last line."""
+    name = Path(str(cmd[0])).name
+    overflow = _OVERFLOW.findall(output)
+    if overflow:
+        sizes = region_sizes()
+        parts = [f"region {region} overflowed by {count} bytes"
+                 + (f" ({region} is {sizes[region]} bytes)" if region in sizes else "")
+                 for region, count in dict(overflow).items()]
+        return (f"{name}: the program does not fit the board's memory: {'; '.join(parts)} "
+                "(sim/firmware/templates/link.ld.in)")
+    lines = [line.strip() for line in output.splitlines() if line.strip()]
+    errors = [line for line in lines if "error" in line.lower()]
+    what = (errors or lines or [f"exit status {returncode}"])[0]
+    return f"{name} failed (exit {returncode}): {what[:300]}"
+
+
 def run(cmd: list, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run a tool; RuntimeError with its output when it fails."""
-    proc = subprocess.run([str(c) for c in cmd], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, stdin=subprocess.DEVNULL)
+    """Run a tool; :class:`ToolFailed` (one line, the output kept as its detail) when it fails
+    or does not finish within ``timeout`` seconds."""
+    words = [str(c) for c in cmd]
+    try:
+        proc = subprocess.run(words, cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                              stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        raise ToolFailed(f"{Path(words[0]).name} did not finish within {timeout:g} s (it hung): "
+                         f"{' '.join(words[1:])[:300]}") from None
     if proc.returncode != 0:
-        raise RuntimeError(f"`{' '.join(str(c) for c in cmd)}` failed with status "
-                           f"{proc.returncode}:\n{proc.stdout[-2000:]}{proc.stderr[-4000:]}")
+        output = f"{proc.stdout[-2000:]}{proc.stderr[-4000:]}"
+        raise ToolFailed(failure_line(words, proc.returncode, output),
+                         f"`{' '.join(words)}` failed with status {proc.returncode}:\n{output}")
     return proc
 
 
