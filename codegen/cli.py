@@ -182,7 +182,7 @@ def run_main(main: Callable[[list[str] | None], int], argv: list[str] | None = N
         return 2
     except OSError as exc:  # the disk is full, a quota, an I/O error: said in one line
         _end_line()
-        where = exc.filename or "output"
+        where = exc.filename or "writing the output"
         print(f"error: {where}: {exc.strerror or exc}; no output folder was left half-written "
               "(what was being written was removed)", file=sys.stderr)
         return 2

@@ -29,11 +29,12 @@ from codegen.cli import (
     overlap_errors,
     run_main,
 )
+from codegen.errors import ScenarioError
 
 from ..__main__ import project_folder, table
 from ..simulate import Settings
 from .spec import Campaign, load
-from .store import Store
+from .store import RUNS, Store
 from .worker import Batch, Library
 
 # Runs per task. A task costs the scheduler about 3 ms of this machine's CPU (measured: 1000
@@ -150,11 +151,20 @@ def finish(store: Store, timing: dict) -> dict:
     try:
         store.write_final(files)
         store.mark("complete", timing)
-    except OSError:  # a full disk: said in one line by run_main; the record says so if it can
+    except OSError as exc:  # a full disk: the record says so if it can
         with contextlib.suppress(OSError):
             store.mark("failed")
-        raise
+        raise CampaignOutputError(f"{exc.filename or store.folder}: {exc.strerror or exc}; "
+                                  f"the {len(rows)} rows are in {store.folder / RUNS}, "
+                                  "--resume writes the final files") from None
     return summary
+
+
+class CampaignOutputError(ScenarioError):
+    """The final files could not be written (a full disk): one line, exit 2."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("campaign", "output", message)
 
 
 def print_summary(summary: dict, folder: Path) -> None:
