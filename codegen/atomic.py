@@ -29,6 +29,7 @@ import os
 import secrets
 import shutil
 import socket
+import stat
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -386,6 +387,50 @@ def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out")
             if entry.is_dir(follow_symlinks=False):
                 remove_stale_temporaries(Path(entry.path))
     return target
+
+
+def private_cache(root: Path, flag: str = "--build") -> Path:
+    """root as a build cache whose code may be loaded: created 0700 when missing; refused
+    (a :class:`~codegen.errors.ScenarioError` naming ``flag``) unless it is a real folder (not
+    a symbolic link) owned by this user that nobody else can write into, since another account
+    could otherwise plant a library that this process would load."""
+    root = Path(root)
+    try:
+        root.parent.mkdir(parents=True, exist_ok=True)
+        os.mkdir(root, 0o700)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise ScenarioError(str(root), flag, f"cannot create the build cache: "
+                                             f"{exc.strerror}") from None
+    check_ours(root, flag, "build cache")
+    return root
+
+
+def check_ours(path: Path, flag: str, what: str, folder: bool = True) -> None:
+    """Refuse path unless it is a real folder (or file) of this user that no other user can
+    write (the build cache's trust rule, :func:`private_cache`)."""
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        raise ScenarioError(str(path), flag, f"cannot inspect the {what}: "
+                                             f"{exc.strerror}") from None
+    kind = stat.S_ISDIR(st.st_mode) if folder else stat.S_ISREG(st.st_mode)
+    if not kind:
+        raise ScenarioError(str(path), flag, f"the {what} is not a {'folder' if folder else 'file'}"
+                                             " (a symbolic link or another kind of file); "
+                                             "edgeform loads code only from a private cache: "
+                                             "remove it or choose another build folder")
+    if st.st_uid != os.getuid():
+        raise ScenarioError(str(path), flag, f"the {what} belongs to another user (uid "
+                                             f"{st.st_uid}, this is {os.getuid()}); edgeform "
+                                             "loads code only from a cache of its own user: "
+                                             "choose another build folder")
+    if st.st_mode & 0o022:
+        raise ScenarioError(str(path), flag, f"the {what} can be written by other users (mode "
+                                             f"{stat.S_IMODE(st.st_mode):04o}); edgeform loads "
+                                             f"code only from a private cache: chmod go-w "
+                                             f"{path}, or choose another build folder")
 
 
 PROBE_PREFIX = ".edgeform-probe-"

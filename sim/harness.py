@@ -25,7 +25,6 @@ import ctypes
 import hashlib
 import json
 import os
-import stat
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ import casadi as ca
 import numpy as np
 
 from codegen import export
-from codegen.atomic import temporary
+from codegen.atomic import check_ours, private_cache, temporary
 from codegen.errors import ScenarioError
 from codegen.regressors import phi
 from codegen.scenario import Scenario
@@ -436,57 +435,13 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
                    note)
 
 
-def private_cache(root: Path, flag: str = "--build") -> Path:
-    """root as a build cache whose code may be loaded: created 0700 when missing; refused
-    (a :class:`~codegen.errors.ScenarioError` naming ``flag``) unless it is a real folder (not
-    a symbolic link) owned by this user that nobody else can write into, since another account
-    could otherwise plant a library that this process would load."""
-    root = Path(root)
-    try:
-        root.parent.mkdir(parents=True, exist_ok=True)
-        os.mkdir(root, 0o700)
-    except FileExistsError:
-        pass
-    except OSError as exc:
-        raise ScenarioError(str(root), flag, f"cannot create the build cache: "
-                                             f"{exc.strerror}") from None
-    _check_ours(root, flag, "build cache")
-    return root
-
-
-def _check_ours(path: Path, flag: str, what: str, folder: bool = True) -> None:
-    """Refuse path unless it is a real folder (or file) of this user that no other user can
-    write (the build cache's trust rule, :func:`private_cache`)."""
-    try:
-        st = os.lstat(path)
-    except OSError as exc:
-        raise ScenarioError(str(path), flag, f"cannot inspect the {what}: "
-                                             f"{exc.strerror}") from None
-    kind = stat.S_ISDIR(st.st_mode) if folder else stat.S_ISREG(st.st_mode)
-    if not kind:
-        raise ScenarioError(str(path), flag, f"the {what} is not a {'folder' if folder else 'file'}"
-                                             " (a symbolic link or another kind of file); "
-                                             "edgeform loads code only from a private cache: "
-                                             "remove it or choose another build folder")
-    if st.st_uid != os.getuid():
-        raise ScenarioError(str(path), flag, f"the {what} belongs to another user (uid "
-                                             f"{st.st_uid}, this is {os.getuid()}); edgeform "
-                                             "loads code only from a cache of its own user: "
-                                             "choose another build folder")
-    if st.st_mode & 0o022:
-        raise ScenarioError(str(path), flag, f"the {what} can be written by other users (mode "
-                                             f"{stat.S_IMODE(st.st_mode):04o}); edgeform loads "
-                                             f"code only from a private cache: chmod go-w "
-                                             f"{path}, or choose another build folder")
-
-
 def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
     """Load a library of :func:`compile_library` after checking it is this user's, private,
     and has the SHA-256 recorded when it was built (a changed or planted file is refused
     before its code, constructors included, can run)."""
     for path in (lib.parent.parent, lib.parent):
-        _check_ours(path, flag, "build cache folder")
-    _check_ours(lib, flag, "compiled library", folder=False)
+        check_ours(path, flag, "build cache folder")
+    check_ours(lib, flag, "compiled library", folder=False)
     try:
         recorded = (lib.parent / LIBRARY_DIGEST).read_text(encoding="ascii").strip()
         actual = hashlib.sha256(lib.read_bytes()).hexdigest()
@@ -523,8 +478,15 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
         def fill(tmp: Path) -> None:
             for name, data in files.items():
                 (tmp / name).write_bytes(data)
-            build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
-                                 include_dirs=(tmp,))
+            try:
+                build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
+                                     include_dirs=(tmp,))
+            except RuntimeError as exc:  # e.g. no space left for the objects: one line
+                lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
+                first = next((line for line in lines if "error" in line.lower()),
+                             lines[0] if lines else str(exc).splitlines()[0])
+                raise ScenarioError(str(lib_dir), "C compiler", f"cannot compile the closed "
+                                                                f"loop: {first[:300]}") from None
             digest = hashlib.sha256((tmp / LIBRARY).read_bytes()).hexdigest()
             (tmp / LIBRARY_DIGEST).write_text(digest + "\n", encoding="ascii")
         _publish(lib_dir, fill)

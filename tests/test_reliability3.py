@@ -576,3 +576,63 @@ def test_noise_with_a_negative_first_value(tmp_path: Path) -> None:
     proc = cli("sim", SCENARIOS / "paper_cycle_global.toml", "--rate", 100, "--noise", "-1,0",
                "--out", tmp_path / "r", "--build", tmp_path / "b", cwd=tmp_path)
     one_error_line(proc, "--noise[1]", "must be >= 0")
+
+
+# ---------------------------------------------------------------------- firmware tools
+def _tool(folder: Path, name: str, body: str) -> str:
+    """An executable shell script standing in for a firmware tool."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    path.write_text(f"#!/bin/sh\n{body}\n")
+    path.chmod(0o755)
+    return str(path)
+
+
+def _tools(tmp_path: Path, **scripts: str):
+    from sim.firmware.toolchain import Tools
+
+    names = {k: _tool(tmp_path / "bin", k, v) for k, v in scripts.items()}
+    return Tools(gcc=names.get("gcc", "false"), ar="false", nm="false", objdump="false",
+                 qemu=names.get("qemu", "false"), libm=tmp_path / "libm.a")
+
+
+@pytest.mark.parametrize(("qemu", "fragment"), [
+    ("exec sleep 30", "did not finish within 1 s (it hung)"),
+    ("echo 'hello from another program'", "not the test program's output"),
+    ("printf 'PIL BEGIN agent_1 float\\nR 0 0 12 zz\\nPIL END\\n'", "unexpected line 2"),
+])
+def test_firmware_qemu_that_hangs_or_prints_garbage_is_one_line(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, qemu: str, fragment: str) -> None:
+    """A QEMU that hangs was waited for 300 s per agent and precision, then a TimeoutExpired
+    traceback; one that printed garbage, a RuntimeError with its output: now a ToolFailed of one
+    line that names the agent and precision (the command prints it, exit 2)."""
+    from sim.firmware import program
+    from sim.firmware.toolchain import ToolFailed
+
+    monkeypatch.setattr(program, "QEMU_TIMEOUT_S", 1)
+    prog = program.Program("agent_1", "float", tmp_path, tmp_path / "pil.elf",
+                           tmp_path / "pil.map", tmp_path / "lib.a", 1)
+    with pytest.raises(ToolFailed) as caught:
+        program.emulate(prog, _tools(tmp_path, qemu=qemu), (2, 0))
+    assert "\n" not in str(caught.value) and fragment in str(caught.value)
+    assert "agent_1 (float" in str(caught.value)
+
+
+def test_firmware_link_overflow_names_the_region_and_sizes(tmp_path: Path) -> None:
+    """A test program too large for the board: the linker's message named in one line, with
+    the region's size from the linker script (a multi-line RuntimeError before)."""
+    from sim.firmware import program
+    from sim.firmware.inputs import Inputs
+    from sim.firmware.toolchain import ToolFailed
+
+    ld = ("echo \"ld: pil.elf section \\`.text' will not fit in region \\`FLASH'\" >&2; "
+          "echo \"ld: region \\`FLASH' overflowed by 1234 bytes\" >&2; "
+          "case \"$*\" in *pil.elf*) exit 1;; esac; exit 0")
+    inputs = Inputs(np.zeros(1), np.zeros((1, 2)), np.zeros((1, 0)), np.zeros((1, 0)),
+                    ("random",))
+    with pytest.raises(ToolFailed) as caught:
+        program.build_program(tmp_path / "p", tmp_path, tmp_path / "lib.a", "banner", "agent_1",
+                              "float", inputs, _tools(tmp_path, gcc=ld))
+    message = str(caught.value)
+    assert "\n" not in message and "region FLASH overflowed by 1234 bytes" in message
+    assert "FLASH is 4M bytes" in message

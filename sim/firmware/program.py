@@ -33,6 +33,7 @@ STACK_BYTES = 64 * 1024  # the test program's stack: far above any agent's need 
 #: the link map was pulled in by the agent.
 HARNESS_FLAGS = [*ARM_CFLAGS.split(), "-fno-tree-loop-distribute-patterns", "-fno-builtin"]
 LIBRARIES = ["-Wl,--start-group", "-lm", "-lc", "-lgcc", "-Wl,--end-group"]
+MAKE_TIMEOUT_S = 900  # the Arm library of every agent
 QEMU_TIMEOUT_S = 120  # one agent's test program (about a second normally); a hang ends the run
 
 
@@ -76,10 +77,13 @@ def build_library(generated: Path, lib_name: str, tools: Tools) -> Path:
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_clean_env(), start_new_session=True)
     try:
-        out, err = proc.communicate(timeout=900)
-    except BaseException:
+        out, err = proc.communicate(timeout=MAKE_TIMEOUT_S)
+    except BaseException as exc:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
+        if isinstance(exc, subprocess.TimeoutExpired):
+            raise ToolFailed(f"make cortex-m4f in {generated} did not finish within "
+                             f"{MAKE_TIMEOUT_S:g} s (it hung)") from None
         raise
     if proc.returncode != 0:
         raise ToolFailed(failure_line(cmd, proc.returncode, f"{out[-2000:]}{err[-4000:]}"),
