@@ -362,6 +362,9 @@ def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out")
     something that is not edgeform's own output; returns parent/name."""
     parent = check_writable(parent, flag)
     target = parent / name
+    if parent.is_dir() and held(parent):  # inside a running campaign's folder
+        raise _fail(parent, "is in use by another edgeform process (a campaign running into "
+                            "it); choose another --out", flag)
     if target.is_symlink() or (target.exists() and not target.is_dir()):
         raise _fail(target, "exists and is not a folder edgeform wrote; it is left alone "
                             "(remove it or choose another --out)", flag)

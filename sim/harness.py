@@ -386,7 +386,7 @@ def _publish(target: Path, fill) -> None:
     into place; if another process got there first, keep theirs."""
     with ExitStack() as stack:
         try:
-            target.parent.mkdir(parents=True, exist_ok=True)
+            target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)  # private (umask)
             tmp = stack.enter_context(temporary(target.parent, f".{target.name}.tmp-",
                                                 mode=0o700))
         except OSError as exc:  # a read-only or immutable folder inside --build
@@ -487,6 +487,7 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
                              lines[0] if lines else str(exc).splitlines()[0])
                 raise ScenarioError(str(lib_dir), "C compiler", f"cannot compile the closed "
                                                                 f"loop: {first[:300]}") from None
+            os.chmod(tmp / LIBRARY, 0o700)  # the linker follows the umask
             digest = hashlib.sha256((tmp / LIBRARY).read_bytes()).hexdigest()
             (tmp / LIBRARY_DIGEST).write_text(digest + "\n", encoding="ascii")
         _publish(lib_dir, fill)

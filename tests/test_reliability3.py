@@ -116,6 +116,20 @@ def test_a_build_cache_that_is_not_private_is_refused(tmp_path: Path, problem: s
     assert not (tmp_path / "r").exists()
 
 
+def test_a_group_writable_umask_still_builds_a_private_cache(tmp_path: Path) -> None:
+    """Under umask 002 (user private groups) mkdir and the linker make group-writable
+    entries: the cache's own folders and library are made private all the same, so the
+    privacy check never refuses edgeform's own cache."""
+    args = (SCENARIOS / "paper_cycle_global.toml", "--out", tmp_path / "r", "--build",
+            tmp_path / "b", "--no-figures")
+    for _ in range(2):  # built, then loaded from the cache
+        proc = cli("sim", *args, cwd=tmp_path, umask=0o002)
+        assert proc.returncode == 0, proc.stderr
+    (lib,) = (tmp_path / "b").glob("*/lib-*/libclosed_loop.so")
+    for path in (lib, lib.parent, lib.parent.parent, tmp_path / "b"):
+        assert path.stat().st_mode & 0o077 == 0, (path, oct(path.stat().st_mode))
+
+
 def _library(scn, build: Path):
     from sim.campaign.worker import Library
     from sim.harness import agent_sources, library_sources, link_order, private_cache
