@@ -357,12 +357,14 @@ def check_writable(folder: Path, flag: str) -> Path:
     return folder
 
 
-def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out") -> Path:
+def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out",
+                 parent_locked: bool = False) -> Path:
     """Refuse, before any work, an output that could not be written or would replace
-    something that is not edgeform's own output; returns parent/name."""
+    something that is not edgeform's own output; returns parent/name. ``parent_locked``:
+    this process holds parent's lock (:func:`_swap`), so it is not asked whether another does."""
     parent = check_writable(parent, flag)
     target = parent / name
-    if parent.is_dir() and held(parent):  # inside a running campaign's folder
+    if not parent_locked and parent.is_dir() and held(parent):  # in a running campaign's
         raise _fail(parent, "is in use by another edgeform process (a campaign running into "
                             "it); choose another --out", flag)
     if target.is_symlink() or (target.exists() and not target.is_dir()):
@@ -524,23 +526,28 @@ def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> 
               "removed entirely; what is left of it is there", file=sys.stderr)
 
 
-HOLD_ATTEMPTS = 50  # x 20 ms: other processes' held() probes last microseconds
+HOLD_ATTEMPTS = 25  # x 20 ms: another process's probe or swap lasts far less
 
 
 def held(folder: Path) -> bool:
     """Whether another process holds folder's lock (:func:`hold`): a running campaign's. The
-    probe takes a shared lock, so probes never see each other."""
+    probe takes a shared lock, so probes never see each other, and tries for a while, so the
+    few milliseconds of another process's swap under its lock of the folder (as a parent) do
+    not count."""
     try:
         fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
     except OSError:
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
+        for _ in range(HOLD_ATTEMPTS):
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                return False
+            except BlockingIOError:
+                time.sleep(0.02)
         return True
     finally:
         os.close(fd)  # releases a lock just taken
-    return False
 
 
 def hold(folder: Path) -> int:
@@ -564,7 +571,7 @@ def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:
     target = parent / name
     with _locked(parent):
         if target.exists():
-            check_output(parent, name, kind)
+            check_output(parent, name, kind, parent_locked=True)
             if held(target):
                 raise _fail(target, "is in use by another edgeform process (a campaign "
                                     "running into it); it is left as it is")

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
 import re
 import sys
 import time
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import RESULTS, check_output, check_writable, write_file
+from codegen.atomic import RESULTS, check_output, check_writable
 from codegen.cli import (
     Parser,
     duplicate_names,
@@ -39,7 +38,6 @@ from codegen.scenario import (
     search_errors,
     with_deployment,
 )
-from codegen.signals import deferred
 
 from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
 
@@ -204,8 +202,7 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
                                             f"rename one scenario"))
             writers.setdefault(name, scn)
             try:
-                check_output(args.out, export.ExportOptions(controller=controller).folder(scn),
-                             RESULTS)
+                check_output(args.out, name, RESULTS)
             except ScenarioError as exc:
                 errors.append(exc)
     return scenarios, errors
@@ -288,8 +285,8 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
               f"  {detail}  ({t.wall_time_s * 1e3:.0f} ms)", flush=True)
 
     search = find_rate(scn, scn.deployment, settings, harness, progress)
-    folder = Path(args.out) / scn.name
-    check_output(args.out, scn.name, RESULTS)
+    from .report import write_rate
+
     png = None
     if not args.no_figures:  # drawn first: an interrupt while drawing leaves nothing new
         fig = rate_figure(search)
@@ -297,13 +294,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
         fig.savefig(buf, dpi=110, format="png")
         plt.close(fig)
         png = buf.getvalue()
-    record = search.as_dict(scn.deployment) | {"controller_sha256": harness.key}
-    with deferred():  # rate.json and rate.png together, or neither replaced
-        folder.mkdir(parents=True, exist_ok=True)
-        write_file(folder / "rate.json", (json.dumps(record, indent=2, allow_nan=False)
-                                          + "\n").encode())
-        if png is not None:
-            write_file(folder / "rate.png", png)
+    folder = write_rate(args.out, scn.name, search.as_dict(scn.deployment), harness.key, png)
     tried = sorted(search.tried, key=lambda t: t.rate_hz)
     print(table(["rate [Hz]", "passed", "min margin", "min normalized", "max |u|",
                  "failed check"],

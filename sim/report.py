@@ -6,7 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from codegen.atomic import RESULTS, replace_directory
+from codegen.atomic import RESULTS, check_output, replace_directory, write_file
+from codegen.signals import deferred
 
 from .figures import make_figures
 from .simulate import Result
@@ -84,3 +85,20 @@ def write(result: Result, out: Path, figures: bool = True) -> Path:
     with replace_directory(Path(out), name, RESULTS) as tmp:
         write_series(result.series(), tmp, figures=figures)
     return Path(out) / name
+
+
+def write_rate(out: Path, name: str, record: dict, controller_sha256: str,
+               png: bytes | None = None) -> Path:
+    """out/<name>/rate.json (``record`` plus the ``controller_sha256`` of the controller the
+    search ran: a later report keeps the file only beside that controller) and rate.png
+    (``png``, drawn before: an interrupt while drawing leaves neither new), written together
+    (a signal waits for both); returns the folder."""
+    folder = check_output(Path(out), name, RESULTS)
+    data = (json.dumps(json_safe(record | {"controller_sha256": controller_sha256}), indent=2,
+                       allow_nan=False) + "\n").encode()
+    with deferred():
+        folder.mkdir(parents=True, exist_ok=True)
+        write_file(folder / "rate.json", data)
+        if png is not None:
+            write_file(folder / "rate.png", png)
+    return folder
