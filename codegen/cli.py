@@ -17,7 +17,7 @@ from typing import NoReturn
 import numpy as np
 
 from . import signals
-from .atomic import check_writable, private_cache
+from .atomic import check_ours, check_writable
 from .errors import ScenarioError
 from .scenario import Scenario
 from .signals import Terminated
@@ -91,7 +91,8 @@ def folder_errors(generated: Path | None, build: Path) -> list[ScenarioError]:
                                                                    "generated C to use)"))
     try:
         check_writable(build, "--build")
-        private_cache(build)  # code is compiled into it and loaded: this user's only
+        if os.path.lexists(build):  # code is compiled into it and loaded: this user's only
+            check_ours(Path(build), "--build", "build cache")  # (made 0700 when it is made)
     except ScenarioError as exc:
         errors.append(exc)
     return errors

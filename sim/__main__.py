@@ -194,7 +194,7 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     for scn in scenarios:
         for controller in folders:
             name = export.ExportOptions(controller=controller).folder(scn)
-            if name in writers and writers[name] is not scn:
+            if name in writers and writers[name].name != scn.name:  # same name: said above
                 errors.append(ScenarioError(scn.path, "name", f"its results go to "
                                             f"{Path(args.out) / name}, which "
                                             f"{writers[name].path} writes too (--compare "

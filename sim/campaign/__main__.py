@@ -204,9 +204,6 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
     build = args.build or project_folder("build")
     for error in [*folder_errors(args.generated, build), *overlap_errors(out, build)]:
         raise error
-    from ..harness import private_cache
-
-    private_cache(build)
     generated = args.generated or project_folder("generated")
     c = load(args.file)
     if args.runs is not None:
@@ -227,7 +224,9 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
     from .engine import CampaignError, Progress, cluster, execute
 
     start = time.perf_counter()
-    libs = libraries(c, generated, build, compile_here=args.scheduler is None)
+    from ..harness import private_cache
+
+    libs = libraries(c, generated, private_cache(build), compile_here=args.scheduler is None)
     print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
           flush=True)
     store = resumed
