@@ -265,6 +265,35 @@ def test_a_running_campaigns_folder_is_refused(tmp_path: Path) -> None:
     assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
 
 
+def test_two_campaigns_started_together_never_mix(tmp_path: Path) -> None:
+    """Same name, same --out, different seeds, started at once: one is refused (or, if it
+    started after the other ended, replaced it whole); the folder never holds one campaign's
+    campaign.toml with the other's rows."""
+    files = []
+    for seed in (1, 2):
+        path = tmp_path / f"c{seed}.toml"
+        path.write_text(f'name = "race"\nscenario = "{SCENARIOS / "paper_cycle_global.toml"}"\n'
+                        f"runs = 6\nseed = {seed}\n")
+        files.append(path)
+    procs = [subprocess.Popen([sys.executable, "-m", "sim.campaign", str(f), "--out",
+                               str(tmp_path / "out"), "--build", str(tmp_path / "b"),
+                               "--workers", "1"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for f in files]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    for p in procs:
+        p.stderr.close()
+    assert sorted(code for code, _ in results) in ([0, 2], [0, 0]), results
+    for code, err in results:
+        if code == 2:
+            assert "in use by another edgeform process" in err, err
+    folder = tmp_path / "out" / "race"
+    seed = tomllib.loads((folder / "campaign.toml").read_text())["seed"]
+    rows = (folder / "runs.csv").read_text().splitlines()
+    column = rows[0].split(",").index("seed")
+    assert {int(r.split(",")[column]) for r in rows[1:]} == {seed}
+    assert json.loads((folder / "progress.json").read_text())["state"] == "complete"
+
+
 def test_rate_and_firmware_records_stay_only_beside_their_own_controller(
         tmp_path: Path) -> None:
     """A new report keeps rate.json/rate.png and firmware.json/.md of the same controller and
