@@ -180,6 +180,10 @@ class Store:
     def reopen(cls, out: Path, c: Campaign, settings: Settings) -> Store:
         """The folder of an interrupted run of the same campaign, with its finished rows."""
         folder = check_output(out, c.name, CAMPAIGN)
+        if not folder.is_dir():
+            raise ScenarioError(str(folder), "--resume", "no campaign to resume here (No such "
+                                                         "file or directory); run without "
+                                                         "--resume")
         lock = hold(folder)
         try:
             store = cls._reopen(folder, c, settings)
