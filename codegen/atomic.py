@@ -190,6 +190,11 @@ def _read_marker(entry: os.DirEntry) -> dict | None:
     """The record of a temporary's marker file, or None when entry is not one."""
     if not entry.name.endswith(MARKER_SUFFIX) or not entry.is_file(follow_symlinks=False):
         return None
+    try:  # another account's marker is not edgeform's word (a shared, sticky folder)
+        if entry.stat(follow_symlinks=False).st_uid != os.getuid():
+            return None
+    except OSError:
+        return None
     try:
         with open(entry.path, "rb") as fh:
             data = json.loads(fh.read(_MARKER_MAX + 1)[:_MARKER_MAX])
@@ -241,6 +246,11 @@ def remove_stale_temporaries(parent: Path) -> None:
         if alive or name.endswith(MARKER_SUFFIX):
             continue
         path = Path(parent) / name
+        try:
+            if os.lstat(path).st_uid != os.getuid():
+                continue  # not made by this user: never removed for a marker
+        except OSError:
+            pass  # gone already: its marker goes below
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path, ignore_errors=True)
         else:

@@ -180,6 +180,24 @@ def test_a_users_folder_named_like_a_temporary_is_never_deleted(tmp_path: Path) 
     assert (thesis / "chapter1.tex").read_text() == "mine"
 
 
+@needs_root
+def test_another_accounts_marker_never_removes_a_users_file(tmp_path: Path) -> None:
+    """In a shared folder another account could write a marker naming the user's file, with a
+    dead process id: edgeform (running as the user) would remove it for them. Markers and
+    temporaries of another owner are ignored."""
+    out = tmp_path / "shared"
+    out.mkdir()
+    mine = out / "notes.txt"
+    mine.write_text("mine")
+    marker = out / ".notes.txt.edgeform-temporary"
+    marker.write_text(json.dumps({"edgeform_temporary": "notes.txt", "pid": dead_pid(),
+                                  "host": socket.gethostname()}))
+    os.chown(marker, OTHER_UID, OTHER_UID)
+    proc = cli("codegen", SCENARIOS / "paper_cycle_global.toml", "--out", out, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert mine.read_text() == "mine" and marker.exists()
+
+
 @pytest.mark.parametrize(("command", "name"), [("codegen", "my_agent_driver.c"),
                                                ("codegen", "libmy_helpers.a"),
                                                ("sim", "my_annotated_figure.png")])
