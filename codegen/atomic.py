@@ -375,16 +375,15 @@ def check_output(parent: Path, name: str, kind: OutputKind, flag: str = "--out",
     parent = check_writable(parent, flag)
     target = parent / name
     if not parent_locked and parent.is_dir() and held(parent):  # in a running campaign's
-        raise _fail(parent, "is in use by another edgeform process (a campaign running into "
-                            "it); choose another --out", flag)
+        raise _fail(parent, f"is in use by another edgeform process ({IN_USE}); choose "
+                            "another --out", flag)
     if target.is_symlink() or (target.exists() and not target.is_dir()):
         raise _fail(target, "exists and is not a folder edgeform wrote; it is left alone "
                             "(remove it or choose another --out)", flag)
     if target.is_dir():
         if held(target):
-            raise _fail(target, "is in use by another edgeform process (a campaign running "
-                                "into it); it is left alone: wait for it to end, or choose "
-                                "another --out", flag)
+            raise _fail(target, f"is in use by another edgeform process ({IN_USE}); it is "
+                                "left alone: wait for it to end, or choose another --out", flag)
         foreign = _foreign(target, kind)
         if foreign is not None:
             raise _fail(target, f"holds {foreign!r}, which is not {kind.name} edgeform "
@@ -536,6 +535,7 @@ def replace_directory(parent: Path, name: str, kind: OutputKind = GENERATED) -> 
               "removed entirely; what is left of it is there", file=sys.stderr)
 
 
+IN_USE = "a campaign running into it, or sim.plot redrawing it"  # who holds a folder
 HOLD_ATTEMPTS = 25  # x 20 ms: another process's probe or swap lasts far less
 
 
@@ -572,8 +572,8 @@ def hold(folder: Path) -> int:
         except BlockingIOError:
             time.sleep(0.02)
     os.close(fd)
-    raise _fail(folder, "is in use by another edgeform process (a campaign running into it); "
-                        "wait for it to end, or choose another --out")
+    raise _fail(folder, f"is in use by another edgeform process ({IN_USE}); wait for it to "
+                        "end, or choose another --out")
 
 
 def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:
@@ -583,8 +583,8 @@ def _swap(parent: Path, name: str, kind: OutputKind, tmp: Path) -> None:
         if target.exists():
             check_output(parent, name, kind, parent_locked=True)
             if held(target):
-                raise _fail(target, "is in use by another edgeform process (a campaign "
-                                    "running into it); it is left as it is")
+                raise _fail(target, f"is in use by another edgeform process ({IN_USE}); it is "
+                                    "left as it is")
             for carried in (kind.carry(target, tmp) if kind.carry else []):
                 source = target / carried
                 if source.is_file() and not source.is_symlink():

@@ -9,14 +9,25 @@ edgeform's results or cannot be written).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
 from pathlib import Path
 
-from codegen.atomic import RESULTS, check_output, temporary
+from codegen.atomic import RESULTS, check_output, hold, temporary
 from codegen.cli import Parser, print_errors, run_main
 from codegen.errors import ScenarioError
+
+
+class _Descriptor:
+    """A file descriptor to close at the end of a block (the folder's lock)."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+
+    def close(self) -> None:
+        os.close(self.fd)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     from .report import markdown
 
     for folder, series in loaded:
-        with temporary(folder, ".plot-") as tmp:
+        lock = hold(folder)  # a run replacing the folder meanwhile is refused, not mixed in
+        with contextlib.closing(_Descriptor(lock)), temporary(folder, ".plot-") as tmp:
             written = make_figures(series, Path(tmp), gif=not args.no_gif)
             names = [q.name for q in written]
             (Path(tmp) / "report.md").write_text(markdown(series, names), encoding="utf-8")
