@@ -9,13 +9,14 @@ batch is reported, and nothing is written); 3 a run failed a check (its report i
 from __future__ import annotations
 
 import argparse
-import json
+import io
+import re
 import sys
 import time
 from pathlib import Path
 
 from codegen import export
-from codegen.atomic import RESULTS, check_output, check_writable, write_file
+from codegen.atomic import RESULTS, check_output, check_writable
 from codegen.cli import (
     Parser,
     duplicate_names,
@@ -23,15 +24,23 @@ from codegen.cli import (
     folder_errors,
     integer,
     number,
+    overlap_errors,
     print_errors,
     project_folder,
     run_main,
 )
 from codegen.errors import ScenarioError
-from codegen.scenario import DEPLOYMENT_KEYS, REALS, Scenario, load, with_deployment
+from codegen.scenario import (
+    DEPLOYMENT_KEYS,
+    REALS,
+    Scenario,
+    load,
+    search_errors,
+    with_deployment,
+)
 
 from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
-from .timeseries import SAVED_POINTS, json_safe
+from .timeseries import SAVED_POINTS
 
 
 def _noise(text: str) -> list[float]:
@@ -49,6 +58,21 @@ def _hz(value: float | None) -> str:
 def _workers(text: str) -> int:
     from .campaign.__main__ import workers
     return workers(text)
+
+
+_NUMBERS = re.compile(r"-[0-9.eE+-]*(?:,[0-9.eE+-]*)*")
+
+
+def _negative_noise(argv: list[str]) -> list[str]:
+    """``--noise -1,0`` read as ``--noise=-1,0`` (argparse would take -1,0 for an option and
+    say only "expected one argument"); the value is then checked like any other."""
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] == "--noise" and _NUMBERS.fullmatch(arg):
+            out[-1] = f"--noise={arg}"
+        else:
+            out.append(arg)
+    return out
 
 
 def parser() -> Parser:
@@ -183,6 +207,10 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
     for f in args.files:
         try:
             scn = with_deployment(load(f), flags, args.continuous)
+            if args.find_rate:
+                from .rate import HIGHEST_HZ
+
+                errors += search_errors(scn, HIGHEST_HZ)
             why = infeasible_message(scn, "edge" if args.compare else args.controller)
             if why and not args.force:
                 refusal = ScenarioError(scn.path, "initial.positions", why)
@@ -211,16 +239,27 @@ def prepare(args: argparse.Namespace) -> tuple[list[Scenario], list[ScenarioErro
             args.campaign_spec = c
         except ScenarioError as exc:
             errors.append(exc)
+    errors += overlap_errors(args.out, args.build, [
+        export.ExportOptions(controller=c).folder(scn) for scn in scenarios
+        for c in (["edge", "consensus"] if args.compare else [args.controller])])
     try:  # --out once: --compare writes two folders into it
         check_writable(args.out, "--out")
     except ScenarioError as exc:
         return scenarios, [*errors, exc]
     folders = ["edge", "consensus"] if args.compare else [args.controller]
+    writers: dict[str, Scenario] = {}  # output folder -> the scenario writing it
     for scn in scenarios:
         for controller in folders:
+            name = export.ExportOptions(controller=controller).folder(scn)
+            if name in writers and writers[name].name != scn.name:  # same name: said above
+                errors.append(ScenarioError(scn.path, "name", f"its results go to "
+                                            f"{Path(args.out) / name}, which "
+                                            f"{writers[name].path} writes too (--compare "
+                                            f"puts the baseline's in <name>_consensus/); "
+                                            f"rename one scenario"))
+            writers.setdefault(name, scn)
             try:
-                check_output(args.out, export.ExportOptions(controller=controller).folder(scn),
-                             RESULTS)
+                check_output(args.out, name, RESULTS)
             except ScenarioError as exc:
                 errors.append(exc)
     return scenarios, errors
@@ -322,25 +361,25 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
     record = search.as_dict(scn.deployment)
     if args.campaign_spec is not None:
         record = _ensemble(scn, args, settings, search, record)
-    folder = Path(args.out) / scn.name
-    check_output(args.out, scn.name, RESULTS)
-    folder.mkdir(parents=True, exist_ok=True)
-    write_file(folder / "rate.json", (json.dumps(json_safe(record), indent=2, allow_nan=False)
-                                      + "\n").encode())
+    from .report import write_rate
+
+    png = None
+    if not args.no_figures:  # drawn first: an interrupt while drawing leaves nothing new
+        fig = rate_figure(search)
+        buf = io.BytesIO()
+        fig.savefig(buf, dpi=110, format="png")
+        plt.close(fig)
+        png = buf.getvalue()
+    folder = write_rate(args.out, scn.name, record, harness.key, png)
     if args.campaign_spec is not None:
+        ens = record["ensemble"]
         print(f"  ensemble rate ({args.campaign_spec.name}, {args.campaign_spec.runs} starts, "
               f"fraction {args.fraction:g}): "
-              + (f"{record['ensemble']['rate_hz']:.4g} Hz" if record['ensemble']['rate_hz']
-                 else "none up to 100 kHz")
-              + f"; minimum safe rate {record['min_rate_hz']} Hz, decided by "
+              + (f"{ens['rate_hz']:.4g} Hz" if ens["rate_hz"] else "none up to 100 kHz")
+              + f"; minimum safe rate {_hz(record['min_rate_hz'])} Hz, decided by "
               f"{record['decided_by']}")
         if record["min_rate_hz"] is None:
             return 3
-    if not args.no_figures:
-        fig = rate_figure(search)
-        fig.savefig(folder / ".rate.png.tmp", dpi=110, format="png")
-        plt.close(fig)
-        (folder / ".rate.png.tmp").replace(folder / "rate.png")
     tried = sorted(search.tried, key=lambda t: t.rate_hz)
     print(table(["rate [Hz]", "passed", "min margin", "min normalized", "max |u|",
                  "failed check"],
@@ -412,7 +451,7 @@ def _ensemble(scn: Scenario, args: argparse.Namespace, settings: Settings, searc
 
 def main(argv: list[str] | None = None) -> int:
     """Simulate, search rates or compare for every given scenario; returns the exit code."""
-    args = parser().parse_args(argv)
+    args = parser().parse_args(_negative_noise(sys.argv[1:] if argv is None else argv))
     explicit_generated = args.explicit_generated = args.generated is not None
     args.refused = []
     args.out = args.out or project_folder("results")

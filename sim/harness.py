@@ -25,7 +25,7 @@ import ctypes
 import hashlib
 import json
 import os
-import shutil
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 
 from codegen import export
-from codegen.atomic import temporary_folder
+from codegen.atomic import check_ours, private_cache, temporary
 from codegen.errors import ScenarioError
 from codegen.scenario import Scenario
 from codegen.signals import deferred
@@ -45,6 +45,7 @@ PLANT_BLOCK = "edgeform_plant_block"
 LOOP_SOURCE = CSRC_DIR / "loop.c"
 LOOP_HEADER = CSRC_DIR / "loop.h"
 LIBRARY = "libclosed_loop.so"
+LIBRARY_DIGEST = f"{LIBRARY}.sha256"  # the SHA-256 of the library, recorded when it was built
 KEY_CHARS = 20  # hex digits of a key in a folder name (80 bits)
 
 
@@ -406,23 +407,22 @@ def agent_sources(scn: Scenario, options: export.ExportOptions, generated_root: 
 
 
 def _publish(target: Path, fill) -> None:
-    """Create the immutable folder target once: fill a temporary sibling, rename it into
-    place; if another process got there first, keep theirs."""
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temporary_folder(target.parent, f".{target.name}.tmp-{os.getpid()}-")
-    except OSError as exc:  # a read-only or immutable folder inside --build
-        raise ScenarioError(str(target.parent), "--build", f"cannot write into it: "
-                                                           f"{exc.strerror}") from None
-    try:
+    """Create the immutable folder target once: fill a private temporary sibling, rename it
+    into place; if another process got there first, keep theirs."""
+    with ExitStack() as stack:
+        try:
+            target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)  # private (umask)
+            tmp = stack.enter_context(temporary(target.parent, f".{target.name}.tmp-",
+                                                mode=0o700))
+        except OSError as exc:  # a read-only or immutable folder inside --build
+            raise ScenarioError(str(target.parent), "--build", f"cannot write into it: "
+                                                               f"{exc.strerror}") from None
         fill(tmp)
         try:
             os.rename(tmp, target)
         except OSError:
             if not target.is_dir():
                 raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------- the library
@@ -447,15 +447,38 @@ def build(scn: Scenario, generated_root: Path = Path("generated"),
           build_root: Path = Path("build"), options: export.ExportOptions | None = None,
           explicit_generated: bool = False) -> Harness:
     """The closed-loop library of scn's controllers, compiled once per distinct source set
-    (``build_root/<folder>/lib-<sha256 of the sources>/``) and loaded."""
+    (``build_root/<folder>/lib-<sha256 of the sources>/``) and loaded (build_root must be a
+    private cache: :func:`private_cache`)."""
     options = options or export.ExportOptions()
+    build_root = private_cache(build_root)
     folder, manifest, note = agent_sources(scn, options, generated_root, build_root,
                                            explicit_generated)
     files = library_sources(scn, manifest, folder)
     lib = compile_library(files, link_order(manifest, files),
                           Path(build_root) / options.folder(scn))
-    return Harness(scn, options, manifest["controller_sha256"], ctypes.CDLL(str(lib.resolve())),
-                   lib, folder, note)
+    return Harness(scn, options, manifest["controller_sha256"], load_library(lib), lib, folder,
+                   note)
+
+
+def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
+    """Load a library of :func:`compile_library` after checking it is this user's, private,
+    and has the SHA-256 recorded when it was built (a changed or planted file is refused
+    before its code, constructors included, can run)."""
+    for path in (lib.parent.parent, lib.parent):
+        check_ours(path, flag, "build cache folder")
+    check_ours(lib, flag, "compiled library", folder=False)
+    try:
+        recorded = (lib.parent / LIBRARY_DIGEST).read_text(encoding="ascii").strip()
+        actual = hashlib.sha256(lib.read_bytes()).hexdigest()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(str(lib), flag, f"cannot verify the compiled library "
+                                            f"({getattr(exc, 'strerror', None) or exc}); it is "
+                                            f"not loaded: delete {lib.parent}") from None
+    if actual != recorded:
+        raise ScenarioError(str(lib), flag, "differs from the SHA-256 recorded when it was "
+                                            "built (changed or planted); it is not loaded: "
+                                            f"delete {lib.parent}")
+    return ctypes.CDLL(str(lib.resolve()))
 
 
 def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
@@ -468,8 +491,9 @@ def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
 def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:
     """``root/lib-<SHA-256>/libclosed_loop.so`` compiled from ``files`` (the C files named in
     ``sources``, in that order), once per distinct source set and toolchain (the key hashes
-    both); its path. A worker of a campaign on another machine compiles the shipped files
-    here too."""
+    both), with the SHA-256 of the library beside it (checked by :func:`load_library`); its
+    path. ``root`` lies in a :func:`private_cache`. A worker of a campaign on another
+    machine compiles the shipped files here too."""
     digest = hashlib.sha256(toolchain().encode() + b"\0")
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
@@ -479,7 +503,17 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
         def fill(tmp: Path) -> None:
             for name, data in files.items():
                 (tmp / name).write_bytes(data)
-            build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
-                                 include_dirs=(tmp,))
+            try:
+                build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
+                                     include_dirs=(tmp,))
+            except RuntimeError as exc:  # e.g. no space left for the objects: one line
+                lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
+                first = next((line for line in lines if "error" in line.lower()),
+                             lines[0] if lines else str(exc).splitlines()[0])
+                raise ScenarioError(str(lib_dir), "C compiler", f"cannot compile the closed "
+                                                                f"loop: {first[:300]}") from None
+            os.chmod(tmp / LIBRARY, 0o700)  # the linker follows the umask
+            digest = hashlib.sha256((tmp / LIBRARY).read_bytes()).hexdigest()
+            (tmp / LIBRARY_DIGEST).write_text(digest + "\n", encoding="ascii")
         _publish(lib_dir, fill)
     return lib

@@ -11,6 +11,7 @@ undecided or started infeasible; 2 bad input (nothing run, nothing written); 130
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -20,12 +21,20 @@ from pathlib import Path
 
 from codegen import export
 from codegen.atomic import CAMPAIGN, check_output
-from codegen.cli import Parser, Terminated, folder_errors, integer, run_main
+from codegen.cli import (
+    Parser,
+    Terminated,
+    folder_errors,
+    integer,
+    overlap_errors,
+    run_main,
+)
+from codegen.errors import ScenarioError
 
 from ..__main__ import project_folder, table
 from ..simulate import Settings
 from .spec import Campaign, load
-from .store import Store
+from .store import RUNS, Store
 from .worker import Batch, Library
 
 # Runs per task. A task costs the scheduler about 3 ms of this machine's CPU (measured: 1000
@@ -141,9 +150,23 @@ def finish(store: Store, timing: dict) -> dict:
     rows = store.sorted_rows()
     summary, files = final_files(store.campaign, rows, store.settings)
     files |= pngs(summary, rows)
-    store.write_final(files)
-    store.mark("complete", timing)
+    try:
+        store.write_final(files)
+        store.mark("complete", timing)
+    except OSError as exc:  # a full disk: the record says so if it can
+        with contextlib.suppress(OSError):
+            store.mark("failed")
+        raise CampaignOutputError(f"{exc.filename or store.folder}: {exc.strerror or exc}; "
+                                  f"the {len(rows)} rows are in {store.folder / RUNS}, "
+                                  "--resume writes the final files") from None
     return summary
+
+
+class CampaignOutputError(ScenarioError):
+    """The final files could not be written (a full disk): one line, exit 2."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("campaign", "output", message)
 
 
 def print_summary(summary: dict, folder: Path) -> None:
@@ -169,10 +192,19 @@ def print_summary(summary: dict, folder: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run (or resume) every given campaign; returns the exit code."""
+    stores: list[Store] = []  # whose folder locks are released at the end
+    try:
+        return _main(argv, stores)
+    finally:
+        for store in stores:
+            store.close()
+
+
+def _main(argv: list[str] | None, stores: list[Store]) -> int:
     args = parser().parse_args(argv)
     out = args.out or project_folder("results")
     build = args.build or project_folder("build")
-    for error in folder_errors(args.generated, build):
+    for error in [*folder_errors(args.generated, build), *overlap_errors(out, build)]:
         raise error
     generated = args.generated or project_folder("generated")
     c = load(args.file)
@@ -181,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = Settings(max_steps=args.max_steps)
     check_output(out, c.name, CAMPAIGN)
     resumed = Store.reopen(out, c, settings) if args.resume else None
+    stores += [resumed] if resumed is not None else []
     if resumed is None:
         previous = Store.state(Path(out) / c.name)
         if previous not in (None, "complete"):
@@ -193,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     from .engine import CampaignError, Progress, cluster, execute
 
     start = time.perf_counter()
-    libs = libraries(c, generated, build, compile_here=args.scheduler is None)
+    from ..harness import private_cache
+
+    libs = libraries(c, generated, private_cache(build), compile_here=args.scheduler is None)
     print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
           flush=True)
     store = resumed
@@ -204,7 +239,9 @@ def main(argv: list[str] | None = None) -> int:
         return summary["exit_code"]
     try:
         with cluster(args.workers, args.scheduler) as cl:
-            store = store or Store.create(out, c, settings)
+            if store is None:
+                store = Store.create(out, c, settings)
+                stores.append(store)
             missing = store.missing()
             size = batch_size(args.batch_size, len(missing), len(c.grid), cl.workers)
             print(f"  {len(missing)} of {c.rows} rows to run on {cl.workers} worker(s) "
@@ -226,16 +263,22 @@ def main(argv: list[str] | None = None) -> int:
             timing = {"workers": cl.workers, "batch_size": size, "rows_run": len(missing),
                       "run_s": round(seconds, 3),
                       "rows_per_s": round(len(missing) / seconds, 3) if seconds else None}
-    except CampaignError as exc:
+    except (CampaignError, OSError) as exc:  # OSError: a full disk, an I/O error
         if progress is not None:
             progress.end()
+        code = 1 if isinstance(exc, CampaignError) else 2
+        why = exc if isinstance(exc, CampaignError) else (
+            f"{exc.filename or 'output'}: {exc.strerror or exc}")
         if store is None:
-            print(f"error: {exc}; nothing written", file=sys.stderr)
-            return 1
-        store.mark("failed")
-        print(f"error: {exc}; {len(store.rows)} of {c.rows} rows are in "
+            print(f"error: {why}; nothing written", file=sys.stderr)
+            return code
+        try:
+            store.mark("failed")
+        except OSError:  # the disk is still full: progress.json says running, unlocked
+            pass
+        print(f"error: {why}; {len(store.rows)} of {c.rows} rows are in "
               f"{store.folder / 'runs.csv'} (--resume runs the others)", file=sys.stderr)
-        return 1
+        return code
     except (KeyboardInterrupt, Terminated) as exc:
         if store is not None:
             store.mark("interrupted")
