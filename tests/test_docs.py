@@ -23,9 +23,6 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 PAGES = [ROOT / "README.md", *sorted(DOCS.glob("*.md"))]
 REFERENCE = DOCS / "scenario-file.md"
-# the pages other branches add: linked from docs/index.md inside these markers, checked once
-# their files exist (the lead checks them unconditionally after merging)
-PENDING = re.compile(r"<!-- pending-pages[^>]*-->(.*?)<!-- end pending-pages -->", re.S)
 # a make-sim-like run of two presets writes 1.9 MB measured (docs/outputs.md); the limit leaves
 # room for figure-size drift across Matplotlib versions, far below the 37 MB one time series
 # took before (issue 20)
@@ -58,19 +55,17 @@ def anchors(page: Path) -> set[str]:
     return found
 
 
-def links(page: Path) -> list[tuple[str, bool]]:
-    """(target, pending) of every Markdown link and image outside code blocks."""
-    text = FENCE.sub("", page.read_text(encoding="utf-8"))
-    pending = {t for block in PENDING.findall(text) for t in LINK.findall(block)}
-    return [(t, t in pending) for t in LINK.findall(text)]
+def links(page: Path) -> list[str]:
+    """The target of every Markdown link and image outside code blocks."""
+    return LINK.findall(FENCE.sub("", page.read_text(encoding="utf-8")))
 
 
 # ---------------------------------------------------------------------- links
 def broken(page: Path, root: Path = ROOT) -> list[str]:
-    """Every link of the page that leaves ``root``, names a missing file or a missing heading
-    (a pending page's link only once its file exists)."""
+    """Every link of the page that leaves ``root``, names a missing file or a missing
+    heading."""
     problems = []
-    for target, pending in links(page):
+    for target in links(page):
         if re.match(r"[a-z]+:", target):  # a URL: only to name things, never a file of ours
             if target.startswith("file:"):
                 problems.append(f"{target}: a file URL")
@@ -80,8 +75,7 @@ def broken(page: Path, root: Path = ROOT) -> list[str]:
         if not resolved.is_relative_to(root):
             problems.append(f"{target}: leaves the repository")
         elif not resolved.exists():
-            if not pending:
-                problems.append(f"{target}: does not exist")
+            problems.append(f"{target}: does not exist")
         elif anchor and (resolved.suffix != ".md" or anchor not in anchors(resolved)):
             problems.append(f"{target}: no heading with anchor #{anchor} in {resolved.name}")
     return problems
@@ -92,28 +86,15 @@ def test_every_relative_link_and_anchor_resolves_inside_the_repository(page: Pat
     assert broken(page) == [], page.name
 
 
-def test_the_pending_list_holds_only_the_pages_other_branches_add() -> None:
-    text = (DOCS / "index.md").read_text(encoding="utf-8")
-    [block] = PENDING.findall(text)
-    assert sorted(LINK.findall(block)) == sorted([
-        "adaptation.md", "c-integration-notes.md", "expressions.md", "rate-certificate.md",
-        "reliability.md"])
-    for page in PAGES:  # nowhere else is a missing page let through
-        if page.name != "index.md":
-            assert not PENDING.search(page.read_text(encoding="utf-8")), page.name
-
-
 def test_the_link_checker_catches_a_broken_link_and_anchor(tmp_path: Path) -> None:
-    """The checker itself: a missing page, a missing anchor, a path out of the repository and
-    a missing page outside the pending list each fail it; inside the list only once it
-    exists with a wrong anchor."""
+    """The checker itself: a missing page, a missing anchor and a path out of the repository
+    each fail it."""
     root = tmp_path / "repo"
     root.mkdir()
     (root / "there.md").write_text("# A heading\n", encoding="utf-8")
     page = root / "p.md"
     page.write_text("[a](missing.md) [b](#nowhere) ![c](../x.png) [d](there.md#a-heading)\n"
-                    "[e](there.md#other)\n<!-- pending-pages -->\n[f](later.md)\n"
-                    "<!-- end pending-pages -->\n", encoding="utf-8")
+                    "[e](there.md#other)\n", encoding="utf-8")
     assert broken(page, root) == ["missing.md: does not exist",
                                   "#nowhere: no heading with anchor #nowhere in p.md",
                                   "../x.png: leaves the repository",
