@@ -43,6 +43,7 @@ PROBES = (1_000.0, 10_000.0, HIGHEST_HZ)
 CONFIRM = (1.5, 2.0)
 CURVE_POINTS = 61  # rates of the spectral-radius curve of rate.png
 STEADY_ITERATIONS = 5  # certificate -> run at its rate -> certificate ... at most this often
+RAISE_STEPS = 10  # bracket steps above a reported rate whose own run failed, at most
 
 
 @dataclass(frozen=True)
@@ -188,7 +189,17 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
     if steady_hz is None:  # unstable at every rate: nothing is safe for ever
         return RateSearch(scn.name, None, (low, None), tuple(trials.values()), (), transient,
                           None, "steady_state", cert.to_dict(), key, curves)
-    if chosen > transient:  # [the certificate's unstable end, the rate reported]
+    # the reported rate's own run must pass (under noise an estimate that drifts can fail
+    # boundedness just above the stability threshold): move up a bracket step at a time
+    failed_below = None
+    for _ in range(RAISE_STEPS):
+        if trials[float(f"{chosen:.6g}")].passed:
+            break
+        failed_below, chosen = chosen, float(f"{chosen * BRACKET:.6g}")
+        attempt(chosen)
+    if failed_below is not None:  # a simulated run decided above the certified rate
+        decided, bracket, transient = "transient", (failed_below, chosen), chosen
+    elif chosen > transient:  # [the certificate's unstable end, the rate reported]
         decided = "steady_state"
         bracket = (cert.rate_bound.unstable_hz, chosen)
     else:
