@@ -84,7 +84,8 @@ def steady_lines(ss: dict | None) -> list[str]:
              f"max real eigenvalue {_fmt(ss['max_real_eigenvalue'], '.6g')}")
     lines = ["## Steady state (linearized at the converged formation, beta = beta_inf)", "",
              f"- {'stable' if ss['stable'] else 'NOT stable'}: {value}, estimate "
-             f"`{ss['theta_hat_used']}` (of {', '.join(c['label'] for c in ss['candidates'])})",
+             f"`{ss['theta_hat_used']}` (of "
+             f"{', '.join(c['label'] for c in ss['candidates'] if 'value' in c)})",
              f"- excluded: {ss['excluded_modes']['description']}"]
     if "rate_hz" in ss:
         rate = (f"{ss['rate_hz']:.6g} Hz" if ss["rate_hz"] is not None else

@@ -186,10 +186,12 @@ class Layout:
         return (self.delay + 1) * self.agents * self.nx + self.agents * self.nu
 
     def x(self, agent: int, slot: int = 0) -> slice:
+        """Agent ``agent``'s (0-based) state x, ``slot`` samples ago."""
         start = (slot * self.agents + agent) * self.nx
         return slice(start, start + self.nx)
 
     def theta(self, agent: int) -> slice:
+        """Agent ``agent``'s (0-based) estimate."""
         start = (self.delay + 1) * self.agents * self.nx + agent * self.nu
         return slice(start, start + self.nu)
 
@@ -579,6 +581,7 @@ class NoisePrediction:
     expected_first_exit_s: float  # inf when the crossing rate underflows
 
     def to_dict(self) -> dict:
+        """The report's noise fields of ``steady_state``."""
         return {"predicted_std": self.std.tolist(),
                 "predicted_measured_std": self.measured_std.tolist(),
                 "margin_in_std": self.margin_in_std,
@@ -767,7 +770,7 @@ class Certificate:
         what = (f"spectral radius {self.value:.6g} at {self.rate:g} Hz" if self.rate is not None
                 else f"max real eigenvalue {self.value:.6g}")
         others = [f"{c['label']} {c['value']:.6g}" for c in self.candidates
-                  if c["label"] != self.theta_hat_used]
+                  if c["label"] != self.theta_hat_used and "value" in c]
         text = (f"the loop linearized at the converged formation (beta = beta_inf): {what} "
                 f"with theta_hat = {self.theta_hat_used}"
                 + (f" ({', '.join(others)})" if others else "")
@@ -794,15 +797,17 @@ class Certificate:
         return text
 
 
-def estimates(scn: Scenario, final: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+def estimates(scn: Scenario, final: np.ndarray | None, bounds: bool = False
+              ) -> list[tuple[str, np.ndarray]]:
     """The estimates a certificate covers: the run's final estimate (when given: where the
     run converged to), the true theta (where an estimate that goes on converging would go)
-    and, with the projection law, its bounds' two corners theta_min and theta_max;
-    duplicates once. The initial estimate is not an operating point: the run leaves it
-    while the formation is far from converged."""
+    and, with ``bounds`` and the projection law, its bounds' two corners theta_min and
+    theta_max (the rate search: every estimate the projection allows); duplicates once. The
+    initial estimate is not an operating point: the run leaves it while the formation is far
+    from converged."""
     items = ([("final", np.asarray(final, dtype=float))] if final is not None else []) + [
         ("true", np.asarray(scn.theta, dtype=float))]
-    if scn.adaptation_law == "projection":  # the estimates the projection allows are inside
+    if bounds and scn.adaptation_law == "projection":  # the estimates it allows lie inside
         items += [("theta_min", np.asarray(scn.theta_min, dtype=float)),
                   ("theta_max", np.asarray(scn.theta_max, dtype=float))]
     out: list[tuple[str, np.ndarray]] = []
@@ -815,24 +820,32 @@ def estimates(scn: Scenario, final: np.ndarray | None) -> list[tuple[str, np.nda
 
 def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int = 0,
             theta_hats: Sequence[tuple[str, np.ndarray]] = (), find_rate: bool = True,
-            noise: Sequence[float] | None = None) -> Certificate:
+            noise: Sequence[float] | None = None,
+            rate_hats: Sequence[tuple[str, np.ndarray]] | None = None) -> Certificate:
     """The steady-state certificate with true theta (N, nu) over the estimates
     ``theta_hats`` (label, (N, nu)); the worst decides. ``find_rate``: also the smallest
-    stable rate (the largest over the estimates); ``noise`` (sampled, nonzero): the
-    stationary prediction at the first estimate (the run's own operating point)."""
+    stable rate (the largest over ``rate_hats``, default ``theta_hats``); ``noise``
+    (sampled, nonzero): the stationary prediction at the first estimate (the run's own
+    operating point)."""
     scn = lin.scenario
     theta = np.asarray(theta, dtype=float).reshape(scn.agents, scn.nu)
     with threadpool_limits(1):  # small dense matrices: threads only contend
         rows = []
-        for label, th in theta_hats:
+        labels = {label for label, _ in theta_hats}
+        for label, th in [*theta_hats, *((k, t) for k, t in (rate_hats or ())
+                                         if k not in labels)]:
             lz = operating_point(lin, th, theta)
-            v = verdict(lz, rate, delay)
+            v = verdict(lz, rate, delay) if label in labels else None
             bound = (steady_rate(lz, delay, noise=noise if rate is not None else None)
                      if find_rate else None)
             rows.append((label, lz, v, bound))
+        bounds = [r[3] for r in rows if r[3] is not None]
+        listed = tuple({"label": r[0], **({"value": r[2].value} if r[2] is not None else {}),
+                        **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})}
+                       for r in rows)
+        rows = [r for r in rows if r[2] is not None]
         worst = max(rows, key=lambda r: r[2].value)
         label, lz, v, _ = worst
-        bounds = [r[3] for r in rows if r[3] is not None]
         bound = None
         if bounds:
             bound = (next((b for b in bounds if b.rate_hz is None), None)
@@ -842,10 +855,8 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
         if noise is not None and rate is not None and any(noise) and own.stable:
             prediction = stationary_noise(own, rows[0][1], noise)
         return Certificate(
-            rate, delay, v.value, label,
-            tuple({"label": r[0], "value": r[2].value,
-                   **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})} for r in rows),
-            bound, _dominant(v, scn), describe_unseen(v), prediction)
+            rate, delay, v.value, label, listed, bound, _dominant(v, scn), describe_unseen(v),
+            prediction)
 
 
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
@@ -864,7 +875,8 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     lin = harness.linearizer()
     cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
-                   estimates(scn, final), find_rate, dep.noise if dep else None)
+                   estimates(scn, final), find_rate, dep.noise if dep else None,
+                   estimates(scn, final, bounds=True))
     if noise_free is not None and dep is not None and any(dep.noise):
         times, x, theta_hat = noise_free
         transient = propagate_noise(lin, times, x, theta_hat, theta, dep.rate, dep.noise,

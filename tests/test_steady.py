@@ -429,14 +429,15 @@ def test_noise_raises_the_steady_state_rate_to_keep_five_sigmas() -> None:
 
 
 def test_the_estimates_certified() -> None:
-    """estimates(): the final estimate and the true theta, once each; with the projection
-    law also the two corners of its box."""
+    """estimates(): the final estimate and the true theta, once each; for the rate search
+    with the projection law also the two corners of its box."""
     scn = preset("paper_tree_global")
     final = np.full((scn.agents, scn.nu), 0.1)
     assert [k for k, _ in steady.estimates(scn, final)] == ["final", "true"]
     assert [k for k, _ in steady.estimates(scn, np.asarray(scn.theta))] == ["final"]
     bounded = scn.replace(adaptation_law="projection", theta_min=((0.0, 0.0),) * scn.agents,
                           theta_max=((1.0, 1.0),) * scn.agents)
-    labels = dict(steady.estimates(bounded, final))
+    assert [k for k, _ in steady.estimates(bounded, final)] == ["final", "true"]
+    labels = dict(steady.estimates(bounded, final, bounds=True))  # the rate search's
     assert set(labels) == {"final", "true", "theta_min", "theta_max"}
     assert np.all(labels["theta_max"] == 1.0)
