@@ -79,10 +79,14 @@ def _plain(c, h, runs: int) -> float:
 def _through_campaign(cl, c, libs, out: Path, build: Path) -> tuple[float, float]:
     """(runs/s per worker, CPU ms per run of this process: client, scheduler, runs.csv)."""
     store = Store.create(out, c, Settings())
-    size = batch_size(None, c.rows, 1, cl.workers)
-    start, cpu = time.perf_counter(), time.process_time()
-    execute(cl, batches(c, store.missing(), size, libs, str(build), Settings()), store.append)
-    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    try:  # the folder's lock is released for the next round
+        size = batch_size(None, c.rows, 1, cl.workers)
+        start, cpu = time.perf_counter(), time.process_time()
+        execute(cl, batches(c, store.missing(), size, libs, str(build), Settings()),
+                store.append)
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    finally:
+        store.close()
     return c.rows / wall / cl.workers, 1e3 * cpu / c.rows
 
 
