@@ -397,7 +397,7 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: 
         "rhs_evals": int(st.n_rhs), "steps": int(st.n_accepted),
         "rejected_steps": int(st.n_rejected), "barrier_rejections": int(st.n_rejected_barrier),
         "saturated_fraction": 0.0, "points": len(times),
-        "tail_error": tail_envelope(times, scn.edge_errors(h.positions(states)), scn.duration),
+        "tail_error": None,  # from the edge errors _finish computes anyway
         "steady_rate": steady_rate,
         "integration_detail": (f"reached t = {st.t_end:g} s in {st.n_accepted} steps "
                                f"({st.n_rejected} rejected, {st.n_rejected_barrier} at the "
@@ -574,6 +574,8 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                                                                           1e-300)
     limit_ok = settings.bound_limit is None or max(peaks) < settings.bound_limit
     limit = (f", limit {settings.bound_limit:g}" if settings.bound_limit is not None else "")
+    if facts["tail_error"] is None:
+        facts["tail_error"] = tail_envelope(times, errors, scn.duration)
     growth = exponential_growth(facts["tail_error"]) if judged else None
     checks.append(Check("boundedness", finite and not growing and limit_ok and growth is None,
                         f"max |x| = {peaks[0]:.4g}, max |u| = {peaks[1]:.4g}, max |theta_hat| = "
