@@ -549,15 +549,21 @@ def held(folder: Path) -> bool:
     except OSError:
         return False
     try:
-        for _ in range(HOLD_ATTEMPTS):
-            try:
-                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-                return False
-            except BlockingIOError:
-                time.sleep(0.02)
-        return True
+        return not _flock(fd, fcntl.LOCK_SH)
     finally:
         os.close(fd)  # releases a lock just taken
+
+
+def _flock(fd: int, mode: int) -> bool:
+    """Take flock ``mode`` on fd without blocking, retried HOLD_ATTEMPTS times 20 ms apart
+    (another process's swap holds it for milliseconds); whether it was taken."""
+    for _ in range(HOLD_ATTEMPTS):
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            time.sleep(0.02)
+    return False
 
 
 def hold(folder: Path) -> int:
@@ -565,12 +571,8 @@ def hold(folder: Path) -> int:
     open (the lock belongs to the folder itself, so it follows the folder through a rename);
     a folder another process holds is refused."""
     fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
-    for _ in range(HOLD_ATTEMPTS):
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return fd
-        except BlockingIOError:
-            time.sleep(0.02)
+    if _flock(fd, fcntl.LOCK_EX):
+        return fd
     os.close(fd)
     raise _fail(folder, f"is in use by another edgeform process ({IN_USE}); wait for it to "
                         "end, or choose another --out")
