@@ -16,11 +16,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from deployments import harness_of, preset, sampled
 from scipy.integrate import solve_ivp
 
 from codegen import export
 from codegen.scenario import Deployment, Scenario, load, parse
-from sim.harness import build
 from sim.sampled import normals, run_sampled
 from sim.simulate import Settings, run
 
@@ -40,22 +40,9 @@ LOOP_RTOL = 1e-7
 GENERATOR_SIGMAS = 4.0
 
 
-def preset(name: str) -> Scenario:
-    return load(SCENARIOS / f"{name}.toml")
-
-
 @pytest.fixture(scope="module")
 def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("build")
-
-
-def harness_of(scn: Scenario, build_root: Path, real: str = "double"):
-    return build(scn, build_root / "no-generated", build_root, export.ExportOptions(real=real))
-
-
-def sampled(scn: Scenario, **deployment) -> Scenario:
-    deployment.setdefault("noise", (0.0,) * scn.order)
-    return dataclasses.replace(scn, deployment=Deployment(**deployment))
 
 
 # ---------------------------------------------------------------------- high rate

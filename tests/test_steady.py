@@ -13,11 +13,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from deployments import harness_of, preset, sampled
 
 from codegen import export
-from codegen.scenario import Deployment, Scenario, load
+from codegen.scenario import Deployment, Scenario
 from sim import steady
-from sim.harness import build
 from sim.simulate import Settings, exponential_growth, run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,22 +38,9 @@ STATIONARY_STD_RTOL = 0.15
 TRANSIENT_STD_RTOL = 0.25
 
 
-def preset(name: str) -> Scenario:
-    return load(SCENARIOS / f"{name}.toml")
-
-
 @pytest.fixture(scope="module")
 def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("build")
-
-
-def harness_of(scn: Scenario, build_root: Path):
-    return build(scn, build_root / "no-generated", build_root, export.ExportOptions())
-
-
-def sampled(scn: Scenario, **deployment) -> Scenario:
-    deployment.setdefault("noise", (0.0,) * scn.order)
-    return dataclasses.replace(scn, deployment=Deployment(**deployment))
 
 
 # ------------------------------------------------------------------ discretization, closed form
