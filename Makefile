@@ -38,9 +38,11 @@ sim: codegen
 firmware: $(STAMP)
 	$(PY) -m sim.firmware $(SCENARIOS) --out $(RESULTS) --build $(BUILD)
 
+# one pytest worker per core (pytest-xdist), a test file kept on one worker so that its
+# module fixtures are built once
 test: $(STAMP)
 	$(VENV)/bin/ruff check codegen sim tests
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(PY) -m bench

@@ -143,6 +143,25 @@ def record_worst() -> Callable[[str, float, str], None]:
     return record
 
 
+def _merge_worst(worst: dict[str, tuple[float, str]]) -> None:
+    for family, (error, where) in worst.items():
+        if family not in _WORST or error > _WORST[family][0]:
+            _WORST[family] = (error, where)
+
+
+def pytest_sessionfinish(session: Any) -> None:
+    """Under pytest-xdist a worker hands its worst errors to the controller."""
+    output = getattr(session.config, "workeroutput", None)
+    if output is not None:
+        output["worst"] = dict(_WORST)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node: Any, error: Any) -> None:
+    """The controller's side (an xdist hook, called only when xdist runs the suite)."""
+    _merge_worst(getattr(node, "workeroutput", {}).get("worst", {}))
+
+
 def pytest_terminal_summary(terminalreporter: Any) -> None:
     _firmware_skips(terminalreporter)
     if not _WORST:
