@@ -10,6 +10,7 @@ between two executions of the same campaign.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import io
@@ -386,6 +387,51 @@ def test_the_local_cluster_runs_in_a_session_of_its_own() -> None:
         assert all(os.getsid(pid) != os.getsid(0) for pid in pids)
         raise RuntimeError("the block failed")
     deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in pids)
+
+
+def _my_local_clusters() -> set[int]:
+    """The ``sim.campaign.localcluster`` processes this process started and has not reaped."""
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(FileNotFoundError, ProcessLookupError, PermissionError):
+                status = (entry / "status").read_text()
+                parent = int(status.split("PPid:")[1].split()[0])
+                if parent == os.getpid() and \
+                        b"sim.campaign.localcluster" in (entry / "cmdline").read_bytes():
+                    found.add(int(entry.name))
+    return found
+
+
+def test_the_controllers_compile_while_the_cluster_starts_and_a_failure_stops_it() -> None:
+    """``while_starting`` runs once, after the cluster's process is spawned and before the
+    block; when it fails, the cluster's process is gone before the error reaches the caller."""
+    from sim.campaign.engine import cluster
+
+    seen: list[set[int]] = []
+
+    def failing() -> None:
+        seen.append(_my_local_clusters())
+        raise RuntimeError("the compiler failed")
+
+    with pytest.raises(RuntimeError, match="the compiler failed"), cluster(1, None, failing):
+        pytest.fail("the block ran after while_starting failed")
+    assert len(seen) == 1 and len(seen[0]) == 1, seen  # the cluster's process was starting
+    assert not _my_local_clusters()
+
+
+def test_after_a_normal_block_the_cluster_closes_in_the_background() -> None:
+    """The block returns before the workers have closed; they close within the timeout."""
+    from sim.campaign.engine import CLOSE_TIMEOUT_S, cluster
+
+    calls = []
+    with cluster(1, None, lambda: calls.append(1)) as c:
+        assert calls == [1]
+        pids = list(c.client.run(os.getpid).values())
+    deadline = time.monotonic() + CLOSE_TIMEOUT_S
     while any(Path(f"/proc/{pid}").exists() for pid in pids) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(Path(f"/proc/{pid}").exists() for pid in pids)

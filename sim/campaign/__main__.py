@@ -225,20 +225,26 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
 
     from .engine import CampaignError, Progress, cluster, execute
 
-    start = time.perf_counter()
-    from ..harness import private_cache
-
-    libs = libraries(c, generated, private_cache(build), compile_here=args.scheduler is None)
-    print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
-          flush=True)
     store = resumed
     progress = None
     if store is not None and not store.missing():  # finished: only the final files again
         summary = finish(store, store.timing)
         print_summary(summary, store.folder)
         return summary["exit_code"]
+    from ..harness import private_cache
+
+    libs: dict = {}
+
+    def prepare() -> None:
+        """The controllers, compiled while the cluster's processes start."""
+        start = time.perf_counter()
+        libs.update(libraries(c, generated, private_cache(build),
+                              compile_here=args.scheduler is None))
+        print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
+              flush=True)
+
     try:
-        with cluster(args.workers, args.scheduler) as cl:
+        with cluster(args.workers, args.scheduler, prepare) as cl:
             if store is None:
                 store = Store.create(out, c, settings)
                 stores.append(store)

@@ -120,15 +120,20 @@ def _connect(client_type: Any, scheduler: str) -> Any:
 
 
 @contextmanager
-def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterator[Cluster]:
+def cluster(workers: int | None = None, scheduler: str | None = None,
+            while_starting: Callable[[], None] | None = None) -> Iterator[Cluster]:
     """A local cluster of ``workers`` (default: one per core) single-threaded worker
-    processes, or a client of the scheduler at ``scheduler``; closed on exit."""
+    processes, or a client of the scheduler at ``scheduler``; closed on exit.
+    ``while_starting`` runs while the local cluster's processes start (a few seconds of
+    imports: the controllers compile meanwhile), before connecting to a scheduler."""
     import dask
     from distributed import Client
 
     quiet()
     with dask.config.set(CONFIG):
         if scheduler is not None:
+            if while_starting is not None:
+                while_starting()
             client = _connect(Client, scheduler)
             try:
                 try:
@@ -143,7 +148,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
                 client.close()
             return
         count = workers or os.cpu_count() or 1
-        with local_cluster(count) as address:
+        with local_cluster(count, while_starting) as address:
             client = Client(address)
             try:
                 yield Cluster(client, count, True, address)
@@ -152,10 +157,13 @@ def cluster(workers: int | None = None, scheduler: str | None = None) -> Iterato
 
 
 @contextmanager
-def local_cluster(count: int) -> Iterator[str]:
+def local_cluster(count: int, while_starting: Callable[[], None] | None = None
+                  ) -> Iterator[str]:
     """The address of a local cluster of ``count`` workers run by ``sim.campaign.localcluster``
     in a session of its own (a terminal's Ctrl-C reaches this process only, and it closes
-    the cluster); the cluster closes when this block ends or this process dies."""
+    the cluster); the cluster closes when this block ends or this process dies.
+    ``while_starting`` runs after the cluster's process is spawned, before its address is
+    read."""
     root = str(Path(__file__).resolve().parents[2])
     env = os.environ | {"PYTHONPATH": os.pathsep.join(
         [root, *filter(None, [os.environ.get("PYTHONPATH")])])}
@@ -164,6 +172,8 @@ def local_cluster(count: int) -> Iterator[str]:
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
                                 env=env, text=True, start_new_session=True)
         try:
+            if while_starting is not None:
+                while_starting()
             address = proc.stdout.readline().strip()
             if not address:
                 proc.wait()
@@ -177,15 +187,23 @@ def local_cluster(count: int) -> Iterator[str]:
             # close waits for the batches they are running (4 s measured)
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
-            raise
-        finally:
             proc.stdin.close()
-            try:
-                proc.wait(timeout=CLOSE_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            proc.stdout.close()
+            _reap(proc)
+            raise
+        proc.stdin.close()
+        # every result is in: the workers close (about 2 s) while the caller writes its final
+        # files; the interpreter waits for this (non-daemon) thread before it exits
+        threading.Thread(target=_reap, args=(proc,), name="edgeform-cluster-close").start()
+
+
+def _reap(proc: subprocess.Popen) -> None:
+    """Wait for the local cluster's process to close its workers (kill it if it hangs)."""
+    try:
+        proc.wait(timeout=CLOSE_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    proc.stdout.close()
 
 
 def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], None],

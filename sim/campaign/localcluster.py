@@ -25,7 +25,11 @@ def main(argv: list[str]) -> int:
     with dask.config.set(CONFIG):
         # no dashboard; the scheduler's health routes on a free loopback port (its default,
         # 8787, is another campaign's when two run at once)
+        # preload: each worker imports the task's module (numpy, CasADi, the simulator: over
+        # a second) as it starts, while the command compiles the controllers, not when the
+        # first batch arrives
         local = LocalCluster(n_workers=int(argv[0]), threads_per_worker=1, processes=True,
+                             preload=["sim.campaign.worker"],
                              silence_logs=logging.ERROR, dashboard_address=None,
                              scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         try:
