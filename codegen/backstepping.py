@@ -95,10 +95,10 @@ def adaptive_law(scn: Scenario, agent: int, theta_hat: ca.SX, tau: ca.SX) -> ca.
     """theta_hat_dot of agent i from tau = phi_i z_{i,n}: eq. (adaptive) Gamma tau (the
     paper's "gradient", built exactly as before), or its projection, or with leakage
     Gamma (tau - sigma theta_hat) (SPEC 1a)."""
-    gamma = ca.DM(scn.adaptation_of(agent))
+    gamma = _column(scn.adaptation_of(agent))
     if scn.adaptation_law == "projection":
-        return gamma * projection(tau, theta_hat, ca.DM(scn.theta_min[agent - 1]),
-                                  ca.DM(scn.theta_max[agent - 1]))
+        return gamma * projection(tau, theta_hat, _column(scn.theta_min[agent - 1]),
+                                  _column(scn.theta_max[agent - 1]))
     if scn.adaptation_law == "leakage":
         return gamma * (tau - scn.sigma * theta_hat)  # sigma-modification
     return gamma * tau  # eq. (adaptive)
@@ -145,11 +145,22 @@ def _kernel_alpha1_jet(scn: Scenario, agent: int, fname: str, used: tuple[int, .
     return ca.vec(jet.T)
 
 
+def _column(value) -> ca.SX | ca.DM:
+    """A vector of numbers as a DM; a kernel's symbols (:mod:`codegen.kernels`) as they are."""
+    return value if isinstance(value, ca.SX) else ca.DM(value)
+
+
 def build_agent(scn: Scenario, agent: int, method: str = "taylor",
-                name: str | None = None, smooth: bool = False) -> AgentController:
+                name: str | None = None, smooth: bool = False,
+                numbers=None) -> AgentController:
     """CasADi function agent_<i>(t, x, x_nbr, theta_hat) -> (u, theta_hat_dot, margin).
     ``smooth``: the regressor's smooth formulation (same values, exact automatic derivatives:
-    :func:`codegen.regressors.phi`), for linearizations; the exported C never uses it."""
+    :func:`codegen.regressors.phi`), for linearizations; the exported C never uses it.
+    ``numbers`` (:class:`codegen.kernels.Numbers`): agent i's gains, coefficients, offsets,
+    bounds and adaptation settings become a fifth input p (a structure's kernel)."""
+    p = None if numbers is None else ca.SX.sym("p", numbers.size)
+    if p is not None:
+        scn = numbers.bind(scn, agent, p)
     n, d, nu = scn.order, scn.dim, scn.nu
     graph = scn.graph
     nbrs = graph.neighbours(agent)
@@ -164,11 +175,12 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     chains = [[s[q * d:(q + 1) * d] for q in range(n)] for s in states]
 
     c = scn.gains_of(agent)
-    coefficient = {k: float(graph.alpha_matrix[agent - 1, k]) for k in used}
+    coefficient = {k: (lambda v: v if isinstance(v, ca.SX) else float(v))(
+        graph.alpha_matrix[agent - 1, k]) for k in used}
 
     def edge_error(positions, k):
         tail, head = scn.edges[k]
-        return positions[local[tail]] - positions[local[head]] - ca.DM(scn.offsets[k])
+        return positions[local[tail]] - positions[local[head]] - _column(scn.offsets[k])
 
     def alpha1(ops, time, positions):
         """eq. (alpha1) / (alpha1undirected): -c_1 sum_k M_ik W_k s_k."""
@@ -227,10 +239,12 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
             margin = pair if margin.is_constant() else _nan_min(margin, pair)
 
     fname = name or f"agent_{agent}"
-    inputs = [t, x, x_nbr, theta_hat]
+    inputs = [t, x, x_nbr, theta_hat] + ([] if p is None else [p])
+    names = list(INPUTS) + ([] if p is None else ["p"])
     outputs = ca.cse([u, theta_hat_dot, guarded_margin(margin, t, [u, theta_hat_dot])])
-    function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
-    if method == "taylor" and used and function.n_instructions() > KERNEL_THRESHOLD_OPS:
+    function = ca.Function(fname, inputs, list(outputs), names, list(OUTPUTS))
+    if (method == "taylor" and used and p is None
+            and function.n_instructions() > KERNEL_THRESHOLD_OPS):
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
         jet = _kernel_alpha1_jet(scn, agent, fname, used, local, coefficient, *mx[:3])
         # the rest of the design, one straight-line function of alpha_1's jet
@@ -246,7 +260,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         ca.vertcat(*[z[0] for z in zs]),
         *[ca.vertcat(*v) if v else ca.SX(0, 1) for v in per_edge.values()],
     ]
-    internals = ca.Function(f"{fname}_internals", inputs, internal_values, list(INPUTS),
+    internals = ca.Function(f"{fname}_internals", inputs, internal_values, names,
                             internal_names)
     return AgentController(agent, nbrs, tuple(k + 1 for k in used), function, internals)
 

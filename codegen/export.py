@@ -20,7 +20,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from . import __version__, consensus
+from . import __version__, consensus, kernels
 from .atomic import replace_directory
 from .backstepping import INPUTS, OUTPUTS, AgentController, build_all
 from .derivatives import METHODS
@@ -30,6 +30,10 @@ from .signals import deferred
 from .templating import render
 
 REALS = ("double", "float")
+#: "agent": one self-contained agent_<i>.c per agent; "shared": one kernel per agent
+#: structure, a table of each agent's numbers and thin agent_<i> wrappers (codegen.kernels,
+#: docs/c-interface.md), the same bits
+LAYOUTS = ("agent", "shared")
 #: the controller designs that export through this module: name -> build_all(scn, method)
 CONTROLLERS: dict[str, Callable[[Scenario, str], tuple[AgentController, ...]]] = {
     "edge": build_all,
@@ -63,13 +67,16 @@ class ExportOptions:
 
     ``alpha_dot``: time-derivative method (:data:`codegen.derivatives.METHODS`); ``real``: the
     C floating-point type; ``prefix``: prepended to every symbol (``<prefix>agent_<i>``), so
-    two scenarios link into one binary; ``controller``: the design (:data:`CONTROLLERS`).
+    two scenarios link into one binary; ``controller``: the design (:data:`CONTROLLERS`);
+    ``layout``: the files (:data:`LAYOUTS`), not part of the controller's identity (both
+    compute the same bits).
     """
 
     alpha_dot: str = "taylor"
     real: str = "double"
     prefix: str = ""
     controller: str = "edge"
+    layout: str = "agent"
 
     def __post_init__(self) -> None:
         if self.alpha_dot not in METHODS:
@@ -83,6 +90,10 @@ class ExportOptions:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {tuple(CONTROLLERS)}, "
                              f"got {self.controller!r}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if self.layout == "shared" and self.controller != "edge":
+            raise ValueError("layout 'shared' exports the paper's controller (edge) only")
 
     def folder(self, scn: Scenario) -> str:
         """The output folder's name: <name>, or <name>_<controller> for a baseline design."""
@@ -92,8 +103,9 @@ class ExportOptions:
 def controller_identity(scn: Scenario, options: ExportOptions) -> dict:
     """What the agent C depends on, as plain data: the scenario content that enters the
     controller, the export options, and the generator's and CasADi's versions."""
+    chosen = {k: v for k, v in asdict(options).items() if k != "layout"}  # same bits
     return {"generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
-            "options": asdict(options), "controller": scn.controller_content()}
+            "options": chosen, "controller": scn.controller_content()}
 
 
 def controller_key(scn: Scenario, options: ExportOptions) -> str:
@@ -111,6 +123,8 @@ class GeneratedSet:
     controllers: tuple[AgentController, ...]
     options: ExportOptions
     key: str  # controller_key of the set
+    # layout "shared": the kernels (controllers then holds only the agents exported per agent)
+    kernels: kernels.KernelSet | None = None
 
 
 @dataclass(frozen=True)
@@ -486,6 +500,8 @@ def generate(scn: Scenario, options: ExportOptions | None = None) -> GeneratedSe
     options = options or ExportOptions()
     if options.real == "float":
         check_float_range(scn)
+    if options.layout == "shared":
+        return _generate_shared(scn, options)
     ctrls = CONTROLLERS[options.controller](scn, options.alpha_dot, options.prefix)
     files: dict[str, str] = {}
     for c in ctrls:
@@ -514,3 +530,227 @@ def write(generated: GeneratedSet, out: Path,
             then(tmp)
     target = Path(out) / generated.name
     return Written(target, tuple(target / f for f in sorted(generated.files)))
+
+
+# ---------------------------------------------------------------------- layout "shared"
+#: the wrappers of fleet.c: agent_<i> and CasADi's API around kernel K with table row ROW
+_WRAPPER_MACRO = r"""/* A(...) = K(..., q = ROW): agent A's controller is kernel K with its
+   numbers (ROW of K's table); the rest of CasADi's API is K's,
+   with the four inputs of SPEC section 2. */
+#define EDGEFORM_AGENT(A, K, ROW) \
+int A(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, \
+      int mem) { \
+  const casadi_real* a[K##_SZ_ARG]; \
+  a[0] = arg[0]; a[1] = arg[1]; a[2] = arg[2]; a[3] = arg[3]; a[4] = ROW; \
+  return K(a, res, iw, w, mem); \
+} \
+int A##_alloc_mem(void) { return K##_alloc_mem(); } \
+int A##_init_mem(int mem) { return K##_init_mem(mem); } \
+void A##_free_mem(int mem) { K##_free_mem(mem); } \
+int A##_checkout(void) { return K##_checkout(); } \
+void A##_release(int mem) { K##_release(mem); } \
+void A##_incref(void) { K##_incref(); } \
+void A##_decref(void) { K##_decref(); } \
+casadi_int A##_n_in(void) { return 4; } \
+casadi_int A##_n_out(void) { return 3; } \
+casadi_real A##_default_in(casadi_int i) { return K##_default_in(i); } \
+const char* A##_name_in(casadi_int i) { return i < 4 ? K##_name_in(i) : 0; } \
+const char* A##_name_out(casadi_int i) { return K##_name_out(i); } \
+const casadi_int* A##_sparsity_in(casadi_int i) { return i < 4 ? K##_sparsity_in(i) : 0; } \
+const casadi_int* A##_sparsity_out(casadi_int i) { return K##_sparsity_out(i); } \
+int A##_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \
+             casadi_int *sz_w) { \
+  K##_work(sz_arg, sz_res, sz_iw, sz_w); \
+  if (sz_arg) *sz_arg = 4; \
+  return 0; \
+} \
+int A##_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \
+                   casadi_int *sz_w) { \
+  K##_work_bytes(sz_arg, sz_res, sz_iw, sz_w); \
+  if (sz_arg) *sz_arg = 4 * sizeof(const casadi_real*); \
+  return 0; \
+}
+"""
+
+
+def fleet_name(options: ExportOptions) -> str:
+    """The fleet file's stem (layout "shared"): <prefix>fleet (.c, .h)."""
+    return f"{options.prefix}fleet"
+
+
+def _table_literal(value: float, real: str) -> str:
+    if not np.isfinite(value):
+        raise FloatRangeError(value)
+    return _float_literal(repr(float(value))) if real == "float" else repr(float(value))
+
+
+def _renamed_header(kernel_header: str, kernel: str, fname: str) -> str:
+    """The kernel's CasADi header as agent fname's: its API under fname, four inputs."""
+    text = re.sub(rf"\b{kernel}(?=\W|_)", fname, kernel_header)
+    return re.sub(rf"^#define {fname}_SZ_ARG \d+$", f"#define {fname}_SZ_ARG 4", text,
+                  flags=re.M)
+
+
+def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
+    """Layout "shared": <prefix>kernel_<s>.c/.h per structure, <prefix>fleet.c/.h (tables,
+    wrappers, link checks, the by-id table), agent_<i>.h per agent; agent_<i>.c only for an
+    agent whose controller is not one straight-line function (codegen.kernels)."""
+    from .backstepping import build_agent  # noqa: PLC0415 (local: the per-agent fallback)
+
+    key = controller_key(scn, options)
+    real, prefix = options.real, options.prefix
+    with deferred():
+        kset = kernels.build_kernels(scn, options.alpha_dot, prefix)
+    files: dict[str, str] = {}
+    fallback = []
+    for i in kset.per_agent:
+        with deferred():
+            c = build_agent(scn, i, options.alpha_dot, f"{prefix}agent_{i}")
+            fallback.append(c)
+            files[f"{c.function.name()}.c"], files[f"{c.function.name()}.h"] = _source(
+                scn, c, real, key)
+    fleet = fleet_name(options)
+    body = [f"/* {banner(scn)} */", "/* The fleet: every agent's numbers and its agent_<i> "
+            "wrapper around its structure's kernel. */"]
+    body += [f'#include "{k.name}.h"' for k in kset.kernels]
+    body += [f'#include "{fleet}.h"', "", _WRAPPER_MACRO]
+    entries: dict[int, dict] = {}
+    for k in kset.kernels:
+        try:
+            with deferred():
+                code, header = c_source(k.function, real, banner(scn))
+            rows = [", ".join(_table_literal(v, real) for v in row) for row in k.table]
+        except FloatRangeError as exc:
+            raise ScenarioError(scn.path, "--real float",
+                                f"kernel {k.name} (agents {list(k.agents)}) needs the "
+                                f"constant {exc.value!r}, beyond float's range (|x| <= "
+                                f"{FLT_MAX:.8g}); use --real double or smaller values"
+                                ) from None
+        uses_work = bool(re.search(r"\b(?:i?w)\s*[\[+]", code))
+        guard = f"EDGEFORM_{k.name.upper()}_H"
+        files[f"{k.name}.c"] = code
+        files[f"{k.name}.h"] = (f"/* {banner(scn)} */\n#ifndef {guard}\n#define {guard}\n"
+                                f"{header}\n#endif /* {guard} */\n")
+        nq = k.table.shape[1]
+        body += [f"/* {k.name}: {nq} numbers per agent (p, then the subexpressions of p "
+                 "alone, evaluated in double) */",
+                 f"static const casadi_real {k.name}_table[{len(k.agents)}][{max(nq, 1)}] = {{"]
+        body += [f"  {{{row or '0'}}}, /* agent {i} */" for row, i in zip(rows, k.agents,
+                                                                           strict=True)]
+        body += ["};"]
+        for r, i in enumerate(k.agents):
+            fname = f"{prefix}agent_{i}"
+            body.append(f"EDGEFORM_AGENT({fname}, {k.name}, {k.name}_table[{r}])")
+            sym = link_symbol(fname, key)
+            body.append(f"extern const char {sym};\nconst char {sym} = 1;")
+            stub = AgentController(i, scn.graph.neighbours(i),
+                                   tuple(e + 1 for e in scn.graph.used_edges(i)),
+                                   _Named(fname), None)  # type: ignore[arg-type]
+            files[f"{fname}.h"] = _header(scn, stub, _before_close(
+                _renamed_header(header, k.name, fname), _link_check_reference(fname, key)),
+                real, uses_work=uses_work)
+            entries[i] = {"kernel": k.name, "table_row": r, "source": f"{fleet}.c",
+                          "instructions": int(k.function.n_instructions()),
+                          "io": k.function}
+    for c in fallback:
+        entries[c.agent] = {"kernel": None, "source": f"{c.function.name()}.c",
+                            "instructions": int(c.function.n_instructions()),
+                            "io": c.function}
+    body += ["", f"static const {fleet}_fn {fleet}_functions[{scn.agents}] = {{"]
+    body += [f"  {prefix}agent_{i}," for i in range(1, scn.agents + 1)]
+    body += ["};", "",
+             f"{fleet}_fn {fleet}_agent(int id) {{",
+             f"  return id >= 1 && id <= {scn.agents} ? {fleet}_functions[id - 1] : 0;", "}",
+             ""]
+    files[f"{fleet}.c"] = "\n".join(body)
+    files[f"{fleet}.h"] = _fleet_header(scn, options, kset)
+    with deferred():
+        files["manifest.json"] = json.dumps(_shared_manifest(scn, options, kset, entries,
+                                                             files), indent=2,
+                                            allow_nan=False) + "\n"
+    sources = [f"{k.name}" for k in kset.kernels] + [fleet] + [c.function.name()
+                                                               for c in fallback]
+    files["Makefile"] = _makefile(scn, sources, library_name(scn, options))
+    return GeneratedSet(options.folder(scn), files, tuple(fallback), options, key, kset)
+
+
+@dataclass(frozen=True)
+class _Named:
+    """What _header reads of a function: its name."""
+
+    text: str
+
+    def name(self) -> str:
+        return self.text
+
+
+def _fleet_header(scn: Scenario, options: ExportOptions, kset: kernels.KernelSet) -> str:
+    fleet = fleet_name(options)
+    guard = f"EDGEFORM_{fleet.upper()}_H"
+    prefix = options.prefix
+    max_nbr = max(len(scn.graph.neighbours(i)) for i in range(1, scn.agents + 1))
+    return "\n".join([
+        f"/* {banner(scn)} */",
+        "/* One image for the fleet: every agent's controller, selected by its id at start-up.",
+        f"   {fleet}_agent(id) is agent_<id> (1 <= id <= {scn.agents}; a null pointer",
+        "   otherwise), called like agent_<id> with the sizes of agent_<id>.h; the largest",
+        f"   of them are the {fleet.upper()}_MAX_ macros. */",
+        f"#ifndef {guard}", f"#define {guard}",
+        "#ifndef casadi_real", f"#define casadi_real {options.real}", "#endif",
+        "#ifndef casadi_int", "#define casadi_int long long int", "#endif",
+        f"#define {fleet.upper()}_AGENTS {scn.agents}",
+        f"#define {fleet.upper()}_KERNELS {len(kset.kernels)}",
+        f"#define {fleet.upper()}_MAX_X_NBR {max(1, max_nbr * scn.order * scn.dim)}",
+        f"typedef int (*{fleet}_fn)(const casadi_real** arg, casadi_real** res, "
+        "casadi_int* iw, casadi_real* w, int mem);",
+        f"{fleet}_fn {fleet}_agent(int id);",
+        *[f"int {prefix}agent_{i}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
+          "casadi_real* w, int mem);" for i in range(1, scn.agents + 1)],
+        f"#endif /* {guard} */", ""])
+
+
+def _shared_manifest(scn: Scenario, options: ExportOptions, kset: kernels.KernelSet,
+                     entries: dict[int, dict], files: dict[str, str]) -> dict:
+    """The manifest of layout "shared": every field of :func:`manifest`, and ``layout``,
+    ``kernels`` and ``files_sha256`` (the files agents share); an agent's ``sha256`` lists its
+    own files, its ``kernel`` and ``table_row`` name its structure (null: exported per agent)."""
+    agents = []
+    for i in range(1, scn.agents + 1):
+        e = entries[i]
+        f = e["io"]
+        fname = f"{options.prefix}agent_{i}"
+        own = [f"{fname}.h"] + ([e["source"]] if e["kernel"] is None else [])
+        agents.append({
+            "id": i, "function": fname, "source": e["source"], "header": f"{fname}.h",
+            "neighbours": list(scn.graph.neighbours(i)),
+            "edges": [k + 1 for k in scn.graph.used_edges(i)],
+            "inputs": [{"name": nm, "size": int(f.nnz_in(k))} for k, nm in enumerate(INPUTS)],
+            "outputs": [{"name": nm, "size": int(f.nnz_out(k))}
+                        for k, nm in enumerate(OUTPUTS)],
+            "work": {f"sz_{k.lower()}": v for k, v in work_sizes(files[f"{fname}.h"],
+                                                                  fname).items()},
+            "instructions": e["instructions"],
+            "sha256": {name: _sha256(files[name]) for name in own},
+            "kernel": e["kernel"], "table_row": e.get("table_row"),
+        })
+    fleet = fleet_name(options)
+    shared = [f"{k.name}.{x}" for k in kset.kernels for x in ("c", "h")] + [f"{fleet}.c",
+                                                                            f"{fleet}.h"]
+    return {
+        "generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
+        "scenario": scn.name, "scenario_sha256": scn.sha256,
+        "controller_sha256": controller_key(scn, options),
+        "options": {"alpha_dot": options.alpha_dot, "real": options.real,
+                    "prefix": options.prefix, "controller": options.controller},
+        "system": {"agents": scn.agents, "order": scn.order, "dim": scn.dim, "nu": scn.nu,
+                   "graph": scn.graph.kind},
+        "agents": agents, "parameters": scn.canonical(),
+        "layout": "shared",
+        "kernels": [{"name": k.name, "source": f"{k.name}.c", "header": f"{k.name}.h",
+                     "agents": list(k.agents), "numbers": int(k.table.shape[1]),
+                     "instructions": int(k.function.n_instructions()),
+                     "structure": kernels.describe(k.key)} for k in kset.kernels],
+        "fleet": {"source": f"{fleet}.c", "header": f"{fleet}.h",
+                  "function": f"{fleet}_agent"},
+        "files_sha256": {name: _sha256(files[name]) for name in shared},
+    }
