@@ -31,7 +31,7 @@ import numpy as np
 
 from codegen import export
 from codegen.scenario import Scenario, load
-from sim.harness import Harness, build, plant_function
+from sim.harness import Harness, build, c_sources, plant_function
 from sim.integrate import Status
 from sim.simulate import Settings, integrate_scenario
 from sim.simulate import run as sim_run
@@ -114,7 +114,7 @@ class PythonBaseline:
         folder.mkdir(parents=True, exist_ok=True)
         lib = folder / f"lib{scn.name}_agents.so"
         if not lib.exists():
-            sources = [harness.source_dir / a["source"] for a in manifest["agents"]]
+            sources = [harness.source_dir / f for f in c_sources(manifest)]
             compile_c(sources, lib, flags=["-std=c99", "-O2", "-fPIC", "-shared"], link=True)
         self.lib = lib
         self.agents = [ca.external(a["function"], str(lib)) for a in manifest["agents"]]

@@ -22,6 +22,7 @@ State layout y of the continuous loop: [x_1 (n*d, order-major); ...; x_N; theta_
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import hashlib
 import json
 import os
@@ -328,15 +329,33 @@ def _read_manifest(folder: Path) -> dict:
                                                 "the folder") from None
 
 
+def c_sources(manifest: dict) -> list[str]:
+    """The C files of a generated set, each once: the kernels and the fleet file of layout
+    "shared" (codegen.kernels), then every agent's source in manifest order."""
+    names = [k["source"] for k in manifest.get("kernels", [])]
+    for a in manifest["agents"]:
+        if a["source"] not in names:
+            names.append(a["source"])
+    return names
+
+
+def _shared_files(manifest: dict) -> list[str]:
+    """Files agents share (layout "shared"): kernels' and the fleet's sources and headers."""
+    return list(manifest.get("files_sha256", {}))
+
+
 def _verify(folder: Path, manifest: dict) -> None:
-    """Every agent file the manifest lists exists with the SHA-256 it records."""
-    for agent in manifest["agents"]:
+    """Every agent file the manifest lists exists with the SHA-256 it records (and every
+    shared file of layout "shared")."""
+    for agent in [*manifest["agents"], {"sha256": manifest.get("files_sha256", {"": ""})}]:
         digests = agent.get("sha256") if isinstance(agent, dict) else None
         if not isinstance(digests, dict) or not digests:
             raise GeneratedError(str(folder / "manifest.json"), "file",
                                  "lists no file hashes (written by an older edgeform); run "
                                  "make regen")
         for name, digest in digests.items():
+            if not name:  # layout "agent": no shared files
+                continue
             path = folder / name
             try:
                 actual = hashlib.sha256(path.read_bytes()).hexdigest()
@@ -395,7 +414,10 @@ def agent_sources(scn: Scenario, options: export.ExportOptions, generated_root: 
         note = f"no {folder}"
     cache = Path(build_root) / options.folder(scn) / f"c-{key[:KEY_CHARS]}"
     if not (cache / "manifest.json").exists():
-        generated = export.generate(scn, options)
+        # the shared kernels (codegen.kernels): the same bits, built in a time nearly flat in N
+        fresh = (dataclasses.replace(options, layout="shared") if options.controller == "edge"
+                 else options)
+        generated = export.generate(scn, fresh)
         _publish(cache, lambda tmp: [(tmp / f).write_bytes(t.encode("utf-8"))
                                      for f, t in generated.files.items()])
     manifest = _read_manifest(cache)
@@ -435,8 +457,9 @@ def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, by
         files = {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
                  "closed_loop.c": closed_loop_source(scn, manifest).encode(),
                  "ef_sizes.h": sizes_header(scn, manifest).encode()}
-    for a in manifest["agents"]:
-        for name in (a["source"], a["header"]):
+    for name in [*(n for a in manifest["agents"] for n in (a["source"], a["header"])),
+                 *_shared_files(manifest)]:
+        if name not in files:
             files[name] = (folder / name).read_bytes()
     for p in (LOOP_SOURCE, LOOP_HEADER, DOPRI5_SOURCE, DOPRI5_HEADER):
         files[p.name] = p.read_bytes()
@@ -484,7 +507,7 @@ def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
 def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
     """The C files of :func:`library_sources` in the order they are compiled and linked:
     the agents (manifest order), then the others in the order library_sources lists them."""
-    agents = [a["source"] for a in manifest["agents"]]
+    agents = c_sources(manifest)
     return agents + [name for name in files if name.endswith(".c") and name not in agents]
 
 

@@ -11,12 +11,12 @@ import subprocess
 from pathlib import Path
 
 import casadi as ca
+import factory
 import numpy as np
 import pytest
 
 from codegen import export, kernels
 from codegen.scenario import Scenario, load, parse
-from tests import factory
 
 PRESETS = sorted(p.stem for p in factory.SCENARIO_DIR.glob("*.toml"))
 REALS = ("double", "float")

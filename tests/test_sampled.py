@@ -21,6 +21,7 @@ from scipy.integrate import solve_ivp
 
 from codegen import export
 from codegen.scenario import Deployment, Scenario, load, parse
+from sim.harness import c_sources
 from sim.sampled import normals, run_sampled
 from sim.simulate import Settings, run
 
@@ -107,7 +108,7 @@ class PythonLoop:
         self.agents = manifest["agents"]
         lib = folder / "libagents.so"
         subprocess.run(["cc", *export.CFLAGS.split(), "-fPIC", "-shared", "-o", str(lib),
-                        *[str(folder / a["source"]) for a in self.agents], "-lm"], check=True)
+                        *[str(folder / f) for f in c_sources(manifest)], "-lm"], check=True)
         if real == "double":
             self.calls = [ca.external(a["function"], str(lib)) for a in self.agents]
         else:
