@@ -40,6 +40,10 @@ def parser() -> Parser:
     p.add_argument("--controller", choices=tuple(export.CONTROLLERS), default="edge",
                    help="edge: the paper's controller (default); consensus: the "
                         "consensus-error baseline, into OUT/<name>_consensus/")
+    p.add_argument("--layout", choices=export.LAYOUTS, default="agent",
+                   help="agent: one self-contained agent_<i>.c per agent (default); shared: "
+                        "one kernel per agent structure, a table of each agent's numbers and "
+                        "thin agent_<i> wrappers in fleet.c, the same bits (docs/c-interface.md)")
     p.add_argument("--check", action="store_true",
                    help="print the design report only; write nothing")
     return p
@@ -50,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
     try:
-        options = export.ExportOptions(args.alpha_dot, args.real, args.prefix, args.controller)
+        options = export.ExportOptions(args.alpha_dot, args.real, args.prefix, args.controller,
+                                       args.layout)
     except ValueError as exc:
         p.error(str(exc))
     out = args.out or project_folder("generated")

@@ -376,3 +376,30 @@ def test_missing_toolchain_is_installed_when_root(monkeypatch: pytest.MonkeyPatc
     assert toolchain.ensure(log=said.append) == "tools"
     assert calls == [["apt-get", "update"], ["apt-get", "install", "-y", *toolchain.PACKAGES]]
     assert said and "installing" in said[0] and toolchain.INSTALL_COMMAND in said[0]
+
+
+# ---------------------------------------------------------------------- the fleet image
+@pytest.mark.parametrize(("case", "real"), [("paper_tree_global", "float"),
+                                            ("paper_tree_global", "double"),
+                                            ("paper_undirected_asymmetric", "float")])
+def test_fleet_image_equals_the_per_agent_firmware(arm: toolchain.Tools, tmp_path: Path,
+                                                    case: str, real: str) -> None:
+    """One image (shared kernels, fleet.c's table) selected as each agent at start-up gives
+    that agent's per-agent test program's status and outputs, bit for bit, on QEMU; an id
+    outside the fleet selects nothing (the image stops before any call)."""
+    from sim.firmware import fleet
+    from sim.firmware.program import emulate
+    from sim.firmware.toolchain import ToolFailed
+
+    scn = load(Path(__file__).resolve().parents[1] / "scenarios" / f"{case}.toml")
+    result = fleet.check(scn, arm, tmp_path, real)
+    assert result.agents == tuple(range(1, scn.agents + 1))
+    assert result.passed, fleet.describe(result)
+    assert result.kernels < scn.agents
+    import dataclasses
+
+    image = fleet.Program("fleet", real, result.image.parent, result.image,
+                          result.image.parent / "fleet.map", result.image, fleet.ROWS)
+    with pytest.raises(ToolFailed):
+        emulate(dataclasses.replace(image, function=f"fleet {scn.agents + 1}"), arm,
+                (scn.dim, scn.nu), ("fleet", str(scn.agents + 1)))

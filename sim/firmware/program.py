@@ -147,11 +147,13 @@ def build_program(directory: Path, generated: Path, library: Path, banner: str, 
                    library, len(inputs))
 
 
-def qemu_command(tools: Tools, elf: Path) -> list[str]:
-    """QEMU with no display, monitor or serial port; semihosting output on stdout."""
+def qemu_command(tools: Tools, elf: Path, args: tuple[str, ...] = ()) -> list[str]:
+    """QEMU with no display, monitor or serial port; semihosting output on stdout; ``args``:
+    the program's semihosting command line (the fleet image reads its agent id there)."""
+    extra = "".join(f",arg={a}" for a in args)
     return [tools.qemu, "-M", BOARD, "-display", "none", "-monitor", "none", "-serial", "none",
             "-chardev", "stdio,id=pil", "-semihosting-config",
-            "enable=on,target=native,chardev=pil", "-kernel", str(elf)]
+            f"enable=on,target=native,chardev=pil{extra}", "-kernel", str(elf)]
 
 
 def _decode(token: str, real: str) -> float:
@@ -161,12 +163,13 @@ def _decode(token: str, real: str) -> float:
     return struct.unpack("<f", struct.pack("<I", bits))[0]
 
 
-def emulate(program: Program, tools: Tools, sizes: tuple[int, int]) -> Emulated:
+def emulate(program: Program, tools: Tools, sizes: tuple[int, int],
+            args: tuple[str, ...] = ()) -> Emulated:
     """Run the program on the emulated board and decode what it printed; ``sizes``: the
-    entries of u and theta_hat_dot."""
+    entries of u and theta_hat_dot; ``args``: its command line (see :func:`qemu_command`)."""
     what = f"QEMU running {program.function} ({program.real}, {program.elf})"
     try:
-        proc = run(qemu_command(tools, program.elf), timeout=QEMU_TIMEOUT_S)
+        proc = run(qemu_command(tools, program.elf, args), timeout=QEMU_TIMEOUT_S)
     except ToolFailed as exc:
         raise ToolFailed(f"{what}: {exc}", exc.detail) from None
     lines = proc.stdout.splitlines()
