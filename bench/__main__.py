@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import alpha_dot, campaign, certificate, report, sampled, simulation
+from . import alpha_dot, build, campaign, certificate, report, sampled, simulation
 from .common import OUT, elapsed, load_text, machine, progress
 
 
@@ -21,10 +21,10 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2,3,4,5",
+    p.add_argument("--sections", default="1,2,3,4,5,6",
                    help="which tables: 1 (alpha-dot), 2 (closed loop), 3 (sampled loop), "
-                        "4 (campaigns), 5 (the certified rate), comma-separated (default "
-                        "1,2,3,4,5)")
+                        "4 (campaigns), 5 (the certified rate), 6 (build time vs N, per-agent "
+                        "vs shared kernels), comma-separated (default 1,2,3,4,5,6)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")
@@ -36,6 +36,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--python-cap", type=float, default=20.0,
                    help="cap per Python-baseline integration, s (20)")
     p.add_argument("--rings", default="5,50,500", help="ring sizes (5,50,500)")
+    p.add_argument("--build-rings", default="10,100,1000",
+                   help="table 6 ring sizes (10,100,1000)")
     p.add_argument("--ring-build-cap", type=float, default=300.0,
                    help="ring: larger N are skipped once codegen + compile exceeds this, s (300)")
     return p
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         args.cap, args.sympy_cap, args.python_cap = 30.0, 30.0, 5.0
         args.runs = 3
         args.rings = "5,50"
+        args.build_rings = "10,100"
     OUT.mkdir(parents=True, exist_ok=True)
     start_load = load_text()
     info = machine()
@@ -112,6 +115,13 @@ def main(argv: list[str] | None = None) -> int:
         results["table5"] = certificate.as_dict(timing, rates5, sensors, ensemble)
         tables += certificate.tables(timing, rates5, sensors, ensemble)
         targets += certificate.targets(timing, rates5, ensemble)
+
+    if "6" in sections:
+        progress(f"table 6: build time vs N (rings {args.build_rings}), per-agent vs shared")
+        rows6 = build.run(OUT, [int(v) for v in args.build_rings.split(",") if v.strip()],
+                          cap_s=args.ring_build_cap)
+        results["table6"] = [asdict(r) for r in rows6]
+        tables.append(build.table(rows6))
 
     end_load = load_text()
     results["load_end"] = end_load
