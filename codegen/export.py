@@ -533,10 +533,64 @@ def write(generated: GeneratedSet, out: Path,
 
 
 # ---------------------------------------------------------------------- layout "shared"
-#: the wrappers of fleet.c: agent_<i> and CasADi's API around kernel K with table row ROW
+#: the wrappers of fleet.c: agent_<i> and CasADi's API around kernel K with table row ROW.
+#: The API functions are the same for every agent of K: defined once per kernel
+#: (EDGEFORM_KERNEL_API) and, on ELF targets with GCC or Clang, every agent's are aliases of
+#: them (no code, no compile time per agent); elsewhere one-line forwarders.
 _WRAPPER_MACRO = r"""/* A(...) = K(..., q = ROW): agent A's controller is kernel K with its
-   numbers (ROW of K's table); the rest of CasADi's API is K's,
-   with the four inputs of SPEC section 2. */
+   numbers (ROW of K's table); the rest of CasADi's API is K's, with the four inputs of
+   SPEC section 2, shared by every agent of K. */
+#define EDGEFORM_KERNEL_API(K) \
+int K##_agent_alloc_mem(void) { return K##_alloc_mem(); } \
+int K##_agent_init_mem(int mem) { return K##_init_mem(mem); } \
+void K##_agent_free_mem(int mem) { K##_free_mem(mem); } \
+int K##_agent_checkout(void) { return K##_checkout(); } \
+void K##_agent_release(int mem) { K##_release(mem); } \
+void K##_agent_incref(void) { K##_incref(); } \
+void K##_agent_decref(void) { K##_decref(); } \
+casadi_int K##_agent_n_in(void) { return 4; } \
+casadi_int K##_agent_n_out(void) { return 3; } \
+casadi_real K##_agent_default_in(casadi_int i) { return K##_default_in(i); } \
+const char* K##_agent_name_in(casadi_int i) { return i < 4 ? K##_name_in(i) : 0; } \
+const char* K##_agent_name_out(casadi_int i) { return K##_name_out(i); } \
+const casadi_int* K##_agent_sparsity_in(casadi_int i) { \
+  return i < 4 ? K##_sparsity_in(i) : 0; \
+} \
+const casadi_int* K##_agent_sparsity_out(casadi_int i) { return K##_sparsity_out(i); } \
+int K##_agent_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \
+                   casadi_int *sz_w) { \
+  K##_work(sz_arg, sz_res, sz_iw, sz_w); \
+  if (sz_arg) *sz_arg = 4; \
+  return 0; \
+} \
+int K##_agent_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \
+                         casadi_int *sz_w) { \
+  K##_work_bytes(sz_arg, sz_res, sz_iw, sz_w); \
+  if (sz_arg) *sz_arg = 4 * sizeof(const casadi_real*); \
+  return 0; \
+}
+
+#if defined(__GNUC__) && defined(__ELF__) && !defined(EDGEFORM_NO_ALIAS)
+#define EDGEFORM_SAME(T, A, K, F, P) T A##F P __attribute__((alias(#K "_agent" #F)));
+#define EDGEFORM_SAME_VOID(A, K, F, P, C) EDGEFORM_SAME(void, A, K, F, P)
+#else
+#define EDGEFORM_SAME(T, A, K, F, P) T A##F P { return K##_agent##F EDGEFORM_CALL_##F; }
+#define EDGEFORM_SAME_VOID(A, K, F, P, C) void A##F P { K##_agent##F C; }
+#endif
+#define EDGEFORM_CALL__alloc_mem ()
+#define EDGEFORM_CALL__init_mem (mem)
+#define EDGEFORM_CALL__checkout ()
+#define EDGEFORM_CALL__n_in ()
+#define EDGEFORM_CALL__n_out ()
+#define EDGEFORM_CALL__default_in (i)
+#define EDGEFORM_CALL__name_in (i)
+#define EDGEFORM_CALL__name_out (i)
+#define EDGEFORM_CALL__sparsity_in (i)
+#define EDGEFORM_CALL__sparsity_out (i)
+#define EDGEFORM_CALL__work (sz_arg, sz_res, sz_iw, sz_w)
+#define EDGEFORM_CALL__work_bytes (sz_arg, sz_res, sz_iw, sz_w)
+#define EDGEFORM_SZ (casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w)
+
 #define EDGEFORM_AGENT(A, K, ROW) \
 int A(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, \
       int mem) { \
@@ -544,32 +598,22 @@ int A(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w
   a[0] = arg[0]; a[1] = arg[1]; a[2] = arg[2]; a[3] = arg[3]; a[4] = ROW; \
   return K(a, res, iw, w, mem); \
 } \
-int A##_alloc_mem(void) { return K##_alloc_mem(); } \
-int A##_init_mem(int mem) { return K##_init_mem(mem); } \
-void A##_free_mem(int mem) { K##_free_mem(mem); } \
-int A##_checkout(void) { return K##_checkout(); } \
-void A##_release(int mem) { K##_release(mem); } \
-void A##_incref(void) { K##_incref(); } \
-void A##_decref(void) { K##_decref(); } \
-casadi_int A##_n_in(void) { return 4; } \
-casadi_int A##_n_out(void) { return 3; } \
-casadi_real A##_default_in(casadi_int i) { return K##_default_in(i); } \
-const char* A##_name_in(casadi_int i) { return i < 4 ? K##_name_in(i) : 0; } \
-const char* A##_name_out(casadi_int i) { return K##_name_out(i); } \
-const casadi_int* A##_sparsity_in(casadi_int i) { return i < 4 ? K##_sparsity_in(i) : 0; } \
-const casadi_int* A##_sparsity_out(casadi_int i) { return K##_sparsity_out(i); } \
-int A##_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \
-             casadi_int *sz_w) { \
-  K##_work(sz_arg, sz_res, sz_iw, sz_w); \
-  if (sz_arg) *sz_arg = 4; \
-  return 0; \
-} \
-int A##_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, \
-                   casadi_int *sz_w) { \
-  K##_work_bytes(sz_arg, sz_res, sz_iw, sz_w); \
-  if (sz_arg) *sz_arg = 4 * sizeof(const casadi_real*); \
-  return 0; \
-}
+EDGEFORM_SAME(int, A, K, _alloc_mem, (void)) \
+EDGEFORM_SAME(int, A, K, _init_mem, (int mem)) \
+EDGEFORM_SAME_VOID(A, K, _free_mem, (int mem), (mem)) \
+EDGEFORM_SAME(int, A, K, _checkout, (void)) \
+EDGEFORM_SAME_VOID(A, K, _release, (int mem), (mem)) \
+EDGEFORM_SAME_VOID(A, K, _incref, (void), ()) \
+EDGEFORM_SAME_VOID(A, K, _decref, (void), ()) \
+EDGEFORM_SAME(casadi_int, A, K, _n_in, (void)) \
+EDGEFORM_SAME(casadi_int, A, K, _n_out, (void)) \
+EDGEFORM_SAME(casadi_real, A, K, _default_in, (casadi_int i)) \
+EDGEFORM_SAME(const char*, A, K, _name_in, (casadi_int i)) \
+EDGEFORM_SAME(const char*, A, K, _name_out, (casadi_int i)) \
+EDGEFORM_SAME(const casadi_int*, A, K, _sparsity_in, (casadi_int i)) \
+EDGEFORM_SAME(const casadi_int*, A, K, _sparsity_out, (casadi_int i)) \
+EDGEFORM_SAME(int, A, K, _work, EDGEFORM_SZ) \
+EDGEFORM_SAME(int, A, K, _work_bytes, EDGEFORM_SZ)
 """
 
 
@@ -637,7 +681,7 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
                  f"static const casadi_real {k.name}_table[{len(k.agents)}][{max(nq, 1)}] = {{"]
         body += [f"  {{{row or '0'}}}, /* agent {i} */" for row, i in zip(rows, k.agents,
                                                                            strict=True)]
-        body += ["};"]
+        body += ["};", f"EDGEFORM_KERNEL_API({k.name})"]
         for r, i in enumerate(k.agents):
             fname = f"{prefix}agent_{i}"
             body.append(f"EDGEFORM_AGENT({fname}, {k.name}, {k.name}_table[{r}])")

@@ -58,14 +58,15 @@ def scenario(key: str) -> Scenario:
     return load(factory.SCENARIO_DIR / f"{key}.toml")
 
 
-def compile_set(scn: Scenario, options: export.ExportOptions, root: Path) -> tuple[Path, dict]:
+def compile_set(scn: Scenario, options: export.ExportOptions, root: Path,
+                flags: tuple[str, ...] = ()) -> tuple[Path, dict]:
     """Write and compile one layout's C into a shared library: (library, manifest)."""
     gen = export.generate(scn, options)
     folder = export.write(gen, root / options.layout).directory
     sources = sorted(str(p) for p in folder.glob("*.c") if p.name != "firmware_example.c")
-    lib = folder / "lib.so"
-    subprocess.run(["cc", *export.CFLAGS.split(), "-O3", "-fPIC", "-shared", *sources, "-o",
-                    str(lib), "-lm"], check=True, capture_output=True, text=True)
+    lib = folder / f"lib{len(flags)}.so"
+    subprocess.run(["cc", *export.CFLAGS.split(), "-O3", "-fPIC", "-shared", *flags, *sources,
+                    "-o", str(lib), "-lm"], check=True, capture_output=True, text=True)
     return lib, json.loads((folder / "manifest.json").read_text())
 
 
@@ -156,7 +157,8 @@ def test_structure_key_separates_graph_changes() -> None:
 
 def test_ring_of_many_agents_has_one_kernel(tmp_path: Path) -> None:
     """A directed ring: one kernel for every agent, whatever N (build flat in N); the shared
-    set still loads through casadi.external agent by agent."""
+    set still loads through casadi.external agent by agent, with the API functions as
+    aliases (GCC on ELF) and as forwarders (EDGEFORM_NO_ALIAS, other compilers)."""
     N = 12
     rng = np.random.default_rng(0)
     angles = np.linspace(0, 2 * np.pi, N, endpoint=False)
@@ -174,7 +176,15 @@ def test_ring_of_many_agents_has_one_kernel(tmp_path: Path) -> None:
     gen = export.generate(scn, export.ExportOptions(layout="shared"))
     assert [k.agents for k in gen.kernels.kernels] == [tuple(range(1, N + 1))]
     assert sorted(f for f in gen.files if f.endswith(".c")) == ["fleet.c", "kernel_1.c"]
-    lib, manifest = compile_set(scn, export.ExportOptions(layout="shared"), tmp_path)
+    for flags in [(), ("-DEDGEFORM_NO_ALIAS",)]:
+        lib, manifest = compile_set(scn, export.ExportOptions(layout="shared"),
+                                    tmp_path / str(len(flags)), flags)
+        check_external(scn, lib, manifest)
+
+
+def check_external(scn: Scenario, lib: Path, manifest: dict) -> None:
+    """agent_<i> through casadi.external: SPEC's names and sizes, the bits of a direct call."""
+    N = scn.agents
     for i in (1, 7):
         f = ca.external(f"agent_{i}", str(lib))
         assert [f.name_in(k) for k in range(f.n_in())] == ["t", "x", "x_nbr", "theta_hat"]
