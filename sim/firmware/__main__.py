@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _measure(scenarios: list, args, tools: toolchain.Tools, agents: list[int] | None) -> int:
-    from . import pil, report
+    from . import fleet, pil, report
 
     code = 0
     tables = []
@@ -107,11 +107,17 @@ def _measure(scenarios: list, args, tools: toolchain.Tools, agents: list[int] | 
         result = pil.measure(scn, tools, args.build, recording, agents,
                              tuple(dict.fromkeys(args.real or pil.REALS)),
                              log=lambda m: print(m, flush=True))
-        written = report.write(result, tools, args.out)
+        fleets = [] if agents is not None else [
+            fleet.check(scn, tools, Path(args.build) / "firmware" / "fleet", real)
+            for real in tuple(dict.fromkeys(args.real or pil.REALS))]
+        for f in fleets:
+            print(f"  {fleet.describe(f)}", flush=True)
+        written = report.write(result, tools, args.out, {"fleet": [fleet.as_dict(f)
+                                                                   for f in fleets]})
         print(f"  wrote {written / 'firmware.json'} and firmware.md in {result.seconds:.1f} s: "
               f"{'PASSED' if result.passed else 'FAILED'}")
         tables.append(f"{scn.name}\n{report.table(result)}")
-        code = max(code, 0 if result.passed else 3)
+        code = max(code, 0 if result.passed and all(f.passed for f in fleets) else 3)
     print()
     print("\n\n".join(tables))
     return code

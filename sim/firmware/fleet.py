@@ -165,6 +165,15 @@ def check(scn: Scenario, tools: Tools, root: Path, real: str = "float") -> Fleet
                       len(gen_s.kernels.kernels))
 
 
+def as_dict(result: FleetCheck) -> dict:
+    """firmware.json's ``fleet`` entry of one precision."""
+    return {"real": result.real, "kernels": result.kernels, "agents": list(result.agents),
+            "equal_to_per_agent": {str(i): v for i, v in result.equal.items()},
+            "passed": result.passed, "controller_flash_bytes": result.fleet_flash,
+            "per_agent_controller_flash_bytes": {str(i): v
+                                                 for i, v in result.agent_flash.items()}}
+
+
 def describe(result: FleetCheck) -> str:
     """One line for logs and the report."""
     same = "equal" if result.passed else "DIFFERENT for agents " + ", ".join(

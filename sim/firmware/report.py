@@ -151,11 +151,13 @@ def markdown(result: ScenarioFirmware, doc: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def write(result: ScenarioFirmware, tools: Tools, out: Path) -> Path:
-    """results/<name>/firmware.json and firmware.md; returns the folder."""
+def write(result: ScenarioFirmware, tools: Tools, out: Path, extra: dict | None = None
+          ) -> Path:
+    """results/<name>/firmware.json and firmware.md; returns the folder. ``extra``: more
+    keys of firmware.json (the fleet image's check, sim.firmware.fleet)."""
     folder = Path(out) / result.scenario.name
     folder.mkdir(parents=True, exist_ok=True)
-    doc = document(result, tools)
+    doc = document(result, tools) | (extra or {})
     write_file(folder / "firmware.json",
                (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode("utf-8"))
     write_file(folder / "firmware.md", markdown(result, doc).encode("utf-8"))
