@@ -195,3 +195,39 @@ def check_external(scn: Scenario, lib: Path, manifest: dict) -> None:
         want = call(ctypes.CDLL(str(lib)), entry, "double",
                     [np.array([0.3]), x[i - 1], x[(i - 2) % N], np.array([0.1, -0.1])])
         assert bits([np.asarray(o, dtype=float).ravel() for o in out]) == bits(want)
+
+
+def test_harness_runs_either_layout_with_the_same_bits(tmp_path: Path) -> None:
+    """sim.harness compiles a per-agent generated/ folder and its own fresh (shared) export
+    into closed loops whose controls are the same bits."""
+    from sim.harness import build
+
+    scn = heterogeneous(*RANDOM["hetero_undirected"])
+    export.write(export.generate(scn, export.ExportOptions()), tmp_path / "generated")
+    per_agent = build(scn, tmp_path / "generated", tmp_path / "build1")
+    (tmp_path / "none").mkdir()
+    shared = build(scn, tmp_path / "none", tmp_path / "build2")
+    assert (per_agent.source_dir / "agent_1.c").exists()
+    assert json.loads((shared.source_dir / "manifest.json").read_text())["layout"] == "shared"
+    rng = np.random.default_rng(SEED)
+    y0 = per_agent.initial_state()
+    y = y0 + rng.normal(scale=0.05, size=(POINTS, y0.size))
+    t = rng.uniform(0, scn.duration, POINTS)
+    assert bits(list(per_agent.controls(t, y))) == bits(list(shared.controls(t, y)))
+
+
+def test_prefixed_shared_set_links_beside_another(tmp_path: Path) -> None:
+    """--prefix names the kernels and the fleet file too: two shared sets link into one
+    library."""
+    sources = []
+    for prefix, key in (("a", "paper_tree_global"), ("b", "paper_cycle_global")):
+        gen = export.generate(scenario(key), export.ExportOptions(prefix=prefix,
+                                                                  layout="shared"))
+        assert f"{prefix}fleet.c" in gen.files and f"{prefix}kernel_1.c" in gen.files
+        folder = export.write(gen, tmp_path).directory
+        sources += sorted(str(p) for p in folder.glob("*.c"))
+    lib = tmp_path / "both.so"
+    subprocess.run(["cc", *export.CFLAGS.split(), "-fPIC", "-shared", *sources, "-o", str(lib),
+                    "-lm"], check=True, capture_output=True, text=True)
+    so = ctypes.CDLL(str(lib))
+    assert so.aagent_5 and so.bagent_5 and so.afleet_agent and so.bfleet_agent
