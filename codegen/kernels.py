@@ -182,7 +182,10 @@ class KernelSet:
 def parametric(scn: Scenario, agent: int, method: str, name: str) -> tuple[ca.Function,
                                                                           ca.Function] | None:
     """(core, derive) of agent i's structure, built from agent i; None when the controller
-    is not one straight-line function (export it per agent)."""
+    is not one straight-line function (export it per agent). The parametric function has at
+    least as many instructions as any agent's folded one (folding only replaces parametric
+    subexpressions by constants and drops identity operations), so an agent whose per-agent
+    controller takes the Taylor-kernel loop is never given a straight-line kernel."""
     numbers = Numbers(scn, agent)
     with deferred():
         ctrl = build_agent(scn, agent, method, f"{name}_p", numbers=numbers)
