@@ -351,11 +351,11 @@ def io_sizes(scn: Scenario, ctrl: AgentController) -> dict[str, int]:
 
 
 def _header(scn: Scenario, ctrl: AgentController, casadi_header: str, real: str,
-            uses_work: bool) -> str:
+            uses_work: bool, work: dict[str, int] | None = None) -> str:
     n, d, nu = scn.order, scn.dim, scn.nu
     i = ctrl.agent
     fname = ctrl.function.name()
-    work = work_sizes(casadi_header, fname)
+    work = work or work_sizes(casadi_header, fname)
     sizes = io_sizes(scn, ctrl)
     nb = ", ".join(map(str, ctrl.neighbours)) or "none (x_nbr is empty)"
     empty = [k.lower() for k in ("X_NBR", "THETA_HAT") if sizes[k] == 0]
@@ -628,11 +628,11 @@ def _table_literal(value: float, real: str) -> str:
     return _float_literal(repr(float(value))) if real == "float" else repr(float(value))
 
 
-def _renamed_header(kernel_header: str, kernel: str, fname: str) -> str:
-    """The kernel's CasADi header as agent fname's: its API under fname, four inputs."""
-    text = re.sub(rf"\b{kernel}(?=\W|_)", fname, kernel_header)
-    return re.sub(rf"^#define {fname}_SZ_ARG \d+$", f"#define {fname}_SZ_ARG 4", text,
-                  flags=re.M)
+def _renamed_header(kernel_header: str, kernel: re.Pattern, sz_arg: str, fname: str) -> str:
+    """The kernel's CasADi header as agent fname's: its API under fname (``kernel``: the
+    kernel's name as a pattern), four inputs (``sz_arg``: the kernel's SZ_ARG line)."""
+    text = kernel.sub(fname, kernel_header.replace(sz_arg, f"#define {fname}_SZ_ARG 4"))
+    return text
 
 
 def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
@@ -676,6 +676,10 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
         files[f"{k.name}.h"] = (f"/* {banner(scn)} */\n#ifndef {guard}\n#define {guard}\n"
                                 f"{header}\n#endif /* {guard} */\n")
         nq = k.table.shape[1]
+        kwork = work_sizes(header, k.name)
+        work = kwork | {"ARG": 4}  # each agent's: the wrapper keeps the kernel's arg array
+        pattern = re.compile(rf"\b{k.name}(?=\W|_)")
+        sz_arg = f"#define {k.name}_SZ_ARG {kwork['ARG']}"
         body += [f"/* {k.name}: {nq} numbers per agent (p, then the subexpressions of p "
                  "alone, evaluated in double) */",
                  f"static const casadi_real {k.name}_table[{len(k.agents)}][{max(nq, 1)}] = {{"]
@@ -691,11 +695,11 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
                                    tuple(e + 1 for e in scn.graph.used_edges(i)),
                                    _Named(fname), None)  # type: ignore[arg-type]
             files[f"{fname}.h"] = _header(scn, stub, _before_close(
-                _renamed_header(header, k.name, fname), _link_check_reference(fname, key)),
-                real, uses_work=uses_work)
+                _renamed_header(header, pattern, sz_arg, fname),
+                _link_check_reference(fname, key)), real, uses_work=uses_work, work=work)
             entries[i] = {"kernel": k.name, "table_row": r, "source": f"{fleet}.c",
                           "instructions": int(k.function.n_instructions()),
-                          "io": k.function}
+                          "io": k.function, "work": work}
     for c in fallback:
         entries[c.agent] = {"kernel": None, "source": f"{c.function.name()}.c",
                             "instructions": int(c.function.n_instructions()),
@@ -771,8 +775,8 @@ def _shared_manifest(scn: Scenario, options: ExportOptions, kset: kernels.Kernel
             "inputs": [{"name": nm, "size": int(f.nnz_in(k))} for k, nm in enumerate(INPUTS)],
             "outputs": [{"name": nm, "size": int(f.nnz_out(k))}
                         for k, nm in enumerate(OUTPUTS)],
-            "work": {f"sz_{k.lower()}": v for k, v in work_sizes(files[f"{fname}.h"],
-                                                                  fname).items()},
+            "work": {f"sz_{k.lower()}": v for k, v in (
+                e.get("work") or work_sizes(files[f"{fname}.h"], fname)).items()},
             "instructions": e["instructions"],
             "sha256": {name: _sha256(files[name]) for name in own},
             "kernel": e["kernel"], "table_row": e.get("table_row"),
