@@ -659,6 +659,7 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
     body += [f'#include "{k.name}.h"' for k in kset.kernels]
     body += [f'#include "{fleet}.h"', "", _WRAPPER_MACRO]
     entries: dict[int, dict] = {}
+    stubs: dict[int, AgentController] = {}
     for k in kset.kernels:
         try:
             with deferred():
@@ -694,6 +695,7 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
             stub = AgentController(i, scn.graph.neighbours(i),
                                    tuple(e + 1 for e in scn.graph.used_edges(i)),
                                    _Named(fname), None)  # type: ignore[arg-type]
+            stubs[i] = stub
             files[f"{fname}.h"] = _header(scn, stub, _before_close(
                 _renamed_header(header, pattern, sz_arg, fname),
                 _link_check_reference(fname, key)), real, uses_work=uses_work, work=work)
@@ -719,6 +721,8 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
     sources = [f"{k.name}" for k in kset.kernels] + [fleet] + [c.function.name()
                                                                for c in fallback]
     files["Makefile"] = _makefile(scn, sources, library_name(scn, options))
+    stubs |= {c.agent: c for c in fallback}
+    files["firmware_example.c"] = _firmware_example(scn, tuple(stubs[i] for i in sorted(stubs)))
     return GeneratedSet(options.folder(scn), files, tuple(fallback), options, key, kset)
 
 

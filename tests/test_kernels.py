@@ -225,7 +225,7 @@ def test_prefixed_shared_set_links_beside_another(tmp_path: Path) -> None:
                                                                   layout="shared"))
         assert f"{prefix}fleet.c" in gen.files and f"{prefix}kernel_1.c" in gen.files
         folder = export.write(gen, tmp_path).directory
-        sources += sorted(str(p) for p in folder.glob("*.c"))
+        sources += sorted(str(p) for p in folder.glob("*.c") if p.name != "firmware_example.c")
     lib = tmp_path / "both.so"
     subprocess.run(["cc", *export.CFLAGS.split(), "-fPIC", "-shared", *sources, "-o", str(lib),
                     "-lm"], check=True, capture_output=True, text=True)
