@@ -175,7 +175,8 @@ def test_ring_of_many_agents_has_one_kernel(tmp_path: Path) -> None:
     scn = parse(raw, "<ring12>")
     gen = export.generate(scn, export.ExportOptions(layout="shared"))
     assert [k.agents for k in gen.kernels.kernels] == [tuple(range(1, N + 1))]
-    assert sorted(f for f in gen.files if f.endswith(".c")) == ["fleet.c", "kernel_1.c"]
+    assert sorted(f for f in gen.files if f.endswith(".c")) == [
+        "firmware_example.c", "fleet.c", "kernel_1.c"]
     for flags in [(), ("-DEDGEFORM_NO_ALIAS",)]:
         lib, manifest = compile_set(scn, export.ExportOptions(layout="shared"),
                                     tmp_path / str(len(flags)), flags)
