@@ -232,3 +232,21 @@ def test_prefixed_shared_set_links_beside_another(tmp_path: Path) -> None:
                     "-lm"], check=True, capture_output=True, text=True)
     so = ctypes.CDLL(str(lib))
     assert so.aagent_5 and so.bagent_5 and so.afleet_agent and so.bfleet_agent
+
+
+def test_codegen_layout_flag(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """python -m codegen --layout shared writes the shared files; the consensus baseline has
+    no shared layout (exit 2, nothing written)."""
+    from codegen.__main__ import main
+
+    preset = str(factory.SCENARIO_DIR / "ring4_order3_tan.toml")
+    assert main([preset, "--out", str(tmp_path), "--layout", "shared"]) == 0
+    folder = tmp_path / "ring4_order3_tan"
+    assert (folder / "fleet.c").is_file() and (folder / "kernel_1.c").is_file()
+    assert not (folder / "agent_1.c").exists() and (folder / "agent_1.h").is_file()
+    with pytest.raises(SystemExit) as exit_:
+        main([preset, "--out", str(tmp_path / "c"), "--layout", "shared", "--controller",
+              "consensus"])
+    assert exit_.value.code == 2
+    assert "edge" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
