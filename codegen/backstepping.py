@@ -153,7 +153,10 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     n, d, nu = scn.order, scn.dim, scn.nu
     graph = scn.graph
     nbrs = graph.neighbours(agent)
-    used = graph.used_edges(agent)
+    # the leader's edges [0, agent] follow the graph's (0-based in all_edges): agent i is
+    # their terminal node, so M_ik = -1 as in E_odot and E (docs/moving-formations.md)
+    leader_edges = tuple(graph.m + p for p, j in enumerate(scn.leader_followers) if j == agent)
+    used = graph.used_edges(agent) + leader_edges
     local = {agent: 0} | {j: p + 1 for p, j in enumerate(nbrs)}
 
     t = ca.SX.sym("t")
@@ -164,18 +167,22 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     chains = [[s[q * d:(q + 1) * d] for q in range(n)] for s in states]
 
     c = scn.gains_of(agent)
-    coefficient = {k: float(graph.alpha_matrix[agent - 1, k]) for k in used}
+    coefficient = {k: float(graph.alpha_matrix[agent - 1, k]) for k in used if k < graph.m}
+    coefficient |= {k: -1.0 for k in leader_edges}
 
-    def edge_error(positions, k):
-        tail, head = scn.edges[k]
-        return positions[local[tail]] - positions[local[head]] - ca.DM(scn.offsets[k])
+    def edge_error(positions, k, ops=CASADI, time=t):
+        """e~_k = x_{tail,1} - x_{head,1} - e^d_k(t); the leader's x_{0,1} = p_0(t). With
+        constant offsets exactly today's expression (e^d_k a DM constant)."""
+        tail, head = scn.all_edges[k]
+        start = positions[local[tail]] if tail else scn.leader_at(ops, time)
+        return start - positions[local[head]] - scn.offset_at(ops, time, k)
 
     def alpha1(ops, time, positions):
         """eq. (alpha1) / (alpha1undirected): -c_1 sum_k M_ik W_k s_k."""
         total = 0.0
         for k in used:
             total = total + coefficient[k] * scn.performance[k].weighted_s(
-                ops, edge_error(positions, k), time)
+                ops, edge_error(positions, k, ops, time), time)
         return -c[0] * total
 
     own = chains[0]
@@ -230,7 +237,8 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     inputs = [t, x, x_nbr, theta_hat]
     outputs = ca.cse([u, theta_hat_dot, guarded_margin(margin, t, [u, theta_hat_dot])])
     function = ca.Function(fname, inputs, list(outputs), list(INPUTS), list(OUTPUTS))
-    if method == "taylor" and used and function.n_instructions() > KERNEL_THRESHOLD_OPS:
+    if (method == "taylor" and used and not scn.moving
+            and function.n_instructions() > KERNEL_THRESHOLD_OPS):
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
         jet = _kernel_alpha1_jet(scn, agent, fname, used, local, coefficient, *mx[:3])
         # the rest of the design, one straight-line function of alpha_1's jet

@@ -95,18 +95,36 @@ class EdgePerformance:
     beta0: float
     beta_inf: float
     decay: float
+    #: SPEC 1a: beta(t) as a formula of t (then beta0 = beta(0), beta_inf = its minimum over
+    #: the scenario's duration, for reports, and decay = 0 is unused); None: the paper's
+    beta_expr: str | None = None
 
     @property
     def P(self) -> PerformanceFunction:
         return FUNCTIONS[self.function]
 
     def beta(self, ops: Any, t: Any) -> Any:
-        """beta(t) = (beta0 - beta_inf) exp(-lambda t) + beta_inf."""
+        """beta(t) = (beta0 - beta_inf) exp(-lambda t) + beta_inf, or the formula."""
+        if self.beta_expr is not None:
+            return self._formula(ops, t, 0)
         return (self.beta0 - self.beta_inf) * ops.exp(-self.decay * t) + self.beta_inf
 
     def beta_dot(self, ops: Any, t: Any) -> Any:
         """d beta / dt."""
+        if self.beta_expr is not None:
+            return self._formula(ops, t, 1)
         return -self.decay * (self.beta0 - self.beta_inf) * ops.exp(-self.decay * t)
+
+    def _formula(self, ops: Any, t: Any, order: int) -> Any:
+        """beta^(order)(t) of the formula in the type of ``ops`` (numpy: the shape of t)."""
+        from .reference import signal  # reference imports the expression language only
+        sig = signal((self.beta_expr,))
+        if ops.name == "numpy":
+            return sig.values(np.asarray(t, dtype=float).reshape(-1), order).reshape(np.shape(t))
+        if order == 0:
+            value = sig.at(ops, t)
+            return value if ops.name == "taylor" else value[0]
+        return ca.substitute(sig.derivatives(order)[order], sig.t, t)
 
     @property
     def lower_is_global(self) -> bool:
@@ -185,3 +203,12 @@ class EdgePerformance:
         beta0 = iota: at t = 0 the bound is the whole real line, so it contains every finite
         value (the paper's global case, section III-A)."""
         return EdgePerformance(self.function, 1.0, 1.0, self.P.iota, self.beta_inf, self.decay)
+
+    def fields(self) -> dict[str, Any]:
+        """The bound as the scenario file writes it: function, deltas and beta0/beta_inf/decay
+        or the formula beta."""
+        out = {"function": self.function, "delta_lower": self.delta_lower,
+               "delta_upper": self.delta_upper}
+        if self.beta_expr is not None:
+            return out | {"beta": self.beta_expr}
+        return out | {"beta0": self.beta0, "beta_inf": self.beta_inf, "decay": self.decay}

@@ -21,11 +21,12 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import networkx as nx
 import numpy as np
 import tomli_w
 
-from . import expressions, regressors
+from . import expressions, reference, regressors
 from .errors import ScenarioError
 from .graph import GraphError, SensingGraph
 from .performance import FUNCTIONS, NUMPY, EdgePerformance
@@ -33,10 +34,14 @@ from .regressors import EXPR, REGRESSORS
 
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]*")
 PERFORMANCE_KEYS = ("function", "delta_lower", "delta_upper", "beta0", "beta_inf", "decay")
+EXP_KEYS = ("beta0", "beta_inf", "decay")  # the paper's exponential beta(t)
+#: formulas of t (offsets, the leader, beta) are checked at this many times over [0, duration]:
+#: values and derivatives up to order n finite, beta > 0, offsets closing around every cycle
+TIME_GRID = 401
 SECTIONS = {
     "name": True, "description": False, "system": True, "graph": True, "formation": True,
     "performance": True, "control": True, "model": True, "initial": True, "simulation": True,
-    "deployment": False, "plant": False,
+    "deployment": False, "plant": False, "leader": False,
 }
 REALS = ("double", "float")
 DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
@@ -50,13 +55,15 @@ PLANT_KEYS = ("bias", "amplitude", "frequency", "noise", "bandwidth", "seed", "a
 # the regressor's own parameters (REGRESSORS[name].parameters). The loader checks each table
 # against this, and docs/scenario-file.md documents every key (tests/test_docs.py walks it).
 NU = "when nu > 0"
+BETA = "unless beta"  # beta0, beta_inf, decay: required without a formula beta, refused with one
 SCHEMA: dict[str, dict[str, bool | str]] = {
     "": SECTIONS,
     "system": {"agents": True, "order": True, "dim": True},
     "graph": {"directed": True, "edges": True},
     "formation": {"positions": False, "offsets": False},  # exactly one of them
-    "performance": {k: True for k in PERFORMANCE_KEYS} | {"edges": False},
-    "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS},
+    "performance": {k: (BETA if k in EXP_KEYS else True) for k in PERFORMANCE_KEYS}
+    | {"beta": False, "edges": False},
+    "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS} | {"beta": False},
     "control": {"gains": True, "adaptation": NU, "adaptation_law": False, "theta_min": False,
                 "theta_max": False, "sigma": False, "anti_windup": False},
     # phi only with regressor = "expr", whose other numbers are the formulas' parameters
@@ -65,13 +72,17 @@ SCHEMA: dict[str, dict[str, bool | str]] = {
     "simulation": {"duration": True},
     "deployment": {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]},
     "plant": {k: False for k in PLANT_KEYS},
+    "leader": {"trajectory": True, "followers": True, "offsets": True},
 }
 
 
-def allowed_keys(table: str, nu: int = 0, regressor: str | None = None) -> dict[str, bool]:
-    """SCHEMA[table] with NU resolved for a regressor of ``nu`` parameters (and, for
-    [model], that regressor's parameters added as optional keys)."""
-    keys = {k: (nu > 0 if v == NU else bool(v)) for k, v in SCHEMA[table].items()}
+def allowed_keys(table: str, nu: int = 0, regressor: str | None = None, beta: bool = False
+                 ) -> dict[str, bool]:
+    """SCHEMA[table] with NU resolved for a regressor of ``nu`` parameters, BETA for a table
+    with (``beta``) or without a formula beta (and, for [model], that regressor's parameters
+    added as optional keys)."""
+    keys = {k: (nu > 0 if v == NU else (not beta) if v == BETA else bool(v))
+            for k, v in SCHEMA[table].items()}
     if table == "model" and regressor is not None:
         keys |= {k: False for k in REGRESSORS[regressor].parameters}
     return keys
@@ -208,6 +219,42 @@ class Scenario:
     # to_dict writes the formation as the user wrote it; ignored once the offsets differ
     formation_positions: tuple[tuple[float, ...], ...] | None = field(default=None,
                                                                        compare=False, repr=False)
+    # SPEC 1a, moving formations (docs/moving-formations.md). offsets (above) and performance
+    # cover every edge of all_edges: the graph's, then the leader's [0, j] in followers order.
+    # offset_terms: e^d_k(t) of every edge as formulas of t (all_edges rows of d), when any
+    # is time-varying or there is a leader; empty otherwise (offsets are then the constants,
+    # else their values at t = 0)
+    offset_terms: tuple[tuple[str, ...], ...] = ()
+    leader_trajectory: tuple[str, ...] = ()  # p_0(t), d formulas; empty: no leader
+    leader_followers: tuple[int, ...] = ()
+    leader_offsets: tuple[tuple[str, ...], ...] = ()  # desired p_j - p_0, as written
+    # [formation] as written when it has formulas: ("positions" | "offsets", rows of texts)
+    formation_texts: tuple[str, tuple[tuple[str, ...], ...]] | None = field(
+        default=None, compare=False, repr=False)
+
+    @property
+    def all_edges(self) -> tuple[tuple[int, int], ...]:
+        """The graph's edges, then the leader's [0, j] (agent 0 = the leader)."""
+        return self.edges + tuple((0, j) for j in self.leader_followers)
+
+    @property
+    def moving(self) -> bool:
+        """Any offset, the leader or a funnel given as a formula of t: the operating point is
+        a trajectory, not a fixed formation."""
+        return bool(self.offset_terms) or any(p.beta_expr is not None
+                                              for p in self.performance)
+
+    def offset_at(self, ops: Any, time: Any, k: int) -> Any:
+        """e^d_k(time) (0-based k of all_edges) in the type of ``ops``; the constant as a
+        CasADi DM when it does not depend on t (today's controller, byte for byte)."""
+        if not self.offset_terms:
+            return (np.asarray(self.offsets[k]) if ops.name == "numpy"
+                    else ca.DM(self.offsets[k]))
+        return reference.signal(self.offset_terms[k]).at(ops, time)
+
+    def leader_at(self, ops: Any, time: Any) -> Any:
+        """p_0(time) in the type of ``ops``."""
+        return reference.signal(self.leader_trajectory).at(ops, time)
 
     @cached_property
     def graph(self) -> SensingGraph:
@@ -269,11 +316,26 @@ class Scenario:
         x[:, 1, :] = self.initial_velocities
         return x
 
-    def edge_errors(self, positions: np.ndarray) -> np.ndarray:
-        """e~_k = x_{i,1} - x_{j,1} - e^d_k for positions (..., N, d); returns (..., m, d)."""
+    def edge_errors(self, positions: np.ndarray, times: Any = None) -> np.ndarray:
+        """e~_k = x_{i,1} - x_{j,1} - e^d_k(t) for positions (..., N, d) at ``times`` (the
+        leading shape, or one time; None: t = 0), every edge of all_edges (the leader's tail
+        x_{0,1} = p_0(t)); returns (..., m, d)."""
         tails = [i - 1 for i, _ in self.edges]
         heads = [j - 1 for _, j in self.edges]
-        return positions[..., tails, :] - positions[..., heads, :] - np.asarray(self.offsets)
+        if not self.offset_terms:
+            return positions[..., tails, :] - positions[..., heads, :] - np.asarray(self.offsets)
+        positions = np.asarray(positions, dtype=float)
+        lead = positions.shape[:-2]
+        ts = np.broadcast_to(np.asarray(0.0 if times is None else times, dtype=float),
+                             lead).reshape(-1)
+        offsets = np.stack([reference.signal(row).values(ts) for row in self.offset_terms],
+                           axis=-2).reshape(*lead, len(self.offset_terms), self.dim)
+        if self.leader_trajectory:
+            p0 = reference.signal(self.leader_trajectory).values(ts).reshape(*lead, 1, self.dim)
+            positions = np.concatenate([positions, p0], axis=-2)  # the leader at index N
+        tails = [i - 1 if i else self.agents for i, _ in self.all_edges]
+        heads = [j - 1 for _, j in self.all_edges]
+        return positions[..., tails, :] - positions[..., heads, :] - offsets
 
     def initial_violations(self) -> tuple[Violation, ...]:
         """Every edge and axis outside P(-delta_lower beta0) < e~_k(0) < P(delta_upper beta0)."""
@@ -344,7 +406,8 @@ class Scenario:
         keep = ("name", "agents", "order", "dim", "directed", "edges", "offsets", "performance",
                 "gains", "regressor", "regressor_parameters")
         extra = {"regressor_terms": list(self.terms)} if self.terms else {}
-        extra |= {k: c[k] for k in ("agent_gains", "agent_adaptation") if k in c}
+        extra |= {k: c[k] for k in ("agent_gains", "agent_adaptation", "offset_terms", "leader")
+                  if k in c}
         return ({k: c[k] for k in keep} | {"adaptation": c["adaptation"] if self.nu else []}
                 | extra | self.adaptation_content())
 
@@ -355,9 +418,7 @@ class Scenario:
             "order": self.order, "dim": self.dim,
             "directed": self.directed, "edges": [list(e) for e in self.edges],
             "offsets": [list(o) for o in self.offsets],
-            "performance": [dict(zip(PERFORMANCE_KEYS, (p.function, p.delta_lower, p.delta_upper,
-                                                        p.beta0, p.beta_inf, p.decay), strict=True))
-                            for p in self.performance],
+            "performance": [p.fields() for p in self.performance],
             "gains": list(self.gains), "adaptation": list(self.adaptation),
             "regressor": self.regressor, "regressor_parameters": dict(self.regressor_parameters),
             "theta": [list(t) for t in self.theta],
@@ -372,11 +433,23 @@ class Scenario:
             | ({"agent_gains": [list(g) for g in self.agent_gains]} if self.agent_gains
                else {}) \
             | ({"agent_adaptation": [list(g) for g in self.agent_adaptation]}
-               if self.agent_adaptation else {})
+               if self.agent_adaptation else {}) \
+            | ({"offset_terms": [list(r) for r in self.offset_terms]} if self.offset_terms
+               else {}) \
+            | ({"leader": self._leader()} if self.leader_trajectory else {})
+
+    def _leader(self) -> dict[str, Any]:
+        """[leader] as the file writes it."""
+        return {"trajectory": list(self.leader_trajectory),
+                "followers": list(self.leader_followers),
+                "offsets": [[_number_or_text(v) for v in row] for row in self.leader_offsets]}
 
     def _formation(self) -> dict[str, Any]:
         """[formation] as written: the positions when the file gave them and they still give
         this scenario's offsets exactly, else the offsets."""
+        if self.formation_texts is not None:
+            key, rows = self.formation_texts
+            return {key: [[_number_or_text(v) for v in row] for row in rows]}
         p = self.formation_positions
         if p is not None and len(p) == self.agents:
             derived = tuple(tuple(float(v) for v in np.asarray(p[i - 1]) - np.asarray(p[j - 1]))
@@ -390,14 +463,11 @@ class Scenario:
         Scenario (the formation as the file gave it, positions or offsets; every per-edge
         bound that differs from edge 1's as an override, per-agent lists)."""
         first = self.performance[0]
-        fields = dict(zip(PERFORMANCE_KEYS, (first.function, first.delta_lower, first.delta_upper,
-                                             first.beta0, first.beta_inf, first.decay),
-                          strict=True))
+        fields = first.fields()
         overrides = []
         for k, p in enumerate(self.performance, start=1):
-            values = dict(zip(PERFORMANCE_KEYS, (p.function, p.delta_lower, p.delta_upper,
-                                                 p.beta0, p.beta_inf, p.decay), strict=True))
-            changed = {key: v for key, v in values.items() if v != fields[key]}
+            values = p.fields()
+            changed = {key: v for key, v in values.items() if v != fields.get(key)}
             if changed:
                 overrides.append({"edge": k, **changed})
         data: dict[str, Any] = {
@@ -424,6 +494,8 @@ class Scenario:
             data["deployment"] = self.deployment.table()
         if self.plant is not None:
             data["plant"] = self.plant.as_dict()
+        if self.leader_trajectory:
+            data["leader"] = self._leader()
         return data
 
     def to_toml(self) -> str:
@@ -435,7 +507,8 @@ class Scenario:
         """A copy with ``changes`` applied to its fields, validated like a loaded file (the
         checked counterpart of ``dataclasses.replace``; ScenarioError names the field)."""
         fields = {f.name for f in dataclasses.fields(self)} - {"path", "performance_keys",
-                                                               "formation_positions"}
+                                                               "formation_positions",
+                                                               "formation_texts"}
         for key in changes:
             if key not in fields:
                 raise ScenarioError(self.path, key, f"not a field of a Scenario; fields: "
@@ -654,12 +727,39 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         raise r.fail("graph.edges", f"{m} edges of {N} agents in {d} dimensions are too many "
                                     "for the dense graph analysis (m * max(N, m) * d <= 4e8)")
 
+    # the duration first: formulas of t are checked over [0, duration]
+    simulation = r.section(data, "simulation")
+    r.table(simulation, "simulation.", allowed_keys("simulation"))
+    duration = r.positive(simulation["duration"], "simulation.duration", MAX_DURATION,
+                          " s of simulated time")
+
     formation = r.section(data, "formation")
     r.table(formation, "formation.", allowed_keys("formation"))
     if ("positions" in formation) == ("offsets" in formation):
         raise r.fail("formation", "give exactly one of positions (N rows of d) or offsets "
                                   "(m rows of d)")
-    if "positions" in formation:
+    formation_texts = None
+    leader = (_leader(r, r.section(data, "leader"), N, d, n, edges, directed, duration)
+              if "leader" in data else None)
+    if _has_text(formation.get("positions", formation.get("offsets"))) or leader:
+        key = "positions" if "positions" in formation else "offsets"
+        rows_t = _time_matrix(r, formation[key], f"formation.{key}", N if key == "positions"
+                              else m, d, f"{N} agents" if key == "positions" else f"{m} edges")
+        _check_signal_rows(r, rows_t, f"formation.{key}", "agent" if key == "positions"
+                           else "edge", n, duration)
+        formation_texts = (key, rows_t)
+        terms = (tuple(tuple(_difference(rows_t[i - 1][a], rows_t[j - 1][a]) for a in range(d))
+                       for i, j in edges) if key == "positions" else rows_t)
+        if leader is not None:
+            terms += tuple(tuple(_negated(v) for v in row) for row in leader[2])
+        offset_terms = tuple(terms)
+        offsets = tuple(tuple(float(v) for v in reference.signal(row).values(0.0))
+                        for row in offset_terms)
+        _check_closing(r, edges + tuple((0, j) for j in (leader[1] if leader else ())),
+                       offset_terms, "leader.offsets" if leader and key == "positions"
+                       else f"formation.{key}", duration)
+        formation_positions = None
+    elif "positions" in formation:
         p = np.array(r.matrix(formation["positions"], "formation.positions", N, d,
                               f"{N} agents"))
         with np.errstate(over="ignore", invalid="ignore"):
@@ -675,8 +775,12 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         formation_positions = None
         offsets = r.matrix(formation["offsets"], "formation.offsets", m, d, f"{m} edges")
         _check_reachable(r, edges, offsets)
+    if formation_texts is None:
+        offset_terms = ()
 
-    performance, performance_keys = _performance(r, r.section(data, "performance"), m)
+    m_all = m + (len(leader[1]) if leader else 0)
+    performance, performance_keys = _performance(r, r.section(data, "performance"), m_all,
+                                                 n, duration)
 
     model = r.section(data, "model")
     reg_name, terms, reg_params = _model(r, model, n)
@@ -721,12 +825,17 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     initial = r.section(data, "initial")
     r.table(initial, "initial.", allowed_keys("initial"))
     x0 = r.matrix(initial["positions"], "initial.positions", N, d, f"{N} agents")
+    x0_all = {i: np.asarray(x0[i - 1]) for i in range(1, N + 1)}
+    if leader is not None:
+        x0_all[0] = reference.signal(leader[0]).values(0.0)
     with np.errstate(over="ignore", invalid="ignore"):
-        e0 = np.asarray([np.asarray(x0[i - 1]) - np.asarray(x0[j - 1]) - np.asarray(o)
-                         for (i, j), o in zip(edges, offsets, strict=True)])
+        e0 = np.asarray([x0_all[i] - x0_all[j] - np.asarray(o)
+                         for (i, j), o in zip(edges + tuple((0, j) for j in (leader[1] if leader
+                                                                             else ())),
+                                              offsets, strict=True)])
     if not np.all(np.isfinite(e0)):
         k = int(np.argwhere(~np.isfinite(e0))[0][0])
-        i, j = edges[k]
+        i, j = (edges + tuple((0, f) for f in (leader[1] if leader else ())))[k]
         raise r.fail("initial.positions", f"the initial error of edge {k + 1} [{i}, {j}] "
                                           "overflows; positions must differ by a finite number")
     v0 = (r.matrix(initial["velocities"], "initial.velocities", N, d, f"{N} agents")
@@ -734,11 +843,6 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     theta_hat0 = _per_agent(r, initial.get("theta_hat", [0.0] * nu), "initial.theta_hat", N, nu)
     law, theta_min, theta_max, sigma, anti_windup = _adaptation_law(r, control, N, nu,
                                                                     theta_hat0)
-
-    simulation = r.section(data, "simulation")
-    r.table(simulation, "simulation.", allowed_keys("simulation"))
-    duration = r.positive(simulation["duration"], "simulation.duration", MAX_DURATION,
-                          " s of simulated time")
 
     deployment = None
     if "deployment" in data:
@@ -753,7 +857,11 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         adaptation=adaptation, regressor=reg_name, regressor_parameters=reg_params, theta=theta,
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
         duration=duration, deployment=deployment, performance_keys=performance_keys,
-        formation_positions=formation_positions,
+        formation_positions=formation_positions, formation_texts=formation_texts,
+        offset_terms=offset_terms,
+        leader_trajectory=leader[0] if leader else (),
+        leader_followers=leader[1] if leader else (),
+        leader_offsets=leader[2] if leader else (),
         regressor_terms=terms, adaptation_law=law, theta_min=theta_min, theta_max=theta_max,
         sigma=sigma, anti_windup=anti_windup, agent_gains=agent_gains,
         agent_adaptation=agent_adaptation,
@@ -997,8 +1105,151 @@ def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int
     return tuple(edges)
 
 
+# ---------------------------------------------------------------- formulas of t (SPEC 1a)
+_T = ca.SX.sym(reference.TIME)
+
+
+def _has_text(raw: Any) -> bool:
+    """A formation table's rows hold at least one formula (a string)."""
+    return isinstance(raw, list) and any(isinstance(row, list) and any(isinstance(v, str)
+                                                                       for v in row)
+                                         for row in raw)
+
+
+def _number_or_text(text: str) -> float | str:
+    """A stored formula as the file writes it: a number when it does not depend on t."""
+    return float(expressions.parse(text, {})) if reference.is_constant_text(text) else text
+
+
+def _time_entry(r: _Reader, value: Any, key: str) -> str:
+    """One entry that is a number or a formula of t, as formula text (a number, or a
+    formula without t, as the exact repr of its value)."""
+    if isinstance(value, str):
+        try:
+            parsed = expressions.parse(value, {reference.TIME: _T})
+        except expressions.ExpressionError as exc:
+            raise r.fail(key, str(exc)) from None
+        return reference.number_text(parsed) if isinstance(parsed, float) else value
+    return reference.number_text(r.real(value, key))
+
+
+def _time_matrix(r: _Reader, raw: Any, key: str, rows: int, cols: int, what: str
+                 ) -> tuple[tuple[str, ...], ...]:
+    """``rows`` lists of ``cols`` numbers or formulas of t; keyed from 1."""
+    if not isinstance(raw, list) or len(raw) != rows:
+        got = len(raw) if isinstance(raw, list) else repr(raw)
+        raise r.fail(key, f"must be a list of {rows} rows ({what}), got {got}")
+    out = []
+    for i, row in enumerate(raw, start=1):
+        if not isinstance(row, list) or len(row) != cols:
+            raise r.fail(f"{key}[{i}]", f"must be a list of {cols} numbers or formulas of t, "
+                                        f"got {row!r}")
+        out.append(tuple(_time_entry(r, v, f"{key}[{i}][{a}]") for a, v in enumerate(row, 1)))
+    return tuple(out)
+
+
+def _difference(a: str, b: str) -> str:
+    """The formula of a - b (exactly the float difference when both are numbers)."""
+    if reference.is_constant_text(a) and reference.is_constant_text(b):
+        return reference.number_text(float(a) - float(b))
+    return f"({a}) - ({b})"
+
+
+def _negated(a: str) -> str:
+    return reference.number_text(-float(a)) if reference.is_constant_text(a) else f"-({a})"
+
+
+def _grid(duration: float) -> np.ndarray:
+    return np.linspace(0.0, duration, TIME_GRID)
+
+
+def _check_signal_rows(r: _Reader, rows: tuple[tuple[str, ...], ...], key: str, what: str,
+                       order: int, duration: float, indexed: bool = True) -> None:
+    """Every formula and its time derivatives up to ``order`` finite on the time grid (the
+    controller differentiates them n - 1 times; the check goes one further, for beta-dot's
+    and the plant's sake)."""
+    times = _grid(duration)
+    for i, row in enumerate(rows, start=1):
+        sig = reference.signal(row)
+        if sig.constant:
+            continue
+        for p in range(order + 1):
+            values = sig.values(times, p)
+            bad = np.argwhere(~np.isfinite(values))
+            if bad.size:
+                t_bad, a = bad[0]
+                which = "its value" if p == 0 else f"its derivative of order {p}"
+                raise r.fail(f"{key}[{i}][{a + 1}]" if indexed else key, f"{what} {i}: {which} is not finite at "
+                                                     f"t = {times[t_bad]:.6g} s; a formula of t "
+                                                     f"must be smooth (derivatives up to order "
+                                                     f"n = {order}) on [0, duration]")
+
+
+def _check_closing(r: _Reader, edges: tuple[tuple[int, int], ...],
+                   terms: tuple[tuple[str, ...], ...], key: str, duration: float) -> None:
+    """The offsets close around every cycle (of the graph with the leader's edges) at every
+    time of the grid; the message names the cycle, the edge and the time."""
+    times = _grid(duration)
+    values = np.stack([reference.signal(row).values(times) for row in terms], axis=1)
+    constant = all(reference.signal(row).constant for row in terms)
+    for idx, t in enumerate(times[:1] if constant else times):
+        _check_reachable(r, edges, tuple(tuple(v) for v in values[idx]), key,
+                         f" at t = {t:.6g} s")
+
+
+def _leader(r: _Reader, table: dict, N: int, d: int, n: int, edges: tuple[tuple[int, int], ...],
+            directed: bool, duration: float
+            ) -> tuple[tuple[str, ...], tuple[int, ...], tuple[tuple[str, ...], ...]]:
+    """[leader]: (trajectory formulas, followers, offsets formulas). The graph condition:
+    every agent is reachable from the leader in the graph with the leader's edges [0, j]
+    added (the leader is the root of a directed spanning tree of the augmented graph;
+    docs/moving-formations.md)."""
+    r.table(table, "leader.", allowed_keys("leader"))
+    raw = table["trajectory"]
+    if not isinstance(raw, list) or len(raw) != d:
+        raise r.fail("leader.trajectory", f"must be a list of d = {d} formulas of t (or "
+                                          f"numbers), got {raw!r}")
+    trajectory = tuple(_time_entry(r, v, f"leader.trajectory[{a}]")
+                       for a, v in enumerate(raw, start=1))
+    _check_signal_rows(r, (trajectory,), "leader.trajectory", "the leader", n, duration)
+    followers_raw = table["followers"]
+    if (not isinstance(followers_raw, list) or not followers_raw
+            or not all(is_integer(v) for v in followers_raw)):
+        raise r.fail("leader.followers", f"must be a non-empty list of agent numbers 1..{N}, "
+                                         f"got {followers_raw!r}")
+    followers = tuple(int(v) for v in followers_raw)
+    for v in followers:
+        if not 1 <= v <= N:
+            raise r.fail("leader.followers", f"agent {v} out of range; agents are 1..{N}")
+    if len(set(followers)) != len(followers):
+        raise r.fail("leader.followers", f"{list(followers)} names an agent twice")
+    offsets = _time_matrix(r, table["offsets"], "leader.offsets", len(followers), d,
+                           f"one per follower, {len(followers)}")
+    _check_signal_rows(r, offsets, "leader.offsets", "follower", n, duration)
+    reached, frontier = {0}, [0]
+    out: dict[int, list[int]] = {0: list(followers)}
+    for i, j in edges:
+        out.setdefault(i, []).append(j)
+        if not directed:
+            out.setdefault(j, []).append(i)
+    while frontier:
+        a = frontier.pop()
+        for b in out.get(a, []):
+            if b not in reached:
+                reached.add(b)
+                frontier.append(b)
+    missing = [i for i in range(1, N + 1) if i not in reached]
+    if missing:
+        raise r.fail("leader.followers", f"agents {missing} are not reachable from the leader "
+                                         "along the graph's edges; the leader must be the root "
+                                         "of a spanning tree of the graph with its edges [0, j] "
+                                         "added (name a follower upstream of them)")
+    return trajectory, followers, offsets
+
+
 def _check_reachable(r: _Reader, edges: tuple[tuple[int, int], ...],
-                     offsets: tuple[tuple[float, ...], ...]) -> None:
+                     offsets: tuple[tuple[float, ...], ...], key: str = "formation.offsets",
+                     when: str = "") -> None:
     """Offsets e^d_k must come from positions (e^d = E^T p), i.e. sum to zero around every
     cycle of the graph. Otherwise no formation meets them and every controller drives the
     agents apart. Positions are propagated along a spanning tree (p_i - p_j = e^d_k); an edge
@@ -1031,21 +1282,25 @@ def _check_reachable(r: _Reader, edges: tuple[tuple[int, int], ...],
         if np.max(np.abs(residual)) > 1e-9 * scale:
             path = nx.shortest_path(tree, j, i)
             cycle = " -> ".join(map(str, [i, *path]))
-            raise r.fail("formation.offsets", f"the offsets do not close around the cycle "
-                                              f"{cycle} (edge {k + 1} and the edges back): "
-                                              f"they miss by {[float(v) for v in residual]}; "
-                                              "no formation has these relative positions (give "
-                                              "formation.positions, or offsets that sum to zero "
-                                              "around every cycle)")
+            lead = "; agent 0 is the leader" if 0 in (i, j) or 0 in path else ""
+            raise r.fail(key, f"the offsets do not close around the cycle {cycle}{when} "
+                              f"(edge {k + 1} and the edges back{lead}): they miss by "
+                              f"{[float(v) for v in residual]}; no formation has these "
+                              "relative positions (give formation.positions, or offsets that "
+                              "sum to zero around every cycle)")
 
 
-def _performance(r: _Reader, table: dict, m: int
+def _performance(r: _Reader, table: dict, m: int, order: int = 2, duration: float = 1.0
                  ) -> tuple[tuple[EdgePerformance, ...], tuple[tuple[str, ...], ...]]:
     """Per-edge bounds: the defaults, then [[performance.edges]] overrides; each value is
-    checked under the key it was written at (returned too, per edge)."""
-    r.table(table, "performance.", allowed_keys("performance"))
-    defaults = {k: (table[k], f"performance.{k}") for k in PERFORMANCE_KEYS}
-    _edge_performance(r, defaults)  # the defaults must be valid even if every edge overrides
+    checked under the key it was written at (returned too, per edge). A formula ``beta``
+    replaces beta0/beta_inf/decay (SPEC 1a): in one table one or the other; an override's
+    choice replaces the inherited one."""
+    r.table(table, "performance.", allowed_keys("performance", beta="beta" in table))
+    _refuse_both(r, table, "performance.")
+    keys = PERFORMANCE_KEYS + ("beta",)
+    defaults = {k: (table[k], f"performance.{k}") for k in keys if k in table}
+    _edge_performance(r, defaults, order, duration)  # valid even if every edge overrides
     per_edge = [dict(defaults) for _ in range(m)]
     overrides = table.get("edges", [])
     if not isinstance(overrides, list):
@@ -1056,6 +1311,7 @@ def _performance(r: _Reader, table: dict, m: int
         if not isinstance(o, dict):
             raise r.fail(key, "must be a table with edge = k and keys to override")
         r.table(o, key + ".", allowed_keys("performance.edges"))
+        _refuse_both(r, o, key + ".")
         k = o["edge"]
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= m:
             raise r.fail(key + ".edge", f"must name an existing edge 1..{m}, got {k!r}")
@@ -1063,18 +1319,38 @@ def _performance(r: _Reader, table: dict, m: int
             raise r.fail(key + ".edge", f"edge {k} is overridden twice; give one "
                                         "[[performance.edges]] table per edge")
         overridden.add(k)
+        if "beta" in o:  # the override's formula replaces an inherited exponential
+            for kk in EXP_KEYS:
+                per_edge[k - 1].pop(kk, None)
+        elif any(kk in o for kk in EXP_KEYS):  # and its exponential an inherited formula
+            per_edge[k - 1].pop("beta", None)
         per_edge[k - 1].update({kk: (v, f"{key}.{kk}") for kk, v in o.items() if kk != "edge"})
-    return (tuple(_edge_performance(r, p) for p in per_edge),
-            tuple(tuple(p[k][1] for k in PERFORMANCE_KEYS) for p in per_edge))
+    return (tuple(_edge_performance(r, p, order, duration) for p in per_edge),
+            tuple(tuple(p[k][1] if k in p else p["beta"][1] for k in PERFORMANCE_KEYS)
+                  for p in per_edge))
 
 
-def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]]) -> EdgePerformance:
+def _refuse_both(r: _Reader, table: dict, prefix: str) -> None:
+    """One table gives a formula beta or the exponential's parameters, not both."""
+    given = [k for k in EXP_KEYS if k in table]
+    if "beta" in table and given:
+        raise r.fail(prefix + given[0], "a formula beta replaces beta0, beta_inf and decay; "
+                                        "give one or the other in a table")
+
+
+def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]], order: int = 2,
+                      duration: float = 1.0) -> EdgePerformance:
     """One edge's EdgePerformance from (value, key) pairs."""
     (fn, fn_key), value = p["function"], {k: v for k, (v, _) in p.items()}
     where = {k: key for k, (_, key) in p.items()}
     if not isinstance(fn, str) or fn not in FUNCTIONS:
         raise r.fail(fn_key, f"must be one of {', '.join(FUNCTIONS)}, got {fn!r}")
     iota = FUNCTIONS[fn].iota
+    if "beta" in p:
+        return _formula_performance(r, p, fn, iota, order, duration)
+    for k in EXP_KEYS:
+        if k not in p:
+            raise r.fail(f"performance.{k}", "missing required key (or give a formula beta)")
     num = {k: r.real(value[k], where[k]) for k in PERFORMANCE_KEYS[1:]}
     for k in ("delta_lower", "delta_upper"):
         if not 0 < num[k] <= 1:
@@ -1089,6 +1365,35 @@ def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]]) -> EdgePerforma
         raise r.fail(where["decay"], f"must be > 0, got {num['decay']}")
     return EdgePerformance(fn, num["delta_lower"], num["delta_upper"], num["beta0"],
                            num["beta_inf"], num["decay"])
+
+
+def _formula_performance(r: _Reader, p: dict[str, tuple[Any, str]], fn: str, iota: float,
+                         order: int, duration: float) -> EdgePerformance:
+    """An edge whose beta(t) is a formula of t: beta(0) <= iota, beta > 0 and its
+    derivatives up to order n finite over the time grid of [0, duration]."""
+    text, key = p["beta"]
+    if not isinstance(text, str):
+        raise r.fail(key, f"must be a formula of t (a string), got {text!r}")
+    entry = _time_entry(r, text, key)
+    deltas = {}
+    for k in ("delta_lower", "delta_upper"):
+        deltas[k] = r.real(p[k][0], p[k][1])
+        if not 0 < deltas[k] <= 1:
+            raise r.fail(p[k][1], f"must satisfy 0 < {k} <= 1, got {deltas[k]}")
+    _check_signal_rows(r, ((entry,),), key, "beta of edge", order, duration, indexed=False)
+    times = _grid(duration)
+    beta = reference.signal((entry,)).values(times)[:, 0]
+    if not np.all(np.isfinite(beta)):  # a constant formula is not checked above
+        raise r.fail(key, "is not a finite number")
+    if not beta[0] <= iota:
+        raise r.fail(key, f"beta(0) = {beta[0]!r} must be <= iota = {iota!r} for function "
+                          f"{fn!r} (the bound at t = 0 is P(delta beta(0)))")
+    low = int(np.argmin(beta))
+    if not beta[low] > 0:
+        raise r.fail(key, f"beta(t) = {beta[low]!r} at t = {times[low]:.6g} s; a funnel must "
+                          "stay > 0 over [0, duration]")
+    return EdgePerformance(fn, deltas["delta_lower"], deltas["delta_upper"], float(beta[0]),
+                           float(beta[low]), 0.0, entry)
 
 
 def _per_agent(r: _Reader, raw: Any, key: str, N: int, nu: int, size: str = "nu"

@@ -35,6 +35,7 @@ import numpy as np
 from codegen import export
 from codegen.atomic import check_ours, private_cache, temporary
 from codegen.errors import ScenarioError
+from codegen.performance import CASADI
 from codegen.scenario import Scenario
 from codegen.signals import deferred
 
@@ -42,6 +43,7 @@ from .integrate import CSRC_DIR, DOPRI5_HEADER, DOPRI5_SOURCE, build_shared_libr
 
 PLANT = "edgeform_plant"
 PLANT_BLOCK = "edgeform_plant_block"
+REFERENCE = "edgeform_reference"
 LOOP_SOURCE = CSRC_DIR / "loop.c"
 LOOP_HEADER = CSRC_DIR / "loop.h"
 LIBRARY = "libclosed_loop.so"
@@ -142,7 +144,7 @@ class Harness:
         s = self.scenario
         t = np.ascontiguousarray(t, dtype=float)
         y = np.ascontiguousarray(y, dtype=float)
-        gap = np.empty((len(t), s.graph.m, s.dim))
+        gap = np.empty((len(t), len(s.all_edges), s.dim))
         norm = np.empty_like(gap)
         dbl = ctypes.POINTER(ctypes.c_double)
         fn = self.library.edgeform_edge_margins
@@ -161,6 +163,17 @@ def plant_function(scn: Scenario) -> ca.Function:
                   theta)
     # dense: a structurally zero output (no regressor) must still be written as zeros
     return ca.Function(PLANT, [x, theta], [ca.densify(w)], ["x", "theta"], ["w"])
+
+
+def reference_function(scn: Scenario) -> ca.Function:
+    """A moving formation's references for the true-state bound check (loop.c's
+    ef_reference_call): t -> e^d_k(t) (all edges, d each), beta_k(t), the leader's p_0(t)."""
+    t = ca.SX.sym("t")
+    offsets = ca.vertcat(*[scn.offset_at(CASADI, t, k) for k in range(len(scn.all_edges))])
+    beta = ca.vertcat(*[ca.SX(p.beta(CASADI, t)) for p in scn.performance])
+    leader = scn.leader_at(CASADI, t) if scn.leader_trajectory else ca.SX.zeros(scn.dim)
+    return ca.Function(REFERENCE, [t], [ca.densify(ca.SX(v)) for v in (offsets, beta, leader)],
+                       ["t"], ["offset", "beta", "leader"])
 
 
 def plant_block_function(scn: Scenario) -> ca.Function:
@@ -194,6 +207,23 @@ def _array(name: str, ctype: str, values: list) -> str:
     return f"static const {ctype} {name}[{max(len(values), 1)}] = {{{body or '0'}}};"
 
 
+def _reference_lines(function: ca.Function) -> list[str]:
+    """closed_loop.c's call of the references function (generated in double)."""
+    return [
+        f"int {REFERENCE}(const double **arg, double **res, long long int *iw, double *w, "
+        "int mem);",
+        "static int ef_reference(double t, double *offset, double *beta, double *leader) {",
+        "  const double *arg[1];",
+        "  double *res[3];",
+        f"  long long int iw[{max(int(function.sz_iw()), 1)}];",
+        f"  double wk[{max(int(function.sz_w()), 1)}];",
+        "  arg[0] = &t; res[0] = offset; res[1] = beta; res[2] = leader;",
+        f"  return {REFERENCE}(arg, res, iw, wk, 0);",
+        "}",
+        "",
+    ]
+
+
 def sizes_header(scn: Scenario, manifest: dict) -> str:
     """ef_sizes.h: the largest buffers loop.c keeps on the stack."""
     max_nbr = max(len(a["neighbours"]) for a in manifest["agents"])
@@ -207,6 +237,7 @@ def sizes_header(scn: Scenario, manifest: dict) -> str:
         f"#define EF_MAX_AGENTS {scn.agents}",
         f"#define EF_MAX_DIM {scn.dim}",
         f"#define EF_MAX_NX {nx}",
+        f"#define EF_REF_EDGES {len(scn.all_edges) if scn.moving else 1}",
         "#endif", ""])
 
 
@@ -251,8 +282,8 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         + ", ".join(a["function"] for a in agents) + "};",
         _array("ef_nbr_start", "int", offsets),
         _array("ef_nbr", "int", flat),
-        _array("ef_edge_tail", "int", [i - 1 for i, _ in scn.edges]),
-        _array("ef_edge_head", "int", [j - 1 for _, j in scn.edges]),
+        _array("ef_edge_tail", "int", [i - 1 for i, _ in scn.all_edges]),  # leader: -1
+        _array("ef_edge_head", "int", [j - 1 for _, j in scn.all_edges]),
         _array("ef_edge_function", "int", [functions[p.function] for p in scn.performance]),
         _array("ef_edge_offset", "double", [v for row in scn.offsets for v in row]),
         _array("ef_edge_bound", "double", bounds),
@@ -284,6 +315,7 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "  return 0;",
         "}",
         "",
+        *(_reference_lines(reference_function(scn)) if scn.moving else []),
         "static int ef_plant(int i, const double *x, const double *theta, double *w) {",
         "  const double *arg[2];",
         "  double *res[1];",
@@ -303,11 +335,12 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "}",
         "",
         "static const ef_model ef_the_model = {",
-        f"  {N}, {n}, {d}, {nu}, {scn.graph.m}, {int(single)}, {max_nbr}, ef_agent, ef_plant,",
+        f"  {N}, {n}, {d}, {nu}, {len(scn.all_edges)}, {int(single)}, {max_nbr}, ef_agent, "
+        "ef_plant,",
         "  ef_plant_all,",
         "  ef_nbr_start, ef_nbr, ef_edge_tail, ef_edge_head, ef_edge_function, ef_edge_offset,",
         "  ef_edge_bound, " + ("ef_theta_lower, ef_theta_upper" if projection else "0, 0")
-        + ", ef_theta_axis};",
+        + ", ef_theta_axis, " + ("ef_reference" if scn.moving else "0") + "};",
         "",
         "const ef_model *edgeform_model(void) { return &ef_the_model; }",
         "",
@@ -432,7 +465,12 @@ def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, by
     with deferred():  # CasADi: see codegen.signals
         code, _header = export.c_source(plant_function(scn), "double", banner)
         block, _header = export.c_source(plant_block_function(scn), "double", banner)
-        files = {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
+        if scn.moving:
+            ref, _header = export.c_source(reference_function(scn), "double", banner)
+            files_ref = {f"{REFERENCE}.c": ref.encode()}
+        else:
+            files_ref = {}
+        files = files_ref | {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
                  "closed_loop.c": closed_loop_source(scn, manifest).encode(),
                  "ef_sizes.h": sizes_header(scn, manifest).encode()}
     for a in manifest["agents"]:

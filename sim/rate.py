@@ -154,7 +154,7 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
             r = result.summary
             trial = Trial(rate, result.passed,
                           all(c.passed for c in result.checks if c.name != "steady_state"),
-                          r["steady_state"]["spectral_radius"], r["outcome"], r["min_margin"],
+                          r["steady_state"].get("spectral_radius"), r["outcome"], r["min_margin"],
                           r["min_normalized_margin"], r["max_abs_u"], failed_check(result),
                           time.perf_counter() - start)
             trials[rate] = trial
@@ -184,6 +184,10 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
         chosen = float(f"{steady_hz * (1 + 1e-5):.6g}")
         attempt(chosen)  # the reported rate is run too
         at_rate = chosen
+    if scn.moving:  # no certificate (sim.steady.NotApplicable): the transient rate decides
+        return RateSearch(scn.name, transient, (low, high), tuple(trials.values()),
+                          _unconfirmed(attempt, trials, transient), transient, None,
+                          "transient", cert.to_dict(), key, None)
     rates = np.geomspace(LOWEST_HZ, HIGHEST_HZ, CURVE_POINTS)
     curves = {"rates": rates.tolist(), **radius_curves(harness, s, final, rates)}
     if steady_hz is None:  # unstable at every rate: nothing is safe for ever
@@ -204,10 +208,15 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
         bracket = (cert.rate_bound.unstable_hz, chosen)
     else:
         decided, bracket = "transient", (low, high)
-    failing = tuple(float(f"{chosen * f:.6g}") for f in (1.0, *CONFIRM)
-                    if not (attempt(chosen * f) and trials[float(f"{chosen * f:.6g}")].passed))
+    failing = _unconfirmed(attempt, trials, chosen)
     return RateSearch(scn.name, chosen, bracket, tuple(trials.values()), failing, transient,
                       steady_hz, decided, cert.to_dict(), key, curves)
+
+
+def _unconfirmed(attempt, trials: dict, chosen: float) -> tuple[float, ...]:
+    """The confirmation rates at and above ``chosen`` whose runs fail."""
+    return tuple(float(f"{chosen * f:.6g}") for f in (1.0, *CONFIRM)
+                 if not (attempt(chosen * f) and trials[float(f"{chosen * f:.6g}")].passed))
 
 
 def rate_figure(search: RateSearch):

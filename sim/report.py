@@ -79,6 +79,8 @@ def steady_lines(ss: dict | None) -> list[str]:
     rate, the certified rate, the excluded modes and, with noise, the prediction."""
     if not ss:
         return []
+    if ss.get("applies") is False:
+        return ["## Steady state", "", f"- {ss['reason']}"]
     value = (f"spectral radius {_fmt(ss['spectral_radius'], '.6g')} at {ss['rate']:g} Hz"
              if "spectral_radius" in ss else
              f"max real eigenvalue {_fmt(ss['max_real_eigenvalue'], '.6g')}")

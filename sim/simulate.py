@@ -312,7 +312,7 @@ def edge_funnel_violations(gap: np.ndarray, norm: np.ndarray, times: np.ndarray)
 
 
 def _bounds(scn: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    lower = np.empty((len(times), scn.graph.m))
+    lower = np.empty((len(times), len(scn.performance)))
     upper = np.empty_like(lower)
     for k, perf in enumerate(scn.performance):
         lower[:, k], upper[:, k] = perf.bounds(times)
@@ -502,7 +502,7 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
             norm: np.ndarray, wall: float, facts: dict, trajectory: Trajectory | None = None,
             sampled: SampledRun | None = None) -> Result:
     """The checks and the summary (SPEC section 4) from one run's facts."""
-    errors = scn.edge_errors(h.positions(states))
+    errors = scn.edge_errors(h.positions(states), times)
     lower, upper = _bounds(scn, times)
     min_margin, at = _where(gap, times)
     min_norm, norm_at = _where(norm, times)

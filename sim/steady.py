@@ -859,6 +859,35 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
             prediction)
 
 
+@dataclass(frozen=True)
+class NotApplicable:
+    """The certificate of a moving formation (time-varying offsets, a leader or a funnel
+    formula): the closed loop is not time-invariant at a fixed operating point, so the
+    linearization at a converged formation (and the rate it certifies) does not exist.
+    The steady_state check passes with this said; the rate search is the transient one."""
+
+    rate: float | None
+    reason: str = ("does not apply: the scenario moves (time-varying offsets, a leader or a "
+                   "funnel formula of t), so there is no fixed operating point to linearize at; "
+                   "the periodic (monodromy) certificate is not implemented")
+    applies = False
+    rate_hz = None
+    rate_bound = None
+    noise = None
+
+    @property
+    def stable(self) -> bool:
+        return True  # nothing to refute; the simulated checks decide
+
+    def to_dict(self) -> dict:
+        out: dict = {"applies": False, "stable": None, "reason": self.reason}
+        return out | ({"rate": self.rate, "spectral_radius": None} if self.rate is not None
+                      else {"max_real_eigenvalue": None})
+
+    def detail(self) -> str:
+        return self.reason
+
+
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
                 find_rate: bool = False,
                 noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -869,6 +898,8 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
     propagated one."""
     dep = scn.deployment
+    if scn.moving:
+        return NotApplicable(dep.rate if dep else None)
     final = None
     if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
         final = final_theta_hat

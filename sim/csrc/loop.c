@@ -70,6 +70,32 @@ static double ef_P_inv(int fn, double e)
     return atan(e);
 }
 
+/* the references of a moving formation at t (m->reference), NaN if they fail */
+typedef struct {
+    double offset[EF_REF_EDGES * EF_MAX_DIM], beta[EF_REF_EDGES], leader[EF_MAX_DIM];
+} ef_ref;
+
+static void ef_reference_at(const ef_model *m, double t, ef_ref *r)
+{
+    int k;
+    if (m->reference != NULL && m->reference(t, r->offset, r->beta, r->leader) != 0) {
+        for (k = 0; k < m->edges * m->dim; ++k) {
+            r->offset[k] = NAN;
+        }
+    }
+}
+
+/* e~ of edge k, axis a at x (agent i's position at x + i * stride); the leader's edge starts
+   at p_0(t) */
+static double ef_edge_error(const ef_model *m, const ef_ref *r, const double *x, long stride,
+                            int k, int a)
+{
+    const int d = m->dim, tail = m->edge_tail[k];
+    const double start = tail < 0 ? r->leader[a] : x[tail * stride + a];
+    const double offset = m->reference != NULL ? r->offset[k * d + a] : m->edge_offset[k * d + a];
+    return start - x[m->edge_head[k] * stride + a] - offset;
+}
+
 /* gap and normalized margin of every edge and axis at (t, x) (agent i's position at
    x + i * stride). beta(t) and the bounds are computed once for a run of consecutive edges
    with the same bound (the usual case). */
@@ -80,13 +106,16 @@ static void ef_margins_at(const ef_model *m, double t, const double *x, long str
     const double *prev = NULL;
     double inv_beta = 0.0, lower = 0.0, upper = 0.0, inv_width = 0.0;
     int k, a, prev_fn = -1;
+    ef_ref ref;
+    ef_reference_at(m, t, &ref);
     for (k = 0; k < m->edges; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
         const double dl = b[0], du = b[1];
-        const double *xi = x + m->edge_tail[k] * stride, *xj = x + m->edge_head[k] * stride;
-        if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            const double beta = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+        if (m->reference != NULL || prev == NULL || fn != prev_fn
+            || memcmp(prev, b, 5 * sizeof(double)) != 0) {
+            const double beta = m->reference != NULL ? ref.beta[k]
+                                                     : (b[2] - b[3]) * exp(-b[4] * t) + b[3];
             inv_beta = 1.0 / beta;
             inv_width = 1.0 / (dl + du);
             lower = dl * beta >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * beta);
@@ -95,7 +124,7 @@ static void ef_margins_at(const ef_model *m, double t, const double *x, long str
             prev_fn = fn;
         }
         for (a = 0; a < d; ++a) {
-            const double e = xi[a] - xj[a] - m->edge_offset[k * d + a];
+            const double e = ef_edge_error(m, &ref, x, stride, k, a);
             const double zeta = ef_P_inv(fn, e) * inv_beta;
             double g = e - lower < upper - e ? e - lower : upper - e;
             double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
@@ -640,10 +669,11 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         if (!in_head) {  /* the edge errors' envelope over the last quarter, per window */
             long w = (long)((tk - chk.head_end) / (T - chk.head_end) * EF_GROWTH_WINDOWS);
             w = w < 0 ? 0 : (w >= EF_GROWTH_WINDOWS ? EF_GROWTH_WINDOWS - 1 : w);
+            ef_ref ref;
+            ef_reference_at(m, tk, &ref);
             for (c = 0; c < md; ++c) {
                 const int kk = (int)(c / d), aa = (int)(c % d);
-                const double e = fabs(x[m->edge_tail[kk] * nx + aa]
-                                      - x[m->edge_head[kk] * nx + aa] - m->edge_offset[c]);
+                const double e = fabs(ef_edge_error(m, &ref, x, nx, kk, aa));
                 if (!(e <= st->tail_error[w])) {
                     st->tail_error[w] = e;
                 }
@@ -741,15 +771,18 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     }
     st->recorded = r;
     st->final_max_abs_error = -1.0;
+    {
+    ef_ref ref;
+    ef_reference_at(m, st->t_end, &ref);
     for (c = 0; c < md; ++c) {
         const int kk = (int)(c / d), aa = (int)(c % d);
-        const double e = x[m->edge_tail[kk] * nx + aa] - x[m->edge_head[kk] * nx + aa]
-                         - m->edge_offset[c];
+        const double e = ef_edge_error(m, &ref, x, nx, kk, aa);
         if (!(fabs(e) <= st->final_max_abs_error)) {
             st->final_max_abs_error = e != e ? INFINITY : fabs(e);
             st->final_edge = kk + 1;
             st->final_axis = aa + 1;
         }
+    }
     }
     st->head_rms = counts[0] > 0 ? sqrt(squares[0] / (double)counts[0]) : 0.0;
     st->tail_rms = counts[1] > 0 ? sqrt(squares[1] / (double)counts[1]) : 0.0;

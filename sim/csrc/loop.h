@@ -31,6 +31,10 @@ typedef int (*ef_agent_call)(int i, double t, const double *x, const double *x_n
 typedef int (*ef_plant_call)(int i, const double *x, const double *theta, double *w);
 /* the same for every agent at once (N*d values), from the positions-first layout */
 typedef int (*ef_plant_all_call)(const double *y, const double *theta, double *w);
+/* A moving formation's references at t (docs/moving-formations.md): e^d_k(t) [edges * dim],
+ * beta_k(t) [edges], the leader's p_0(t) [dim]. NULL in an ef_model: constant offsets and the
+ * exponential beta of edge_bound. */
+typedef int (*ef_reference_call)(double t, double *offset, double *beta, double *leader);
 
 typedef struct {
     int agents, order, dim, nu, edges;
@@ -50,6 +54,7 @@ typedef struct {
        step of theta_hat to (the continuous law keeps them by itself); NULL: no bounds */
     const double *theta_lower, *theta_upper;
     const int *theta_axis;     /* [nu] the one axis component j of theta_i acts on, -1: several */
+    ef_reference_call reference; /* NULL unless moving; edge_tail -1: the leader's edge [0, j] */
 } ef_model;
 
 const ef_model *edgeform_model(void);
