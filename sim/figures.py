@@ -17,6 +17,8 @@ import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from codegen import reference  # noqa: E402
+
 from .timeseries import TimeSeries  # noqa: E402
 
 MAX_EDGE_PANELS = 12
@@ -39,11 +41,30 @@ def agent_colours(count: int) -> list:
     return [cmap(i % cmap.N) for i in range(count)]
 
 
-def desired_shape(series: TimeSeries) -> np.ndarray:
-    """Desired positions p (N, d) with E^T p = e^d, centred on the final centroid."""
+def desired_shape(series: TimeSeries, index: int = -1) -> np.ndarray:
+    """Desired positions p (N, d) with E^T p = e^d at sample ``index`` (the final one by
+    default), centred on that sample's centroid; with a leader, placed where it puts them
+    (p_j = p_0(t) + the first follower's offset, the others by the offsets)."""
     scn = series.scenario
-    p, *_ = np.linalg.lstsq(scn.graph.incidence.T, np.asarray(scn.offsets), rcond=None)
-    return p - p.mean(axis=0) + series.positions[-1].mean(axis=0)
+    t = float(series.t[index])
+    m = scn.graph.m
+    offsets = (np.asarray(scn.offsets[:m]) if not scn.offset_terms else
+               np.stack([reference.signal(row).values(t) for row in scn.offset_terms[:m]]))
+    p, *_ = np.linalg.lstsq(scn.graph.incidence.T, offsets, rcond=None)
+    if scn.leader_trajectory:
+        j = scn.leader_followers[0]
+        anchor = (reference.signal(scn.leader_trajectory).values(t)
+                  - reference.signal(scn.offset_terms[m]).values(t))  # e^d = -(p_j - p_0)
+        return p - p[j - 1] + anchor
+    return p - p.mean(axis=0) + series.positions[index].mean(axis=0)
+
+
+def leader_path(series: TimeSeries) -> np.ndarray | None:
+    """The leader's p_0(t) at the series' times (T, d), or None without a leader."""
+    scn = series.scenario
+    if not scn.leader_trajectory:
+        return None
+    return reference.signal(scn.leader_trajectory).values(series.t)
 
 
 def _decimate(n: int, limit: int = 4000) -> np.ndarray:
@@ -82,6 +103,11 @@ def trajectories_figure(series: TimeSeries) -> Figure:
     planes = [(0, 1)] if scn.dim == 2 else [(0, 1), (0, 2), (1, 2)]
     fig, axes = plt.subplots(1, len(planes), figsize=(5.5 * len(planes), 5.2), squeeze=False)
     shape = desired_shape(series)
+    # a moving formation: its desired shape at the start and half-way too (lighter), and the
+    # leader's reference trajectory
+    earlier = ([desired_shape(series, 0), desired_shape(series, len(series.t) // 2)]
+               if scn.moving else [])
+    path = leader_path(series)
     for col, (a, b) in enumerate(planes):
         ax = axes[0, col]
         for i in range(scn.agents):
@@ -94,7 +120,18 @@ def trajectories_figure(series: TimeSeries) -> Figure:
         for i, j in scn.edges:
             ax.plot(*np.array([shape[i - 1, [a, b]], shape[j - 1, [a, b]]]).T, "k--", lw=0.8)
         ax.plot(shape[:, a], shape[:, b], "k*", ms=8, ls="none",
-                label="desired shape" if col == 0 else None)
+                label=("desired shape" + (" at the end" if scn.moving else ""))
+                if col == 0 else None)
+        for n_shape, earlier_shape in enumerate(earlier):
+            for i, j in scn.edges:
+                ax.plot(*np.array([earlier_shape[i - 1, [a, b]],
+                                   earlier_shape[j - 1, [a, b]]]).T, "--", color="0.6", lw=0.7)
+            ax.plot(earlier_shape[:, a], earlier_shape[:, b], "*", color="0.6", ms=6,
+                    ls="none", label=("desired shape at the start, half-way"
+                                      if col == 0 and n_shape == 0 else None))
+        if path is not None:
+            ax.plot(path[idx, a], path[idx, b], "-", color="0.2", lw=2.2, alpha=0.5,
+                    label="leader p_0(t)" if col == 0 else None)
         ax.set_xlabel(AXES[a] if scn.dim <= 3 else f"axis {a + 1}")
         ax.set_ylabel(AXES[b] if scn.dim <= 3 else f"axis {b + 1}")
         ax.set_aspect("equal", adjustable="datalim")
@@ -129,7 +166,7 @@ def edge_errors_figure(series: TimeSeries) -> Figure:
     scn = series.scenario
     t = series.t
     idx = _decimate(len(t))
-    m, d = scn.graph.m, scn.dim
+    m, d = len(scn.all_edges), scn.dim
     shown = list(range(min(m, MAX_EDGE_PANELS)))
     fig, axes = plt.subplots(len(shown), d, figsize=(4.4 * d, 1.9 * len(shown) + 0.8),
                              squeeze=False, sharex=True)
@@ -144,7 +181,9 @@ def edge_errors_figure(series: TimeSeries) -> Figure:
             ax.plot(t[idx], hi, "r--", lw=0.8, label="upper bound")
             ax.plot(t[idx], series.errors[idx, k, a], "k", lw=1.1, label="e~")
             ax.set_ylim(bottom, top)
-            ax.set_ylabel(f"e~{k + 1},{_axis_name(a, d)}", fontsize=8)
+            ax.set_ylabel(f"e~{k + 1},{_axis_name(a, d)}"
+                          + (" [0, %d]" % scn.all_edges[k][1] if k >= scn.graph.m else ""),
+                          fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
     left = series.summary.get("first_violation")
@@ -236,7 +275,8 @@ def agent_margins(series: TimeSeries) -> np.ndarray:
     scn = series.scenario
     out = np.full((len(series.t), scn.agents), np.nan)
     for i in range(1, scn.agents + 1):
-        used = list(scn.graph.used_edges(i))
+        used = list(scn.graph.used_edges(i)) + [scn.graph.m + p for p, j in
+                                                 enumerate(scn.leader_followers) if j == i]
         if used:
             out[:, i - 1] = np.min(series.normalized[:, used, :], axis=(1, 2))
     return out
@@ -298,24 +338,32 @@ def animation_figure(series: TimeSeries) -> tuple[Figure, Callable[[int], list],
         ax.set_xlabel(AXES[h])
         ax.set_ylabel(AXES[v] if scn.dim >= 2 else "")
         ax.grid(alpha=0.3)
-        edge_lines = [ax.plot([], [], "k-", lw=0.8)[0] for _ in scn.edges]
+        edge_lines = [ax.plot([], [], "k-", lw=0.8)[0] for _ in scn.all_edges]
         dots = ax.scatter(xy[0, :, 0], xy[0, :, 1], c=colours, s=36, zorder=3)
         labels = [ax.annotate(str(i + 1), xy[0, i], xytext=(4, 4), textcoords="offset points",
                               fontsize=8, color=colours[i]) for i in range(scn.agents)
                   ] if scn.agents <= 30 else []
-        panels.append((xy, edge_lines, dots, labels))
+        star = (ax.plot([], [], "k*", ms=10, zorder=4)[0] if scn.leader_trajectory else None)
+        panels.append((xy, edge_lines, dots, labels, (h, v), star))
     title = fig.suptitle("", fontsize=10)
+    lead = leader_path(series)
 
     def draw(f: int) -> list:
         artists: list = [title]
-        for xy, edge_lines, dots, labels in panels:
+        for xy, edge_lines, dots, labels, h_v, star in panels:
             p = xy[f]
-            for line, (a, b) in zip(edge_lines, scn.edges, strict=True):
+            if lead is not None:  # the leader, agent 0, at index N
+                p = np.vstack([p, lead[f, [h_v[0], h_v[1]]] if scn.dim >= 2 else
+                               [lead[f, 0], 0.0]])
+            for line, (a, b) in zip(edge_lines, scn.all_edges, strict=True):
                 line.set_data([p[a - 1, 0], p[b - 1, 0]], [p[a - 1, 1], p[b - 1, 1]])
-            dots.set_offsets(p)
+            dots.set_offsets(p[:scn.agents])
             for i, text in enumerate(labels):
                 text.xy = p[i]
             artists += [*edge_lines, dots, *labels]
+            if star is not None:
+                star.set_data([p[-1, 0]], [p[-1, 1]])
+                artists.append(star)
         title.set_text(f"{scn.name}  t = {series.t[f]:.2f} s")
         return artists
 

@@ -126,7 +126,7 @@ def damage(scn: Scenario, summary: object, arrays: dict[str, np.ndarray]) -> str
             isinstance(c, dict) and {"name", "passed", "detail"} <= set(c)
             for c in summary["checks"]):
         return "its summary's checks are not a list of checks"
-    N, n, d, m, nu = scn.agents, scn.order, scn.dim, scn.graph.m, scn.nu
+    N, n, d, m, nu = scn.agents, scn.order, scn.dim, len(scn.all_edges), scn.nu
     t = arrays["t"]
     if t.ndim != 1 or len(t) < 1:
         return f"t has shape {t.shape}, not (T,) with T >= 1"
