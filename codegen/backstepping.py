@@ -183,6 +183,8 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         for k in used:
             total = total + coefficient[k] * scn.performance[k].weighted_s(
                 ops, edge_error(positions, k, ops, time), time)
+        if scn.offset_terms:  # a moving formation: + p^d_i'(t), the desired velocity
+            return -c[0] * total + scn.desired_positions[agent - 1].at(ops, time, 1)
         return -c[0] * total
 
     own = chains[0]
@@ -212,7 +214,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         theta_hat_dot = adaptive_law(scn, agent, theta_hat, ca.mtimes(regressor, z_n))
         return alphas, zs, u, theta_hat_dot
 
-    if used:
+    if used or scn.offset_terms:
         alpha1_jet = time_jet(method, alpha1, t, chains, n - 1)
     else:
         alpha1_jet = [ca.SX.zeros(d) for _ in range(n)]

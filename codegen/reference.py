@@ -38,13 +38,21 @@ def number_text(value: float) -> str:
 class TimeSignal:
     """d formulas of t; ``expr`` the CasADi column (d x 1) of the symbol ``t``."""
 
-    def __init__(self, texts: tuple[str, ...]) -> None:
+    def __init__(self, texts: tuple[str, ...], t: ca.SX | None = None,
+                 expr: ca.SX | None = None) -> None:
         self.texts = texts
-        self.t = ca.SX.sym(TIME)
-        values = [expressions.parse(text, {TIME: self.t}) for text in texts]
-        self.expr = ca.vertcat(*[ca.SX(v) for v in values])
-        self.size = len(texts)
+        self.t = ca.SX.sym(TIME) if t is None else t
+        if expr is None:
+            values = [expressions.parse(text, {TIME: self.t}) for text in texts]
+            expr = ca.vertcat(*[ca.SX(v) for v in values])
+        self.expr = expr
+        self.size = int(expr.numel())
         self._jets: dict[int, ca.Function] = {}
+
+    @classmethod
+    def from_expr(cls, t: ca.SX, expr: ca.SX) -> TimeSignal:
+        """A signal built from a CasADi expression of the symbol t (no formula text)."""
+        return cls((), t, ca.vertcat(expr))
 
     @property
     def constant(self) -> bool:
@@ -65,21 +73,23 @@ class TimeSignal:
                                             [ca.vertcat(*rows)])
         return self._jets[order]
 
-    def at(self, ops: Any, time: Any) -> Any:
-        """r(time) in the type of ``ops``: a numpy array (len(time) x d, or d for a scalar
-        time), a CasADi column, or a Taylor series (time = t + tau, its known jet)."""
+    def at(self, ops: Any, time: Any, derivative: int = 0) -> Any:
+        """r^(derivative)(time) in the type of ``ops``: a numpy array (len(time) x d, or d
+        for a scalar time), a CasADi column, or a Taylor series (time = t + tau, its known
+        jet)."""
         name = getattr(ops, "name", "")
         if name == "numpy":
-            return self.values(time)
+            return self.values(time, derivative)
         if name == "taylor":
             from .derivatives import Series  # the series type lives with the jet machinery
             order = time.order
             if not all(isinstance(c, float) for c in time.c[1:]) or time.c[1:2] not in ([1.0], []) \
                     or any(c != 0.0 for c in time.c[2:]):
                 raise ValueError("a signal of time takes the series of t itself (t + tau)")
-            jet = self.jet_function(order)(time.c[0])
-            return Series([jet[p, :].T * (1.0 / math.factorial(p)) for p in range(order + 1)])
-        return ca.substitute(self.expr, self.t, time)
+            jet = self.jet_function(order + derivative)(time.c[0])
+            return Series([jet[p + derivative, :].T * (1.0 / math.factorial(p))
+                           for p in range(order + 1)])
+        return ca.substitute(self.derivatives(derivative)[derivative], self.t, time)
 
     def values(self, times: Any, order: int = 0) -> np.ndarray:
         """r^(order) at numeric times: (len(times), d), or (d,) for a scalar time."""

@@ -29,6 +29,7 @@ import tomli_w
 from . import expressions, reference, regressors
 from .errors import ScenarioError
 from .graph import GraphError, SensingGraph
+from .performance import CASADI as CASADI_OPS
 from .performance import FUNCTIONS, NUMPY, EdgePerformance
 from .regressors import EXPR, REGRESSORS
 
@@ -251,6 +252,36 @@ class Scenario:
             return (np.asarray(self.offsets[k]) if ops.name == "numpy"
                     else ca.DM(self.offsets[k]))
         return reference.signal(self.offset_terms[k]).at(ops, time)
+
+    @cached_property
+    def desired_positions(self) -> tuple[reference.TimeSignal, ...]:
+        """p^d_i(t) of every agent (d each) with E^T p^d = e^d(t) on all_edges: from the
+        leader's p_0(t) along a spanning tree of the graph with its edges, else the file's
+        positions, else from p = 0 at edges[0]'s tail. Their time derivatives are the
+        velocity feedforward of alpha_1 (docs/moving-formations.md)."""
+        t = ca.SX.sym(reference.TIME)
+        if not self.leader_trajectory and self.formation_texts is not None and \
+                self.formation_texts[0] == "positions":
+            return tuple(reference.TimeSignal.from_expr(t, reference.signal(row).at(CASADI_OPS, t))
+                         for row in self.formation_texts[1])
+        position: dict[int, ca.SX] = {}
+        root = 0 if self.leader_trajectory else self.edges[0][0]
+        position[root] = (self.leader_at(CASADI_OPS, t) if self.leader_trajectory
+                          else ca.SX.zeros(self.dim))
+        adjacency: dict[int, list[tuple[int, int, float]]] = {}
+        for k, (i, j) in enumerate(self.all_edges):
+            adjacency.setdefault(i, []).append((j, k, -1.0))  # p_j = p_i - e^d_k
+            adjacency.setdefault(j, []).append((i, k, 1.0))
+        queue = [root]
+        while queue:
+            a = queue.pop(0)
+            for b, k, sign in adjacency[a]:
+                if b not in position:
+                    offset = ca.SX(self.offset_at(CASADI_OPS, t, k))
+                    position[b] = position[a] + sign * offset
+                    queue.append(b)
+        return tuple(reference.TimeSignal.from_expr(t, position[i])
+                     for i in range(1, self.agents + 1))
 
     def leader_at(self, ops: Any, time: Any) -> Any:
         """p_0(time) in the type of ``ops``."""
