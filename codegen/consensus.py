@@ -53,6 +53,7 @@ import casadi as ca
 import numpy as np
 
 from .backstepping import INPUTS, OUTPUTS, AgentController, _nan_min, guarded_margin
+from .errors import ScenarioError
 from .performance import CASADI, EdgePerformance
 from .scenario import Scenario
 from .signals import deferred
@@ -178,6 +179,10 @@ def build_all(scn: Scenario, method: str = "taylor", prefix: str = "", smooth: b
     accepted and unused: the baseline differentiates nothing; ``smooth`` too (it has no
     regressor)."""
     del method, smooth
+    if scn.moving:
+        raise ScenarioError(scn.path, "--controller", "the consensus baseline is built for "
+                            "fixed formations; this scenario moves (offsets, a leader or a "
+                            "funnel as formulas of t): use the edge controller")
     built = []
     for i in range(1, scn.agents + 1):
         with deferred():  # see codegen.signals

@@ -1,5 +1,6 @@
 """Signals of time a scenario writes as formulas: time-varying offsets e^d_k(t), the virtual
-leader's trajectory p_0(t) and custom funnels beta_k(t) (SPEC section 1a, docs/moving-formations.md).
+leader's trajectory p_0(t) and custom funnels beta_k(t) (SPEC section 1a,
+docs/moving-formations.md).
 
 A :class:`TimeSignal` is a vector of formulas of ``t`` in edgeform's expression language
 (:mod:`codegen.expressions`), parsed once into CasADi. Its time derivatives are exact: the

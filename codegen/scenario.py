@@ -772,10 +772,20 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     formation_texts = None
     leader = (_leader(r, r.section(data, "leader"), N, d, n, edges, directed, duration)
               if "leader" in data else None)
-    if _has_text(formation.get("positions", formation.get("offsets"))) or leader:
-        key = "positions" if "positions" in formation else "offsets"
-        rows_t = _time_matrix(r, formation[key], f"formation.{key}", N if key == "positions"
-                              else m, d, f"{N} agents" if key == "positions" else f"{m} edges")
+    key = "positions" if "positions" in formation else "offsets"
+    rows_t = (_time_matrix(r, formation[key], f"formation.{key}", N if key == "positions"
+                           else m, d, f"{N} agents" if key == "positions" else f"{m} edges")
+              if _has_text(formation[key]) else None)
+    if rows_t is not None and not leader and all(reference.is_constant_text(v)
+                                                 for row in rows_t for v in row):
+        # formulas without t are numbers: the fixed formation, exactly as if written so
+        formation = {key: [[float(v) for v in row] for row in rows_t]}
+        rows_t = None
+    if rows_t is not None or leader:
+        if rows_t is None:
+            rows_t = _time_matrix(r, formation[key], f"formation.{key}", N if key ==
+                                  "positions" else m, d, f"{N} agents" if key == "positions"
+                                  else f"{m} edges")
         _check_signal_rows(r, rows_t, f"formation.{key}", "agent" if key == "positions"
                            else "edge", n, duration)
         formation_texts = (key, rows_t)
@@ -1210,10 +1220,10 @@ def _check_signal_rows(r: _Reader, rows: tuple[tuple[str, ...], ...], key: str, 
             if bad.size:
                 t_bad, a = bad[0]
                 which = "its value" if p == 0 else f"its derivative of order {p}"
-                raise r.fail(f"{key}[{i}][{a + 1}]" if indexed else key, f"{what} {i}: {which} is not finite at "
-                                                     f"t = {times[t_bad]:.6g} s; a formula of t "
-                                                     f"must be smooth (derivatives up to order "
-                                                     f"n = {order}) on [0, duration]")
+                raise r.fail(f"{key}[{i}][{a + 1}]" if indexed else key,
+                             f"{what} {i}: {which} is not finite at t = {times[t_bad]:.6g} s; "
+                             f"a formula of t must be smooth (derivatives up to order n = "
+                             f"{order}) on [0, duration]")
 
 
 def _check_closing(r: _Reader, edges: tuple[tuple[int, int], ...],
@@ -1417,12 +1427,12 @@ def _formula_performance(r: _Reader, p: dict[str, tuple[Any, str]], fn: str, iot
     if not np.all(np.isfinite(beta)):  # a constant formula is not checked above
         raise r.fail(key, "is not a finite number")
     if not beta[0] <= iota:
-        raise r.fail(key, f"beta(0) = {beta[0]!r} must be <= iota = {iota!r} for function "
+        raise r.fail(key, f"beta(0) = {float(beta[0])!r} must be <= iota = {iota!r} for function "
                           f"{fn!r} (the bound at t = 0 is P(delta beta(0)))")
     low = int(np.argmin(beta))
     if not beta[low] > 0:
-        raise r.fail(key, f"beta(t) = {beta[low]!r} at t = {times[low]:.6g} s; a funnel must "
-                          "stay > 0 over [0, duration]")
+        raise r.fail(key, f"beta(t) = {float(beta[low])!r} at t = {times[low]:.6g} s; a "
+                          "funnel must stay > 0 over [0, duration]")
     return EdgePerformance(fn, deltas["delta_lower"], deltas["delta_upper"], float(beta[0]),
                            float(beta[low]), 0.0, entry)
 

@@ -182,7 +182,7 @@ def edge_errors_figure(series: TimeSeries) -> Figure:
             ax.plot(t[idx], series.errors[idx, k, a], "k", lw=1.1, label="e~")
             ax.set_ylim(bottom, top)
             ax.set_ylabel(f"e~{k + 1},{_axis_name(a, d)}"
-                          + (" [0, %d]" % scn.all_edges[k][1] if k >= scn.graph.m else ""),
+                          + (f" [0, {scn.all_edges[k][1]}]" if k >= scn.graph.m else ""),
                           fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)

@@ -86,6 +86,10 @@ DRIVER = TESTS / "c" / "agent_driver.c"
 #: (`make regen` also writes their consensus baseline, generated/<name>_consensus/).
 PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 PAPER = [p for p in PRESETS if p.startswith("paper_")]
+#: the presets of fixed formations: this file's helpers place inputs by constant offsets and
+#: the exponential beta; the moving ones (docs/moving-formations.md) are checked by
+#: tests/test_moving.py (their golden files here)
+FIXED = [p for p in PRESETS if not load(SCENARIO_DIR / f"{p}.toml").moving]
 CC = "gcc"
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 #: --real float claims single precision throughout: no implicit float -> double promotion.
@@ -126,7 +130,7 @@ RANDOM_CASES: dict[str, dict[str, Any]] = {
 #: one random scenario per order n = 2..6 for the --alpha-dot forward comparison.
 FORWARD_CASES = ("rand_n2_tree_sqrt", "rand_n3_cycle_tan", "rand_n4_undirected_sqrt",
                  "rand_n5_tree_tan", "rand_n6_cycle_sqrt")
-ALL_KEYS = (*PRESETS, *RANDOM_CASES)
+ALL_KEYS = (*FIXED, *RANDOM_CASES)
 REALS = ("double", "float")
 
 

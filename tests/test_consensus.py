@@ -65,7 +65,7 @@ from test_cexport import (
 
 from codegen import backstepping, consensus, export
 from codegen.design import design_report
-from codegen.scenario import Scenario, parse
+from codegen.scenario import Scenario, load, parse
 
 # ---------------------------------------------------------------------- named tolerances
 #: closed-loop integration of the checks 2-4 (DOP853), the product's sim defaults: the funnel
@@ -84,7 +84,9 @@ SAMPLES = 200
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO_DIR = ROOT / "scenarios"
-PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+# the baseline is a fixed-formation design (moving scenarios are refused: tests/test_moving.py)
+PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")
+                 if not load(p).moving)
 PAPER = [p for p in PRESETS if p.startswith("paper_")]
 #: random scenarios for the C checks: n = 2..4, d = 1..3, every graph kind, both performance
 #: functions and regressors, asymmetric and global bounds, a root with nu = 0; exported with a

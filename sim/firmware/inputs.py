@@ -75,14 +75,17 @@ def random_inside(scn: Scenario, ctrl: AgentController, rng: np.random.Generator
     nbr = np.zeros((count, len(ctrl.neighbours), n, d))
     nbr[:, :, 1:] = rng.uniform(-spread, spread, (count, len(ctrl.neighbours), n - 1, d))
     own = x[:, 0]
-    for k1 in ctrl.edges:  # place the other end of each used edge inside its funnel
+    # a leader's edge first: it places the agent itself (e = p_0(t) - x_i - e^d(t))
+    for k1 in sorted(ctrl.edges, key=lambda k1: scn.all_edges[k1 - 1][0] != 0):
         k = k1 - 1
         perf = scn.performance[k]
         zeta = rng.uniform(-frac * perf.delta_lower, frac * perf.delta_upper, (count, d))
         e = perf.P.P(NUMPY, zeta * perf.beta(NUMPY, t)[:, None])
-        tail, head = scn.edges[k]
-        offset = np.asarray(scn.offsets[k])
-        if head == ctrl.agent:  # e = x_tail - x_i - e^d
+        tail, head = scn.all_edges[k]
+        offset = scn.offset_at(NUMPY, t, k)  # (d,) constant, or (count, d) at the times t
+        if tail == 0:
+            own[:] = scn.leader_at(NUMPY, t) - offset - e
+        elif head == ctrl.agent:  # e = x_tail - x_i - e^d
             nbr[:, ctrl.neighbours.index(tail), 0] = own + offset + e
         else:  # e = x_i - x_head - e^d (undirected edge used from its tail)
             nbr[:, ctrl.neighbours.index(head), 0] = own - offset - e
