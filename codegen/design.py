@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .graph import DIRECTED_CYCLE, DIRECTED_TREE
+from .graph import DIRECTED_CYCLE, DIRECTED_TREE, GraphError, SensingGraph
 from .scenario import Scenario
 
 
@@ -88,12 +88,25 @@ def design_report(scn: Scenario) -> DesignReport:
         f"dim d = {scn.dim}, regressor {scn.regressor} (nu = {scn.nu})",
         "  constraints (P(-delta_lower beta(t)) < e~_k < P(delta_upper beta(t))):",
     ]
-    for k, ((i, j), p) in enumerate(zip(scn.edges, scn.performance, strict=True), start=1):
+    for k, ((i, j), p) in enumerate(zip(scn.all_edges, scn.performance, strict=True), start=1):
         lo, hi = p.bounds(0.0)
+        beta = (f"beta = {p.beta_expr} (beta(0) = {p.beta0:.6g}, smallest {p.beta_inf:.6g} over "
+                f"the duration)" if p.beta_expr is not None else
+                f"beta0 = {p.beta0:g}, beta_inf = {p.beta_inf:g}, lambda = {p.decay:g}")
         lines.append(
             f"    edge {k} [{i}, {j}]: {p.kind:<15} {p.function}, delta_lower = {p.delta_lower:g},"
-            f" delta_upper = {p.delta_upper:g}, beta0 = {p.beta0:g}, beta_inf = {p.beta_inf:g}, "
-            f"lambda = {p.decay:g}; at t = 0: ({_fmt(float(lo))}, {_fmt(float(hi))})")
+            f" delta_upper = {p.delta_upper:g}, {beta}; at t = 0: ({_fmt(float(lo))}, "
+            f"{_fmt(float(hi))})")
+    if scn.moving:
+        lines.append("  moving formation (docs/moving-formations.md): "
+                     + ", ".join(part for part, on in (
+                         ("time-varying offsets", bool(scn.offset_terms)),
+                         (f"leader seen by agents {list(scn.leader_followers)} (edges [0, j] "
+                          "follow the graph's; every agent reachable from it)",
+                          bool(scn.leader_trajectory)),
+                         ("funnel formulas of t", any(p.beta_expr for p in scn.performance)))
+                         if on)
+                     + "; the initial constraint uses e^d(0), p_0(0), beta(0)")
     violations = scn.initial_violations()
     if violations:
         lines.append(f"  initial constraint: FAILS on {len(violations)} edge/axis pair(s):")
@@ -103,6 +116,22 @@ def design_report(scn: Scenario) -> DesignReport:
         lines.append("    " + fixes_text(scn))
     else:
         lines.append("  initial constraint: holds on every edge and axis")
+    if scn.leader_trajectory:
+        # the leader is never a terminal node: its row of E_odot is zero, so E^T E_odot of the
+        # graph with the leader as agent N + 1 is E_f^T E_odot,f (docs/moving-formations.md)
+        augmented = SensingGraph(scn.agents + 1, tuple((i or scn.agents + 1, j)
+                                                       for i, j in scn.all_edges), True)
+        try:
+            augmented.kind  # noqa: B018  (classification raises)
+        except GraphError:
+            augmented = None
+        if augmented is None or not scn.directed:
+            lines.append("  gain condition and Lemma 1: not proved for this graph with the "
+                         "leader's edges (below: the graph without them)")
+        else:
+            g = augmented
+            lines.append(f"  with the leader as agent {scn.agents + 1}: {g.kind} of "
+                         f"{g.m} edges (the gain condition and Lemma 1 below are of it)")
 
     if scn.agent_gains:
         needed, formula, c2, line = per_agent_gain_condition(scn)

@@ -253,6 +253,11 @@ class Scenario:
                     else ca.DM(self.offsets[k]))
         return reference.signal(self.offset_terms[k]).at(ops, time)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the cached signals (CasADi expressions do not pickle; they are
+        rebuilt on first use): a campaign ships scenarios to its workers."""
+        return {k: v for k, v in self.__dict__.items() if k != "desired_positions"}
+
     @cached_property
     def desired_positions(self) -> tuple[reference.TimeSignal, ...]:
         """p^d_i(t) of every agent (d each) with E^T p^d = e^d(t) on all_edges: from the

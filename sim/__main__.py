@@ -401,11 +401,18 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
         return 3
     print(f"  minimum safe rate {search.min_rate_hz:.4g} Hz, decided by the "
           f"{search.decided_by.replace('_', ' ')} (transient {search.transient_rate_hz:.4g} Hz, "
-          f"steady state {search.steady_state_rate_hz:.4g} Hz; bracket "
+          + (f"steady state {search.steady_state_rate_hz:.4g} Hz; " if
+             search.steady_state_rate_hz is not None else
+             "no steady-state certificate: the formation moves; ") + "bracket "
           f"{_hz(search.bracket[0])} .. {_hz(search.bracket[1])} Hz); wrote "
           f"{folder / 'rate.json'}"
           + ("" if args.no_figures else " and rate.png"))
-    if search.steady_state_rate_hz > search.transient_rate_hz:
+    if search.steady_state_rate_hz is None:
+        print("  note: without a steady-state certificate this rate holds for the simulated "
+              f"{scn.duration:g} s only; a longer mission can need more (a sampled loop that "
+              "is unstable below some rate diverges slowly: docs/moving-formations.md)")
+    if (search.steady_state_rate_hz is not None
+            and search.steady_state_rate_hz > search.transient_rate_hz):
         print(f"  between {search.transient_rate_hz:.4g} and {search.steady_state_rate_hz:.4g} "
               "Hz the transient holds but the steady state is unstable: a longer run leaves "
               "its funnel")

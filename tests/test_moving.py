@@ -346,18 +346,27 @@ def test_the_c_bound_check_uses_the_references_at_t(tmp_path: Path) -> None:
     assert np.allclose(gap, np.minimum(errors - lower, upper - errors), rtol=0, atol=1e-12)
 
 
-def test_sampled_float_run_of_the_docking_preset_passes(tmp_path: Path) -> None:
-    """The docking funnel sampled at 200 Hz with the float controller: every check passes
-    (the bounds against the tightening beta(t) at the true state)."""
+#: the presets' stated sample rates (docs/moving-formations.md section 6): each passes 60 s
+#: runs in double and float (measured); --find-rate's transient rates over the presets' own
+#: durations are lower (100, 392, 100 Hz) and fail over 60 s
+STATED_RATES = {"pentagon_rotating_circle": 200.0, "line_to_wedge": 1000.0,
+                "docking_funnel": 200.0}
+
+
+@pytest.mark.parametrize("name", MOVING)
+def test_sampled_float_run_at_the_stated_rate_passes(name: str, tmp_path: Path) -> None:
+    """Each moving preset sampled at its stated rate with the float controller: every check
+    passes (the bounds against e^d(t), p_0(t) and beta(t) at the true state)."""
     from sim.simulate import Settings, run
-    scn = load(SCENARIOS / "docking_funnel.toml").replace(
-        deployment={"rate": 200.0, "real": "float"})
+    scn = load(SCENARIOS / f"{name}.toml").replace(
+        deployment={"rate": STATED_RATES[name], "real": "float"})
     result = run(scn, Settings(), generated_root=tmp_path / "none",
                  build_root=tmp_path / "build")
     assert result.passed, [c for c in result.checks if not c.passed]
     assert result.summary["steady_state"]["applies"] is False
-    lo = scn.performance[0].bounds(result.times)[1]
-    assert lo[-1] < 0.11 < lo[0]  # the funnel tightened from ~P(0.9) to ~P(0.1)
+    if name == "docking_funnel":
+        upper = scn.performance[0].bounds(result.times)[1]
+        assert upper[-1] < 0.11 < upper[0]  # the funnel tightened from ~P(0.9) to ~P(0.1)
 
 
 # ====================================================================== 7. the C

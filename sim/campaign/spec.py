@@ -295,6 +295,8 @@ def _grid(r: _Reader, table: dict, scn: Scenario, runs: int) -> tuple[Deployment
 def _formation(scn: Scenario, raw: dict[str, Any]) -> tuple[tuple[float, ...], ...]:
     """The desired positions p_i: the file's ``formation.positions``, else positions that
     meet its offsets (e^d_k = p_i - p_j) with the first edge's tail at the origin."""
+    if scn.moving:  # formulas of t: where the agents should be at t = 0
+        return tuple(tuple(float(v) for v in sig.values(0.0)) for sig in scn.desired_positions)
     given = raw.get("formation", {}).get("positions")
     if given is not None:
         return tuple(tuple(float(v) for v in row) for row in given)
