@@ -423,7 +423,8 @@ class Scenario:
         if lower_ok and above < 1:
             fixes["delta_upper"] = above
         beta0 = max(beta0, max(p.beta_inf for p in self.performance))  # beta_inf < beta0
-        if beta0 < min(p.P.iota for p in self.performance):
+        if beta0 < min(p.P.iota for p in self.performance) and not any(
+                p.beta_expr is not None for p in self.performance):  # a formula has no beta0
             fixes["beta0"] = beta0
         return fixes
 

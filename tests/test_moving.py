@@ -440,3 +440,15 @@ def c_float(lib: Path, f, inputs) -> list[np.ndarray]:
         assert fn(arg, res, iw.ctypes.data_as(ctypes.POINTER(ctypes.c_longlong)),
                   w.ctypes.data_as(fp), 0) == 0
     return [o.astype(float) for o in outs]
+
+
+def test_fixes_of_an_infeasible_start_never_name_beta0_of_a_formula() -> None:
+    """With a formula beta the file has no beta0 to raise: the fixes offer the deltas only."""
+    data = cycle([["1 + 0.5*sin(t)"], [1.0], ["-2 - 0.5*sin(t)"]])
+    data["performance"] = {"function": "sqrt", "delta_lower": 1.0, "delta_upper": 0.5,
+                           "beta": "0.2 + 0.3*exp(-t)"}
+    data["initial"]["positions"] = [[0.0], [-1.4], [-2.2]]  # e~(0) = 0.4, -0.2, -0.2
+    scn = parse(data, "bad")
+    assert scn.initial_violations()
+    fixes = scn.feasibility_fixes()
+    assert "beta0" not in fixes and 0.74 < fixes["delta_upper"] < 0.75
