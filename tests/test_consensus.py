@@ -140,7 +140,8 @@ def funnel_of(raw: dict[str, Any]) -> SimpleNamespace:
     not from codegen: the funnel SPEC section 6 puts on every consensus error."""
     table = raw["performance"]
     return SimpleNamespace(**{k: table[k] for k in ("function", "delta_lower", "delta_upper",
-                                                    "beta0", "beta_inf", "decay")})
+                                                    "beta0", "beta_inf", "decay")},
+                           beta_expr=table.get("beta"))  # a funnel formula (none in presets)
 
 
 IOTA = {"sqrt": 1.0, "tan": math.pi / 2}
@@ -150,7 +151,8 @@ def xi_funnel_of(raw: dict[str, Any]) -> SimpleNamespace:
     """The documented rule for xi_2..xi_n: the consensus funnel made global."""
     f = funnel_of(raw)
     return SimpleNamespace(function=f.function, delta_lower=1.0, delta_upper=1.0,
-                           beta0=IOTA[f.function], beta_inf=f.beta_inf, decay=f.decay)
+                           beta0=IOTA[f.function], beta_inf=f.beta_inf, decay=f.decay,
+                           beta_expr=None)
 
 
 def classic_eps(scn: Scenario, positions: np.ndarray) -> np.ndarray:
