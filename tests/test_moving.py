@@ -452,3 +452,21 @@ def test_fixes_of_an_infeasible_start_never_name_beta0_of_a_formula() -> None:
     assert scn.initial_violations()
     fixes = scn.feasibility_fixes()
     assert "beta0" not in fixes and 0.74 < fixes["delta_upper"] < 0.75
+
+
+def test_find_rate_of_a_moving_preset_reports_the_transient_rate(tmp_path: Path) -> None:
+    """No certificate for a moving formation: --find-rate's rate is the transient one, and
+    rate.json says why (steady_state.applies false, steady_state_rate_hz null)."""
+    from codegen.scenario import Deployment
+    from sim.harness import build
+    from sim.rate import find_rate
+    from sim.simulate import Settings
+    scn = load(SCENARIOS / "docking_funnel.toml")
+    h = build(scn, tmp_path / "none", tmp_path / "build")
+    deployment = Deployment(100.0, noise=(0.0,) * scn.order)
+    record = find_rate(scn, deployment, Settings(), h).as_dict(deployment)
+    assert record["decided_by"] == "transient" and record["steady_state_rate_hz"] is None
+    assert record["min_rate_hz"] == record["transient_rate_hz"] is not None
+    assert record["steady_state"]["applies"] is False
+    low, high = record["bracket"]
+    assert low < high == record["min_rate_hz"]
