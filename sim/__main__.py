@@ -403,7 +403,7 @@ def _find_rate(scn: Scenario, args: argparse.Namespace, settings: Settings, harn
           f"{search.decided_by.replace('_', ' ')} (transient {search.transient_rate_hz:.4g} Hz, "
           + (f"steady state {search.steady_state_rate_hz:.4g} Hz; " if
              search.steady_state_rate_hz is not None else
-             "no steady-state certificate: the formation moves; ") + "bracket "
+             "no steady-state certificate: the formation moves without settling; ") + "bracket "
           f"{_hz(search.bracket[0])} .. {_hz(search.bracket[1])} Hz); wrote "
           f"{folder / 'rate.json'}"
           + ("" if args.no_figures else " and rate.png"))

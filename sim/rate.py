@@ -184,7 +184,7 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
         chosen = float(f"{steady_hz * (1 + 1e-5):.6g}")
         attempt(chosen)  # the reported rate is run too
         at_rate = chosen
-    if scn.moving:  # no certificate (sim.steady.NotApplicable): the transient rate decides
+    if not getattr(cert, "applies", True):  # sim.steady.NotApplicable: the transient decides
         return RateSearch(scn.name, transient, (low, high), tuple(trials.values()),
                           _unconfirmed(attempt, trials, transient), transient, None,
                           "transient", cert.to_dict(), key, None)

@@ -52,14 +52,47 @@ NOISE_SIGMAS = 5.0  # with noise, the steady-state rate keeps this final margin 
 EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at decay * t >= this
 
 
+#: a moving formation without a leader whose formulas of t have settled by this time (their
+#: values at it and at twice it equal, every derivative up to order n exactly 0 in double: a
+#: manoeuvre that ends, such as a tanh step) is time-invariant from there on: the certificate
+#: linearizes at its final formation as for a fixed one (docs/moving-formations.md)
+SETTLE_TIME = 1e4
+
+
+def settles(scn: Scenario) -> bool:
+    """Whether every formula of t (offsets, beta) is constant from SETTLE_TIME on (no leader:
+    its edges are not in the certificate's edge map)."""
+    if scn.leader_trajectory:
+        return False
+    from codegen import reference
+    rows = list(scn.offset_terms) + [(p.beta_expr,) for p in scn.performance
+                                     if p.beta_expr is not None]
+    for row in rows:
+        sig = reference.signal(row)
+        at = sig.values(np.array([SETTLE_TIME, 2 * SETTLE_TIME]))
+        if not np.array_equal(at[0], at[1]):
+            return False
+        for q in range(1, scn.order + 1):
+            if np.any(sig.values(np.array([SETTLE_TIME, 2 * SETTLE_TIME]), q) != 0.0):
+                return False
+    return True
+
+
 def steady_time(scn: Scenario) -> float:
-    """A time at which every edge's beta(t) equals beta_inf in double precision."""
+    """A time at which every edge's beta(t) equals beta_inf in double precision (a settled
+    moving formation: SETTLE_TIME, where its formulas are constant)."""
+    if scn.moving:
+        return SETTLE_TIME
     return EXP_ZERO / min(p.decay for p in scn.performance)
 
 
 def formation_positions(scn: Scenario) -> np.ndarray:
     """Positions (N, d) at which every edge error e~_k = 0 (least squares on E^T p = e^d; the
-    offsets are consistent, so the residual is rounding)."""
+    offsets are consistent, so the residual is rounding); a settled moving formation's at
+    steady_time."""
+    if scn.offset_terms:
+        t = steady_time(scn)
+        return np.array([sig.values(t) for sig in scn.desired_positions])
     et = np.zeros((scn.graph.m, scn.agents))
     for k, (tail, head) in enumerate(scn.edges):
         et[k, tail - 1] += 1.0
@@ -711,7 +744,7 @@ def _propagate(lin: Linearizer, times: np.ndarray, x: np.ndarray, theta_hat: np.
             progress(k / len(times))
     std = np.sqrt(np.clip(var, 0.0, None)).reshape(len(times), scn.graph.m, scn.dim)
     measured = np.sqrt(std ** 2 + 2 * float(noise[0]) ** 2)  # as stationary_noise
-    errors = scn.edge_errors(x[:, :, :scn.dim])
+    errors = scn.edge_errors(x[:, :, :scn.dim], times)
     lower = np.empty((len(times), scn.graph.m))
     upper = np.empty_like(lower)
     for k, perf in enumerate(scn.performance):
@@ -867,9 +900,9 @@ class NotApplicable:
     The steady_state check passes with this said; the rate search is the transient one."""
 
     rate: float | None
-    reason: str = ("does not apply: the scenario moves (time-varying offsets, a leader or a "
-                   "funnel formula of t), so there is no fixed operating point to linearize at; "
-                   "the periodic (monodromy) certificate is not implemented")
+    reason: str = ("does not apply: the scenario moves without settling (a leader, or formulas "
+                   "of t still changing at t = 1e4 s), so there is no fixed operating point to "
+                   "linearize at; the periodic (monodromy) certificate is not implemented")
     applies = False
     rate_hz = None
     rate_bound = None
@@ -898,7 +931,7 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
     propagated one."""
     dep = scn.deployment
-    if scn.moving:
+    if scn.moving and not settles(scn):
         return NotApplicable(dep.rate if dep else None)
     final = None
     if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):

@@ -363,7 +363,11 @@ def test_sampled_float_run_at_the_stated_rate_passes(name: str, tmp_path: Path) 
     result = run(scn, Settings(), generated_root=tmp_path / "none",
                  build_root=tmp_path / "build")
     assert result.passed, [c for c in result.checks if not c.passed]
-    assert result.summary["steady_state"]["applies"] is False
+    steady = result.summary["steady_state"]
+    if scn.leader_trajectory:  # the circle never settles: no certificate
+        assert steady["applies"] is False
+    else:  # the manoeuvre ends: certified at its final formation, stable at this rate
+        assert "applies" not in steady and steady["stable"]
     if name == "docking_funnel":
         upper = scn.performance[0].bounds(result.times)[1]
         assert upper[-1] < 0.11 < upper[0]  # the funnel tightened from ~P(0.9) to ~P(0.1)
@@ -455,13 +459,13 @@ def test_fixes_of_an_infeasible_start_never_name_beta0_of_a_formula() -> None:
 
 
 def test_find_rate_of_a_moving_preset_reports_the_transient_rate(tmp_path: Path) -> None:
-    """No certificate for a moving formation: --find-rate's rate is the transient one, and
-    rate.json says why (steady_state.applies false, steady_state_rate_hz null)."""
+    """No certificate for a formation that never settles (the pentagon's leader circles):
+    --find-rate's rate is the transient one, and rate.json says why."""
     from codegen.scenario import Deployment
     from sim.harness import build
     from sim.rate import find_rate
     from sim.simulate import Settings
-    scn = load(SCENARIOS / "docking_funnel.toml")
+    scn = load(SCENARIOS / "pentagon_rotating_circle.toml")
     h = build(scn, tmp_path / "none", tmp_path / "build")
     deployment = Deployment(100.0, noise=(0.0,) * scn.order)
     record = find_rate(scn, deployment, Settings(), h).as_dict(deployment)
@@ -470,3 +474,27 @@ def test_find_rate_of_a_moving_preset_reports_the_transient_rate(tmp_path: Path)
     assert record["steady_state"]["applies"] is False
     low, high = record["bracket"]
     assert low < high == record["min_rate_hz"]
+
+
+#: around the certified rate: below it the 60 s run must leave a funnel, above it pass
+CERTIFIED_FACTORS = (0.9, 1.1)
+LONG_RUN = 60.0  # s: six times the docking preset, long enough for the slow divergence
+
+
+def test_a_settled_manoeuvre_is_certified_and_the_long_runs_agree(tmp_path: Path) -> None:
+    """The docking manoeuvre ends (its tanh steps are constant in double from t = 1e4 s), so
+    the loop linearized at its final formation certifies a rate; 60 s runs fail 10% below it
+    and pass 10% above it, while --find-rate's transient rate over the 10 s preset is lower."""
+    from sim.harness import build
+    from sim.simulate import Settings, run
+    from sim.steady import certificate, settles
+    scn = load(SCENARIOS / "docking_funnel.toml")
+    assert settles(scn) and not settles(load(SCENARIOS / "pentagon_rotating_circle.toml"))
+    h = build(scn, tmp_path / "none", tmp_path / "build")
+    rate = certificate(h, scn.replace(deployment={"rate": 200.0}), None, True).rate_hz
+    assert rate is not None and 100.0 < rate < 120.0  # the 60 s runs of docs: 100 fails
+    outcomes = []
+    for factor in CERTIFIED_FACTORS:
+        s = scn.replace(duration=LONG_RUN, deployment={"rate": factor * rate})
+        outcomes.append(run(s, Settings(), harness=h, record=False).passed)
+    assert outcomes == [False, True]
