@@ -913,11 +913,13 @@ class NotApplicable:
         return True  # nothing to refute; the simulated checks decide
 
     def to_dict(self) -> dict:
+        """report.json's and rate.json's ``steady_state``: why there is none."""
         out: dict = {"applies": False, "stable": None, "reason": self.reason}
         return out | ({"rate": self.rate, "spectral_radius": None} if self.rate is not None
                       else {"max_real_eigenvalue": None})
 
     def detail(self) -> str:
+        """The steady_state check's one line."""
         return self.reason
 
 
