@@ -164,7 +164,10 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     n, d, nu = scn.order, scn.dim, scn.nu
     graph = scn.graph
     nbrs = graph.neighbours(agent)
-    used = graph.used_edges(agent)
+    # the leader's edges [0, agent] follow the graph's (0-based in all_edges): agent i is
+    # their terminal node, so M_ik = -1 as in E_odot and E (docs/moving-formations.md)
+    leader_edges = tuple(graph.m + r for r, j in enumerate(scn.leader_followers) if j == agent)
+    used = graph.used_edges(agent) + leader_edges
     local = {agent: 0} | {j: p + 1 for p, j in enumerate(nbrs)}
 
     t = ca.SX.sym("t")
@@ -176,18 +179,26 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
 
     c = scn.gains_of(agent)
     coefficient = {k: (lambda v: v if isinstance(v, ca.SX) else float(v))(
-        graph.alpha_matrix[agent - 1, k]) for k in used}
+        graph.alpha_matrix[agent - 1, k]) for k in used if k < graph.m}
+    coefficient |= {k: -1.0 for k in leader_edges}
 
-    def edge_error(positions, k):
-        tail, head = scn.edges[k]
-        return positions[local[tail]] - positions[local[head]] - _column(scn.offsets[k])
+    def edge_error(positions, k, ops=CASADI, time=t):
+        """e~_k = x_{tail,1} - x_{head,1} - e^d_k(t); the leader's x_{0,1} = p_0(t). With
+        constant offsets exactly today's expression (e^d_k a DM constant, or a kernel's
+        symbols: codegen.kernels)."""
+        tail, head = scn.all_edges[k]
+        start = positions[local[tail]] if tail else scn.leader_at(ops, time)
+        offset = scn.offset_at(ops, time, k) if scn.offset_terms else _column(scn.offsets[k])
+        return start - positions[local[head]] - offset
 
     def alpha1(ops, time, positions):
         """eq. (alpha1) / (alpha1undirected): -c_1 sum_k M_ik W_k s_k."""
         total = 0.0
         for k in used:
             total = total + coefficient[k] * scn.performance[k].weighted_s(
-                ops, edge_error(positions, k), time)
+                ops, edge_error(positions, k, ops, time), time)
+        if scn.offset_terms:  # a moving formation: + p^d_i'(t), the desired velocity
+            return -c[0] * total + scn.desired_positions[agent - 1].at(ops, time, 1)
         return -c[0] * total
 
     own = chains[0]
@@ -217,7 +228,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
         theta_hat_dot = adaptive_law(scn, agent, theta_hat, ca.mtimes(regressor, z_n))
         return alphas, zs, u, theta_hat_dot
 
-    if used:
+    if used or scn.offset_terms:
         alpha1_jet = time_jet(method, alpha1, t, chains, n - 1)
     else:
         alpha1_jet = [ca.SX.zeros(d) for _ in range(n)]
@@ -243,7 +254,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
     names = list(INPUTS) + ([] if p is None else ["p"])
     outputs = ca.cse([u, theta_hat_dot, guarded_margin(margin, t, [u, theta_hat_dot])])
     function = ca.Function(fname, inputs, list(outputs), names, list(OUTPUTS))
-    if (method == "taylor" and used and p is None
+    if (method == "taylor" and used and p is None and not scn.moving
             and function.n_instructions() > KERNEL_THRESHOLD_OPS):
         mx = [ca.MX.sym(nm, v.sparsity()) for nm, v in zip(INPUTS, inputs, strict=True)]
         jet = _kernel_alpha1_jet(scn, agent, fname, used, local, coefficient, *mx[:3])

@@ -65,7 +65,7 @@ from test_cexport import (
 
 from codegen import backstepping, consensus, export
 from codegen.design import design_report
-from codegen.scenario import Scenario, parse
+from codegen.scenario import Scenario, load, parse
 
 # ---------------------------------------------------------------------- named tolerances
 #: closed-loop integration of the checks 2-4 (DOP853), the product's sim defaults: the funnel
@@ -84,7 +84,9 @@ SAMPLES = 200
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO_DIR = ROOT / "scenarios"
-PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+# the baseline is a fixed-formation design (moving scenarios are refused: tests/test_moving.py)
+PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")
+                 if not load(p).moving)
 PAPER = [p for p in PRESETS if p.startswith("paper_")]
 #: random scenarios for the C checks: n = 2..4, d = 1..3, every graph kind, both performance
 #: functions and regressors, asymmetric and global bounds, a root with nu = 0; exported with a
@@ -138,7 +140,8 @@ def funnel_of(raw: dict[str, Any]) -> SimpleNamespace:
     not from codegen: the funnel SPEC section 6 puts on every consensus error."""
     table = raw["performance"]
     return SimpleNamespace(**{k: table[k] for k in ("function", "delta_lower", "delta_upper",
-                                                    "beta0", "beta_inf", "decay")})
+                                                    "beta0", "beta_inf", "decay")},
+                           beta_expr=table.get("beta"))  # a funnel formula (none in presets)
 
 
 IOTA = {"sqrt": 1.0, "tan": math.pi / 2}
@@ -148,7 +151,8 @@ def xi_funnel_of(raw: dict[str, Any]) -> SimpleNamespace:
     """The documented rule for xi_2..xi_n: the consensus funnel made global."""
     f = funnel_of(raw)
     return SimpleNamespace(function=f.function, delta_lower=1.0, delta_upper=1.0,
-                           beta0=IOTA[f.function], beta_inf=f.beta_inf, decay=f.decay)
+                           beta0=IOTA[f.function], beta_inf=f.beta_inf, decay=f.decay,
+                           beta_expr=None)
 
 
 def classic_eps(scn: Scenario, positions: np.ndarray) -> np.ndarray:
