@@ -9,6 +9,7 @@ throughout (literals and math functions included).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
@@ -106,6 +107,26 @@ def controller_identity(scn: Scenario, options: ExportOptions) -> dict:
     chosen = {k: v for k, v in asdict(options).items() if k != "layout"}  # same bits
     return {"generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
             "options": chosen, "controller": scn.controller_content()}
+
+
+def source_digest(root: Path) -> str:
+    """SHA-256 of every file under root (names and contents; caches of compiled Python
+    left out)."""
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*")):
+        if path.is_file() and "__pycache__" not in path.parts and path.suffix != ".pyc":
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+            digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+@functools.cache
+def generator_digest() -> str:
+    """The digest of the generator itself: every Python file and template of the ``codegen``
+    package. Not part of the controller's key (the committed C of a preset would change
+    with every edit of a comment); a build cache keyed by it is never reused by a newer
+    generator that writes other C for the same scenario."""
+    return source_digest(Path(__file__).resolve().parent)
 
 
 def controller_key(scn: Scenario, options: ExportOptions) -> str:

@@ -445,7 +445,10 @@ def agent_sources(scn: Scenario, options: export.ExportOptions, generated_root: 
         note = f"{folder} is for another controller ({_difference(scn, options, manifest)})"
     else:
         note = f"no {folder}"
-    cache = Path(build_root) / options.folder(scn) / f"c-{key[:KEY_CHARS]}"
+    # the generator's own digest too: a cache made by another version of codegen (which
+    # may write other C for the same scenario) is never taken for this one's
+    cache_key = hashlib.sha256(f"{key}:{export.generator_digest()}".encode()).hexdigest()
+    cache = Path(build_root) / options.folder(scn) / f"c-{cache_key[:KEY_CHARS]}"
     if not (cache / "manifest.json").exists():
         # the shared kernels (codegen.kernels): the same bits, built in a time nearly flat in N
         fresh = (dataclasses.replace(options, layout="shared") if options.controller == "edge"

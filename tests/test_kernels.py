@@ -118,8 +118,11 @@ def test_shared_kernels_give_the_per_agent_bits(key: str, real: str, tmp_path: P
     shared = manifests["shared"]
     assert shared["layout"] == "shared"
     assert shared["controller_sha256"] == manifests["agent"]["controller_sha256"]
-    assert sorted(i for k in shared["kernels"] for i in k["agents"]) == list(
-        range(1, scn.agents + 1))  # every preset's agents are straight-line: all shared
+    # every fixed preset's agents are straight-line: all shared; a moving formation's
+    # formulas of t are part of its graph: exported per agent (codegen.kernels)
+    moving = scn.moving or bool(scn.leader_followers)
+    assert sorted(i for k in shared["kernels"] for i in k["agents"]) == (
+        [] if moving else list(range(1, scn.agents + 1)))
     rng = np.random.default_rng(SEED)
     compared = 0
     for t, x, theta_hat in points(scn, rng, POINTS):

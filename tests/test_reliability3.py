@@ -697,3 +697,39 @@ def test_firmware_link_overflow_names_the_region_and_sizes(tmp_path: Path) -> No
     message = str(caught.value)
     assert "\n" not in message and "region FLASH overflowed by 1234 bytes" in message
     assert "FLASH is 4M bytes" in message
+
+
+def test_a_build_cache_of_another_generator_is_not_taken(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The controller key names the scenario and the options, not the generator's code: a
+    fresh export in build/ made by another version of codegen (which may write other C for
+    the same scenario) must not be loaded as this one's; the generator's digest keys it."""
+    from sim.harness import agent_sources, private_cache
+
+    scn = load(ROOT / "scenarios" / "paper_tree_global.toml")
+    options = export.ExportOptions()
+    build = private_cache(tmp_path / "build")
+    empty = tmp_path / "no-generated"
+    first, manifest, _ = agent_sources(scn, options, empty, build)
+    assert agent_sources(scn, options, empty, build)[0] == first  # reused by the same code
+    monkeypatch.setattr(export, "generator_digest", lambda: "another generator")
+    second, again, _ = agent_sources(scn, options, empty, build)
+    assert second != first and second.is_dir()
+    assert again["controller_sha256"] == manifest["controller_sha256"]
+
+
+def test_the_generator_digest_covers_every_codegen_file(tmp_path: Path) -> None:
+    """The digest is the codegen package's files: a copy has it, and an edit of a Python
+    file or of a template anywhere in the copy changes it."""
+    root = Path(export.__file__).resolve().parent
+    copy = tmp_path / "codegen"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    assert export.source_digest(copy) == export.generator_digest()
+    templates = [p for p in copy.rglob("*") if p.is_file() and p.suffix != ".py"]
+    assert templates
+    for edited in (copy / "backstepping.py", templates[0]):
+        original = edited.read_bytes()
+        edited.write_bytes(original + b"\n")
+        assert export.source_digest(copy) != export.generator_digest(), edited
+        edited.write_bytes(original)
+    assert export.source_digest(copy) == export.generator_digest()
