@@ -67,6 +67,8 @@ class _Options(ctypes.Structure):
         ("max_steps", ctypes.c_long),
         ("cancel", ctypes.c_void_p),
         ("dense_components", ctypes.c_int),
+        ("on_step", ctypes.c_void_p),  # streaming callback (sim.simulate's C loop sets it)
+        ("user", ctypes.c_void_p),
     ]
 
 
@@ -294,7 +296,7 @@ def integrate(
     ctx_ptr = ctx if isinstance(ctx, ctypes.c_void_p) else ctypes.c_void_p(ctx)
     opts = _Options(float(rtol), float(atol), float(h0), float(hmax), float(hmin), int(max_steps),
                     ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p) if cancel is not None
-                    else None, 0)
+                    else None, 0, None, None)
     work = np.empty(work_size, dtype=np.float64)
     size = min(int(cap), int(max_cap))
     while True:

@@ -58,7 +58,15 @@ from .steady import certificate
 from .timeseries import TimeSeries
 
 DENSE_POINTS_PER_STEP = 8  # dense-output samples per accepted step for the bound checks
-MAX_DENSE_SAMPLES = 400_000  # fewer points per step beyond this (very stiff runs)
+MAX_DENSE_SAMPLES = 400_000  # post-processed runs (the baseline): fewer points per step beyond
+# a continuous run's time series: the first checked point at or after each of this many
+# equal divisions of the duration, plus the end and the states at the run's extremes (4x
+# the SAVED_POINTS of timeseries.npz; fewer when the memory budget asks for it)
+RECORD_POINTS = 8000
+# a budget that ran out with a mean step below this fraction of the time reached is called
+# stiffness in the message (the 1,000-agent ring's 1.6 ms over 6.6 s is not)
+STIFF_MEAN_STEP = 1e-4
+EXTREMES = 5  # EF_EXTREMES of loop.h: the states kept at the run's extremes
 HEAD_FRACTION = 0.75  # boundedness: the last quarter is compared with the first three
 GROWTH_WINDOWS = 8  # windows of the last quarter whose edge-error envelopes are fitted
 GROWTH_RATIO = 10.0  # the fitted envelope rising by this much over the last quarter: growth
@@ -241,6 +249,115 @@ def integrate_scenario(h: Harness, settings: Settings, scn: Scenario | None = No
     return traj, time.perf_counter() - start
 
 
+class _StreamOptions(ctypes.Structure):
+    """ef_continuous_options of loop.h."""
+
+    _fields_ = [("duration", ctypes.c_double), ("rtol", ctypes.c_double),
+                ("atol", ctypes.c_double), ("max_steps", ctypes.c_long),
+                ("points_per_step", ctypes.c_int), ("enforce", ctypes.c_int),
+                ("record_dt", ctypes.c_double), ("record_cap", ctypes.c_long),
+                ("cancel", ctypes.c_void_p), ("disturbance", ctypes.c_void_p)]
+
+
+class _StreamStats(ctypes.Structure):
+    """ef_continuous_stats of loop.h."""
+
+    _fields_ = [
+        ("status", ctypes.c_int), ("n_steps", ctypes.c_long), ("n_accepted", ctypes.c_long),
+        ("n_rejected", ctypes.c_long), ("n_rejected_barrier", ctypes.c_long),
+        ("n_rhs", ctypes.c_long), ("t_end", ctypes.c_double), ("t_fail", ctypes.c_double),
+        ("checked_points", ctypes.c_long), ("recorded", ctypes.c_long),
+        ("min_gap", ctypes.c_double), ("min_gap_t", ctypes.c_double),
+        ("min_gap_edge", ctypes.c_int), ("min_gap_axis", ctypes.c_int),
+        ("min_norm", ctypes.c_double), ("min_norm_t", ctypes.c_double),
+        ("min_norm_edge", ctypes.c_int), ("min_norm_axis", ctypes.c_int),
+        ("violation_t", ctypes.c_double), ("violation_edge", ctypes.c_int),
+        ("violation_axis", ctypes.c_int),
+        ("min_agent_margin", ctypes.c_double), ("min_agent_t", ctypes.c_double),
+        ("min_agent", ctypes.c_int),
+        ("max_abs_u", ctypes.c_double), ("max_abs_u_t", ctypes.c_double),
+        ("max_abs_x", ctypes.c_double), ("max_abs_theta_hat", ctypes.c_double),
+        ("head_rms", ctypes.c_double), ("tail_rms", ctypes.c_double),
+        ("tail_error", ctypes.c_double * GROWTH_WINDOWS),
+        ("extreme_t", ctypes.c_double * EXTREMES),
+    ]
+
+
+@dataclass(frozen=True, eq=False)
+class StreamedRun:
+    """A continuous run checked in C as it was integrated (``edgeform_continuous``): the
+    recorded series (the grid, the end and the extremes' states, in time order) and the
+    statistics over every checked point."""
+
+    t: np.ndarray  # (R,)
+    y: np.ndarray  # (R, ny)
+    stats: dict
+    status: Status
+    wall_s: float
+
+
+def record_points(h: Harness, settings: Settings) -> int:
+    """How many grid points a continuous run records: RECORD_POINTS, fewer when the series
+    and what _finish derives from it (u, errors, margins) would exceed the memory budget."""
+    scn = h.scenario
+    per_point = 8 * (h.ny + 6 * scn.graph.m * scn.dim + 3 * scn.agents * scn.dim)
+    return int(np.clip(settings.memory_budget // per_point, 16, RECORD_POINTS))
+
+
+def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = None
+                      ) -> StreamedRun:
+    """Integrate and check the continuous closed loop of scn in one foreign call: memory is
+    the recorded series plus O(ny), whatever the number of steps (loop.h)."""
+    scn = scn or h.scenario
+    theta = h.theta(scn)
+    plant.check_continuous(scn)
+    extra = plant.disturbance(scn)  # kept alive over the run (opt points into it)
+    points = record_points(h, settings)
+    cap = points + 3
+    cancel = ctypes.c_int(0)
+    opt = _StreamOptions(float(scn.duration), settings.rtol, settings.atol,
+                         int(settings.max_steps), int(settings.points_per_step),
+                         0 if settings.force else 1, float(scn.duration) / points, cap,
+                         ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p),
+                         extra.pointer() if extra is not None else None)
+    lib = h.library
+    size_fn = lib.edgeform_continuous_work_size
+    size_fn.restype = ctypes.c_long
+    size_fn.argtypes = []
+    work = np.empty(int(size_fn()))
+    rec_t = np.empty(cap)
+    rec_y = np.empty((cap, h.ny))
+    ext_y = np.empty((EXTREMES, h.ny))
+    y0 = np.ascontiguousarray(h.initial_state(scn), dtype=float)
+    st = _StreamStats()
+    fn = lib.edgeform_continuous
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.POINTER(_StreamOptions)] + [ctypes.c_void_p] * 6 + [
+        ctypes.c_long, ctypes.POINTER(_StreamStats)]
+
+    def ptr(a: np.ndarray) -> ctypes.c_void_p:
+        return ctypes.c_void_p(a.ctypes.data)
+
+    start = time.perf_counter()
+    status = run_cancellable(lambda: fn(ctypes.byref(opt), ptr(y0), ptr(theta), ptr(rec_t),
+                                        ptr(rec_y), ptr(ext_y), ptr(work), work.size,
+                                        ctypes.byref(st)), cancel)
+    wall = time.perf_counter() - start
+    if status == Status.CANCELLED:
+        raise KeyboardInterrupt
+    if status in (Status.INVALID, Status.BUFFER_FULL):
+        raise RuntimeError(f"edgeform_continuous failed: {Status(status).name}")
+    stats = {name: getattr(st, name) for name, _ in _StreamStats._fields_}
+    stats["tail_error"] = list(st.tail_error)
+    r = int(st.recorded)
+    ext_t = np.array(st.extreme_t)
+    keep = ~np.isnan(ext_t)
+    times = np.concatenate([rec_t[:r], ext_t[keep]])
+    states = np.concatenate([rec_y[:r], ext_y[keep]])
+    times, first = np.unique(times, return_index=True)  # in time order, each time once
+    return StreamedRun(times, states[first], stats, Status(status), wall)
+
+
 def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
         build_root: Path = Path("build"), harness: Harness | None = None, record: bool = True,
         controller: str = "edge", steady_rate: bool | None = None) -> Result:
@@ -268,6 +385,8 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                          f"build one with real={scn.real!r}")
     if scn.deployment is not None:
         return _run_sampled(scn, settings, h, record, steady_rate)
+    if controller == "consensus":  # its own funnels are judged on the whole series
+        return _run_continuous_post(scn, settings, h, steady_rate)
     return _run_continuous(scn, settings, h, steady_rate)
 
 
@@ -373,8 +492,78 @@ def exponential_growth(envelope: list[float]) -> float | None:
     return ratio if fit >= GROWTH_FIT and ratio >= GROWTH_RATIO else None
 
 
+def _stop_detail(status: Status, settings: Settings, n_accepted: int, t_end: float) -> str:
+    """Why a continuous run stopped early ({where}: the edge and axis the report names)."""
+    if status == Status.BARRIER:
+        return "{where} leaves its prescribed bound (every smaller step left the funnel)"
+    if status == Status.MAX_STEPS:
+        mean = t_end / max(n_accepted, 1)
+        stiff = (": the closed loop is stiff here" if mean < STIFF_MEAN_STEP * t_end or
+                 n_accepted == 0 else "")
+        return (f"the step budget of {settings.max_steps} attempts ran out after {n_accepted} "
+                f"accepted steps (mean step {mean:.2g} s{stiff}), {{where}} being closest to "
+                "its bound; raise --max-steps")
+    if status == Status.BUFFER_FULL:
+        return (f"the stored-step buffer filled after {n_accepted} steps (--memory-budget); "
+                "{where} was closest to its bound")
+    if status == Status.STEP_UNDERFLOW:
+        return _underflow_detail(settings)
+    if status == Status.NONFINITE:
+        return "a state became non-finite: the closed loop diverged"
+    return ""
+
+
 def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool
                     ) -> Result:
+    """The continuous run checked in C while it is integrated (stream_continuous): every
+    number of the checks comes from all checked points, the time series is the recorded
+    grid."""
+    sr = stream_continuous(h, settings, scn)
+    s = sr.stats
+    times, states = sr.t, sr.y
+    with np.errstate(all="ignore"):
+        u, agent_margin = h.controls(times, states)
+    gap, norm = h.edge_margins(times, states)
+    st = sr.status
+    facts = {
+        "status": {Status.OK: "ok", Status.BARRIER: "left_funnel",
+                   Status.NONFINITE: "nonfinite"}.get(st, st.name.lower()),
+        "gave_up": st in (Status.MAX_STEPS, Status.BUFFER_FULL, Status.STEP_UNDERFLOW),
+        "t_end": float(s["t_end"]), "t_fail": float(s["t_fail"]),
+        "max_abs_u": float(s["max_abs_u"]), "max_abs_x": float(s["max_abs_x"]),
+        "max_abs_theta_hat": float(s["max_abs_theta_hat"]),
+        "head_rms": float(s["head_rms"]), "tail_rms": float(s["tail_rms"]),
+        "rhs_evals": int(s["n_rhs"]), "steps": int(s["n_accepted"]),
+        "rejected_steps": int(s["n_rejected"]),
+        "barrier_rejections": int(s["n_rejected_barrier"]),
+        "saturated_fraction": 0.0, "points": int(s["checked_points"]),
+        "tail_error": s["tail_error"], "steady_rate": steady_rate,
+        "min_agent_margin": float(s["min_agent_margin"]),
+        "run_min": (float(s["min_gap"]), {"t": s["min_gap_t"], "edge": s["min_gap_edge"],
+                                          "axis": s["min_gap_axis"]},
+                    float(s["min_norm"]), {"t": s["min_norm_t"], "edge": s["min_norm_edge"],
+                                           "axis": s["min_norm_axis"]}),
+        "integration_detail": (f"reached t = {s['t_end']:g} s in {s['n_accepted']} steps "
+                               f"({s['n_rejected']} rejected, {s['n_rejected_barrier']} at the "
+                               "barrier)"),
+    }
+    if not math.isnan(s["violation_t"]):
+        facts["violation"] = {"t": float(s["violation_t"]), "edge": s["violation_edge"],
+                              "axis": s["violation_axis"]}
+    if st == Status.BARRIER and "violation" not in facts:
+        _, last = _where(norm[-1:], times[-1:])  # left inside the rejected steps
+        facts["violation"] = last | {"t": float(s["t_fail"])}
+    if st != Status.OK:
+        facts["stop_detail"] = _stop_detail(st, settings, int(s["n_accepted"]),
+                                            float(s["t_end"]))
+    return _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, sr.wall_s,
+                   facts)
+
+
+def _run_continuous_post(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool
+                         ) -> Result:
+    """The continuous run integrated first and checked after, in Python, on 8 points of
+    every step (the consensus baseline, whose own funnels need the whole series)."""
     traj, wall = integrate_scenario(h, settings, scn)
     per_step = int(np.clip(MAX_DENSE_SAMPLES // max(traj.n_steps, 1), 1,
                            settings.points_per_step))
@@ -408,21 +597,11 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: 
         ti, edge, axis = np.unravel_index(int(np.argmax(outside)), outside.shape)
         facts["violation"] = {"t": float(times[ti]), "edge": int(edge) + 1,
                               "axis": int(axis) + 1}
-    if st.status == Status.BARRIER:
-        if "violation" not in facts:  # left inside the rejected steps, after the last point
-            _, last = _where(norm[-1:], times[-1:])
-            facts["violation"] = last | {"t": float(st.t_fail)}
-        facts["stop_detail"] = ("{where} leaves its prescribed bound (every smaller step left "
-                                "the funnel)")
-    elif st.status in (Status.BUFFER_FULL, Status.MAX_STEPS):
-        facts["stop_detail"] = (f"after {st.n_accepted} steps (mean step "
-                                f"{st.t_end / max(st.n_accepted, 1):.2g} s) the step budget ran "
-                                "out: the closed loop is stiff here, {where} being closest to "
-                                "its bound; widen the funnel or raise --max-steps")
-    elif st.status == Status.STEP_UNDERFLOW:
-        facts["stop_detail"] = _underflow_detail(settings)
-    elif st.status == Status.NONFINITE:
-        facts["stop_detail"] = "a state became non-finite: the closed loop diverged"
+    if st.status == Status.BARRIER and "violation" not in facts:
+        _, last = _where(norm[-1:], times[-1:])  # left inside the rejected steps
+        facts["violation"] = last | {"t": float(st.t_fail)}
+    if st.status != Status.OK:
+        facts["stop_detail"] = _stop_detail(st.status, settings, st.n_accepted, st.t_end)
     return _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, wall, facts,
                    trajectory=traj)
 
@@ -527,7 +706,8 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
     baseline = h.options.controller == "consensus"
     inside = min_margin > 0 and min_norm > 0 and violation is None
     if sampled is None and not baseline:  # the C's own margins agree with the true state
-        inside = inside and bool(np.all(agent_margin > 0))
+        inside = (inside and bool(np.all(agent_margin > 0))
+                  and facts.get("min_agent_margin", 1.0) > 0)
     first = (f"; first left at t = {violation['t']:.6g} s on edge {violation['edge']} axis "
              f"{violation['axis']}" if violation else "")
     checks.append(Check("bounds", inside,

@@ -234,6 +234,8 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
     long max_steps = 0, n_out;
     const volatile int *cancel = NULL;
     int dense = 0;
+    int (*on_step)(void *, double, double, const double *, const double *) = NULL;
+    void *user = NULL;
     double dir, t, h;
     double *K, *ytmp, *ynew;
     size_t n;
@@ -256,11 +258,14 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         max_steps = opt->max_steps;
         cancel = opt->cancel;
         dense = opt->dense_components;
+        on_step = opt->on_step;
+        user = opt->user;
     }
     if (f == NULL || ny < 1 || y0 == NULL || cap < 1 || t_out == NULL || y_out == NULL ||
         dense_out == NULL || work == NULL || !isfinite(t0) || !isfinite(tf) ||
         !(rtol >= 0.0) || !(atol >= 0.0) || !(rtol + atol > 0.0) || !isfinite(rtol) ||
-        !isfinite(atol) || !(h_user >= 0.0) || !(hmin_user >= 0.0) || isnan(hmax)) {
+        !isfinite(atol) || !(h_user >= 0.0) || !(hmin_user >= 0.0) || isnan(hmax) ||
+        (on_step != NULL && cap < 2)) {
         return EF_STATUS_INVALID;
     }
 
@@ -307,7 +312,10 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
     }
 
     for (;;) {
-        const double *y = y_out + (size_t)(n_out - 1) * n;
+        /* the row of node n_out - 1 (a ring when streaming) */
+        const long row = on_step != NULL ? (n_out - 1) % cap : n_out - 1;
+        const long next = on_step != NULL ? n_out % cap : n_out;
+        const double *y = y_out + (size_t)row * n;
         double hmin, ulp10, t_new = t, hs = 0.0, err = 0.0;
         int rejected = 0, barrier = 0;
 
@@ -315,7 +323,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
             status = EF_STATUS_OK;
             goto done;
         }
-        if (n_out >= cap) {
+        if (on_step == NULL && n_out >= cap) {
             status = EF_STATUS_BUFFER_FULL;
             goto done;
         }
@@ -378,12 +386,20 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         }
 
         /* Accept: dense coefficients for [t, t_new], then the new node. */
-        ef_dense_coeffs(ny, dense > 0 && dense < ny ? dense : ny, hs, K, y,
-                        dense_out + (size_t)(n_out - 1) * 5u * n);
-        t_out[n_out] = t_new;
+        ef_dense_coeffs(ny, dense > 0 && dense < ny && on_step == NULL ? dense : ny, hs, K, y,
+                        dense_out + (size_t)row * 5u * n);
+        t_out[next] = t_new;
         for (i = 0; i < ny; ++i) {
-            y_out[(size_t)n_out * n + (size_t)i] = ynew[i];
+            y_out[(size_t)next * n + (size_t)i] = ynew[i];
             K[i] = K[(size_t)(EF_NSTAGES - 1) * n + (size_t)i]; /* FSAL */
+        }
+        if (on_step != NULL
+            && on_step(user, t, t_new, y_out + (size_t)next * n, dense_out + (size_t)row * 5u * n)) {
+            t = t_new;
+            n_out += 1;
+            stats->n_accepted += 1;
+            status = EF_STATUS_RHS_ERROR;
+            goto done;
         }
         n_out += 1;
         stats->n_accepted += 1;

@@ -56,6 +56,13 @@ typedef struct {
                                    the integration with EF_STATUS_CANCELLED */
     int dense_components;       /* 0: dense output of every component; k > 0: of the first
                                    k only (the other dense_out entries are left unwritten) */
+    /* NULL, or called after every accepted step t0 -> t1 with the new node y1 and the step's
+       dense coefficients (all components, layout above): streaming. With it the buffers are
+       a ring of cap >= 2 rows (node s in row s % cap, step s's coefficients in row s % cap),
+       so a run of any length never fills them; a nonzero return stops the integration with
+       EF_STATUS_RHS_ERROR. */
+    int (*on_step)(void *user, double t0, double t1, const double *y1, const double *dense);
+    void *user;
 } ef_options;
 
 typedef struct {

@@ -518,6 +518,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     io.hmin = 0.0;
     io.cancel = opt->cancel;
     io.dense_components = N * d; /* the bound check needs positions only */
+    io.on_step = NULL;
+    io.user = NULL;
     chk.m = m;
     chk.st = st;
     chk.gap = gapbuf;
@@ -755,4 +757,302 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     st->tail_rms = counts[1] > 0 ? sqrt(squares[1] / (double)counts[1]) : 0.0;
     st->status = status;
     return status;
+}
+
+/* ------------------------------------------------------------------ continuous, streaming */
+typedef struct {
+    const ef_model *m;
+    const ef_continuous_options *opt;
+    ef_continuous_stats *st;
+    long ny, nxs, md;
+    double *point, *gap, *norm; /* scratch: [ny], [m*d], [m*d] */
+    double *rec_t, *rec_y, *extreme_y;
+    double head_end;
+    long grid;                  /* the next multiple of record_dt to record at */
+    double prev_t, prev_mean;
+    int have_prev, prev_window, buffer_full;
+    double sums[2], weights[2]; /* trapezoid sums of the mean square, head / tail */
+} ef_streamer;
+
+long edgeform_continuous_work_size(void)
+{
+    const ef_model *m = edgeform_model();
+    const long ny = (long)m->agents * (m->order * m->dim + m->nu);
+    const long md = (long)m->edges * m->dim;
+    /* integrator scratch, a ring of 2 nodes and 2 dense rows, the point, gap and norm */
+    return EF_WORK_SIZE(ny) + 2 + 2 * ny + 10 * ny + ny + 2 * md;
+}
+
+/* the state at c->point kept as extreme `which` (found at t) */
+static void ef_keep(ef_streamer *c, int which, double t)
+{
+    c->st->extreme_t[which] = t;
+    memcpy(c->extreme_y + which * c->ny, c->point, (size_t)c->ny * sizeof(double));
+}
+
+/* max |v| with a NaN sticking (as numpy's max); 1 when it rose */
+static int ef_peak(double v, double *peak)
+{
+    const double a = fabs(v);
+    if (*peak == *peak && !(a <= *peak)) {
+        *peak = a;
+        return 1;
+    }
+    return 0;
+}
+
+/* every check at one point (t, c->point) of the continuous layout; nonzero: stop (an agent
+   call failed, or the record buffer is full) */
+static int ef_check_point(ef_streamer *c, double t)
+{
+    const ef_model *m = c->m;
+    ef_continuous_stats *st = c->st;
+    const int N = m->agents, n = m->order, d = m->dim, nx = n * d;
+    const double *y = c->point;
+    double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS], sum = 0.0, mean;
+    const long count = (long)N * (n - 1) * d + (long)N * m->nu;
+    long k;
+    int i, q, a, kept_gap = 0, kept_norm = 0, kept_u = 0, kept_agent = 0, window;
+
+    st->checked_points += 1;
+    if (ef_all_agents(m, t, y, y + c->nxs, u, thd, am)) {
+        return 1;
+    }
+    for (i = 0; i < N; ++i) {
+        const double v = am[i] != am[i] ? -INFINITY : am[i];
+        if (v < st->min_agent_margin) {
+            st->min_agent_margin = v;
+            st->min_agent_t = t;
+            st->min_agent = i + 1;
+            kept_agent = 1;
+        }
+    }
+    for (k = 0; k < (long)N * d; ++k) {
+        if (ef_peak(u[k], &st->max_abs_u)) {
+            st->max_abs_u_t = t;
+            kept_u = 1;
+        }
+    }
+    ef_margins_at(m, t, y, nx, c->gap, c->norm);
+    for (k = 0; k < c->md; ++k) {
+        if (st->min_gap_edge == 0 || c->gap[k] < st->min_gap) {
+            st->min_gap = c->gap[k];
+            st->min_gap_t = t;
+            st->min_gap_edge = (int)(k / d) + 1;
+            st->min_gap_axis = (int)(k % d) + 1;
+            kept_gap = 1;
+        }
+        if (st->min_norm_edge == 0 || c->norm[k] < st->min_norm) {
+            st->min_norm = c->norm[k];
+            st->min_norm_t = t;
+            st->min_norm_edge = (int)(k / d) + 1;
+            st->min_norm_axis = (int)(k % d) + 1;
+            kept_norm = 1;
+        }
+        if (st->violation_t != st->violation_t && !(c->gap[k] > 0.0 && c->norm[k] > 0.0)) {
+            st->violation_t = t;
+            st->violation_edge = (int)(k / d) + 1;
+            st->violation_axis = (int)(k % d) + 1;
+            ef_keep(c, EF_AT_VIOLATION, t);
+        }
+    }
+    if (kept_gap) {
+        ef_keep(c, EF_AT_MIN_GAP, t);
+    }
+    if (kept_norm) {
+        ef_keep(c, EF_AT_MIN_NORM, t);
+    }
+    if (kept_u) {
+        ef_keep(c, EF_AT_MAX_U, t);
+    }
+    if (kept_agent) {
+        ef_keep(c, EF_AT_MIN_AGENT, t);
+    }
+    /* peaks and growth: velocities and up, and theta_hat */
+    for (i = 0; i < N; ++i) {
+        for (q = 0; q < n; ++q) {
+            for (a = 0; a < d; ++a) {
+                const double v = y[i * nx + q * d + a];
+                ef_peak(v, &st->max_abs_x);
+                if (q > 0) {
+                    sum += v * v;
+                }
+            }
+        }
+    }
+    for (k = c->nxs; k < c->ny; ++k) {
+        ef_peak(y[k], &st->max_abs_theta_hat);
+        sum += y[k] * y[k];
+    }
+    mean = count > 0 ? sum / (double)count : 0.0;
+    window = t < c->head_end ? 0 : 1;
+    if (c->have_prev) {
+        const double half = 0.5 * (t - c->prev_t);
+        c->sums[c->prev_window] += half * c->prev_mean;
+        c->weights[c->prev_window] += half;
+        c->sums[window] += half * mean;
+        c->weights[window] += half;
+    }
+    c->have_prev = 1;
+    c->prev_t = t;
+    c->prev_mean = mean;
+    c->prev_window = window;
+    if (window == 1) {  /* the edge errors' envelope over the last quarter, per window */
+        const double T = c->opt->duration;
+        long w = (long)((t - c->head_end) / (T - c->head_end) * EF_GROWTH_WINDOWS);
+        double peak = 0.0;
+        w = w < 0 ? 0 : (w >= EF_GROWTH_WINDOWS ? EF_GROWTH_WINDOWS - 1 : w);
+        for (k = 0; k < c->md; ++k) {
+            const int kk = (int)(k / d), aa = (int)(k % d);
+            const double e = y[m->edge_tail[kk] * nx + aa] - y[m->edge_head[kk] * nx + aa]
+                             - m->edge_offset[k];
+            if (!(fabs(e) <= peak)) {
+                peak = fabs(e);
+            }
+        }
+        if (!isfinite(peak)) {
+            peak = INFINITY;
+        }
+        if (peak > st->tail_error[w]) {
+            st->tail_error[w] = peak;
+        }
+    }
+    /* the recorded grid: the first checked point at or after each multiple of record_dt */
+    if (t >= (double)c->grid * c->opt->record_dt) {
+        if (st->recorded >= c->opt->record_cap) {
+            c->buffer_full = 1;
+            return 1;
+        }
+        c->rec_t[st->recorded] = t;
+        memcpy(c->rec_y + st->recorded * c->ny, y, (size_t)c->ny * sizeof(double));
+        st->recorded += 1;
+        while ((double)c->grid * c->opt->record_dt <= t) {
+            c->grid += 1;
+        }
+    }
+    return 0;
+}
+
+/* ef_options.on_step: the checks at points_per_step points of the step t0 -> t1 */
+static int ef_stream_step(void *user, double t0, double t1, const double *y1, const double *dense)
+{
+    ef_streamer *c = (ef_streamer *)user;
+    const int p = c->opt->points_per_step;
+    const long ny = c->ny;
+    const double h = t1 - t0;
+    long i;
+    int j;
+    for (j = 1; j <= p; ++j) {
+        const double theta = (double)j / p;
+        if (j == p) {
+            memcpy(c->point, y1, (size_t)ny * sizeof(double));
+        } else {
+            for (i = 0; i < ny; ++i) {
+                c->point[i] = dense[i] + theta * (dense[ny + i] + theta * (dense[2 * ny + i]
+                              + theta * (dense[3 * ny + i] + theta * dense[4 * ny + i])));
+            }
+        }
+        if (ef_check_point(c, j == p ? t1 : t0 + theta * h)) {
+            return 1;
+        }
+    }
+    return 0;
+}
+
+int edgeform_continuous(const ef_continuous_options *opt, const double *y0, const double *theta,
+                        double *rec_t, double *rec_y, double *extreme_y, double *work,
+                        long work_size, ef_continuous_stats *st)
+{
+    const ef_model *m = edgeform_model();
+    const long nxs = (long)m->agents * m->order * m->dim;
+    const long ny = nxs + (long)m->agents * m->nu, md = (long)m->edges * m->dim;
+    double *t_ring, *y_ring, *dense, *dwork;
+    ef_streamer c;
+    ef_context ctx;
+    ef_options io;
+    ef_stats is;
+    int k, rc;
+
+    memset(st, 0, sizeof(*st));
+    st->min_gap = st->min_norm = st->min_agent_margin = INFINITY;
+    st->violation_t = NAN;
+    for (k = 0; k < EF_GROWTH_WINDOWS; ++k) {
+        st->tail_error[k] = -1.0;
+    }
+    for (k = 0; k < EF_EXTREMES; ++k) {
+        st->extreme_t[k] = NAN;
+    }
+    st->status = EF_STATUS_INVALID;
+    if (opt == NULL || !(opt->duration > 0.0) || opt->points_per_step < 1
+        || !(opt->record_dt > 0.0) || opt->record_cap < 1
+        || work_size < edgeform_continuous_work_size() || (long)m->agents * m->dim > EF_MAX_U
+        || (long)m->agents * m->nu > EF_MAX_THD || m->agents > EF_MAX_AGENTS) {
+        return st->status;
+    }
+    dwork = work;
+    t_ring = dwork + EF_WORK_SIZE(ny);
+    y_ring = t_ring + 2;
+    dense = y_ring + 2 * ny;
+    c.point = dense + 10 * ny;
+    c.gap = c.point + ny;
+    c.norm = c.gap + md;
+    c.m = m;
+    c.opt = opt;
+    c.st = st;
+    c.ny = ny;
+    c.nxs = nxs;
+    c.md = md;
+    c.rec_t = rec_t;
+    c.rec_y = rec_y;
+    c.extreme_y = extreme_y;
+    c.head_end = 0.75 * opt->duration;
+    c.grid = 0;
+    c.prev_t = c.prev_mean = 0.0;
+    c.have_prev = c.prev_window = c.buffer_full = 0;
+    c.sums[0] = c.sums[1] = c.weights[0] = c.weights[1] = 0.0;
+
+    ctx.theta = theta;
+    ctx.enforce = opt->enforce;
+    ctx.u_held = NULL;
+    ctx.disturbance = opt->disturbance;
+    ctx.lag = 0.0;
+    ctx.u_start = NULL;
+    ctx.t_start = 0.0;
+    io.rtol = opt->rtol;
+    io.atol = opt->atol;
+    io.h0 = io.hmax = io.hmin = 0.0;
+    io.max_steps = opt->max_steps;
+    io.cancel = opt->cancel;
+    io.dense_components = 0;
+    io.on_step = ef_stream_step;
+    io.user = &c;
+
+    memcpy(c.point, y0, (size_t)ny * sizeof(double));
+    if (ef_check_point(&c, 0.0)) {
+        st->status = c.buffer_full ? EF_STATUS_BUFFER_FULL : EF_STATUS_RHS_ERROR;
+        return st->status;
+    }
+    rc = ef_integrate(edgeform_rhs, &ctx, (int)ny, 0.0, opt->duration, y0, &io, 2, t_ring,
+                      y_ring, dense, dwork, &is);
+    st->status = c.buffer_full ? EF_STATUS_BUFFER_FULL : rc;
+    st->n_steps = is.n_steps;
+    st->n_accepted = is.n_accepted;
+    st->n_rejected = is.n_rejected;
+    st->n_rejected_barrier = is.n_rejected_barrier;
+    st->n_rhs = is.n_rhs;
+    st->t_end = is.t_end;
+    st->t_fail = is.t_fail;
+    /* the end point: the last checked point (the last node) */
+    if (!c.buffer_full && (st->recorded == 0 || rec_t[st->recorded - 1] != st->t_end)) {
+        if (st->recorded >= opt->record_cap) {
+            st->status = EF_STATUS_BUFFER_FULL;
+        } else {
+            rec_t[st->recorded] = st->t_end;
+            memcpy(rec_y + st->recorded * ny, c.point, (size_t)ny * sizeof(double));
+            st->recorded += 1;
+        }
+    }
+    st->head_rms = c.weights[0] > 0.0 ? sqrt(c.sums[0] / c.weights[0]) : 0.0;
+    st->tail_rms = c.weights[1] > 0.0 ? sqrt(c.sums[1] / c.weights[1]) : 0.0;
+    return st->status;
 }

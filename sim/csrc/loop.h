@@ -172,6 +172,61 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                      double *rec_t, double *rec_y, double *rec_u, double *rec_margin,
                      double *work, long work_size, ef_sampled_stats *stats);
 
+/* ------------------------------------------------------------------ continuous, streaming */
+
+/* The states kept besides the recorded grid: where the run's extremes were found. */
+enum { EF_AT_MIN_GAP = 0, EF_AT_MIN_NORM = 1, EF_AT_MAX_U = 2, EF_AT_MIN_AGENT = 3,
+       EF_AT_VIOLATION = 4, EF_EXTREMES = 5 };
+
+typedef struct {
+    double duration;
+    double rtol, atol;
+    long max_steps;            /* step attempts; <= 0: no limit */
+    int points_per_step;       /* checked points per accepted step (>= 1): theta = j / p,
+                                  j = 1..p (j = p: the new node), plus t = 0 */
+    int enforce;               /* 1: the agents' margins are a barrier (ef_context.enforce) */
+    double record_dt;          /* record the first checked point at or after every multiple
+                                  of record_dt (> 0), plus the end point */
+    long record_cap;           /* rows of rec_t / rec_y; >= duration / record_dt + 2 */
+    const volatile int *cancel;
+    const ef_disturbance *disturbance;
+} ef_continuous_options;
+
+typedef struct {
+    int status;            /* EF_STATUS_* of ef_integrate (EF_STATUS_BUFFER_FULL: the record
+                              buffer was too small, a caller error) */
+    long n_steps, n_accepted, n_rejected, n_rejected_barrier, n_rhs;
+    double t_end, t_fail;
+    long checked_points, recorded;
+    double min_gap, min_gap_t; int min_gap_edge, min_gap_axis;      /* 1-based */
+    double min_norm, min_norm_t; int min_norm_edge, min_norm_axis;  /* 1-based */
+    double violation_t; int violation_edge, violation_axis;         /* NaN / 0: none */
+    double min_agent_margin, min_agent_t; int min_agent;            /* the C's own margins */
+    double max_abs_u, max_abs_u_t, max_abs_x, max_abs_theta_hat;    /* NaN sticks */
+    double head_rms, tail_rms; /* time-weighted (trapezoid) RMS of x_{i,q>=2} and theta_hat at
+                                  the checked points before / from 0.75 T */
+    double tail_error[EF_GROWTH_WINDOWS]; /* max |e~| at the checked points of each equal window
+                                             of [0.75 T, T] (-1: none; non-finite: inf) */
+    double extreme_t[EF_EXTREMES];        /* time of each kept state (NaN: none) */
+} ef_continuous_stats;
+
+/* doubles of work edgeform_continuous needs */
+long edgeform_continuous_work_size(void);
+
+/*
+ * The continuous closed loop (edgeform_rhs) integrated by DOPRI5 in streaming mode: at
+ * points_per_step points of every accepted step's dense output (the whole state) the true
+ * state's bound margins (gap, normalized: edgeform_edge_margins), the agents' u and own
+ * margins (edgeform_controls), the growth sums and the tail envelope are folded into the
+ * stats; the first checked point outside a bound is the first violation (the run goes on,
+ * as the barrier is the agents' margins). Memory: the recorded grid plus O(ny), whatever the
+ * number of steps. Records rec_t[r], rec_y[r * ny]; extreme_y[k * ny] the state at
+ * extreme_t[k]. Returns stats->status.
+ */
+int edgeform_continuous(const ef_continuous_options *opt, const double *y0, const double *theta,
+                        double *rec_t, double *rec_y, double *extreme_y, double *work,
+                        long work_size, ef_continuous_stats *stats);
+
 #ifdef __cplusplus
 }
 #endif

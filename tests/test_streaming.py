@@ -1,0 +1,81 @@
+"""Continuous runs checked in C while integrated (issue 21, part B): the streaming checks of
+``edgeform_continuous`` find what the post-processing of the whole dense output finds, and a
+run longer than any step buffer completes with memory bounded by its recorded series."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from codegen.scenario import load
+from sim import simulate
+from sim.integrate import Status
+from sim.simulate import Settings
+from tests.deployments import harness_of
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+# Both paths check the same points of the same steps; they differ only in how the quartic
+# dense output is evaluated (Horner in C, numpy's einsum of powers), a few ulp (the brief)
+SAME_RTOL = 1e-12
+# Runs of more steps than this are post-processed at fewer points per step
+# (MAX_DENSE_SAMPLES), so the two paths do not check the same points there
+POST_ALL_POINTS = simulate.MAX_DENSE_SAMPLES // simulate.DENSE_POINTS_PER_STEP
+PRESETS = sorted(p.stem for p in SCENARIOS.glob("*.toml"))
+
+
+@pytest.fixture(scope="module")
+def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("build")
+
+
+def close(a: float, b: float) -> bool:
+    return a == b or math.isclose(a, b, rel_tol=SAME_RTOL, abs_tol=0.0)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_streaming_checks_equal_the_post_processing(name: str, build_root: Path) -> None:
+    """On every preset (the infeasible ones forced, so that the bounds are left): the same
+    min margin, min normalized margin (and where), first crossing, max |u|, final error and
+    verdicts as integrating first and checking every point afterwards."""
+    scn = load(SCENARIOS / f"{name}.toml")
+    settings = Settings(force=bool(scn.initial_violations()))
+    h = harness_of(scn, build_root)
+    streamed = simulate._run_continuous(scn, settings, h, False)
+    post = simulate._run_continuous_post(scn, settings, h, False)
+    a, b = streamed.summary, post.summary
+    assert a["steps"] == b["steps"] <= POST_ALL_POINTS
+    assert a["checks"] and [c["passed"] for c in a["checks"]] == [c["passed"] for c in
+                                                                  b["checks"]]
+    for key in ("min_margin", "min_normalized_margin", "max_abs_u", "max_abs_x",
+                "max_abs_theta_hat", "final_max_abs_error", "t_end"):
+        assert close(a[key], b[key]), (key, a[key], b[key])
+    for key in ("min_margin_at", "min_normalized_margin_at"):
+        assert (a[key]["edge"], a[key]["axis"]) == (b[key]["edge"], b[key]["axis"])
+        assert close(a[key]["t"], b[key]["t"])
+    assert (a["first_violation"] is None) == (b["first_violation"] is None)
+    if a["first_violation"] is not None:
+        assert a["first_violation"] == b["first_violation"]
+    assert a["outcome"] == b["outcome"]
+    # the saved series holds the extremes the report names
+    assert close(float(streamed.normalized.min()), a["min_normalized_margin"])
+    assert len(streamed.times) <= simulate.record_points(h, settings) + 3 + simulate.EXTREMES
+
+
+def test_a_run_longer_than_any_buffer_completes(build_root: Path) -> None:
+    """paper_undirected_asymmetric takes ~15,000 steps; with a memory budget whose step buffer
+    holds 4,096 of them the stored-trajectory integration stops (buffer full, undecided),
+    the streaming run reaches the duration and passes, keeping only its recorded grid."""
+    scn = load(SCENARIOS / "paper_undirected_asymmetric.toml")
+    settings = Settings(memory_budget=1 << 20)
+    h = harness_of(scn, build_root)
+    traj, _ = simulate.integrate_scenario(h, settings, scn)
+    assert traj.stats.status == Status.BUFFER_FULL and traj.stats.t_end < scn.duration
+    result = simulate._run_continuous(scn, settings, h, False)
+    assert result.summary["integration_status"] == "ok" and result.passed
+    assert result.summary["steps"] > traj.stats.cap
+    assert result.summary["t_end"] == scn.duration
+    points = simulate.record_points(h, settings)
+    assert points < simulate.RECORD_POINTS  # the budget bounds the series, not the steps
+    assert len(result.times) <= points + 3 + simulate.EXTREMES
