@@ -92,7 +92,7 @@ class Settings:
     growth_factor: float = 2.0
     force: bool = False
     max_steps: int = 2_000_000  # step attempts before giving up (a stiff run ends, not hangs)
-    memory_budget: int = 1 << 30  # bytes for stored nodes and dense output
+    memory_budget: int = 1 << 30  # bytes for the recorded series (the baseline: stored steps)
     points_per_step: int = DENSE_POINTS_PER_STEP
 
     def __post_init__(self) -> None:
@@ -504,8 +504,8 @@ def _stop_detail(status: Status, settings: Settings, n_accepted: int, t_end: flo
                 f"accepted steps (mean step {mean:.2g} s{stiff}), {{where}} being closest to "
                 "its bound; raise --max-steps")
     if status == Status.BUFFER_FULL:
-        return (f"the stored-step buffer filled after {n_accepted} steps (--memory-budget); "
-                "{where} was closest to its bound")
+        return (f"the stored-step buffer filled after {n_accepted} steps "
+                "(Settings.memory_budget); {where} was closest to its bound")
     if status == Status.STEP_UNDERFLOW:
         return _underflow_detail(settings)
     if status == Status.NONFINITE:

@@ -73,14 +73,16 @@ class TimeSeries:
         return np.unique(np.concatenate([even, [0, n - 1], *extremes]).clip(0, n - 1))
 
     def save(self, path: Path, full: bool = False) -> None:
-        """Write the npz (compressed): every point in double with ``full``, else
-        :meth:`kept`'s in single precision (time stays double)."""
+        """Write the npz, uncompressed (zlib took 53 of a 66 s run at N = 50; stored, the
+        file is a third larger and written 15-30x faster, docs/outputs.md): every recorded
+        point in double with ``full``, else :meth:`kept`'s in single precision (time stays
+        double)."""
         keep = slice(None) if full else self.kept()
         arrays = {k: getattr(self, k)[keep] for k in ARRAYS}
         if not full:
             arrays = {k: v if k == "t" else v.astype(np.float32) for k, v in arrays.items()}
         buffer = io.BytesIO()
-        np.savez_compressed(
+        np.savez(
             buffer, **arrays,
             scenario=np.array(self.scenario.to_toml()),
             summary=np.array(json.dumps(json_safe(self.summary))))

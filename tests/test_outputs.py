@@ -8,6 +8,7 @@ import json
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import matplotlib
@@ -39,7 +40,8 @@ def cli(*args, cwd: Path) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def octahedron(tmp_path_factory: pytest.TempPathFactory):
-    """A continuous octahedron_3d run (50,000 dense points) and the harness it ran on."""
+    """A continuous octahedron_3d run (50,000 checked points, 8,000 recorded) and the harness
+    it ran on."""
     build = tmp_path_factory.mktemp("build")
     scn = load(SCENARIOS / "octahedron_3d.toml")
     h = api.harness(scn, build_root=build, generated_root=ROOT / "generated")
@@ -47,17 +49,27 @@ def octahedron(tmp_path_factory: pytest.TempPathFactory):
 
 
 # ---------------------------------------------------------------------- timeseries.npz
+def test_the_series_is_written_uncompressed(octahedron, tmp_path: Path) -> None:
+    """zlib was most of a large run's time (issue 21): the npz members are stored."""
+    result, _ = octahedron
+    result.series().save(tmp_path / "ts.npz")
+    with zipfile.ZipFile(tmp_path / "ts.npz") as z:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+
+
 def test_the_saved_series_is_decimated_and_keeps_every_extreme(octahedron, tmp_path: Path
                                                                 ) -> None:
     result, _ = octahedron
     series = result.series()
-    assert len(series.t) > 10 * SAVED_POINTS  # the run has far more points than are kept
+    assert len(series.t) > 3 * SAVED_POINTS  # the run recorded far more points than are kept
+    assert result.summary["steps"] * 8 > 5 * len(series.t)  # and checked more still
     series.save(tmp_path / "light.npz")
     series.save(tmp_path / "full.npz", full=True)
     light, full = TimeSeries.load(tmp_path / "light.npz"), TimeSeries.load(tmp_path / "full.npz")
     assert SAVED_POINTS <= len(light.t) <= SAVED_POINTS + OCTAHEDRON_EXTRA
     assert light.x.dtype == np.float32 and light.t.dtype == np.float64
-    assert (tmp_path / "light.npz").stat().st_size < (tmp_path / "full.npz").stat().st_size / 20
+    # 4x fewer points in half the bytes each
+    assert (tmp_path / "light.npz").stat().st_size < (tmp_path / "full.npz").stat().st_size / 6
     np.testing.assert_array_equal(full.t, series.t)  # full: every point, in double
     np.testing.assert_array_equal(full.x, series.x)
     s = result.summary
@@ -76,7 +88,8 @@ def test_sim_keeps_the_full_series_only_when_asked(tmp_path: Path) -> None:
         assert proc.returncode == 0, proc.stderr
     with np.load(tmp_path / "light" / "octahedron_3d" / "timeseries.npz") as light, \
             np.load(tmp_path / "full" / "octahedron_3d" / "timeseries.npz") as full:
-        assert len(light["t"]) < len(full["t"]) / 10 and full["x"].dtype == np.float64
+        # the full series: the recorded grid of 8,000 points (4x the default) and the extremes
+        assert len(light["t"]) < len(full["t"]) / 3 and full["x"].dtype == np.float64
 
 
 # ---------------------------------------------------------------------- the GIF, figures

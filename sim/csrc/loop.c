@@ -959,19 +959,20 @@ static int ef_stream_step(void *user, double t0, double t1, const double *y1, co
     return 0;
 }
 
-int edgeform_continuous(const ef_continuous_options *opt, const double *y0, const double *theta,
-                        double *rec_t, double *rec_y, double *extreme_y, double *work,
-                        long work_size, ef_continuous_stats *st)
+long edgeform_stream_size(void)
+{
+    return (long)sizeof(ef_streamer);
+}
+
+int edgeform_stream_begin(void *state, const ef_continuous_options *opt, const double *y0,
+                          double *rec_t, double *rec_y, double *extreme_y, double *work,
+                          long work_size, ef_continuous_stats *st)
 {
     const ef_model *m = edgeform_model();
     const long nxs = (long)m->agents * m->order * m->dim;
     const long ny = nxs + (long)m->agents * m->nu, md = (long)m->edges * m->dim;
-    double *t_ring, *y_ring, *dense, *dwork;
-    ef_streamer c;
-    ef_context ctx;
-    ef_options io;
-    ef_stats is;
-    int k, rc;
+    ef_streamer *c = (ef_streamer *)state;
+    int k;
 
     memset(st, 0, sizeof(*st));
     st->min_gap = st->min_norm = st->min_agent_margin = INFINITY;
@@ -984,33 +985,98 @@ int edgeform_continuous(const ef_continuous_options *opt, const double *y0, cons
     }
     st->status = EF_STATUS_INVALID;
     if (opt == NULL || !(opt->duration > 0.0) || opt->points_per_step < 1
-        || !(opt->record_dt > 0.0) || opt->record_cap < 1
-        || work_size < edgeform_continuous_work_size() || (long)m->agents * m->dim > EF_MAX_U
-        || (long)m->agents * m->nu > EF_MAX_THD || m->agents > EF_MAX_AGENTS) {
+        || !(opt->record_dt > 0.0) || opt->record_cap < 1 || work_size < ny + 2 * md
+        || (long)m->agents * m->dim > EF_MAX_U || (long)m->agents * m->nu > EF_MAX_THD
+        || m->agents > EF_MAX_AGENTS) {
+        return st->status;
+    }
+    c->point = work;
+    c->gap = c->point + ny;
+    c->norm = c->gap + md;
+    c->m = m;
+    c->opt = opt;
+    c->st = st;
+    c->ny = ny;
+    c->nxs = nxs;
+    c->md = md;
+    c->rec_t = rec_t;
+    c->rec_y = rec_y;
+    c->extreme_y = extreme_y;
+    c->head_end = 0.75 * opt->duration;
+    c->grid = 0;
+    c->prev_t = c->prev_mean = 0.0;
+    c->have_prev = c->prev_window = c->buffer_full = 0;
+    c->sums[0] = c->sums[1] = c->weights[0] = c->weights[1] = 0.0;
+    memcpy(c->point, y0, (size_t)ny * sizeof(double));
+    if (ef_check_point(c, 0.0)) {
+        st->status = c->buffer_full ? EF_STATUS_BUFFER_FULL : EF_STATUS_RHS_ERROR;
+        return st->status;
+    }
+    st->status = EF_STATUS_OK;
+    return st->status;
+}
+
+int edgeform_stream_point(void *state, double t, const double *y)
+{
+    ef_streamer *c = (ef_streamer *)state;
+    memcpy(c->point, y, (size_t)c->ny * sizeof(double));
+    return ef_check_point(c, t);
+}
+
+int edgeform_stream_end(void *state, int status, const ef_stats *is)
+{
+    ef_streamer *c = (ef_streamer *)state;
+    ef_continuous_stats *st = c->st;
+    st->status = c->buffer_full ? EF_STATUS_BUFFER_FULL : status;
+    st->n_steps = is->n_steps;
+    st->n_accepted = is->n_accepted;
+    st->n_rejected = is->n_rejected;
+    st->n_rejected_barrier = is->n_rejected_barrier;
+    st->n_rhs = is->n_rhs;
+    st->t_end = is->t_end;
+    st->t_fail = is->t_fail;
+    /* the end point: the last checked point (the last node) */
+    if (!c->buffer_full && (st->recorded == 0 || c->rec_t[st->recorded - 1] != st->t_end)) {
+        if (st->recorded >= c->opt->record_cap) {
+            st->status = EF_STATUS_BUFFER_FULL;
+        } else {
+            c->rec_t[st->recorded] = st->t_end;
+            memcpy(c->rec_y + st->recorded * c->ny, c->point, (size_t)c->ny * sizeof(double));
+            st->recorded += 1;
+        }
+    }
+    st->head_rms = c->weights[0] > 0.0 ? sqrt(c->sums[0] / c->weights[0]) : 0.0;
+    st->tail_rms = c->weights[1] > 0.0 ? sqrt(c->sums[1] / c->weights[1]) : 0.0;
+    return st->status;
+}
+
+int edgeform_continuous(const ef_continuous_options *opt, const double *y0, const double *theta,
+                        double *rec_t, double *rec_y, double *extreme_y, double *work,
+                        long work_size, ef_continuous_stats *st)
+{
+    const ef_model *m = edgeform_model();
+    const long ny = (long)m->agents * (m->order * m->dim + m->nu);
+    double *t_ring, *y_ring, *dense, *dwork;
+    ef_streamer c;
+    ef_context ctx;
+    ef_options io;
+    ef_stats is;
+    int rc;
+
+    if (work_size < edgeform_continuous_work_size()) {
+        memset(st, 0, sizeof(*st));
+        st->status = EF_STATUS_INVALID;
         return st->status;
     }
     dwork = work;
     t_ring = dwork + EF_WORK_SIZE(ny);
     y_ring = t_ring + 2;
     dense = y_ring + 2 * ny;
-    c.point = dense + 10 * ny;
-    c.gap = c.point + ny;
-    c.norm = c.gap + md;
-    c.m = m;
-    c.opt = opt;
-    c.st = st;
-    c.ny = ny;
-    c.nxs = nxs;
-    c.md = md;
-    c.rec_t = rec_t;
-    c.rec_y = rec_y;
-    c.extreme_y = extreme_y;
-    c.head_end = 0.75 * opt->duration;
-    c.grid = 0;
-    c.prev_t = c.prev_mean = 0.0;
-    c.have_prev = c.prev_window = c.buffer_full = 0;
-    c.sums[0] = c.sums[1] = c.weights[0] = c.weights[1] = 0.0;
-
+    rc = edgeform_stream_begin(&c, opt, y0, rec_t, rec_y, extreme_y, dense + 10 * ny,
+                               work_size - (EF_WORK_SIZE(ny) + 2 + 12 * ny), st);
+    if (rc != EF_STATUS_OK) {
+        return rc;
+    }
     ctx.theta = theta;
     ctx.enforce = opt->enforce;
     ctx.u_held = NULL;
@@ -1026,33 +1092,7 @@ int edgeform_continuous(const ef_continuous_options *opt, const double *y0, cons
     io.dense_components = 0;
     io.on_step = ef_stream_step;
     io.user = &c;
-
-    memcpy(c.point, y0, (size_t)ny * sizeof(double));
-    if (ef_check_point(&c, 0.0)) {
-        st->status = c.buffer_full ? EF_STATUS_BUFFER_FULL : EF_STATUS_RHS_ERROR;
-        return st->status;
-    }
     rc = ef_integrate(edgeform_rhs, &ctx, (int)ny, 0.0, opt->duration, y0, &io, 2, t_ring,
                       y_ring, dense, dwork, &is);
-    st->status = c.buffer_full ? EF_STATUS_BUFFER_FULL : rc;
-    st->n_steps = is.n_steps;
-    st->n_accepted = is.n_accepted;
-    st->n_rejected = is.n_rejected;
-    st->n_rejected_barrier = is.n_rejected_barrier;
-    st->n_rhs = is.n_rhs;
-    st->t_end = is.t_end;
-    st->t_fail = is.t_fail;
-    /* the end point: the last checked point (the last node) */
-    if (!c.buffer_full && (st->recorded == 0 || rec_t[st->recorded - 1] != st->t_end)) {
-        if (st->recorded >= opt->record_cap) {
-            st->status = EF_STATUS_BUFFER_FULL;
-        } else {
-            rec_t[st->recorded] = st->t_end;
-            memcpy(rec_y + st->recorded * ny, c.point, (size_t)ny * sizeof(double));
-            st->recorded += 1;
-        }
-    }
-    st->head_rms = c.weights[0] > 0.0 ? sqrt(c.sums[0] / c.weights[0]) : 0.0;
-    st->tail_rms = c.weights[1] > 0.0 ? sqrt(c.sums[1] / c.weights[1]) : 0.0;
-    return st->status;
+    return edgeform_stream_end(&c, rc, &is);
 }

@@ -227,6 +227,17 @@ int edgeform_continuous(const ef_continuous_options *opt, const double *y0, cons
                         double *rec_t, double *rec_y, double *extreme_y, double *work,
                         long work_size, ef_continuous_stats *stats);
 
+/* The same checks for an integrator of the caller's (sim/csrc/cvode.c): begin (checks y0 at
+ * t = 0; state: edgeform_stream_size() bytes; work: ny + 2 m d doubles), then every point in
+ * time order (nonzero: stop), then end with the integrator's status and counters (records the
+ * end point, the RMS). Each returns an EF_STATUS_*. */
+long edgeform_stream_size(void);
+int edgeform_stream_begin(void *state, const ef_continuous_options *opt, const double *y0,
+                          double *rec_t, double *rec_y, double *extreme_y, double *work,
+                          long work_size, ef_continuous_stats *stats);
+int edgeform_stream_point(void *state, double t, const double *y);
+int edgeform_stream_end(void *state, int status, const ef_stats *integration);
+
 #ifdef __cplusplus
 }
 #endif
