@@ -39,7 +39,14 @@ from codegen.scenario import (
     with_deployment,
 )
 
-from .simulate import ATOL_MIN, RTOL_RANGE, Settings, infeasible_message
+from .simulate import (
+    ATOL_MIN,
+    AUTO_PROBE_STEPS,
+    INTEGRATORS,
+    RTOL_RANGE,
+    Settings,
+    infeasible_message,
+)
 from .timeseries import SAVED_POINTS
 
 
@@ -140,7 +147,7 @@ def parser() -> Parser:
     ver.add_argument("--gif", action="store_true",
                      help="also draw formation.gif (slower than every other figure together)")
     ver.add_argument("--full-timeseries", action="store_true",
-                     help="keep every integrator output point in timeseries.npz (default: "
+                     help="keep every recorded point in timeseries.npz (default: "
                           f"{SAVED_POINTS} evenly spaced points plus every extreme)")
     ver.add_argument("--skip-infeasible", action="store_true",
                      help="in a batch, list files whose initial state is infeasible as "
@@ -156,6 +163,11 @@ def parser() -> Parser:
     ver.add_argument("--max-steps", type=integer("--max-steps", 1), default=Settings.max_steps,
                      help="integrator step attempts before a run is given up as undecided "
                           f"(default {Settings.max_steps})")
+    ver.add_argument("--integrator", choices=INTEGRATORS, default=Settings.integrator,
+                     help="continuous runs: dopri5 (explicit), cvodes (SUNDIALS BDF, for stiff "
+                          "loops; needs libsundials-dev) or auto (cvodes when DOPRI5 would "
+                          f"take over {AUTO_PROBE_STEPS} steps; default "
+                          f"{Settings.integrator})")
     ver.add_argument("--bound-limit", type=number("--bound-limit"), default=None, metavar="L",
                      help="also fail boundedness when |x|, |u| or |theta_hat| reaches L "
                           "(default: no absolute limit; boundedness means finite and not "
@@ -464,7 +476,8 @@ def main(argv: list[str] | None = None) -> int:
     from .harness import build
 
     settings = Settings(rtol=args.rtol, atol=args.atol, force=args.force,
-                        max_steps=args.max_steps, bound_limit=args.bound_limit)
+                        max_steps=args.max_steps, bound_limit=args.bound_limit,
+                        integrator=args.integrator)
     options = export.ExportOptions(controller=args.controller)
     codes = []
     args.rows = []

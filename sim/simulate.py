@@ -66,6 +66,12 @@ RECORD_POINTS = 8000
 # a budget that ran out with a mean step below this fraction of the time reached is called
 # stiffness in the message (the 1,000-agent ring's 1.6 ms over 6.6 s is not)
 STIFF_MEAN_STEP = 1e-4
+# --integrator auto: DOPRI5 first, for at most this many step attempts; a run that needs more
+# is stiff enough for CVODES to win (paper_undirected_asymmetric: 14,863 DOPRI5 steps, 1,602
+# BDF steps, docs/benchmarks.md) and is run again by CVODES, when its dense Jacobian is small
+AUTO_PROBE_STEPS = 2000
+AUTO_MAX_NY = 500  # CVODES's dense LU costs ny^3 / 3 per Jacobian: above this DOPRI5 stays
+INTEGRATORS = ("dopri5", "cvodes", "auto")
 EXTREMES = 5  # EF_EXTREMES of loop.h: the states kept at the run's extremes
 HEAD_FRACTION = 0.75  # boundedness: the last quarter is compared with the first three
 GROWTH_WINDOWS = 8  # windows of the last quarter whose edge-error envelopes are fitted
@@ -94,6 +100,7 @@ class Settings:
     max_steps: int = 2_000_000  # step attempts before giving up (a stiff run ends, not hangs)
     memory_budget: int = 1 << 30  # bytes for the recorded series (the baseline: stored steps)
     points_per_step: int = DENSE_POINTS_PER_STEP
+    integrator: str = "dopri5"  # continuous runs: "dopri5", "cvodes" (stiff) or "auto"
 
     def __post_init__(self) -> None:
         """The command line's rules, for settings made in code (ScenarioError names the field)."""
@@ -123,6 +130,9 @@ class Settings:
         number("bound_limit", 1e-300, none=True)
         for name in ("max_steps", "memory_budget", "points_per_step"):
             integer(name)
+        if self.integrator not in INTEGRATORS:
+            raise ScenarioError("<api>", "Settings.integrator", f"must be one of "
+                                f"{', '.join(INTEGRATORS)}, got {self.integrator!r}")
         if not isinstance(self.force, bool):
             raise ScenarioError("<api>", "Settings.force", f"must be true or false, got "
                                 f"{self.force!r}")
@@ -349,6 +359,7 @@ def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = Non
         raise RuntimeError(f"edgeform_continuous failed: {Status(status).name}")
     stats = {name: getattr(st, name) for name, _ in _StreamStats._fields_}
     stats["tail_error"] = list(st.tail_error)
+    stats["integrator"] = "dopri5"
     r = int(st.recorded)
     ext_t = np.array(st.extreme_t)
     keep = ~np.isnan(ext_t)
@@ -387,7 +398,7 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
         return _run_sampled(scn, settings, h, record, steady_rate)
     if controller == "consensus":  # its own funnels are judged on the whole series
         return _run_continuous_post(scn, settings, h, steady_rate)
-    return _run_continuous(scn, settings, h, steady_rate)
+    return _run_continuous(scn, settings, h, steady_rate, build_root)
 
 
 def consensus_funnels(scn: Scenario, times: np.ndarray, positions: np.ndarray) -> dict:
@@ -513,12 +524,30 @@ def _stop_detail(status: Status, settings: Settings, n_accepted: int, t_end: flo
     return ""
 
 
-def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool
-                    ) -> Result:
+def _integrate_streaming(h: Harness, settings: Settings, scn: Scenario, build_root: Path
+                         ) -> StreamedRun:
+    """The streaming run by the integrator settings.integrator names (auto: module top)."""
+    from . import stiff
+
+    if settings.integrator == "cvodes":
+        return stiff.stream_cvodes(h, settings, scn, build_root)
+    if settings.integrator == "auto" and h.ny <= AUTO_MAX_NY and settings.max_steps > \
+            AUTO_PROBE_STEPS and stiff.available(build_root):
+        probe = stream_continuous(h, dataclasses.replace(settings,
+                                                         max_steps=AUTO_PROBE_STEPS), scn)
+        if probe.status != Status.MAX_STEPS:
+            return probe
+        run = stiff.stream_cvodes(h, settings, scn, build_root)
+        return dataclasses.replace(run, wall_s=run.wall_s + probe.wall_s)
+    return stream_continuous(h, settings, scn)
+
+
+def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool,
+                    build_root: Path = Path("build")) -> Result:
     """The continuous run checked in C while it is integrated (stream_continuous): every
     number of the checks comes from all checked points, the time series is the recorded
     grid."""
-    sr = stream_continuous(h, settings, scn)
+    sr = _integrate_streaming(h, settings, scn, build_root)
     s = sr.stats
     times, states = sr.t, sr.y
     with np.errstate(all="ignore"):
@@ -543,9 +572,11 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: 
                                           "axis": s["min_gap_axis"]},
                     float(s["min_norm"]), {"t": s["min_norm_t"], "edge": s["min_norm_edge"],
                                            "axis": s["min_norm_axis"]}),
-        "integration_detail": (f"reached t = {s['t_end']:g} s in {s['n_accepted']} steps "
+        "integration_detail": (f"reached t = {s['t_end']:g} s in {s['n_accepted']} "
+                               f"{'BDF (CVODES) ' if s['integrator'] == 'cvodes' else ''}steps "
                                f"({s['n_rejected']} rejected, {s['n_rejected_barrier']} at the "
                                "barrier)"),
+        "integrator": s["integrator"],
     }
     if not math.isnan(s["violation_t"]):
         facts["violation"] = {"t": float(s["violation_t"]), "edge": s["violation_edge"],
@@ -811,6 +842,7 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
         "duration": scn.duration,
         "rtol": settings.rtol,
         "atol": settings.atol,
+        "integrator": facts.get("integrator", "dopri5"),
         "forced": bool(settings.force and infeasible_message(scn, h.options.controller)),
         "checks": [vars(c) for c in checks],
         "controllers": str(h.source_dir),
