@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import alpha_dot, campaign, certificate, report, sampled, simulation
+from . import alpha_dot, campaign, certificate, integrators, report, sampled, simulation
 from .common import OUT, elapsed, load_text, machine, progress
 
 
@@ -38,6 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rings", default="5,50,500", help="ring sizes (5,50,500)")
     p.add_argument("--ring-build-cap", type=float, default=300.0,
                    help="ring: larger N are skipped once codegen + compile exceeds this, s (300)")
+    p.add_argument("--stream-rings", default="1000",
+                   help="table 2b: ring sizes run from TOML to a verified 10 s run (1000)")
     return p
 
 
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         args.cap, args.sympy_cap, args.python_cap = 30.0, 30.0, 5.0
         args.runs = 3
         args.rings = "5,50"
+        args.stream_rings = "50"
     OUT.mkdir(parents=True, exist_ok=True)
     start_load = load_text()
     info = machine()
@@ -87,6 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         results["table2"] = simulation.as_dict(paper, rings)
         tables += report.table2(paper, rings)
         targets += report.targets2(paper)
+        progress("table 2b: continuous integrators on every preset, streaming rings")
+        rows2b = integrators.run(OUT)
+        rings2b = [integrators.run_ring(OUT, int(v)) for v in args.stream_rings.split(",")
+                   if v.strip()]
+        results["table2b"] = integrators.as_dict(rows2b, rings2b)
+        tables += integrators.tables(rows2b, rings2b)
+        targets += integrators.targets(rows2b, rings2b)
 
     if "3" in sections:
         progress("table 3: the sampled-data loop and --find-rate")

@@ -301,7 +301,7 @@ def run_paper(out: Path, runs: int, python_runs: int, python_cap_s: float,
             row.harness_steps = res.summary["steps"]
             row.harness_rejected = res.summary["rejected_steps"]
             row.passed = res.passed
-            y_ref = res.trajectory.y[-1]
+            y_ref = res.states[-1]  # the end point (the recorded series keeps it)
             progress(f"table 2: {scn.name}: build {row.build_s:.2f} s, harness "
                      f"{row.harness_ms:.1f} ms (median of {runs}), {row.harness_rhs} rhs, "
                      f"checks {'passed' if res.passed else 'FAILED'}")
