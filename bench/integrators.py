@@ -177,7 +177,8 @@ def targets(rows: list[IntegratorRow], rings: list[RingStreamRow]) -> list[Targe
         best = min(v["ms"] for v in row.runs.values())
         found.append(Target("paper_undirected_asymmetric integration <= 30 ms",
                             "PASS" if best <= STIFF_TARGET_MS else "FAIL",
-                            f"{best:.1f} ms CPU (fastest integrator; its checks at the nodes included)"))
+                            f"{best:.1f} ms CPU (fastest integrator; checks at the nodes "
+                            "included)"))
     for g in rings:
         if g.run_wall_s is not None and g.build_s is not None:
             total = g.build_s + g.run_wall_s
