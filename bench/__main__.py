@@ -39,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--ring-build-cap", type=float, default=300.0,
                    help="ring: larger N are skipped once codegen + compile exceeds this, s (300)")
     p.add_argument("--stream-rings", default="1000",
-                   help="table 2b: ring sizes run from TOML to a verified 10 s run (1000)")
+                   help="table 2d: ring sizes run from TOML to a verified 10 s run (1000)")
     return p
 
 
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         results["table2"] = simulation.as_dict(paper, rings)
         tables += report.table2(paper, rings)
         targets += report.targets2(paper)
-        progress("table 2b: continuous integrators on every preset, streaming rings")
+        progress("table 2c: continuous integrators on every preset; 2d: streaming rings")
         rows2b = integrators.run(OUT)
         rings2b = [integrators.run_ring(OUT, int(v)) for v in args.stream_rings.split(",")
                    if v.strip()]

@@ -1,4 +1,4 @@
-"""Table 2b (issue 21): the continuous run's integrators on every preset, and a large ring
+"""Tables 2c and 2d (issue 21): the continuous run's integrators on every preset, and a large ring
 from TOML to a verified run with the streaming checks.
 
 * Integrators: per preset (infeasible ones forced), CPU time (``time.process_time``, the
@@ -92,11 +92,11 @@ def run(out: Path, runs: int = 3) -> list[IntegratorRow]:
                                    "rhs": int(sr.stats["n_rhs"]),
                                    "min_norm": float(sr.stats["min_norm"]), "final": final,
                                    "status": sr.status.name.lower()}
-            progress("table 2b: " + scn.name + ": " + ", ".join(
+            progress("table 2c: " + scn.name + ": " + ", ".join(
                 f"{k} {v['ms']:.1f} ms ({v['steps']} steps)" for k, v in row.runs.items()))
         except Exception as exc:  # noqa: BLE001
             row.status = f"error: {type(exc).__name__}: {exc}"[:300]
-            progress(f"table 2b: {scn.name}: {row.status}")
+            progress(f"table 2c: {scn.name}: {row.status}")
     return rows
 
 
@@ -134,12 +134,12 @@ def run_ring(out: Path, agents: int, duration: float = 10.0) -> RingStreamRow:
         got = json.loads(proc.stdout.strip().splitlines()[-1])
         row.run_wall_s, row.peak_rss_mb = got["wall"], got["rss_kb"] / 1024
         row.steps, row.outcome = got["steps"], got["outcome"]
-        progress(f"table 2b: ring N={agents}: build {row.build_s:.1f} s, run + checks "
+        progress(f"table 2d: ring N={agents}: build {row.build_s:.1f} s, run + checks "
                  f"{row.run_wall_s:.1f} s, peak RSS {row.peak_rss_mb:.0f} MB, {row.steps} steps,"
                  f" {row.outcome}")
     except Exception as exc:  # noqa: BLE001
         row.status = f"error: {type(exc).__name__}: {exc}"[:300]
-        progress(f"table 2b: ring N={agents}: {row.status}")
+        progress(f"table 2d: ring N={agents}: {row.status}")
     return row
 
 
@@ -155,11 +155,11 @@ def tables(rows: list[IntegratorRow], rings: list[RingStreamRow]) -> list[Table]
         cells.append("-" if not (a and b) else f"{abs(a['min_norm'] - b['min_norm']):.1e}")
         cells.append("-" if not (a and b) else f"{a['final']:.3g} / {b['final']:.3g}")
         body.append(cells if r.status == "ok" else [r.scenario, r.status, "", "", "", ""])
-    out = [Table("Table 2b: continuous integrators, CPU (fastest of 3) / accepted steps",
+    out = [Table("Table 2c: continuous integrators, CPU (fastest of 3) / accepted steps",
                  ["scenario", *labels, "|d min norm|", "final |e~| dopri5 / cvodes"], body,
                  ["checks in C at 8 points per step (nodes only: 1); infeasible presets forced"])]
     if rings:
-        out.append(Table("Table 2c: directed ring (n = 2, d = 2), streaming checks",
+        out.append(Table("Table 2d: directed ring (n = 2, d = 2, 10 s), streaming checks",
                          ["N", "T (s)", "build (s)", "run + checks (s)", "peak RSS (MB)",
                           "steps", "outcome"],
                          [[str(g.agents), f"{g.duration:g}", f"{g.build_s or 0:.1f}",

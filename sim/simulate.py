@@ -310,7 +310,8 @@ def record_points(h: Harness, settings: Settings) -> int:
     """How many grid points a continuous run records: RECORD_POINTS, fewer when the series
     and what _finish derives from it (u, errors, margins) would exceed the memory budget."""
     scn = h.scenario
-    per_point = 8 * (h.ny + 6 * scn.graph.m * scn.dim + 3 * scn.agents * scn.dim)
+    # doubles per point: the state, u, the margins and errors (and their temporaries: x2)
+    per_point = 16 * (h.ny + 6 * scn.graph.m * scn.dim + 3 * scn.agents * scn.dim)
     return int(np.clip(settings.memory_budget // per_point, 16, RECORD_POINTS))
 
 
