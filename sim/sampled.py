@@ -49,6 +49,7 @@ class _Options(ctypes.Structure):
         ("record_stride", ctypes.c_long), ("record_cap", ctypes.c_long),
         ("cancel", ctypes.c_void_p), ("anti_windup", ctypes.c_int),
         ("disturbance", ctypes.c_void_p), ("actuator_lag", ctypes.c_double),
+        ("prove_inside", ctypes.c_int),
     ]
 
 
@@ -99,10 +100,11 @@ def _ptr(a: NDArray[np.float64]) -> ctypes.c_void_p:
 def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: float,
                 atol: float, enforce: bool = True, max_steps: int = 0,
                 points_per_step: int = 8, record: bool = True,
-                max_records: int = MAX_RECORDS) -> SampledRun:
+                max_records: int = MAX_RECORDS, prove_inside: bool = True) -> SampledRun:
     """One sampled run of scn (its run-time data: initial state, theta, theta_hat(0),
     duration) on the controllers compiled in h; ``record=False`` keeps only the first sample
-    and the end point."""
+    and the end point. ``prove_inside``: the interior points of a step are checked only when
+    the step cannot be proven to stay inside every bound (loop.h); off, every point."""
     if not h.accepts(scn):
         raise ValueError("the harness holds other controllers than this scenario's")
     lib = h.library
@@ -119,7 +121,7 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
                    int(deployment.seed), int(enforce), int(max_steps), int(points_per_step),
                    int(stride), int(cap), ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p),
                    int(scn.anti_windup), extra.pointer() if extra is not None else None,
-                   plant.actuator_lag(scn))
+                   plant.actuator_lag(scn), int(prove_inside))
     size_fn = lib.edgeform_sampled_work_size
     size_fn.restype = ctypes.c_long
     size_fn.argtypes = [ctypes.POINTER(_Options)]

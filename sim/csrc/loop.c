@@ -21,6 +21,9 @@
 
 #define EF_PI 3.14159265358979323846
 #define EF_INTERVAL_CAP 64 /* integrator points per call between two samples */
+/* relative rounding allowance of a quartic's evaluation (a few ulp of the sum of its terms'
+   magnitudes, times 1e3 for safety) in the proof that a step stays inside its bounds */
+#define EF_INSIDE_SLACK 1e-12
 
 /* ------------------------------------------------------------------ noise */
 static uint64_t ef_splitmix(uint64_t seed, uint64_t counter)
@@ -274,6 +277,7 @@ typedef struct {
     double *gap, *norm, *point; /* scratch: [m*d], [m*d], [N*n*d] */
     double head_end;            /* 0.75 T */
     int enforce;
+    int prove_inside;           /* skip the interior points of steps that provably stay in */
 } ef_checker;
 
 /* margins of every edge and axis at (t, x) into c->gap / c->norm, x in the plant's
@@ -343,6 +347,63 @@ static void ef_dense_point(const ef_checker *c, const double *dense, double thet
     }
 }
 
+/* 1 when no interior point of the step t0 -> t1 (dense rows ds, positions-first) can be
+ * outside a bound or below the run's minima so far: per edge and axis the quartic
+ * e~(theta) = sum_k q_k theta^k stays within R = sum_{k>=1} |q_k| of e~(0) on theta in [0, 1]
+ * (plus a slack for the rounding of its evaluation), and beta is monotone, so over the step
+ *   gap  >= min(e~(0) - R - max(lower(t0), lower(t1)), min(upper(t0), upper(t1)) - e~(0) - R)
+ *   norm >= min(P^-1(e~(0) - R) / beta + dl, du - P^-1(e~(0) + R) / beta) / (dl + du)
+ * with beta the end of [beta(t1), beta(t0)] that makes each side smallest (P^-1 increases).
+ * When both lower bounds are >= the minima so far (and > 0, unless a violation was already
+ * found) the interior points could change neither the minima nor the first violation. */
+static int ef_step_inside(const ef_checker *c, double t0, double t1, const double *ds, long nxs)
+{
+    const ef_model *m = c->m;
+    const ef_sampled_stats *st = c->st;
+    const int d = m->dim;
+    const int seen = st->violation_t == st->violation_t;
+    const double *prev = NULL;
+    double lo = 0.0, hi = 0.0, bmin = 1.0, bmax = 1.0;
+    int k, a, q, prev_fn = -1;
+    for (k = 0; k < m->edges; ++k) {
+        const int fn = m->edge_function[k];
+        const double *b = m->edge_bound + 5 * k;
+        const double dl = b[0], du = b[1];
+        const long ti = (long)m->edge_tail[k] * d, hj = (long)m->edge_head[k] * d;
+        if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
+            const double beta0 = (b[2] - b[3]) * exp(-b[4] * t0) + b[3];
+            const double beta1 = (b[2] - b[3]) * exp(-b[4] * t1) + b[3];
+            bmin = beta0 < beta1 ? beta0 : beta1;
+            bmax = beta0 < beta1 ? beta1 : beta0;
+            /* the bounds are narrowest at the smallest beta */
+            lo = dl * bmin >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * bmin);
+            hi = du * bmin >= ef_iota(fn) ? INFINITY : ef_P(fn, du * bmin);
+            prev = b;
+            prev_fn = fn;
+        }
+        for (a = 0; a < d; ++a) {
+            const double e0 = ds[ti + a] - ds[hj + a] - m->edge_offset[k * d + a];
+            double reach = 0.0, size = fabs(ds[ti + a]) + fabs(ds[hj + a]), gap, zl, zu, pl, pu;
+            for (q = 1; q < 5; ++q) {
+                const double ci = ds[q * nxs + ti + a], cj = ds[q * nxs + hj + a];
+                reach += fabs(ci - cj);
+                size += fabs(ci) + fabs(cj);
+            }
+            reach += EF_INSIDE_SLACK * (size + fabs(m->edge_offset[k * d + a]));
+            gap = e0 - reach - lo < hi - e0 - reach ? e0 - reach - lo : hi - e0 - reach;
+            pl = ef_P_inv(fn, e0 - reach);
+            pu = ef_P_inv(fn, e0 + reach);
+            zl = pl / (pl < 0.0 ? bmin : bmax) + dl;
+            zu = du - pu / (pu > 0.0 ? bmin : bmax);
+            zl = (zl < zu ? zl : zu) / (dl + du);
+            if (!(zl >= st->min_norm) || (!seen && (!(gap > 0.0) || !(zl > 0.0)))) {
+                return 0;
+            }
+        }
+    }
+    return 1;
+}
+
 /* Check points_per_step points inside every accepted step of one integrator call. The first
  * violation of the run is located by bisection on the dense output (its time, edge and axis
  * go into the stats); an enforced run stops there, leaving the positions at the crossing in
@@ -356,7 +417,10 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
     for (s = 0; s < n_acc; ++s) {
         const double t0 = t_out[s], h = t_out[s + 1] - t_out[s];
         const double *ds = dense + s * 5 * nxs;
-        for (j = 1; j <= points; ++j) {
+        /* a step that provably stays inside, above the minima: its node only */
+        const int first = c->prove_inside && points > 1
+                          && ef_step_inside(c, t0, t_out[s + 1], ds, nxs) ? points : 1;
+        for (j = first; j <= points; ++j) {
             const double theta = (double)j / points;
             const double t = j == points ? t_out[s + 1] : t0 + theta * h;
             if (j == points) {
@@ -527,6 +591,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     chk.point = meas; /* scratch: meas is free while checking */
     chk.head_end = 0.75 * T;
     chk.enforce = opt->enforce;
+    chk.prove_inside = opt->prove_inside;
 
     ef_relayout(m, x, xq, 1);
     if (!ef_inside(&chk, 0.0, xq)) {

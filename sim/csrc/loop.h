@@ -123,6 +123,12 @@ typedef struct {
                              into the clip (docs/adaptation.md) */
     const ef_disturbance *disturbance; /* the plant's disturbance; NULL: none */
     double actuator_lag;  /* s, first-order lag from the held u to the applied u; 0: none */
+    int prove_inside;     /* 1: a step whose quartic provably stays inside every bound and
+                             above the run's minima so far (each e~ moves at most
+                             sum_k>=1 |c_k| from its start; the bounds are narrowest at the
+                             step's smaller beta) is checked at its node only, the others at
+                             every point: the same minima and first violation. 0: every point
+                             of every step */
 } ef_sampled_options;
 
 enum {
