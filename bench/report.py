@@ -364,8 +364,8 @@ def table3(loop, rates) -> list[Table]:
 def targets3(loop, rates) -> list[Target]:
     out = []
     if loop is not None:
-        out.append(Target("sampled run of paper_tree_global at 1 kHz over 10 s <= 20 ms",
-                          _pf(loop.c_ms <= 20.0), f"{loop.c_ms:.1f} ms"))
+        out.append(Target("sampled run of paper_tree_global at 1 kHz over 10 s <= 15 ms",
+                          _pf(loop.c_ms <= 15.0), f"{loop.c_ms:.1f} ms"))
         if loop.python_s:
             ratio = loop.python_s * 1e3 / loop.c_ms
             out.append(Target("sampled C loop >= 20x faster than the Python loop of the tests",
