@@ -315,15 +315,16 @@ def record_points(h: Harness, settings: Settings) -> int:
     return int(np.clip(settings.memory_budget // per_point, 16, RECORD_POINTS))
 
 
-def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = None
-                      ) -> StreamedRun:
+def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = None,
+                      points: int | None = None) -> StreamedRun:
     """Integrate and check the continuous closed loop of scn in one foreign call: memory is
-    the recorded series plus O(ny), whatever the number of steps (loop.h)."""
+    the recorded series plus O(ny), whatever the number of steps (loop.h). points: the
+    recorded grid's divisions (default :func:`record_points`)."""
     scn = scn or h.scenario
     theta = h.theta(scn)
     plant.check_continuous(scn)
     extra = plant.disturbance(scn)  # kept alive over the run (opt points into it)
-    points = record_points(h, settings)
+    points = points or record_points(h, settings)
     cap = points + 3
     cancel = ctypes.c_int(0)
     opt = _StreamOptions(float(scn.duration), settings.rtol, settings.atol,
@@ -377,10 +378,11 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
     else continuous; with the paper's controller, or the consensus-error baseline
     (``controller="consensus"``, or a harness built for it). Refuses an infeasible initial
     state (:class:`InfeasibleStart`) unless ``settings.force``, as the command line does.
-    ``record=False`` (sampled runs) keeps only the first and last sample in the time series;
-    the checks still see every point. ``steady_rate`` (default: ``record``): the report's
-    steady-state section also gives the smallest stable rate and, with noise, the prediction
-    along the run (a noise-free twin run); without it only the verdict at the run's rate."""
+    ``record=False`` keeps only the first and last sample (continuous: the start, the end and
+    the extremes' states) in the time series; the checks still see every point.
+    ``steady_rate`` (default: ``record``): the report's steady-state section also gives the
+    smallest stable rate and, with noise, the prediction along the run (a noise-free twin
+    run); without it only the verdict at the run's rate."""
     steady_rate = record if steady_rate is None else steady_rate
     controller = harness.options.controller if harness is not None else controller
     message = infeasible_message(scn, controller)
@@ -399,7 +401,7 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
         return _run_sampled(scn, settings, h, record, steady_rate)
     if controller == "consensus":  # its own funnels are judged on the whole series
         return _run_continuous_post(scn, settings, h, steady_rate)
-    return _run_continuous(scn, settings, h, steady_rate, build_root)
+    return _run_continuous(scn, settings, h, steady_rate, build_root, record)
 
 
 def consensus_funnels(scn: Scenario, times: np.ndarray, positions: np.ndarray) -> dict:
@@ -525,30 +527,33 @@ def _stop_detail(status: Status, settings: Settings, n_accepted: int, t_end: flo
     return ""
 
 
-def _integrate_streaming(h: Harness, settings: Settings, scn: Scenario, build_root: Path
-                         ) -> StreamedRun:
-    """The streaming run by the integrator settings.integrator names (auto: module top)."""
+def _integrate_streaming(h: Harness, settings: Settings, scn: Scenario, build_root: Path,
+                         record: bool = True) -> StreamedRun:
+    """The streaming run by the integrator settings.integrator names (auto: module top);
+    record=False: the series is the start, the end and the extremes only."""
     from . import stiff
 
+    points = None if record else 1
     if settings.integrator == "cvodes":
-        return stiff.stream_cvodes(h, settings, scn, build_root)
+        return stiff.stream_cvodes(h, settings, scn, build_root, points)
     if settings.integrator == "auto" and h.ny <= AUTO_MAX_NY and settings.max_steps > \
             AUTO_PROBE_STEPS and stiff.available(build_root):
         probe = stream_continuous(h, dataclasses.replace(settings,
-                                                         max_steps=AUTO_PROBE_STEPS), scn)
+                                                         max_steps=AUTO_PROBE_STEPS), scn,
+                                  points)
         if probe.status != Status.MAX_STEPS:
             return probe
-        run = stiff.stream_cvodes(h, settings, scn, build_root)
+        run = stiff.stream_cvodes(h, settings, scn, build_root, points)
         return dataclasses.replace(run, wall_s=run.wall_s + probe.wall_s)
-    return stream_continuous(h, settings, scn)
+    return stream_continuous(h, settings, scn, points)
 
 
 def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool,
-                    build_root: Path = Path("build")) -> Result:
+                    build_root: Path = Path("build"), record: bool = True) -> Result:
     """The continuous run checked in C while it is integrated (stream_continuous): every
     number of the checks comes from all checked points, the time series is the recorded
-    grid."""
-    sr = _integrate_streaming(h, settings, scn, build_root)
+    grid (record=False: the start, the end and the extremes)."""
+    sr = _integrate_streaming(h, settings, scn, build_root, record)
     s = sr.stats
     times, states = sr.t, sr.y
     with np.errstate(all="ignore"):

@@ -93,7 +93,7 @@ def require(build_root: Path = Path("build")) -> ctypes.CDLL:
 
 
 def stream_cvodes(h: Harness, settings, scn: Scenario | None = None,
-                  build_root: Path = Path("build")):
+                  build_root: Path = Path("build"), points: int | None = None):
     """As :func:`sim.simulate.stream_continuous`, integrated by CVODES."""
     from .simulate import (
         EXTREMES,
@@ -111,7 +111,7 @@ def stream_cvodes(h: Harness, settings, scn: Scenario | None = None,
     extra = plant.disturbance(scn)
     ctx = _Context(ctypes.c_void_p(theta.ctypes.data), 0 if settings.force else 1, None,
                    extra.pointer() if extra is not None else None, 0.0, None, 0.0)
-    points = record_points(h, settings)
+    points = points or record_points(h, settings)
     cap = points + 3
     cancel = ctypes.c_int(0)
     cancel_ptr = ctypes.cast(ctypes.pointer(cancel), ctypes.c_void_p)

@@ -79,3 +79,18 @@ def test_a_run_longer_than_any_buffer_completes(build_root: Path) -> None:
     points = simulate.record_points(h, settings)
     assert points < simulate.RECORD_POINTS  # the budget bounds the series, not the steps
     assert len(result.times) <= points + 3 + simulate.EXTREMES
+
+
+def test_a_run_without_records_keeps_every_number(build_root: Path) -> None:
+    """record=False (campaigns): the series is the start, the end and the extremes' states,
+    and every number of the report is the recorded run's."""
+    scn = load(SCENARIOS / "paper_cycle_asymmetric.toml")
+    h = harness_of(scn, build_root)
+    full = simulate.run(scn, Settings(), harness=h, steady_rate=False)
+    light = simulate.run(scn, Settings(), harness=h, record=False)
+    for key in ("min_margin", "min_margin_at", "min_normalized_margin",
+                "min_normalized_margin_at", "first_violation", "max_abs_u",
+                "final_max_abs_error", "steps", "outcome"):
+        assert light.summary[key] == full.summary[key], key
+    assert [c.passed for c in light.checks] == [c.passed for c in full.checks]
+    assert len(light.times) <= 3 + simulate.EXTREMES < len(full.times)
