@@ -533,6 +533,9 @@ def _integrate_streaming(h: Harness, settings: Settings, scn: Scenario, build_ro
     record=False: the series is the start, the end and the extremes only."""
     from . import stiff
 
+    # the CVODES driver is compiled once next to the harness's library (its build folder),
+    # so that every caller (the CLI, the API, campaign workers) finds and reuses it
+    build_root = h.path.parent.parent if h.path is not None else build_root
     points = None if record else 1
     if settings.integrator == "cvodes":
         return stiff.stream_cvodes(h, settings, scn, build_root, points)

@@ -4,9 +4,12 @@ never accepted) and is what ``--integrator auto`` picks for a stiff loop."""
 
 from __future__ import annotations
 
+import csv
 import ctypes
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -122,3 +125,25 @@ def test_auto_picks_cvodes_for_a_stiff_loop_only(build_root: Path) -> None:
         if expected == "dopri5":
             plain = simulate._run_continuous(scn, Settings(), h, False, build_root)
             assert auto.summary["min_margin"] == plain.summary["min_margin"]
+
+
+def test_a_campaign_runs_on_the_integrator_it_is_given(build_root: Path, tmp_path: Path
+                                                       ) -> None:
+    """python -m sim.campaign --integrator cvodes: the same outcomes and min normalized
+    margins (to AGREE_RTOL) as DOPRI5 on random starts that take DOPRI5 ~30,000 steps, in
+    fewer steps."""
+    file = Path(__file__).resolve().parents[1] / "campaigns" / "tree_global_anywhere.toml"
+    rows = {}
+    for integrator in ("dopri5", "cvodes"):
+        proc = subprocess.run([sys.executable, "-m", "sim.campaign", str(file), "--runs", "2",
+                               "--workers", "1", "--out", str(tmp_path / integrator),
+                               "--build", str(tmp_path / "build"), "--integrator", integrator],
+                              cwd=tmp_path, capture_output=True, text=True, check=False)
+        assert proc.returncode in (0, 3), proc.stderr
+        with open(tmp_path / integrator / "tree_global_anywhere" / "runs.csv") as f:
+            rows[integrator] = list(csv.DictReader(f))
+    assert len(rows["dopri5"]) == len(rows["cvodes"]) == 2
+    for a, b in zip(rows["dopri5"], rows["cvodes"], strict=True):
+        assert a["outcome"] == b["outcome"]
+        assert close(float(a["min_normalized_margin"]), float(b["min_normalized_margin"]))
+        assert int(b["steps"]) < int(a["steps"])

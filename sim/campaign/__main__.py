@@ -32,7 +32,7 @@ from codegen.cli import (
 from codegen.errors import ScenarioError
 
 from ..__main__ import project_folder, table
-from ..simulate import Settings
+from ..simulate import INTEGRATORS, Settings
 from .spec import Campaign, load
 from .store import RUNS, Store
 from .worker import Batch, Library
@@ -73,6 +73,9 @@ def parser() -> Parser:
                    metavar="S",
                    help="integrator step attempts before a run is given up as undecided "
                         f"(default {Settings.max_steps}, as python -m sim)")
+    p.add_argument("--integrator", choices=INTEGRATORS, default=Settings.integrator,
+                   help="continuous runs: dopri5, cvodes (SUNDIALS BDF, for stiff loops) or "
+                        f"auto (default {Settings.integrator}, as python -m sim)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="parent folder; writes OUT/<name>/ (default: results/ in the working "
                         "folder)")
@@ -210,7 +213,7 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
     c = load(args.file)
     if args.runs is not None:
         c = c.with_runs(args.runs)
-    settings = Settings(max_steps=args.max_steps)
+    settings = Settings(max_steps=args.max_steps, integrator=args.integrator)
     check_output(out, c.name, CAMPAIGN)
     resumed = Store.reopen(out, c, settings) if args.resume else None
     stores += [resumed] if resumed is not None else []
