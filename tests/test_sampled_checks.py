@@ -17,7 +17,10 @@ from tests.deployments import harness_of, preset, sampled
 # which leaves its funnel between two checked points of a step at t = 2.3 ms
 CASES = [("paper_tree_global", 1000.0), ("paper_tree_global", 100.0),
          ("paper_cycle_asymmetric", 2000.0), ("ring4_order3_tan", 500.0),
-         ("paper_undirected_asymmetric", 1000.0), ("paper_undirected_asymmetric", 20000.0)]
+         ("paper_undirected_asymmetric", 1000.0), ("paper_undirected_asymmetric", 20000.0),
+         # moving formations: offsets, the leader and beta(t) are formulas of t, which the
+         # proof of a step (made for the exponential funnel of constant offsets) does not see
+         ("pentagon_rotating_circle", 200.0), ("docking_funnel", 200.0)]
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +45,9 @@ def test_proven_steps_keep_the_first_violation_and_the_minimum(name: str, rate: 
                                             and proven[key] != proven[key]), key
     assert proven["min_gap"] >= full["min_gap"]  # fewer points: never a smaller minimum
     assert proven["checked_points"] <= full["checked_points"]
-    if runs[True].status == RunStatus.OK and rate <= 1000.0:
+    if scn.moving:  # never proven: every point checked
+        assert proven["checked_points"] == full["checked_points"]
+    elif runs[True].status == RunStatus.OK and rate <= 1000.0:
         assert proven["checked_points"] < full["checked_points"] / 2  # the point of it
 
 

@@ -94,3 +94,26 @@ def test_a_run_without_records_keeps_every_number(build_root: Path) -> None:
         assert light.summary[key] == full.summary[key], key
     assert [c.passed for c in light.checks] == [c.passed for c in full.checks]
     assert len(light.times) <= 3 + simulate.EXTREMES < len(full.times)
+
+
+# the C's envelope takes every checked point (8 per step), the recorded series a grid of
+# thousands: within a window the two maxima of a smooth |e~| differ by a few percent at most
+ENVELOPE_GRID_RTOL = 0.5
+
+
+@pytest.mark.parametrize("name", ["paper_tree_global", "pentagon_rotating_circle",
+                                  "line_to_wedge", "docking_funnel"])
+def test_the_streamed_growth_envelope_is_that_of_the_edge_errors(name: str,
+                                                                 build_root: Path) -> None:
+    """The boundedness check's envelope of max |e~| over the last quarter, gathered in C,
+    is the envelope of the recorded edge errors e~ = e - e^d(t) (the references at t for a
+    moving formation, not their values at t = 0)."""
+    scn = load(SCENARIOS / f"{name}.toml")
+    h = harness_of(scn, build_root)
+    streamed = simulate.stream_continuous(h, Settings(), scn)
+    errors = scn.edge_errors(h.positions(streamed.y), streamed.t)
+    recorded = simulate.tail_envelope(streamed.t, errors, scn.duration)
+    in_c = streamed.stats["tail_error"]
+    assert all(r > 0 for r in recorded)
+    for c, r in zip(in_c, recorded, strict=True):
+        assert r * (1 - SAME_RTOL) <= c <= r * (1 + ENVELOPE_GRID_RTOL), (in_c, recorded)

@@ -394,6 +394,10 @@ static int ef_step_inside(const ef_checker *c, double t0, double t1, const doubl
     const double *prev = NULL;
     double lo = 0.0, hi = 0.0, bmin = 1.0, bmax = 1.0;
     int k, a, q, prev_fn = -1;
+    if (m->reference != NULL) {  /* a moving formation: offsets and beta(t) are formulas of
+                                    t, not the exponential this bound is made for */
+        return 0;
+    }
     for (k = 0; k < m->edges; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
@@ -1000,10 +1004,11 @@ static int ef_check_point(ef_streamer *c, double t)
         long w = (long)((t - c->head_end) / (T - c->head_end) * EF_GROWTH_WINDOWS);
         double peak = 0.0;
         w = w < 0 ? 0 : (w >= EF_GROWTH_WINDOWS ? EF_GROWTH_WINDOWS - 1 : w);
+        ef_ref ref;
+        ef_reference_at(m, t, &ref);
         for (k = 0; k < c->md; ++k) {
             const int kk = (int)(k / d), aa = (int)(k % d);
-            const double e = y[m->edge_tail[kk] * nx + aa] - y[m->edge_head[kk] * nx + aa]
-                             - m->edge_offset[k];
+            const double e = ef_edge_error(m, &ref, y, nx, kk, aa);
             if (!(fabs(e) <= peak)) {
                 peak = fabs(e);
             }
