@@ -110,6 +110,7 @@ RESULT_RECORDS = {
     "rate.json": ("rate.png",),
     "firmware.json": ("firmware.md",),
     "comparison.json": ("comparison.md", "comparison_edges.png", "comparison_consensus.png"),
+    "tune.json": ("tune.md", "tuned.toml", "tune_history.png", "tune_before_after.png"),
 }
 
 
@@ -128,7 +129,8 @@ def _results_owned(folder: Path) -> set[str] | None:
 #: results files that belong to one controller: kept beside a new report only when the
 #: record's controller_sha256 is the new report's (a stale rate or firmware verdict is dropped)
 CONTROLLER_RECORDS = {"rate.json": ("rate.json", "rate.png"),
-                      "firmware.json": ("firmware.json", "firmware.md")}
+                      "firmware.json": ("firmware.json", "firmware.md"),
+                      "tune.json": ("tune.json", *RESULT_RECORDS["tune.json"])}
 
 
 def _results_carry(previous: Path, new: Path) -> list[str]:
@@ -137,7 +139,9 @@ def _results_carry(previous: Path, new: Path) -> list[str]:
     out = []
     for record, files in CONTROLLER_RECORDS.items():
         data = _json(previous / record)
-        keys = {data.get("controller_sha256")} if data is not None else set()
+        # a tuning belongs to the design it started from and to the one it wrote
+        keys = ({data.get("controller_sha256"), data.get("tuned_controller_sha256")}
+                if data is not None else set())
         by_real = data.get("controller_sha256_by_real") if data is not None else None
         keys |= set(by_real.values()) if isinstance(by_real, dict) else set()
         if key is not None and key in keys:

@@ -36,7 +36,7 @@ PERFORMANCE_KEYS = ("function", "delta_lower", "delta_upper", "beta0", "beta_inf
 SECTIONS = {
     "name": True, "description": False, "system": True, "graph": True, "formation": True,
     "performance": True, "control": True, "model": True, "initial": True, "simulation": True,
-    "deployment": False, "plant": False,
+    "deployment": False, "plant": False, "tune": False,
 }
 REALS = ("double", "float")
 DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
@@ -44,6 +44,7 @@ DEPLOYMENT_KEYS = ("rate", "real", "noise", "delay", "u_max", "seed")
 ADAPTATION_LAWS = ("gradient", "projection", "leakage")
 MAX_TERMS = 64  # formulas of an expr regressor (nu = terms * d unknowns per agent)
 PLANT_KEYS = ("bias", "amplitude", "frequency", "noise", "bandwidth", "seed", "actuator_lag")
+TUNE_KEYS = ("gains", "adaptation", "decay", "beta_inf", "spectral_radius", "budget")
 
 # Every table the loader reads and its keys: True required, False optional, NU required when
 # the regressor has parameters (nu > 0; optional and unused otherwise). [model] also takes
@@ -65,6 +66,7 @@ SCHEMA: dict[str, dict[str, bool | str]] = {
     "simulation": {"duration": True},
     "deployment": {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]},
     "plant": {k: False for k in PLANT_KEYS},
+    "tune": {k: False for k in TUNE_KEYS},
 }
 
 
@@ -164,6 +166,45 @@ class Plant:
         return ", ".join(parts) or "nothing"
 
 
+#: [tune] defaults (docs/tuning.md): the box of every gain and of the adaptation gain, the
+#: spectral radius a candidate's steady-state loop must stay below at the target rate, and the
+#: candidates one search tries
+TUNE_GAINS = (0.01, 100.0)
+TUNE_ADAPTATION = (0.01, 100.0)
+TUNE_SPECTRAL_RADIUS = 0.98
+TUNE_BUDGET = 60
+MAX_TUNE_BUDGET = 100_000
+
+
+@dataclass(frozen=True)
+class Tune:
+    """``[tune]``: what ``python -m sim.tune`` may change and within which bounds: each gain
+    c_q in ``gains[q-1]``, the adaptation gain (Gamma = gamma I) in ``adaptation``, and the
+    funnel's decay and beta_inf (every edge) only when a range is given (None: kept as the
+    file has them); a candidate's steady-state loop must have a spectral radius below
+    ``spectral_radius`` at the target rate; ``budget`` candidates per search."""
+
+    gains: tuple[tuple[float, float], ...]
+    adaptation: tuple[float, float] = TUNE_ADAPTATION
+    decay: tuple[float, float] | None = None
+    beta_inf: tuple[float, float] | None = None
+    spectral_radius: float = TUNE_SPECTRAL_RADIUS
+    budget: int = TUNE_BUDGET
+
+    @classmethod
+    def defaults(cls, order: int) -> Tune:
+        """The ranges searched when the file has no [tune] table."""
+        return cls((TUNE_GAINS,) * order)
+
+    def table(self) -> dict[str, Any]:
+        """As the file's [tune] table."""
+        out: dict[str, Any] = {"gains": [list(g) for g in self.gains],
+                               "adaptation": list(self.adaptation)}
+        out |= {k: list(v) for k, v in (("decay", self.decay), ("beta_inf", self.beta_inf))
+                if v is not None}
+        return out | {"spectral_radius": self.spectral_radius, "budget": self.budget}
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One multi-agent problem, validated. Agents and edges are 1-based, as in the paper."""
@@ -200,6 +241,8 @@ class Scenario:
     # and every consumer asks gains_of(i) / adaptation_of(i)
     agent_gains: tuple[tuple[float, ...], ...] = ()
     agent_adaptation: tuple[tuple[float, ...], ...] = ()
+    # [tune]: the ranges python -m sim.tune searches (not the problem itself: not compared)
+    tune: Tune | None = field(default=None, compare=False, repr=False)
     # where each edge's bound parameters were written (PERFORMANCE_KEYS order), for messages
     # that name the key to change: "performance.delta_lower" or "performance.edges[2].decay"
     performance_keys: tuple[tuple[str, ...], ...] = field(default=(), compare=False,
@@ -424,6 +467,8 @@ class Scenario:
             data["deployment"] = self.deployment.table()
         if self.plant is not None:
             data["plant"] = self.plant.as_dict()
+        if self.tune is not None:
+            data["tune"] = self.tune.table()
         return data
 
     def to_toml(self) -> str:
@@ -758,6 +803,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         sigma=sigma, anti_windup=anti_windup, agent_gains=agent_gains,
         agent_adaptation=agent_adaptation,
         plant=_plant(r, r.section(data, "plant"), N, d) if "plant" in data else None,
+        tune=_tune(r, r.section(data, "tune"), n, performance) if "tune" in data else None,
     )
 
 
@@ -777,6 +823,45 @@ def _plant(r: _Reader, table: dict, N: int, d: int) -> Plant:
     if lag < 0:
         raise r.fail("plant.actuator_lag", f"must be >= 0 (a time constant in s), got {lag}")
     return Plant(bias, amplitude, frequency, noise, bandwidth, seed, lag)
+
+
+def _range(r: _Reader, raw: Any, key: str, below: float = math.inf) -> tuple[float, float]:
+    """[low, high] with 0 < low <= high (< below)."""
+    if not isinstance(raw, list) or len(raw) != 2:
+        raise r.fail(key, f"must be a range [low, high] of two numbers, got {raw!r}")
+    low, high = (r.positive(v, f"{key}[{i}]") for i, v in enumerate(raw, start=1))
+    if low > high:
+        raise r.fail(key, f"must have low <= high, got [{low!r}, {high!r}]")
+    if high >= below:
+        raise r.fail(f"{key}[2]", f"must be < {below!r} (the smallest beta0 of the edges), "
+                                  f"got {high!r}")
+    return low, high
+
+
+def _tune(r: _Reader, table: dict, n: int, performance: tuple[EdgePerformance, ...]) -> Tune:
+    """[tune]: every key optional (docs/tuning.md); gains one range for every c_q, or n."""
+    r.table(table, "tune.", allowed_keys("tune"))
+    raw = table.get("gains", list(TUNE_GAINS))
+    if isinstance(raw, list) and raw and all(isinstance(row, list) for row in raw):
+        if len(raw) != n:
+            raise r.fail("tune.gains", f"must be one range [low, high] for every gain, or n = "
+                                       f"{n} ranges (c_1..c_n), got {len(raw)} ranges")
+        gains = tuple(_range(r, row, f"tune.gains[{q}]") for q, row in enumerate(raw, 1))
+    else:
+        gains = (_range(r, raw, "tune.gains"),) * n
+    beta0 = min(p.beta0 for p in performance)
+    radius = r.positive(table.get("spectral_radius", TUNE_SPECTRAL_RADIUS),
+                        "tune.spectral_radius")
+    if radius > 1:
+        raise r.fail("tune.spectral_radius", f"must be in (0, 1] (1: the stability limit "
+                                             f"itself), got {radius!r}")
+    return Tune(gains, _range(r, table.get("adaptation", list(TUNE_ADAPTATION)),
+                              "tune.adaptation"),
+                _range(r, table["decay"], "tune.decay") if "decay" in table else None,
+                _range(r, table["beta_inf"], "tune.beta_inf", beta0)
+                if "beta_inf" in table else None, radius,
+                r.integer(table.get("budget", TUNE_BUDGET), "tune.budget", 1, MAX_TUNE_BUDGET,
+                          " candidates"))
 
 
 def _adaptation(r: _Reader, raw: Any, key: str, nu: int) -> tuple[float, ...]:

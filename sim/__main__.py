@@ -75,6 +75,21 @@ def _negative_noise(argv: list[str]) -> list[str]:
     return out
 
 
+def deployment_flags(group, seed: str = "noise stream") -> None:
+    """--rate, --real, --noise, --delay, --u-max and --seed (the keys of [deployment]), as
+    python -m sim and python -m sim.tune read them."""
+    group.add_argument("--rate", type=number("--rate"), metavar="HZ",
+                       help="sample rate in Hz: each agent samples, computes u and holds it")
+    group.add_argument("--real", choices=REALS, help="precision of the controllers in the loop")
+    group.add_argument("--noise", type=_noise, metavar="S1,..,Sn",
+                       help="std of Gaussian noise on every measured x_{j,q}, one per order q")
+    group.add_argument("--delay", type=integer("--delay"), metavar="K",
+                       help="neighbours' states arrive K samples late")
+    group.add_argument("--u-max", type=number("--u-max"), metavar="U",
+                       help="per-axis saturation |u| <= U")
+    group.add_argument("--seed", type=integer("--seed"), metavar="S", help=seed)
+
+
 def parser() -> Parser:
     """The command line of python -m sim."""
     p = Parser(prog="python -m sim", description=__doc__.split("\n\n")[0],
@@ -96,16 +111,7 @@ def parser() -> Parser:
                           "content (default: build/ in the working folder)")
     dep = p.add_argument_group("deployment (sampled runs; flags override the file's "
                                "[deployment] table)")
-    dep.add_argument("--rate", type=number("--rate"), metavar="HZ",
-                     help="sample rate in Hz: each agent samples, computes u and holds it")
-    dep.add_argument("--real", choices=REALS, help="precision of the controllers in the loop")
-    dep.add_argument("--noise", type=_noise, metavar="S1,..,Sn",
-                     help="std of Gaussian noise on every measured x_{j,q}, one per order q")
-    dep.add_argument("--delay", type=integer("--delay"), metavar="K",
-                     help="neighbours' states arrive K samples late")
-    dep.add_argument("--u-max", type=number("--u-max"), metavar="U",
-                     help="per-axis saturation |u| <= U")
-    dep.add_argument("--seed", type=integer("--seed"), metavar="S", help="noise stream")
+    deployment_flags(dep)
     dep.add_argument("--continuous", action="store_true",
                      help="continuous time even if the file has a [deployment] table")
     dep.add_argument("--find-rate", action="store_true",

@@ -74,14 +74,38 @@ def holds(passed: int, runs: int, fraction: float) -> bool:
     return passed == runs if fraction >= 1.0 else wilson(passed, runs)[0] >= fraction
 
 
+def campaign_point(cl, c: Campaign, deployment: Deployment, settings: Settings,
+                   fraction: float, libs: dict, build: Path, size: int) -> Step:
+    """Every start of campaign ``c`` at one deployment on the cluster ``cl`` (libraries
+    ``libs`` of :func:`sim.campaign.__main__.libraries`, ``size`` runs per batch): how many
+    pass, and whether that holds at ``fraction``."""
+    from .campaign.__main__ import batches
+    from .campaign.engine import execute
+
+    start = time.perf_counter()
+    point = dataclasses.replace(c, grid=(deployment,))
+    rows: list[dict] = []
+    execute(cl, batches(point, [(0, k) for k in range(c.runs)], size, libs,
+                        str(build) if cl.local else None, settings), rows.extend)
+    simulated = [r for r in rows if r["outcome"] != "infeasible"]
+    passed = sum(bool(r["passed"]) for r in simulated)
+    n = len(simulated)
+    margins = [r["min_normalized_margin"] for r in simulated
+               if r.get("min_normalized_margin") is not None]
+    failed = tuple(sorted(r["run"] for r in simulated if not r["passed"]))[:20]
+    return Step(deployment.rate, holds(passed, n, fraction), n, len(rows) - n, passed,
+                passed / n if n else 0.0, wilson(passed, n)[0] if n else 0.0, failed,
+                min(margins) if margins else None, time.perf_counter() - start)
+
+
 def find_ensemble_rate(c: Campaign, deployment: Deployment, settings: Settings,
                        fraction: float, generated: Path, build: Path,
                        workers: int | None = None, scheduler: str | None = None,
                        progress: Callable[[Step], None] | None = None) -> EnsembleSearch:
     """The search; ``deployment`` gives every setting but the rate (the campaign's own grid
     is replaced by it)."""
-    from .campaign.__main__ import batch_size, batches, libraries
-    from .campaign.engine import cluster, execute
+    from .campaign.__main__ import batch_size, libraries
+    from .campaign.engine import cluster
 
     template = dataclasses.replace(c, grid=(deployment,))
     libs = libraries(template, generated, build, compile_here=scheduler is None)
@@ -92,22 +116,8 @@ def find_ensemble_rate(c: Campaign, deployment: Deployment, settings: Settings,
         def attempt(rate: float) -> bool:
             rate = float(f"{rate:.6g}")
             if rate not in steps:
-                start = time.perf_counter()
-                point = dataclasses.replace(c, grid=(dataclasses.replace(deployment,
-                                                                         rate=rate),))
-                rows: list[dict] = []
-                execute(cl, batches(point, [(0, k) for k in range(c.runs)], size, libs,
-                                    str(build) if cl.local else None, settings), rows.extend)
-                simulated = [r for r in rows if r["outcome"] != "infeasible"]
-                passed = sum(bool(r["passed"]) for r in simulated)
-                n = len(simulated)
-                margins = [r["min_normalized_margin"] for r in simulated
-                           if r.get("min_normalized_margin") is not None]
-                failed = tuple(sorted(r["run"] for r in simulated if not r["passed"]))[:20]
-                steps[rate] = Step(rate, holds(passed, n, fraction), n, len(rows) - n, passed,
-                                   passed / n if n else 0.0, wilson(passed, n)[0] if n else 0.0,
-                                   failed, min(margins) if margins else None,
-                                   time.perf_counter() - start)
+                steps[rate] = campaign_point(cl, c, dataclasses.replace(deployment, rate=rate),
+                                             settings, fraction, libs, build, size)
                 if progress is not None:
                     progress(steps[rate])
             return steps[rate].holds
