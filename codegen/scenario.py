@@ -168,11 +168,11 @@ class Plant:
 
 #: [tune] defaults (docs/tuning.md): the box of every gain and of the adaptation gain, the
 #: spectral radius a candidate's steady-state loop must stay below at the target rate, and the
-#: candidates one search tries
+#: candidates one search compiles and runs
 TUNE_GAINS = (0.01, 100.0)
 TUNE_ADAPTATION = (0.01, 100.0)
 TUNE_SPECTRAL_RADIUS = 0.98
-TUNE_BUDGET = 60
+TUNE_BUDGET = 20
 MAX_TUNE_BUDGET = 100_000
 
 
@@ -182,7 +182,7 @@ class Tune:
     c_q in ``gains[q-1]``, the adaptation gain (Gamma = gamma I) in ``adaptation``, and the
     funnel's decay and beta_inf (every edge) only when a range is given (None: kept as the
     file has them); a candidate's steady-state loop must have a spectral radius below
-    ``spectral_radius`` at the target rate; ``budget`` candidates per search."""
+    ``spectral_radius`` at the target rate; ``budget`` candidates compiled and run per search."""
 
     gains: tuple[tuple[float, float], ...]
     adaptation: tuple[float, float] = TUNE_ADAPTATION

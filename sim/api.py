@@ -25,6 +25,8 @@ Example (see ``examples/quickstart.py``)::
     board = api.firmware(stiffer, real="float")      # the Cortex-M4F (Arm toolchain, QEMU)
     api.save(board)                                  # results/<name>/firmware.json, .md
     runs = api.campaign("campaigns/tree_global_anywhere.toml", runs=40)   # writes as it runs
+    tuned = api.tune(stiffer, rate=200, budget=30)   # gains for 200 Hz (python -m sim.tune)
+    api.save(tuned)                                  # results/<name>/tuned.toml, tune.md, ...
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ from .timeseries import TimeSeries
 
 __all__ = ["CampaignRun", "Firmware", "InfeasibleStart", "RateResult", "Result", "Scenario",
            "Settings", "TimeSeries", "campaign", "check", "compare", "firmware", "from_dict",
-           "find_rate", "generate", "harness", "load", "save", "simulate"]
+           "find_rate", "generate", "harness", "load", "save", "simulate", "tune"]
 
 
 @dataclass(frozen=True)
@@ -335,6 +337,47 @@ def campaign(file: str | Path, *, runs: int | None = None, workers: int | None =
     return CampaignRun(folder, summary, code)
 
 
+def tune(scn: Scenario, *, rate: float | None = None, real: str | None = None,
+         noise: tuple[float, ...] | None = None, delay: int | None = None,
+         u_max: float | None = None, seed: int | None = None, budget: int | None = None,
+         workers: int | None = None, campaign: str | Path | None = None,
+         settings: Settings | None = None, progress=None):
+    """Choose the gains (and, where the scenario's [tune] table allows, the funnel) for one
+    deployment (``python -m sim.tune``): the scenario's [deployment] overridden by the
+    arguments as the flags do, ``budget`` candidates (default tune.budget), ``seed`` (default
+    the deployment's), ``workers`` threads (default 2), ``campaign`` a campaign file whose
+    starts must all pass, ``progress(trial, search)`` after every candidate. Returns a
+    :class:`sim.tune.Tuning` (``.passed``, ``.tuned``, ``.before``, ``.after``, ``.binding``,
+    ``.trials``); :func:`save` writes tuned.toml, tune.json, tune.md and the figures. An
+    interrupt ends the search with the best design so far (``.interrupted``)."""
+    from .simulate import infeasible_message
+    from .tune import tune as search
+
+    scn = _scenario(scn, "tune")
+    if rate is None and scn.deployment is None:
+        raise ScenarioError(scn.path, "rate=", "the target deployment needs a sample rate: "
+                                               "give rate= (or a [deployment] table)")
+    scn = _deployed(scn, False, rate=rate, real=real, noise=noise, delay=delay, u_max=u_max,
+                    seed=seed)
+    for name, value, low in (("budget", budget, 1), ("workers", workers, 1)):
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool)
+                                  or value < low):
+            raise ScenarioError("<api>", f"{name}=", f"must be an integer >= {low}, got "
+                                                     f"{value!r}")
+    why = infeasible_message(scn)
+    if why:
+        raise InfeasibleStart(scn.path, "initial.positions", why)
+    spec = None
+    if campaign is not None:
+        from .campaign.spec import load as load_campaign
+
+        spec = load_campaign(campaign)
+    build_root = check_writable(project_folder("build"), "build_root=")
+    return search(scn, _settings(settings, "tune"), budget=budget, seed=seed, workers=workers,
+                  build=build_root, generated=project_folder("generated"), campaign=spec,
+                  progress=progress)
+
+
 def save(result: Result | Comparison | RateResult | Firmware | CampaignRun,
          out: Path | None = None, figures: bool = True, gif: bool = False,
          full_timeseries: bool = False) -> Path:
@@ -363,8 +406,15 @@ def save(result: Result | Comparison | RateResult | Firmware | CampaignRun,
         return firmware_report.write(result.result, result.tools, out)
     if isinstance(result, CampaignRun):
         return result.folder  # written while it ran
+    from .tune import Tuning
+
+    if isinstance(result, Tuning):
+        from .tune.report import write as write_tuning
+
+        return write_tuning(result, out, figures=figures)
     raise TypeError(f"save() takes the Result of api.simulate(), or what api.compare, "
-                    f"find_rate, firmware or campaign returned, got {type(result).__name__}")
+                    f"find_rate, firmware, campaign or tune returned, got "
+                    f"{type(result).__name__}")
 
 
 def _save_rate(search: RateResult, out: Path, figures: bool) -> Path:

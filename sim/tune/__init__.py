@@ -54,7 +54,10 @@ from ..simulate import Settings
 
 STAGES = ("gain_condition", "spectral_radius", "noise", "run", "campaign")
 U_WEIGHT = 1e-3  # objective: normalized margin lost per decade of peak |u|
-SIGMA0 = 0.25  # CMA-ES's initial step, in the unit box (a quarter of every log range)
+SIGMA0 = 0.2  # CMA-ES's initial step, in the unit box (a fifth of every log range)
+# the budget counts the candidates that reach the compiled run (each costs seconds); those
+# the cheap checks stop (a twentieth of a second) count up to this many times the budget
+CANDIDATES_PER_BUDGET = 10
 CMA_SEED_SPACE = 2**32 - 1  # numpy's legacy seeds; cma takes 0 for "from the clock"
 
 
@@ -258,7 +261,8 @@ def search(scn: Scenario, space: Space, budget: int, seed: int, workers: int,
            settings: Settings, build_root: Path, campaign=None, campaign_check=None,
            progress: Callable[[Trial, Search], None] | None = None) -> Search:
     """The CMA-ES search over ``space`` for scn (with its target deployment): at most
-    ``budget`` candidates, the scenario's own design first; ``workers`` threads compile
+    ``budget`` candidates compiled and run (and CANDIDATES_PER_BUDGET times as many in
+    all), the scenario's own design first, until CMA-ES has converged; ``workers`` threads compile
     and run candidates (1: in this process); ``campaign_check(candidate) -> dict`` the
     optional stage 5. An interrupt (SIGINT, SIGTERM) ends it between two candidates with
     everything judged so far (``interrupted``)."""
@@ -271,8 +275,7 @@ def search(scn: Scenario, space: Space, budget: int, seed: int, workers: int,
     start = time.perf_counter()
     x0 = space.encode(space.design(scn))
     dims = max(len(x0), 1)
-    options = {"bounds": [0.0, 1.0], "seed": seed % CMA_SEED_SPACE + 1, "verbose": -9,
-               "maxfevals": budget}
+    options = {"bounds": [0.0, 1.0], "seed": seed % CMA_SEED_SPACE + 1, "verbose": -9}
     es = cma.CMAEvolutionStrategy(x0 if len(x0) else [0.5], SIGMA0, options)
     es.inject([x0 if len(x0) else np.array([0.5])], force=True)
     # threads, not processes: a candidate's cost is the C compiler (a subprocess) and the
@@ -282,11 +285,15 @@ def search(scn: Scenario, space: Space, budget: int, seed: int, workers: int,
             concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="tune"))
     generation = 0
     try:
-        while len(state.trials) < budget:
+        compiled = 0
+        while (compiled < budget and len(state.trials) < CANDIDATES_PER_BUDGET * budget
+               and not (generation and es.stop())):
             xs = es.ask()
-            take = xs[:budget - len(state.trials)]
             pending = []
-            for x in take:
+            for x in xs:
+                if (compiled >= budget
+                        or len(state.trials) + len(pending) >= CANDIDATES_PER_BUDGET * budget):
+                    break
                 values = space.decode(np.asarray(x)[:dims] if len(x0) else [])
                 index = len(state.trials) + len(pending)
                 t0 = time.perf_counter()
@@ -294,9 +301,12 @@ def search(scn: Scenario, space: Space, budget: int, seed: int, workers: int,
                     cand = space.apply(scn, values)
                     checks, failed, short = cheap_checks(cand, dep, radius)
                 seconds = {"checks_s": time.perf_counter() - t0}
-                future = None if failed else pool.submit(run_check, cand, settings,
-                                                         str(build_root), radius)
+                future = None
+                if failed is None:
+                    future = pool.submit(run_check, cand, settings, str(build_root), radius)
+                    compiled += 1
                 pending.append((index, values, checks, failed, short, seconds, future))
+            take = xs[:len(pending)]
             fitness = []
             for index, values, checks, failed, short, seconds, future in pending:
                 obj, key = None, ""

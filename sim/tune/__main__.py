@@ -48,7 +48,8 @@ def parser() -> Parser:
                                "optimizer's (default: the deployment's seed)")
     s = p.add_argument_group("search")
     s.add_argument("--budget", type=integer("--budget", 1), metavar="N",
-                   help="candidates to try (default: tune.budget, else 60)")
+                   help="candidates to compile and run (default: tune.budget, else 20); "
+                        "those the cheap checks stop count up to ten times that")
     s.add_argument("--workers", type=_workers, metavar="K",
                    help="candidates compiled and run at once (default 2)")
     s.add_argument("--campaign", type=Path, metavar="CAMPAIGN.toml",

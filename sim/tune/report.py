@@ -29,6 +29,8 @@ from . import STAGES, Tuning
 
 FILES = ("tune.json", "tune.md", "tuned.toml", "tune_history.png", "tune_before_after.png")
 HEADER = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_.\s\"']+?)\s*\]\]?\s*(#.*)?$")
+STRING = re.compile(r'"(?:\\.|[^"\\])*"|\'[^\']*\'')  # a TOML basic or literal string
+U_DECADES = 1e-6  # |u| panels show six decades below the peak
 STAGE_COLOURS = {"gain_condition": "tab:purple", "spectral_radius": "tab:red",
                  "noise": "tab:orange", "run": "tab:brown", "campaign": "tab:gray"}
 
@@ -48,9 +50,9 @@ def _tables(lines: list[str]) -> list[tuple[str, int]]:
     return out
 
 
-def _bracket_change(line: str) -> int:
-    """Net [ minus ] of a line outside strings and comments."""
-    depth, quote = 0, ""
+def _comment_at(line: str) -> int:
+    """Where a line's comment starts (outside strings), or its length."""
+    quote = ""
     k = 0
     while k < len(line):
         ch = line[k]
@@ -62,13 +64,15 @@ def _bracket_change(line: str) -> int:
         elif ch in "\"'":
             quote = ch
         elif ch == "#":
-            break
-        elif ch == "[":
-            depth += 1
-        elif ch == "]":
-            depth -= 1
+            return k
         k += 1
-    return depth
+    return len(line)
+
+
+def _bracket_change(line: str) -> int:
+    """Net [ minus ] of a line outside strings and comments."""
+    code = STRING.sub("", line[:_comment_at(line)])
+    return code.count("[") - code.count("]")
 
 
 def _entry(lines: list[str], start: int, stop: int, key: str) -> tuple[int, int] | None:
@@ -100,6 +104,10 @@ def _set(lines: list[str], table: str, key: str, value, occurrence: int | None =
         span = _entry(lines, line + 1, stop, key)
         text = _toml_entry(key, value).split("\n")
         if span is not None:
+            first = lines[span[0]]
+            tail = first[_comment_at(first):] if span[1] - span[0] == 1 else ""
+            if tail:  # the user's comment on a one-line entry stays
+                text[-1] += "  " + tail
             lines[span[0]:span[1]] = text
         elif not only_if_present:
             lines[line + 1:line + 1] = text
@@ -319,6 +327,8 @@ def before_after_figure(tuning: Tuning):
         u = np.abs(s.u.reshape(len(s.t), -1))
         ax_u.step(s.t, np.where(u > 0, u, np.nan), where="post", lw=0.7)
         ax_u.set_yscale("log")
+        if np.isfinite(a.max_abs_u) and a.max_abs_u > 0:
+            ax_u.set_ylim(bottom=a.max_abs_u * U_DECADES)
         ax_u.set_title(f"peak |u| {a.max_abs_u:.4g}", fontsize=9)
         ax_u.set_ylabel("|u| per agent and axis", fontsize=8)
         ax_u.set_xlabel("t [s]")
