@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import alpha_dot, campaign, certificate, report, sampled, simulation
+from . import alpha_dot, campaign, certificate, report, sampled, simulation, tune
 from .common import OUT, elapsed, load_text, machine, progress
 
 
@@ -21,10 +21,12 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2,3,4,5",
+    p.add_argument("--sections", default="1,2,3,4,5,6",
                    help="which tables: 1 (alpha-dot), 2 (closed loop), 3 (sampled loop), "
-                        "4 (campaigns), 5 (the certified rate), comma-separated (default "
-                        "1,2,3,4,5)")
+                        "4 (campaigns), 5 (the certified rate), 6 (tuning), comma-separated "
+                        "(default 1,2,3,4,5,6)")
+    p.add_argument("--tune-presets", action="store_true",
+                   help="table 6 also tunes every paper preset for 200 Hz and 500 Hz (long)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")
@@ -112,6 +114,14 @@ def main(argv: list[str] | None = None) -> int:
         results["table5"] = certificate.as_dict(timing, rates5, sensors, ensemble)
         tables += certificate.tables(timing, rates5, sensors, ensemble)
         targets += certificate.targets(timing, rates5, ensemble)
+
+    if "6" in sections:
+        progress("table 6: python -m sim.tune paper_cycle_asymmetric --rate 500")
+        target = tune.run_target(OUT)
+        presets = tune.run_presets(OUT) if args.tune_presets else []
+        results["table6"] = tune.as_dict(target, presets)
+        tables += tune.tables(target, presets)
+        targets += tune.targets(target)
 
     end_load = load_text()
     results["load_end"] = end_load

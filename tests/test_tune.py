@@ -125,7 +125,7 @@ def test_the_gain_condition_and_the_ranges_hold_and_the_funnel_is_kept(tuned) ->
                               zip(("c_1", "c_2"), scn.gains, strict=True)}
     text = (folder / "tuned.toml").read_text(encoding="utf-8")
     assert text.startswith("# tuned by python -m sim.tune") and "# the paper's" in text
-    assert "[tune]" in text and text.count("[deployment]") == 1
+    assert "[tune]" in text and text.splitlines().count("[deployment]") == 1
 
 
 def test_the_funnel_changes_only_within_the_bounds_it_is_allowed(tmp_path: Path) -> None:

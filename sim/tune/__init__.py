@@ -57,7 +57,7 @@ U_WEIGHT = 1e-3  # objective: normalized margin lost per decade of peak |u|
 SIGMA0 = 0.2  # CMA-ES's initial step, in the unit box (a fifth of every log range)
 # the budget counts the candidates that reach the compiled run (each costs seconds); those
 # the cheap checks stop (a twentieth of a second) count up to this many times the budget
-CANDIDATES_PER_BUDGET = 10
+CANDIDATES_PER_BUDGET = 25
 CMA_SEED_SPACE = 2**32 - 1  # numpy's legacy seeds; cma takes 0 for "from the clock"
 
 
@@ -195,7 +195,7 @@ def cheap_checks(cand: Scenario, dep: Deployment, radius: float) -> tuple[dict, 
                            "needed": steady.NOISE_SIGMAS,
                            "expected_first_exit_s": (cert.noise.expected_first_exit_s
                                                      if cert.noise is not None else None),
-                           "where": cert.noise.where if cert.noise is not None else None}
+                           "where": cert.noise.at if cert.noise is not None else None}
         if not ok:
             return checks, "noise", 1.0 - max(margin, 0.0) / steady.NOISE_SIGMAS
     return checks, None, 0.0
@@ -402,8 +402,8 @@ def binding_check(scn: Scenario, space: Space, trials: Sequence[Trial]) -> dict:
     values = ", ".join(f"{k} = {v:.4g}" for k, v in closest.values.items())
     tuned = set(space.names)
     funnel = [k for k in ("decay", "beta_inf") if k not in tuned]
-    allow = (f" (allow the funnel to change: tune.{' and tune.'.join(funnel)} = [low, high])"
-             if funnel else "")
+    allow = (f" ({' and '.join(f'tune.{k}' for k in funnel)} = [low, high] let the tuning "
+             "change the funnel)" if funnel else "")
     if check == "gain_condition":
         top = max(space.high[0], 1e-300)
         needed, _ = scn.graph.gain_condition(top)
@@ -434,8 +434,8 @@ def binding_check(scn: Scenario, space: Space, trials: Sequence[Trial]) -> dict:
                   f"errors leaves at best {m:.3g} standard deviations of final margin (needs "
                   f"{c['needed']:g}), on edge {where.get('edge', '?')} axis "
                   f"{where.get('axis', '?')} ({where.get('side', '?')} bound) with {values}")
-        suggestion = ("allow a wider final funnel (a larger beta_inf, delta_lower or "
-                      f"delta_upper){allow}, or sense to about {sense:.2g} std on x_1"
+        suggestion = ("allow a wider final funnel: a larger beta_inf, delta_lower or "
+                      f"delta_upper{allow}; or sense to about {sense:.2g} std on x_1"
                       if sense > 0 else f"allow a wider final funnel{allow}, or sense better")
     elif check == "run":
         failed = c.get("failed_check") or {}

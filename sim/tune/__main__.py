@@ -49,7 +49,7 @@ def parser() -> Parser:
     s = p.add_argument_group("search")
     s.add_argument("--budget", type=integer("--budget", 1), metavar="N",
                    help="candidates to compile and run (default: tune.budget, else 20); "
-                        "those the cheap checks stop count up to ten times that")
+                        "those the cheap checks stop count up to 25 times that")
     s.add_argument("--workers", type=_workers, metavar="K",
                    help="candidates compiled and run at once (default 2)")
     s.add_argument("--campaign", type=Path, metavar="CAMPAIGN.toml",
