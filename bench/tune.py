@@ -53,7 +53,7 @@ def tune_one(out: Path, scenario: Path, rate: float) -> TuneRow:
     load = load_text()
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "sim.tune", str(scenario), "--rate", f"{rate:g}",
-                           "--out", str(folder), "--build", str(out), "--no-figures"],
+                           "--out", str(folder), "--build", str(out / "cache"), "--no-figures"],
                           capture_output=True, text=True, cwd=ROOT)
     wall = time.perf_counter() - start
     record_path = folder / scenario.stem / "tune.json"
@@ -66,7 +66,8 @@ def tune_one(out: Path, scenario: Path, rate: float) -> TuneRow:
                   after.get("certified_rate_hz"), after.get("min_normalized_margin"),
                   after.get("max_abs_u"), record.get("best"), load)
     progress(f"  {scenario.stem} at {rate:g} Hz: exit {proc.returncode}, {wall:.1f} s, "
-             f"certified rate after {row.after_rate_hz}")
+             f"certified rate after {row.after_rate_hz}"
+             + (f"; {proc.stderr.strip().splitlines()[-1]}" if proc.stderr.strip() else ""))
     return row
 
 
