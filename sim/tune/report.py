@@ -233,9 +233,10 @@ def markdown(tuning: Tuning, figures: list[str]) -> str:
     counts = {s: sum(t.failed == s for t in tuning.trials) for s in STAGES}
     passed = sum(t.passed for t in tuning.trials)
     lines += ["", "## The search", "",
-              f"CMA-ES (package cma), seed {tuning.seed}, {len(tuning.trials)} of "
-              f"{tuning.budget} candidates ({'interrupted' if tuning.interrupted else 'done'}),"
-              f" {tuning.workers} worker thread(s), {cost['wall_time_s']:.1f} s. Objective "
+              f"CMA-ES (package cma), seed {tuning.seed}: {len(tuning.trials)} candidates, "
+              f"{cost['compiled']} of them compiled and run (budget {tuning.budget}; "
+              f"{'interrupted' if tuning.interrupted else 'done'}), {tuning.workers} worker "
+              f"thread(s), {cost['wall_time_s']:.1f} s. Objective "
               "(maximised): min normalized margin - 0.001 log10(peak |u|).", "",
               "| stopped by | candidates |", "| --- | --- |",
               *[f"| {s} | {n} |" for s, n in counts.items() if n],
@@ -334,8 +335,9 @@ def before_after_figure(tuning: Tuning):
         ax_u.set_xlabel("t [s]")
         ax_u.grid(alpha=0.3, which="both")
     dep = tuning.scenario.deployment
+    limit = "" if dep.u_max is None else f", |u| <= {dep.u_max:g}"
     fig.suptitle(f"{tuning.scenario.name} at {dep.rate:g} Hz ({dep.real}, noise "
-                 f"{list(dep.noise)}): before and after tuning", fontsize=10)
+                 f"{list(dep.noise)}{limit}): before and after tuning", fontsize=10)
     fig.tight_layout()
     return fig
 
