@@ -27,7 +27,7 @@ REFERENCE = DOCS / "scenario-file.md"
 # room for figure-size drift across Matplotlib versions, far below the 37 MB one time series
 # took before (issue 20)
 TWO_PRESETS_MAX_BYTES = 4 * 2**20
-COMMANDS_WITH_HELP = ("codegen", "sim", "sim.plot", "sim.firmware", "sim.campaign")
+COMMANDS_WITH_HELP = ("codegen", "sim", "sim.plot", "sim.firmware", "sim.campaign", "sim.tune")
 
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^```.*?^```", re.S | re.M)
