@@ -208,3 +208,33 @@ def test_a_deployment_nothing_in_the_ranges_meets_exits_3_naming_the_binding_che
     assert not (tmp_path / "out" / "tune_triangle" / "tuned.toml").exists()
     assert all(t["failed"] in STAGES[:3] for t in record["trials"])
     assert tomllib.loads(case)["tune"]["budget"] == 2
+
+
+@pytest.mark.parametrize(("table", "key", "message"), [
+    ("gains = [2.0, 1.0]", "tune.gains", "low <= high"),
+    ("gains = [[0.1, 1.0]]", "tune.gains", "n = 2 ranges"),
+    ("beta_inf = [0.05, 0.9]", "tune.beta_inf[2]", "smallest beta0"),
+    ("decay = [0.0, 1.0]", "tune.decay[1]", "must be > 0"),
+    ("spectral_radius = 1.5", "tune.spectral_radius", "(0, 1]"),
+    ("budget = 0", "tune.budget", ">= 1"),
+    ("rate = 100.0", "tune.rate", "unknown key"),
+])
+def test_a_bad_tune_table_is_refused_naming_its_key(tmp_path: Path, table: str, key: str,
+                                                    message: str) -> None:
+    from codegen.errors import ScenarioError
+
+    text = CASE.format(extra="").replace("gains = [0.05, 50.0]\nbudget = 2", table)
+    (tmp_path / "bad.toml").write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load(tmp_path / "bad.toml")
+    assert f": {key}: " in str(info.value) and message in str(info.value)
+
+
+def test_the_api_needs_a_rate_and_keeps_the_tune_table(tmp_path: Path) -> None:
+    from codegen.errors import ScenarioError
+    from sim import api
+
+    scn = load(_case(tmp_path))
+    with pytest.raises(ScenarioError, match="rate="):
+        api.tune(scn)
+    assert scn.replace(gains=(0.5, 9.0)).tune == scn.tune  # a validated copy keeps [tune]
