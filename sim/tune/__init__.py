@@ -248,6 +248,7 @@ class Search:
     trials: list[Trial] = field(default_factory=list)
     best: int | None = None
     interrupted: bool = False
+    signal: int = 0  # what interrupted it: SIGINT (2), SIGTERM, SIGHUP
     wall_time_s: float = 0.0
 
     def add(self, trial: Trial) -> None:
@@ -336,8 +337,9 @@ def search(scn: Scenario, space: Space, budget: int, seed: int, workers: int,
             if len(take) == len(xs):
                 es.tell(xs, fitness)
             generation += 1
-    except (KeyboardInterrupt, Terminated):
+    except (KeyboardInterrupt, Terminated) as exc:
         state.interrupted = True
+        state.signal = getattr(exc, "signum", 2)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         state.wall_time_s = time.perf_counter() - start
@@ -605,8 +607,9 @@ def tune(scn: Scenario, settings: Settings | None = None, *, budget: int | None 
                 after = assess(tuned, settings, build_harness(tuned, generated, build, options),
                                (lambda: checker(list(best.values.values()), dep, build))
                                if cl else None)
-            except (KeyboardInterrupt, Terminated):
+            except (KeyboardInterrupt, Terminated) as exc:
                 state.interrupted = True
+                state.signal = getattr(exc, "signum", 2)
         binding = (binding_check(scn, space, state.trials)
                    if best is None and state.trials else None)
     return Tuning(scn, space, state, tuned, before, after, binding, seed, budget, workers,

@@ -5,7 +5,8 @@ the real checks, cheapest first (the gain condition, the steady-state spectral r
 target rate, the predicted noise margin, the compiled C in the sampled loop, optionally a
 campaign). Writes OUT/<name>/tuned.toml, tune.json, tune.md and figures. Exit codes: 0 a
 design passed; 2 bad input, nothing written; 3 nothing in the ranges passes (the binding
-check is named); 130 interrupted (the best design so far is kept in tuned.toml, or none).
+check is named); 130 interrupted (the best design so far is kept in tuned.toml, or none;
+SIGTERM and SIGHUP: 128 + the signal).
 """
 
 from __future__ import annotations
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted: " + (f"the best design so far is in {folder / 'tuned.toml'}"
                                  if tuning.passed else "no candidate had passed; no "
                                  "tuned.toml"), file=sys.stderr)
-        return 130
+        return 128 + (tuning.state.signal or 2)  # 130 for SIGINT, as every command
     if not tuning.passed:
         b = tuning.binding
         print(f"  no candidate passed: binding check {b['check']}: {b['detail']}; "
