@@ -293,8 +293,9 @@ def history_figure(tuning: Tuning):
     bottom.grid(alpha=0.3, which="both")
     bottom.legend(fontsize=7, ncol=3)
     dep = tuning.scenario.deployment
-    fig.suptitle(f"{tuning.scenario.name}: tuning for {dep.rate:g} Hz ({dep.real})",
-                 fontsize=10)
+    fig.suptitle(f"{tuning.scenario.name}: tuning for {dep.rate:g} Hz ({dep.real}"
+                 + (f", noise {list(dep.noise)}" if any(dep.noise) else "")
+                 + ("" if dep.u_max is None else f", |u| <= {dep.u_max:g}") + ")", fontsize=10)
     fig.tight_layout()
     return fig
 
