@@ -17,7 +17,8 @@ fails (:data:`STAGES`):
 3. ``noise`` (with measurement noise): the stationary prediction keeps at least
    :data:`sim.steady.NOISE_SIGMAS` standard deviations of final margin;
 4. ``run``: the compiled C in the sampled loop at the target deployment, every check of
-   ``python -m sim`` (the steady state at the run's final estimate below the margin too);
+   ``python -m sim`` (the steady state at the run's final estimate below the margin too),
+   and again at 1.5 and 2 times the rate (as ``--find-rate`` confirms a rate);
 5. ``campaign`` (with ``--campaign``): every start of the campaign passes, on Dask.
 
 Stages 1-3 run in this process (a tenth of a second); stage 4 generates and compiles the
@@ -203,10 +204,12 @@ def cheap_checks(cand: Scenario, dep: Deployment, radius: float) -> tuple[dict, 
 
 def run_check(cand: Scenario, settings: Settings, build_root: str, radius: float) -> dict:
     """Stage 4 (in a worker thread): generate and compile the candidate's C, run it in the
-    sampled loop of its deployment, every check of python -m sim; what was measured and how
-    long generating + compiling and running took."""
+    sampled loop of its deployment, every check of python -m sim, then at the faster rates
+    ``--find-rate`` confirms its rate with (:data:`sim.rate.CONFIRM`: a design that holds
+    at its rate but not when sampled faster is fragile, and --find-rate would not certify
+    it); what was measured and how long generating + compiling and running took."""
     from ..harness import build
-    from ..rate import failed_check
+    from ..rate import CONFIRM, failed_check
     from ..simulate import run
 
     start = time.perf_counter()
@@ -221,10 +224,21 @@ def run_check(cand: Scenario, settings: Settings, build_root: str, radius: float
     if result.passed and not passed:
         failed = {"name": "steady_state", "spectral_radius": value,
                   "note": f"at the run's final estimate above the margin {radius:g}"}
+    confirmed = []
+    for factor in CONFIRM if passed else ():
+        rate = float(f"{cand.deployment.rate * factor:.6g}")
+        faster = dataclasses.replace(cand, deployment=dataclasses.replace(cand.deployment,
+                                                                          rate=rate))
+        other = run(faster, settings, harness=h, record=False, steady_rate=False)
+        confirmed.append({"rate_hz": rate, "passed": other.passed,
+                          "failed_check": failed_check(other)})
+        if not other.passed:
+            passed, failed = False, dict(failed_check(other) or {}, rate_hz=rate)
+            break
     return {"passed": passed, "min_normalized_margin": s["min_normalized_margin"],
             "min_margin": s["min_margin"], "max_abs_u": s["max_abs_u"],
             "saturated_fraction": s["saturated_fraction"], "spectral_radius": value,
-            "outcome": s["outcome"], "failed_check": failed,
+            "outcome": s["outcome"], "failed_check": failed, "faster": confirmed,
             "controller_sha256": h.key, "build_s": built - start,
             "run_s": time.perf_counter() - built}
 
@@ -388,9 +402,11 @@ def assess(scn: Scenario, settings: Settings, harness,
 
 
 def _where(entry: dict | None) -> str:
-    """A failed check's place as a phrase."""
+    """A failed check's place as a phrase (and the faster rate it failed at)."""
     from ..__main__ import failure_text
-    return failure_text(entry) or "a check failed"
+    rate = (entry or {}).get("rate_hz")
+    return ((failure_text(entry) or "a check failed")
+            + (f" when sampled faster, at {rate:g} Hz" if rate is not None else ""))
 
 
 def binding_check(scn: Scenario, space: Space, trials: Sequence[Trial]) -> dict:

@@ -107,6 +107,11 @@ def prepare(args: argparse.Namespace) -> tuple[Scenario, object]:
     return scn, campaign
 
 
+def _faster(check: dict) -> str:
+    rate = (check.get("failed_check") or {}).get("rate_hz")
+    return f" (sampled faster, at {rate:g} Hz)" if rate is not None else ""
+
+
 def _values(values: dict) -> str:
     return " ".join(f"{k}={v:.4g}" for k, v in values.items())
 
@@ -123,7 +128,7 @@ def progress(trial, state) -> None:
         what = {"gain_condition": lambda: f"c_2 {c['c_2']:.4g} <= {c['needed']:.4g}",
                 "spectral_radius": lambda: f"{c['value']:.4g} >= {c['limit']:g}",
                 "noise": lambda: f"{c['margin_in_std']:.3g} std < {c['needed']:g}",
-                "run": lambda: failure_text(c.get("failed_check")),
+                "run": lambda: failure_text(c.get("failed_check")) + _faster(c),
                 "campaign": lambda: f"{c['passed_fraction']:.1%} of the starts pass",
                 }[trial.failed]()
         what = f"stopped by {trial.failed}: {what}"
