@@ -78,15 +78,14 @@ def _case(folder: Path, extra: str = "", name: str = "case.toml") -> Path:
 
 def _tune(tmp: Path, case: Path, *flags: str) -> int:
     return cli.main([str(case), "--rate", RATE, "--out", str(tmp / "out"), "--build",
-                     str(tmp / "build"), "--generated", str(tmp / "none"), "--no-figures",
-                     *flags])
+                     str(tmp / "build"), "--generated", str(tmp / "none"), *flags])
 
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory) -> tuple[Path, Path, int]:
     """One tuning of the case at 400 Hz: (its folder, the temporary root, exit code)."""
     tmp = tmp_path_factory.mktemp("tune")
-    code = _tune(tmp, _case(tmp))
+    code = _tune(tmp, _case(tmp))  # with the figures
     return tmp / "out" / "tune_triangle", tmp, code
 
 
@@ -107,6 +106,8 @@ def test_a_tuned_design_passes_python_m_sim_from_its_tuned_toml(tuned) -> None:
                      "--build", str(tmp / "build"), "--no-figures"]) == 0
     report = json.loads((tmp / "rerun" / "tune_triangle" / "report.json").read_text())
     assert report["passed"] and report["controller_sha256"] == key
+    assert set(record["files"]) == {"tuned.toml", "tune_history.png", "tune_before_after.png"}
+    assert all((folder / f).stat().st_size > 0 for f in record["files"])
 
 
 def test_the_gain_condition_and_the_ranges_hold_and_the_funnel_is_kept(tuned) -> None:
@@ -199,7 +200,7 @@ def test_a_deployment_nothing_in_the_ranges_meets_exits_3_naming_the_binding_che
     case = _case(tmp_path, "").read_text().replace("gains = [0.05, 50.0]",
                                                    "gains = [[0.06, 0.15], [30.0, 50.0]]")
     (tmp_path / "case.toml").write_text(case)
-    code = _tune(tmp_path, tmp_path / "case.toml", "--noise", "0.02,0")
+    code = _tune(tmp_path, tmp_path / "case.toml", "--noise", "0.02,0", "--no-figures")
     err = capsys.readouterr().err
     assert code == 3
     assert "binding check noise" in err and re.search(r"sense to about [0-9.e-]+ std", err)
