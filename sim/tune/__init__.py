@@ -273,12 +273,12 @@ class Search:
 
 
 def search(scn: Scenario, space: Space, budget: int, seed: int, workers: int,
-           settings: Settings, build_root: Path, campaign=None, campaign_check=None,
+           settings: Settings, build_root: Path, campaign_check=None,
            progress: Callable[[Trial, Search], None] | None = None) -> Search:
     """The CMA-ES search over ``space`` for scn (with its target deployment): at most
     ``budget`` candidates compiled and run (and CANDIDATES_PER_BUDGET times as many in
-    all), the scenario's own design first, until CMA-ES has converged; ``workers`` threads compile
-    and run candidates (1: in this process); ``campaign_check(candidate) -> dict`` the
+    all), the scenario's own design first, until CMA-ES has converged; ``workers`` threads
+    compile and run candidates (1: in this thread); ``campaign_check(values) -> dict`` the
     optional stage 5. An interrupt (SIGINT, SIGTERM) ends it between two candidates with
     everything judged so far (``interrupted``)."""
     import cma
