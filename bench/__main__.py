@@ -13,7 +13,17 @@ import sys
 import time
 from dataclasses import asdict
 
-from . import alpha_dot, build, campaign, certificate, integrators, report, sampled, simulation
+from . import (
+    alpha_dot,
+    build,
+    campaign,
+    certificate,
+    integrators,
+    report,
+    sampled,
+    simulation,
+    tune,
+)
 from .common import OUT, elapsed, load_text, machine, progress
 
 
@@ -21,10 +31,13 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2,3,4,5,6",
+    p.add_argument("--sections", default="1,2,3,4,5,6,7",
                    help="which tables: 1 (alpha-dot), 2 (closed loop), 3 (sampled loop), "
                         "4 (campaigns), 5 (the certified rate), 6 (build time vs N, per-agent "
-                        "vs shared kernels), comma-separated (default 1,2,3,4,5,6)")
+                        "vs shared kernels), 7 (tuning), comma-separated (default "
+                        "1,2,3,4,5,6,7)")
+    p.add_argument("--tune-presets", action="store_true",
+                   help="table 7 also tunes every paper preset for 200 Hz and 500 Hz (long)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")
@@ -132,6 +145,14 @@ def main(argv: list[str] | None = None) -> int:
                           cap_s=args.ring_build_cap)
         results["table6"] = [asdict(r) for r in rows6]
         tables.append(build.table(rows6))
+
+    if "7" in sections:
+        progress("table 7: python -m sim.tune paper_cycle_asymmetric --rate 500")
+        target = tune.run_target(OUT)
+        presets = tune.run_presets(OUT) if args.tune_presets else []
+        results["table7"] = tune.as_dict(target, presets)
+        tables += tune.tables(target, presets)
+        targets += tune.targets(target)
 
     end_load = load_text()
     results["load_end"] = end_load
