@@ -37,7 +37,8 @@ def _parser() -> argparse.ArgumentParser:
                         "vs shared kernels), 7 (tuning), comma-separated (default "
                         "1,2,3,4,5,6,7)")
     p.add_argument("--tune-presets", action="store_true",
-                   help="table 7 also tunes every paper preset for 200 Hz and 500 Hz (long)")
+                   help="table 7 also tunes every paper preset for 200 Hz and 500 Hz, in double "
+                        "and in float with 1 mm noise and one sample of delay (long)")
     p.add_argument("--max-order", type=int, default=10, help="largest n of table 1 (10)")
     p.add_argument("--cap", type=float, default=120.0,
                    help="forward: cap on build + C gen + gcc of one n, s (120)")

@@ -279,12 +279,16 @@ def _mark(parent: Path, prefix: str) -> tuple[Path, Path]:
             fd = os.open(marker, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         except FileExistsError:
             continue
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            try:
-                fh.write(json.dumps(record | {_MARKER_KEY: name}))
-            except BaseException:
-                marker.unlink(missing_ok=True)
-                raise
+        # no Python function is entered between the open and this block (an interrupt is
+        # raised on entering one: os.fdopen here once left an empty marker, which is no
+        # record of edgeform's, and the folder then read as someone else's)
+        try:
+            os.write(fd, json.dumps(record | {_MARKER_KEY: name}).encode("utf-8"))
+        except BaseException:
+            marker.unlink(missing_ok=True)
+            raise
+        finally:
+            os.close(fd)
         return marker, Path(parent) / name
     raise FileExistsError(errno.EEXIST, "no free temporary name", str(parent))
 

@@ -85,6 +85,7 @@ class Numbers:
         self.size = len(numbers_of(scn, agent))
 
     def bind(self, scn: Scenario, agent: int, p: ca.SX) -> _View:
+        """scn as agent i's controller sees it, its numbers read from p."""
         return _View(scn, agent, p)
 
 
@@ -165,6 +166,7 @@ class Kernel:
         return self.function.name()
 
     def row(self, agent: int) -> int:
+        """Agent i's row of the table."""
         return self.agents.index(agent)
 
 
@@ -176,6 +178,7 @@ class KernelSet:
     per_agent: tuple[int, ...]
 
     def kernel_of(self, agent: int) -> Kernel | None:
+        """The kernel agent i runs, None when it is exported per agent."""
         return next((k for k in self.kernels if agent in k.agents), None)
 
 

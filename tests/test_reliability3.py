@@ -733,3 +733,48 @@ def test_the_generator_digest_covers_every_codegen_file(tmp_path: Path) -> None:
         assert export.source_digest(copy) != export.generator_digest(), edited
         edited.write_bytes(original)
     assert export.source_digest(copy) == export.generator_digest()
+
+
+@pytest.mark.parametrize("what", ["write_file", "temporary"])
+def test_an_interrupt_anywhere_in_a_write_leaves_nothing_unrecognised(
+        what: str, tmp_path: Path) -> None:
+    """A Ctrl-C is raised when the interpreter enters a Python function: raise one at each
+    such entry of an atomic write in turn; afterwards every entry of the folder is the target
+    as it was or as written, or a temporary or marker edgeform recognises (and removes)."""
+    import sys
+
+    target = tmp_path / "progress.json"
+    target.write_bytes(b"old")
+    entries, k = 0, 0
+    while True:
+        k += 1
+        seen = 0
+
+        def tracer(frame, event, arg, k=k):
+            nonlocal seen
+            if event == "call":
+                seen += 1
+                if seen == k:
+                    raise KeyboardInterrupt
+            return None
+
+        sys.settrace(tracer)
+        try:
+            if what == "write_file":
+                atomic.write_file(target, b"new")
+            else:
+                with atomic.temporary(tmp_path, ".folder.tmp-"):
+                    pass
+            finished = True
+        except KeyboardInterrupt:
+            finished = False
+        finally:
+            sys.settrace(None)
+        known = set(atomic.temporaries(tmp_path))
+        for entry in tmp_path.iterdir():
+            assert entry.name == target.name or entry.name in known, (k, entry.name)
+        atomic.remove_stale_temporaries(tmp_path)  # this process runs: removes nothing
+        if finished:
+            break
+        entries += 1
+    assert entries > 3  # the interrupt landed at several points

@@ -266,6 +266,7 @@ class Search:
     wall_time_s: float = 0.0
 
     def add(self, trial: Trial) -> None:
+        """Record a judged candidate; the best is the passing one of largest objective."""
         self.trials.append(trial)
         if trial.passed and (self.best is None
                              or trial.objective > self.trials[self.best].objective):
