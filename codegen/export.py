@@ -504,6 +504,12 @@ def manifest(scn: Scenario, ctrls: tuple[AgentController, ...], options: ExportO
             "sha256": {name: _sha256(sources[name]) for name in (f"{f.name()}.c",
                                                                   f"{f.name()}.h")},
         })
+    return _manifest_head(scn, options, agents)
+
+
+def _manifest_head(scn: Scenario, options: ExportOptions, agents: list[dict]) -> dict:
+    """The manifest's fields of either layout (SPEC section 2): versions, scenario, options,
+    system, agents and parameters."""
     return {
         "generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
         "scenario": scn.name, "scenario_sha256": scn.sha256,
@@ -809,15 +815,7 @@ def _shared_manifest(scn: Scenario, options: ExportOptions, kset: kernels.Kernel
     fleet = fleet_name(options)
     shared = [f"{k.name}.{x}" for k in kset.kernels for x in ("c", "h")] + [f"{fleet}.c",
                                                                             f"{fleet}.h"]
-    return {
-        "generator": f"edgeform {__version__}", "casadi_version": ca.__version__,
-        "scenario": scn.name, "scenario_sha256": scn.sha256,
-        "controller_sha256": controller_key(scn, options),
-        "options": {"alpha_dot": options.alpha_dot, "real": options.real,
-                    "prefix": options.prefix, "controller": options.controller},
-        "system": {"agents": scn.agents, "order": scn.order, "dim": scn.dim, "nu": scn.nu,
-                   "graph": scn.graph.kind},
-        "agents": agents, "parameters": scn.canonical(),
+    return _manifest_head(scn, options, agents) | {
         "layout": "shared",
         "kernels": [{"name": k.name, "source": f"{k.name}.c", "header": f"{k.name}.h",
                      "agents": list(k.agents), "numbers": int(k.table.shape[1]),

@@ -355,19 +355,27 @@ def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = Non
                                         ptr(rec_y), ptr(ext_y), ptr(work), work.size,
                                         ctypes.byref(st)), cancel)
     wall = time.perf_counter() - start
+    return streamed_run(status, st, rec_t, rec_y, ext_y, wall, "dopri5")
+
+
+def streamed_run(status: int, st: _StreamStats, rec_t: np.ndarray, rec_y: np.ndarray,
+                 ext_y: np.ndarray, wall: float, integrator: str) -> StreamedRun:
+    """The run a streaming integration (``edgeform_continuous`` or CVODES through the
+    stream functions) left in its buffers: the recorded grid and the extremes' states in
+    time order, each time once, and the statistics."""
     if status == Status.CANCELLED:
         raise KeyboardInterrupt
     if status in (Status.INVALID, Status.BUFFER_FULL):
-        raise RuntimeError(f"edgeform_continuous failed: {Status(status).name}")
+        raise RuntimeError(f"the {integrator} run failed: {Status(status).name}")
     stats = {name: getattr(st, name) for name, _ in _StreamStats._fields_}
     stats["tail_error"] = list(st.tail_error)
-    stats["integrator"] = "dopri5"
+    stats["integrator"] = integrator
     r = int(st.recorded)
     ext_t = np.array(st.extreme_t)
     keep = ~np.isnan(ext_t)
     times = np.concatenate([rec_t[:r], ext_t[keep]])
     states = np.concatenate([rec_y[:r], ext_y[keep]])
-    times, first = np.unique(times, return_index=True)  # in time order, each time once
+    times, first = np.unique(times, return_index=True)
     return StreamedRun(times, states[first], stats, Status(status), wall)
 
 

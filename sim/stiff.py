@@ -97,11 +97,11 @@ def stream_cvodes(h: Harness, settings, scn: Scenario | None = None,
     """As :func:`sim.simulate.stream_continuous`, integrated by CVODES."""
     from .simulate import (
         EXTREMES,
-        StreamedRun,
         _Context,
         _StreamOptions,
         _StreamStats,
         record_points,
+        streamed_run,
     )
 
     scn = scn or h.scenario
@@ -162,17 +162,4 @@ def stream_cvodes(h: Harness, settings, scn: Scenario | None = None,
     start = time.perf_counter()
     status = run_cancellable(call, cancel)
     wall = time.perf_counter() - start
-    if status == Status.CANCELLED:
-        raise KeyboardInterrupt
-    if status in (Status.INVALID, Status.BUFFER_FULL):
-        raise RuntimeError(f"the CVODES run failed: {Status(status).name}")
-    stats = {name: getattr(st, name) for name, _ in _StreamStats._fields_}
-    stats["tail_error"] = list(st.tail_error)
-    stats["integrator"] = "cvodes"
-    r = int(st.recorded)
-    ext_t = np.array(st.extreme_t)
-    keep = ~np.isnan(ext_t)
-    times = np.concatenate([rec_t[:r], ext_t[keep]])
-    states = np.concatenate([rec_y[:r], ext_y[keep]])
-    times, first = np.unique(times, return_index=True)
-    return StreamedRun(times, states[first], stats, Status(status), wall)
+    return streamed_run(status, st, rec_t, rec_y, ext_y, wall, "cvodes")
