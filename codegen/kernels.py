@@ -213,7 +213,7 @@ def build_kernels(scn: Scenario, method: str = "taylor", prefix: str = "") -> Ke
     """The kernels of scn, ``<prefix>kernel_<s>`` numbered by first agent, and their tables.
     A moving formation (offsets, a leader or funnels as formulas of t: their values are part
     of the expression graph, not numbers of a table) is exported per agent."""
-    if scn.moving or scn.leader_followers:
+    if scn.moving:  # a leader's edges have offsets of t too: moving
         return KernelSet((), tuple(range(1, scn.agents + 1)))
     groups: dict[tuple, list[int]] = {}
     for i in range(1, scn.agents + 1):

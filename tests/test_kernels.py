@@ -120,9 +120,8 @@ def test_shared_kernels_give_the_per_agent_bits(key: str, real: str, tmp_path: P
     assert shared["controller_sha256"] == manifests["agent"]["controller_sha256"]
     # every fixed preset's agents are straight-line: all shared; a moving formation's
     # formulas of t are part of its graph: exported per agent (codegen.kernels)
-    moving = scn.moving or bool(scn.leader_followers)
     assert sorted(i for k in shared["kernels"] for i in k["agents"]) == (
-        [] if moving else list(range(1, scn.agents + 1)))
+        [] if scn.moving else list(range(1, scn.agents + 1)))
     rng = np.random.default_rng(SEED)
     compared = 0
     for t, x, theta_hat in points(scn, rng, POINTS):

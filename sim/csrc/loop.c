@@ -100,24 +100,22 @@ static double ef_edge_error(const ef_model *m, const ef_ref *r, const double *x,
 }
 
 /* gap and normalized margin of every edge and axis at (t, x) (agent i's position at
-   x + i * stride). beta(t) and the bounds are computed once for a run of consecutive edges
-   with the same bound (the usual case). */
-static void ef_margins_at(const ef_model *m, double t, const double *x, long stride,
-                          double *gap, double *norm)
+   x + i * stride), ref the references at t (ef_reference_at). beta(t) and the bounds are
+   computed once for a run of consecutive edges with the same bound (the usual case). */
+static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                          long stride, double *gap, double *norm)
 {
     const int d = m->dim;
     const double *prev = NULL;
     double inv_beta = 0.0, lower = 0.0, upper = 0.0, inv_width = 0.0;
     int k, a, prev_fn = -1;
-    ef_ref ref;
-    ef_reference_at(m, t, &ref);
     for (k = 0; k < m->edges; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
         const double dl = b[0], du = b[1];
         if (m->reference != NULL || prev == NULL || fn != prev_fn
             || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            const double beta = m->reference != NULL ? ref.beta[k]
+            const double beta = m->reference != NULL ? ref->beta[k]
                                                      : (b[2] - b[3]) * exp(-b[4] * t) + b[3];
             inv_beta = 1.0 / beta;
             inv_width = 1.0 / (dl + du);
@@ -127,7 +125,7 @@ static void ef_margins_at(const ef_model *m, double t, const double *x, long str
             prev_fn = fn;
         }
         for (a = 0; a < d; ++a) {
-            const double e = ef_edge_error(m, &ref, x, stride, k, a);
+            const double e = ef_edge_error(m, ref, x, stride, k, a);
             const double zeta = ef_P_inv(fn, e) * inv_beta;
             double g = e - lower < upper - e ? e - lower : upper - e;
             double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
@@ -153,8 +151,10 @@ void edgeform_edge_margins(long count, const double *t, const double *y, long st
     const ef_model *m = edgeform_model();
     const long md = (long)m->edges * m->dim;
     long k;
+    ef_ref ref;
     for (k = 0; k < count; ++k) {
-        ef_margins_at(m, t[k], y + k * stride, (long)m->order * m->dim,
+        ef_reference_at(m, t[k], &ref);
+        ef_margins_at(m, &ref, t[k], y + k * stride, (long)m->order * m->dim,
                       gap != NULL ? gap + k * md : NULL, norm != NULL ? norm + k * md : NULL);
     }
 }
@@ -315,7 +315,9 @@ static int ef_inside(ef_checker *c, double t, const double *x)
 {
     const long md = (long)c->m->edges * c->m->dim;
     long k;
-    ef_margins_at(c->m, t, x, c->m->dim, c->gap, c->norm);
+    ef_ref ref;
+    ef_reference_at(c->m, t, &ref);
+    ef_margins_at(c->m, &ref, t, x, c->m->dim, c->gap, c->norm);
     for (k = 0; k < md; ++k) {
         if (!(c->gap[k] > 0.0) || !(c->norm[k] > 0.0)) {
             return 0;
@@ -915,6 +917,7 @@ static int ef_check_point(ef_streamer *c, double t)
     const long count = (long)N * (n - 1) * d + (long)N * m->nu;
     long k;
     int i, q, a, kept_gap = 0, kept_norm = 0, kept_u = 0, kept_agent = 0, window;
+    ef_ref ref;
 
     st->checked_points += 1;
     if (ef_all_agents(m, t, y, y + c->nxs, u, thd, am)) {
@@ -935,7 +938,8 @@ static int ef_check_point(ef_streamer *c, double t)
             kept_u = 1;
         }
     }
-    ef_margins_at(m, t, y, nx, c->gap, c->norm);
+    ef_reference_at(m, t, &ref);  /* once: the margins and the growth envelope below */
+    ef_margins_at(m, &ref, t, y, nx, c->gap, c->norm);
     for (k = 0; k < c->md; ++k) {
         if (st->min_gap_edge == 0 || c->gap[k] < st->min_gap) {
             st->min_gap = c->gap[k];
@@ -1004,8 +1008,6 @@ static int ef_check_point(ef_streamer *c, double t)
         long w = (long)((t - c->head_end) / (T - c->head_end) * EF_GROWTH_WINDOWS);
         double peak = 0.0;
         w = w < 0 ? 0 : (w >= EF_GROWTH_WINDOWS ? EF_GROWTH_WINDOWS - 1 : w);
-        ef_ref ref;
-        ef_reference_at(m, t, &ref);
         for (k = 0; k < c->md; ++k) {
             const int kk = (int)(k / d), aa = (int)(k % d);
             const double e = ef_edge_error(m, &ref, y, nx, kk, aa);
