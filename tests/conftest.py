@@ -138,8 +138,7 @@ def record_worst() -> Callable[[str, float, str], None]:
     """record_worst(family, error, where): keep the largest error per test family; printed in
     the terminal summary (the measured numbers behind the tolerances above)."""
     def record(family: str, error: float, where: str) -> None:
-        if family not in _WORST or error > _WORST[family][0]:
-            _WORST[family] = (float(error), where)
+        _merge_worst({family: (float(error), where)})
     return record
 
 
