@@ -75,12 +75,17 @@ def _names(values: object) -> set[str]:
 
 
 def generated_files(manifest: dict) -> set[str]:
-    """Every file of a generated folder that edgeform wrote (its manifest's agents, the
-    Makefile, the firmware example) or that the Makefile it wrote builds (objects,
-    libraries, the example, the Arm objects' stack-usage files)."""
+    """Every file of a generated folder that edgeform wrote (its manifest's agents, kernels
+    and fleet table, the Makefile, the firmware example) or that the Makefile it wrote builds
+    (objects, libraries, the example, the Arm objects' stack-usage files)."""
     out = {"manifest.json", "Makefile", "firmware_example.c", "example"}
-    agents = manifest.get("agents")
-    for a in agents if isinstance(agents, list) else []:
+    # the agents' files, and in the shared layout the kernels' and the fleet table's
+    kernels = manifest.get("kernels")
+    fleet = manifest.get("fleet")
+    sources = [*(agents if isinstance(agents := manifest.get("agents"), list) else []),
+               *(kernels if isinstance(kernels, list) else []),
+               *([fleet] if isinstance(fleet, dict) else [])]
+    for a in sources:
         if not isinstance(a, dict):
             continue
         names = _names([a.get("source"), a.get("header")])

@@ -37,6 +37,7 @@ from sim.campaign.draw import draw
 from sim.campaign.engine import Progress
 from sim.campaign.spec import parse_campaign
 from sim.campaign.summary import Z95, wilson
+from tests.cli_zygote import Job, Result, run_all
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -660,10 +661,11 @@ class BadRun:
     folder: Path
     campaign: Path
     scenario: Path
-    proc: subprocess.CompletedProcess
+    proc: Result  # returncode, stdout, stderr
 
 
-def run_case(case: Case, folder: Path) -> BadRun:
+def prepare_case(case: Case, folder: Path) -> tuple[Path, Job]:
+    """The case's campaign file (and scenario) in ``folder`` and the command that runs it."""
     raw = copy.deepcopy(GOOD)
     if case.edit is not None:
         case.edit(raw)
@@ -674,21 +676,24 @@ def run_case(case: Case, folder: Path) -> BadRun:
         scenario = folder / "input" / "scenario.toml"
         scenario.write_text(scenario.read_text().replace("delta_lower = 0.7",
                                                          "delta_lower = 0.0"))
-    proc = cli([file, "--out", folder / "out", "--build", folder / "build", *case.args],
-               cwd=folder)
-    return BadRun(folder, file, file.parent / GOOD["scenario"], proc)
+    args = [file, "--out", folder / "out", "--build", folder / "build", *case.args]
+    return file, Job("sim.campaign", tuple(map(str, args)), folder)
 
 
 @pytest.fixture(scope="module")
 def bad_runs(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
              ) -> dict[str, BadRun]:
-    """Every selected case's run, started concurrently (the imports dominate)."""
+    """Every selected case's run, forked from one interpreter that imported the command once
+    (tests/cli_zygote.py: the imports dominated); the other tests here start plain
+    subprocesses."""
     wanted = [item.callspec.params["case"].id for item in request.session.items
               if getattr(item, "originalname", None) == "test_bad_campaign"
               and getattr(item, "callspec", None) is not None]
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        runs = pool.map(lambda cid: run_case(BY_ID[cid], tmp_path_factory.mktemp(cid)), wanted)
-        return dict(zip(wanted, runs, strict=True))
+    prepared = [prepare_case(BY_ID[cid], tmp_path_factory.mktemp(cid)) for cid in wanted]
+    results = run_all([job for _, job in prepared], tmp_path_factory.mktemp("zygote"),
+                      TIMEOUT_S * max(1, len(prepared)))
+    return {cid: BadRun(job.cwd, file, file.parent / GOOD["scenario"], result)
+            for cid, (file, job), result in zip(wanted, prepared, results, strict=True)}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

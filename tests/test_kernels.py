@@ -252,3 +252,24 @@ def test_codegen_layout_flag(tmp_path: Path, capsys: pytest.CaptureFixture) -> N
     assert exit_.value.code == 2
     assert "edge" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+def test_a_shared_folder_is_rewritten_in_place_and_a_users_file_still_refused(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The kernels, the fleet table and what their Makefile builds are edgeform's own files:
+    a second export into the same --out replaces them (it used to refuse the folder as
+    holding 'fleet.h'), while a file of the user's still stops it."""
+    from codegen.__main__ import main
+
+    preset = str(factory.SCENARIO_DIR / "paper_tree_global.toml")
+    folder = tmp_path / "paper_tree_global"
+    assert main([preset, "--out", str(tmp_path), "--layout", "shared"]) == 0
+    for built in ("kernel_1.o", "fleet.o", "fleet.cortex-m4f.o", "kernel_1.cortex-m4f.su"):
+        (folder / built).write_text("built\n")  # as the Makefile / the firmware build leave
+    assert main([preset, "--out", str(tmp_path), "--layout", "shared"]) == 0
+    assert (folder / "fleet.c").is_file() and not (folder / "fleet.o").exists()
+    (folder / "notes.txt").write_text("mine\n")
+    capsys.readouterr()
+    assert main([preset, "--out", str(tmp_path), "--layout", "shared"]) == 2
+    assert "notes.txt" in capsys.readouterr().err
+    assert (folder / "notes.txt").read_text() == "mine\n"

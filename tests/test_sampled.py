@@ -244,7 +244,7 @@ def test_same_seed_same_report_other_seed_another(tmp_path: Path, build_root: Pa
     for label, seed in (("a", "3"), ("b", "3"), ("c", "4")):
         out = tmp_path / label
         proc = run_cli(tmp_path, file, "--rate", "300", "--noise", "0.01,0.01", "--seed", seed,
-                       "--out", str(out), build=build_root)
+                       "--out", str(out), "--no-figures", build=build_root)
         assert proc.returncode in (0, 3), proc.stderr
         reports[label] = report_without_wall_time(out / "paper_cycle_global")
         with np.load(out / "paper_cycle_global" / "timeseries.npz") as data:

@@ -6,8 +6,9 @@ breaks exactly one thing, is written as TOML and run through ``python -m codegen
 ``error: <file>: <key>: <what is wrong and what is allowed>`` on stderr (no traceback) and
 write nothing.
 
-The subprocesses are started by one module-scoped fixture, concurrently (one per CPU), so the
-import cost of the command-line tools is paid in parallel; each test only checks its own run.
+The runs are started by one module-scoped fixture, forked from one interpreter that imported
+the command-line tools once (tests/cli_zygote.py), one per CPU at a time; each test only checks
+its own run. A few tests at the end start plain ``python -m`` subprocesses.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import os
 import subprocess
 import sys
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ import pytest
 
 from codegen.errors import ScenarioError
 from codegen.scenario import load
+from tests.cli_zygote import Job, run_all
 from tests.factory import scenario_dict, to_toml, write_scenario
 
 COMMANDS = ("codegen", "sim")
@@ -330,10 +331,13 @@ def cli_runs(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFa
     for command, case_id in dict.fromkeys(wanted):
         folder = tmp_path_factory.mktemp(f"{command}-{case_id}", numbered=True)
         jobs.append((command, case_id, folder, BY_ID[case_id].prepare(folder)))
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        runs = pool.map(lambda job: run_cli(job[0], [job[3]], job[2]), jobs)
-        return {(command, case_id): run
-                for (command, case_id, _, _), run in zip(jobs, runs, strict=True)}
+    # forked from one interpreter that imported the commands once (tests/cli_zygote.py);
+    # the plain subprocesses of run_cli below cover the interpreter's own start
+    results = run_all([Job(command, (str(file), "--out", str(folder / "out")), folder)
+                       for command, _, folder, file in jobs],
+                      tmp_path_factory.mktemp("zygote"), TIMEOUT_S * len(jobs))
+    return {(command, case_id): Run(folder, file, r.returncode, r.stdout, r.stderr)
+            for (command, case_id, folder, file), r in zip(jobs, results, strict=True)}
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
