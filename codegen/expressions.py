@@ -12,10 +12,12 @@ handed to ``eval``, ``ast``, sympy or any other parser that could reach Python. 
     unary      := ("-" | "+") unary | power
     power      := atom ("^" unary)?          # right-associative; -x^2 = -(x^2)
     atom       := number | name | name "(" expression ")" | "(" expression ")"
+                | "smoothstep" "(" expression "," expression ")"   # the order: an integer
     number     := digits ["." digits] [("e" | "E") ["+" | "-"] digits]  |  "." digits ...
     name       := [A-Za-z_][A-Za-z0-9_]*     # a variable or parameter the caller allows
 
-Functions (one argument each): tanh exp log sqrt abs sign sin cos atan.
+Functions (one argument each): tanh exp log sqrt abs sign sin cos atan; and
+``smoothstep(x, k)``, the polynomial step of order k (C^k, see :func:`smoothstep`).
 """
 
 from __future__ import annotations
@@ -33,12 +35,44 @@ FUNCTIONS: dict[str, Callable[[Any], Any]] = {
     "sign": ca.sign, "sin": ca.sin, "cos": ca.cos, "atan": ca.atan,
 }
 
+#: functions of two arguments (name -> CasADi operation of (x, k)); k must be a number
+BINARY_FUNCTIONS: dict[str, Callable[[Any, int], Any]] = {}
+#: smoothstep's order k: 1..MAX_SMOOTHSTEP. Its derivatives of order p carry the coefficients
+#: (2k+1)!/(2k+1-p)! binom(2k, k) at most; for k = 16 and p <= 16 that is ~1e28, inside float's
+#: 3.4e38 with room for the chain rule's factors (1/window^p of a manoeuvre)
+MAX_SMOOTHSTEP = 16
+
+
+def smoothstep(x: Any, k: int) -> Any:
+    """S_k(x): 0 for x <= 0, 1 for x >= 1, between them the polynomial of degree 2k + 1
+    S_k(u) = u^(k+1) sum_{j=0..k} binom(k+j, j) (1-u)^j, whose derivatives of orders 1..k vanish
+    at u = 0 and u = 1: the step is C^k (its k-th derivative is continuous, the (k+1)-th jumps).
+
+    Built from fmin/fmax, + and * only (the powers as products, no pow): every derivative
+    CasADi takes is a polynomial of the clamped u times derivatives of the clamp, finite at
+    every x in double and float, so no 0 * inf can reach the C. Outside [0, 1] the clamp's
+    derivative is exactly 0, so the step and its derivatives are exactly 0 or 1 and 0 there."""
+    u = ca.fmin(ca.fmax(x, 0.0), 1.0)
+    w = 1.0 - u
+    poly = float(math.comb(2 * k, k))
+    for j in range(k - 1, -1, -1):  # Horner in w: c_k w^k + ... + c_0
+        poly = poly * w + float(math.comb(k + j, j))
+    power = u
+    for _ in range(k):
+        power = power * u
+    return power * poly
+
+
+BINARY_FUNCTIONS["smoothstep"] = smoothstep
+#: every function name of the language, for messages and reserved names
+ALL_FUNCTIONS = (*FUNCTIONS, *BINARY_FUNCTIONS)
+
 # Limits on what a scenario may write (the parser refuses larger inputs with a message).
 MAX_LENGTH = 2000  # characters: a formula is a line of a scenario file, not a program
 MAX_DEPTH = 64  # nesting of parentheses, calls, signs and powers: keeps recursion shallow
 MAX_TOKENS = 1000  # operators and operands of one expression
 
-_OPERATORS = "+-*/^()"
+_OPERATORS = "+-*/^(),"
 _BINARY: dict[str, Callable[[Any, Any], Any]] = {
     "+": lambda a, b: a + b, "-": lambda a, b: a - b, "*": lambda a, b: a * b,
     "/": lambda a, b: a / b, "^": lambda a, b: a ** b,
@@ -105,7 +139,7 @@ def _tokens(text: str) -> list[_Token]:
             out.append(_Token("op", ch, start + 1))
         else:
             raise ExpressionError(text, i + 1, f"unexpected character {ch!r}; allowed: "
-                                               "numbers, names, + - * / ^ ( )")
+                                               "numbers, names, + - * / ^ ( ) ,")
         if len(out) > MAX_TOKENS:
             raise ExpressionError(text, start + 1, f"more than {MAX_TOKENS} tokens; an "
                                                    "expression is one formula")
@@ -122,6 +156,7 @@ class _Parser:
         self.tokens = _tokens(text)
         self.at = 0
         self.depth = 0
+        self.orders: list[int] = []  # the order k of every smoothstep, in order of reading
 
     def peek(self) -> _Token:
         return self.tokens[self.at]
@@ -200,6 +235,8 @@ class _Parser:
                 raise self.fail(token, f"the number {token.text} is beyond double's range")
             return value
         if token.kind == "name":
+            if token.text in BINARY_FUNCTIONS:
+                return self.binary_call(token)
             if token.text in FUNCTIONS:
                 opening = self.take()
                 if opening.kind != "op" or opening.text != "(":
@@ -213,11 +250,11 @@ class _Parser:
             if token.text in self.variables:
                 if self.peek().kind == "op" and self.peek().text == "(":
                     raise self.fail(self.peek(), f"{token.text} is not a function; functions: "
-                                                 f"{', '.join(FUNCTIONS)}")
+                                                 f"{', '.join(ALL_FUNCTIONS)}")
                 return self.variables[token.text]
             allowed = ", ".join(sorted(self.variables)) or "none"
             raise self.fail(token, f"unknown name {token.text!r}; names allowed here: "
-                                   f"{allowed}; functions: {', '.join(FUNCTIONS)}")
+                                   f"{allowed}; functions: {', '.join(ALL_FUNCTIONS)}")
         if token.kind == "op" and token.text == "(":
             self.deeper(token)
             value = self.expression()
@@ -230,6 +267,34 @@ class _Parser:
         raise self.fail(token, f"unexpected {token.text!r} where a number, name or '(' is "
                                "expected")
 
+    def binary_call(self, token: _Token) -> Any:
+        """smoothstep(x, k): k an integer 1..MAX_SMOOTHSTEP, written as a number."""
+        opening = self.take()
+        if opening.kind != "op" or opening.text != "(":
+            raise self.fail(opening, f"the function {token.text} needs its arguments in "
+                                     f"parentheses: {token.text}(x, k)")
+        self.deeper(token)
+        argument = self.expression()
+        comma = self.take()
+        if comma.kind != "op" or comma.text != ",":
+            where = "the end" if comma.kind == "end" else repr(comma.text)
+            raise self.fail(comma, f"{token.text}(x, k) takes two arguments: expected ',' "
+                                   f"after x, found {where}")
+        order_at = self.peek()
+        order = self.expression()
+        if not isinstance(order, float) or order != int(order) or \
+                not 1 <= order <= MAX_SMOOTHSTEP:
+            got = format(order, "g") if isinstance(order, float) else "a variable"
+            raise self.fail(order_at, f"the order k of {token.text}(x, k) must be an integer "
+                                      f"1..{MAX_SMOOTHSTEP} (the step is C^k), got {got}")
+        self.close(opening)
+        self.depth -= 1
+        self.orders.append(int(order))
+        value = BINARY_FUNCTIONS[token.text](argument, int(order))
+        if isinstance(argument, float):  # a number in, a number out
+            return float(ca.DM(value))
+        return value
+
     def close(self, opening: _Token) -> None:
         token = self.take()
         if token.kind != "op" or token.text != ")":
@@ -238,19 +303,21 @@ class _Parser:
                                    f"{opening.position}, found {where}")
 
 
-def parse(text: str, variables: Mapping[str, Any]) -> Any:
+def parse(text: str, variables: Mapping[str, Any], orders: list[int] | None = None) -> Any:
     """The CasADi expression of ``text`` over ``variables`` (name -> CasADi expression or
     number; only these names may appear besides the functions of :data:`FUNCTIONS`).
 
     Operations act elementwise, so variables may be vectors of one shape. A formula without
     variables gives a Python float. Raises :class:`ExpressionError` (one line, with the
-    character position) for anything outside the grammar."""
+    character position) for anything outside the grammar. ``orders``, when given, receives
+    the order k of every ``smoothstep(x, k)`` of the formula (a caller that needs C^n checks
+    them)."""
     if not isinstance(text, str):
         raise ExpressionError(str(text), 1, f"must be a string, got {type(text).__name__}")
     if len(text) > MAX_LENGTH:
         raise ExpressionError(text, MAX_LENGTH + 1, f"longer than {MAX_LENGTH} characters")
     for name in variables:
-        if not name.isidentifier() or name in FUNCTIONS:
+        if not name.isidentifier() or name in FUNCTIONS or name in BINARY_FUNCTIONS:
             raise ValueError(f"{name!r} cannot be a variable of an expression (a name that "
                              "is not an identifier, or a function of the language)")
     parser = _Parser(text, variables)
@@ -258,6 +325,8 @@ def parse(text: str, variables: Mapping[str, Any]) -> Any:
     token = parser.peek()
     if token.kind != "end":
         raise parser.fail(token, f"unexpected {token.text!r} after a complete expression")
+    if orders is not None:
+        orders.extend(parser.orders)
     return value
 
 
@@ -266,6 +335,7 @@ def names(text: str) -> tuple[str, ...]:
     checking that it tokenizes: for messages that say which parameters a formula needs."""
     seen: list[str] = []
     for token in _tokens(text):
-        if token.kind == "name" and token.text not in FUNCTIONS and token.text not in seen:
+        if token.kind == "name" and token.text not in FUNCTIONS and \
+                token.text not in BINARY_FUNCTIONS and token.text not in seen:
             seen.append(token.text)
     return tuple(seen)

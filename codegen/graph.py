@@ -207,3 +207,70 @@ class SensingGraph:
             UNDIRECTED: "lambda_max(Et'Et) / (4 c1 lambda_min(Et'Et))",
         }[self.kind]
         return float(bound), formula
+
+
+#: eigenvalues below this (relative to the largest) count as zero in the leader condition
+LEADER_RANK_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class LeaderCondition:
+    """The edge-Laplacian condition of a graph with a virtual leader (agent 0) seen through
+    edges [0, j] (docs/moving-formations.md, section 3). E_f: the N x m_a incidence of the
+    graph with the leader's edges, the leader's row removed; M: E_odot,f (directed) or E_f
+    (undirected: the followers use the leader's edge like any other); L^s = sym(E_f^T M).
+
+    Covered (the paper's Cases 1-3 with E_f = E_t R, E_t the N x N incidence of a spanning
+    tree of the augmented graph rooted at the leader): L^s positive semidefinite with rank N,
+    so that L^s >= kappa E_f^T E_f with kappa > 0."""
+
+    lower: float  # smallest eigenvalue of L^s (negative: indefinite)
+    rank: int  # numerical rank of L^s
+    agents: int
+    kappa: float  # largest kappa with L^s >= kappa E_f^T E_f (0 when not covered)
+    tree_eigenvalues: tuple[float, float]  # lambda_min, lambda_max of E_t^T E_t
+
+    @property
+    def covered(self) -> bool:
+        return self.lower >= -LEADER_RANK_TOL and self.rank == self.agents and self.kappa > 0
+
+
+def leader_condition(agents: int, edges: tuple[tuple[int, int], ...], directed: bool,
+                     followers: tuple[int, ...]) -> LeaderCondition:
+    """L^s of the graph with the leader's edges, its rank, kappa and the spanning tree's
+    E_t^T E_t (the leader the root; breadth first in file order, the leader's edges first)."""
+    all_edges = tuple(edges) + tuple((0, j) for j in followers)
+    m_a = len(all_edges)
+    E = np.zeros((agents, m_a))
+    for k, (i, j) in enumerate(all_edges):
+        if i:
+            E[i - 1, k] = 1.0
+        E[j - 1, k] = -1.0
+    M = np.minimum(E, 0.0) if directed else E  # E_odot: -1 at the terminal node
+    Ls = 0.5 * (E.T @ M + M.T @ E)
+    ev = np.linalg.eigvalsh(Ls)
+    scale = max(1.0, float(np.max(np.abs(ev))))
+    rank = int(np.sum(np.abs(ev) > LEADER_RANK_TOL * scale))
+    # kappa: the smallest generalized eigenvalue of (L^s, E_f^T E_f) on the range of E_f^T
+    # (E_f has rank N when the leader reaches every agent): with E_f^T = Q R_q (QR),
+    # E_f^T E_f = Q R_q R_q^T Q^T and kappa is lambda_min of R_q^-1 (Q^T L^s Q) R_q^-T
+    Q, Rq = np.linalg.qr(E.T)
+    kappa = 0.0
+    if rank == agents and abs(np.linalg.det(Rq)) > LEADER_RANK_TOL:
+        inv = np.linalg.inv(Rq)
+        pencil = inv @ (Q.T @ Ls @ Q) @ inv.T
+        kappa = max(0.0, float(np.linalg.eigvalsh(0.5 * (pencil + pencil.T))[0]))
+        # the kernel of L^s must be that of E_f: nothing of L^s outside the range of E_f^T
+        outside = Ls - Q @ (Q.T @ Ls @ Q) @ Q.T
+        if np.max(np.abs(outside)) > LEADER_RANK_TOL * scale:
+            kappa = 0.0
+    seen, tree = {0}, []
+    for _ in range(agents):
+        for k, (i, j) in enumerate(all_edges[len(edges):] + all_edges[:len(edges)]):
+            kk = (k + len(edges)) % m_a
+            if (i in seen) != (j in seen):
+                seen |= {i, j}
+                tree.append(kk)
+    Et = E[:, tree]
+    tev = np.linalg.eigvalsh(Et.T @ Et) if tree else np.array([0.0])
+    return LeaderCondition(float(ev[0]), rank, agents, kappa, (float(tev[0]), float(tev[-1])))

@@ -118,10 +118,10 @@ def check_terms(terms: Sequence[str], params: Mapping[str, float], order: int) -
     parameter named like a state variable or a function."""
     reserved = set(state_variables(max(order, 3))) | {f"x{q}" for q in range(1, 100)}
     for name in params:
-        if not name.isidentifier() or name in reserved or name in expressions.FUNCTIONS:
+        if not name.isidentifier() or name in reserved or name in expressions.ALL_FUNCTIONS:
             exc = ValueError(f"a parameter needs a name other than the state variables "
                              f"({', '.join(state_variables(order))}, x<q>) and the "
-                             f"functions ({', '.join(expressions.FUNCTIONS)})")
+                             f"functions ({', '.join(expressions.ALL_FUNCTIONS)})")
             exc.parameter = name  # type: ignore[attr-defined]
             raise exc
     state = ca.SX.sym("x", order, 1)

@@ -28,7 +28,7 @@ import tomli_w
 
 from . import expressions, reference, regressors
 from .errors import ScenarioError
-from .graph import GraphError, SensingGraph
+from .graph import GraphError, SensingGraph, leader_condition
 from .performance import CASADI as CASADI_OPS
 from .performance import FUNCTIONS, NUMPY, EdgePerformance
 from .regressors import EXPR, REGRESSORS
@@ -39,6 +39,9 @@ EXP_KEYS = ("beta0", "beta_inf", "decay")  # the paper's exponential beta(t)
 #: formulas of t (offsets, the leader, beta) are checked at this many times over [0, duration]:
 #: values and derivatives up to order n finite, beta > 0, offsets closing around every cycle
 TIME_GRID = 401
+#: [[formation.manoeuvre]] tables a formation may have (each composes into every formula)
+MAX_MANOEUVRES = 16
+MANOEUVRE_KINDS = ("rotate", "scale", "blend")
 SECTIONS = {
     "name": True, "description": False, "system": True, "graph": True, "formation": True,
     "performance": True, "control": True, "model": True, "initial": True, "simulation": True,
@@ -62,10 +65,17 @@ SCHEMA: dict[str, dict[str, bool | str]] = {
     "": SECTIONS,
     "system": {"agents": True, "order": True, "dim": True},
     "graph": {"directed": True, "edges": True},
-    "formation": {"positions": False, "offsets": False},  # exactly one of them
+    "formation": {"positions": False, "offsets": False,  # exactly one of them
+                  "manoeuvre": False},
+    # built-in manoeuvres, applied in file order to the positions (or offsets) and the
+    # leader's offsets (docs/moving-formations.md section 1a)
+    "formation.manoeuvre": {"kind": True, "start": True, "end": False, "rate": False,
+                            "factor": False, "positions": False, "offsets": False,
+                            "leader_offsets": False, "centre": False, "axes": False},
     "performance": {k: (BETA if k in EXP_KEYS else True) for k in PERFORMANCE_KEYS}
-    | {"beta": False, "edges": False},
-    "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS} | {"beta": False},
+    | {"beta": False, "schedule": False, "edges": False},
+    "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS}
+    | {"beta": False, "schedule": False},
     "control": {"gains": True, "adaptation": NU, "adaptation_law": False, "theta_min": False,
                 "theta_max": False, "sigma": False, "anti_windup": False},
     # phi only with regressor = "expr", whose other numbers are the formulas' parameters
@@ -74,7 +84,8 @@ SCHEMA: dict[str, dict[str, bool | str]] = {
     "simulation": {"duration": True},
     "deployment": {"rate": True} | {k: False for k in DEPLOYMENT_KEYS[1:]},
     "plant": {k: False for k in PLANT_KEYS},
-    "leader": {"trajectory": True, "followers": True, "offsets": True},
+    "leader": {"trajectory": False, "waypoints": False,  # exactly one of them
+               "followers": True, "offsets": True},
     "tune": {k: False for k in TUNE_KEYS},
 }
 
@@ -824,6 +835,15 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     leader = (_leader(r, r.section(data, "leader"), N, d, n, edges, directed, duration)
               if "leader" in data else None)
     key = "positions" if "positions" in formation else "offsets"
+    if "manoeuvre" in formation:
+        base = _time_matrix(r, formation[key], f"formation.{key}", N if key == "positions"
+                            else m, d, f"{N} agents" if key == "positions" else f"{m} edges")
+        composed, leader_offsets = _manoeuvres(r, formation["manoeuvre"], key, base,
+                                               leader[2] if leader else None, n, duration)
+        formation = {key: [list(row) for row in composed]}
+        if leader is not None:
+            _check_signal_rows(r, leader_offsets, "leader.offsets", "follower", n, duration)
+            leader = (leader[0], leader[1], leader_offsets)
     rows_t = (_time_matrix(r, formation[key], f"formation.{key}", N if key == "positions"
                            else m, d, f"{N} agents" if key == "positions" else f"{m} edges")
               if _has_text(formation[key]) else None)
@@ -1302,6 +1322,14 @@ def _check_signal_rows(r: _Reader, rows: tuple[tuple[str, ...], ...], key: str, 
     and the plant's sake)."""
     times = _grid(duration)
     for i, row in enumerate(rows, start=1):
+        for a, text in enumerate(row, start=1):
+            orders: list[int] = []
+            expressions.parse(text, {reference.TIME: _T}, orders)
+            if orders and min(orders) < order:
+                raise r.fail(f"{key}[{i}][{a}]" if indexed else key,
+                             f"{what} {i}: smoothstep(x, k) with k = {min(orders)} is only "
+                             f"C^{min(orders)}; the controller differentiates its formulas up "
+                             f"to order n = {order}: write k >= {order}")
         sig = reference.signal(row)
         if sig.constant:
             continue
@@ -1329,6 +1357,195 @@ def _check_closing(r: _Reader, edges: tuple[tuple[int, int], ...],
                          f" at t = {t:.6g} s")
 
 
+def _timed_rows(r: _Reader, raw: Any, key: str, width: int, names: str
+                ) -> list[tuple[float, tuple[float, ...]]]:
+    """[[t, v_1, .., v_width], ...]: finite numbers, times >= 0 and strictly increasing."""
+    if not isinstance(raw, list) or not raw:
+        raise r.fail(key, f"must be a non-empty list of [t, {names}] rows, got {raw!r}")
+    out: list[tuple[float, tuple[float, ...]]] = []
+    for i, row in enumerate(raw, start=1):
+        if not isinstance(row, list) or len(row) != 1 + width:
+            raise r.fail(f"{key}[{i}]", f"must be a list of 1 + {width} numbers [t, {names}], "
+                                        f"got {row!r}")
+        values = tuple(r.real(v, f"{key}[{i}]") for v in row)
+        if values[0] < 0:
+            raise r.fail(f"{key}[{i}]", f"its time must be >= 0, got {values[0]!r}")
+        if out and not values[0] > out[-1][0]:
+            raise r.fail(f"{key}[{i}]", f"its time {values[0]!r} is not after the previous "
+                                        f"{out[-1][0]!r}; times must increase strictly")
+        out.append((values[0], values[1:]))
+    return out
+
+
+def _profile_text(points: list[tuple[float, float]], order: int) -> str:
+    """The formula of t through (t_k, v_k): v_0 before t_0, v_last after the last time, and
+    between t_k and t_k+1 the step v_k + (v_k+1 - v_k) smoothstep((t - t_k)/(t_k+1 - t_k), n),
+    C^n at every join (each step's derivatives of orders 1..n vanish at its ends)."""
+    text = reference.number_text(points[0][1])
+    for (t0, v0), (t1, v1) in zip(points, points[1:], strict=False):
+        if v1 != v0:
+            text += f" + {_paren(v1 - v0)}*{_step_text(t0, t1, order)}"
+    return text
+
+
+def _paren(value: float) -> str:
+    """A number as formula text, in parentheses when negative."""
+    text = reference.number_text(value)
+    return f"({text})" if value < 0 else text
+
+
+def _step_text(start: float, end: float, order: int) -> str:
+    """smoothstep over [start, end] as formula text: 0 before start, 1 after end, C^order."""
+    shifted = reference.TIME if start == 0 else f"(t - {reference.number_text(start)})"
+    return f"smoothstep({shifted}/{reference.number_text(end - start)}, {order})"
+
+
+def _checked_text(r: _Reader, text: str, key: str, what: str) -> str:
+    """A formula edgeform composed: within the expression language's limits, else refused
+    under the key that produced it."""
+    try:
+        expressions.parse(text, {reference.TIME: _T})
+    except expressions.ExpressionError as exc:
+        raise r.fail(key, f"{what} gives a formula outside the expression language's limits "
+                          f"({exc.reason}); use fewer rows or manoeuvres") from None
+    return text
+
+
+def _manoeuvres(r: _Reader, raw: Any, key: str, rows: tuple[tuple[str, ...], ...],
+                leader_offsets: tuple[tuple[str, ...], ...] | None, n: int, duration: float
+                ) -> tuple[tuple[tuple[str, ...], ...], tuple[tuple[str, ...], ...]]:
+    """[[formation.manoeuvre]]: rotate, scale and blend, each with a C^n time profile
+    (smoothstep of order n over [start, end]), composed in file order into the formulas of
+    the positions (or offsets) and of the leader's offsets (docs/moving-formations.md)."""
+    if not isinstance(raw, list) or not raw or not all(isinstance(x, dict) for x in raw):
+        raise r.fail("formation.manoeuvre", "must be an array of tables "
+                                            "([[formation.manoeuvre]] with kind, start, ...)")
+    if len(raw) > MAX_MANOEUVRES:
+        raise r.fail("formation.manoeuvre", f"at most {MAX_MANOEUVRES} manoeuvres (each "
+                                            f"composes into every formula), got {len(raw)}")
+    if n > expressions.MAX_SMOOTHSTEP:
+        raise r.fail("formation.manoeuvre", f"the time profile must be C^n; smoothstep goes "
+                                            f"to C^{expressions.MAX_SMOOTHSTEP}, the order is "
+                                            f"n = {n}")
+    d = len(rows[0])
+    positions = key == "positions"
+    out, lead = [list(row) for row in rows], ([list(row) for row in leader_offsets]
+                                              if leader_offsets is not None else None)
+    blends: list[tuple[float, float, str]] = []
+    for idx, table in enumerate(raw, start=1):
+        at = f"formation.manoeuvre[{idx}]"
+        r.table(table, at + ".", allowed_keys("formation.manoeuvre"))
+        kind = table["kind"]
+        if kind not in MANOEUVRE_KINDS:
+            raise r.fail(at + ".kind", f"must be one of {', '.join(MANOEUVRE_KINDS)}, got "
+                                       f"{kind!r}")
+        allowed = {"rotate": {"rate", "centre", "axes", "end"}, "scale": {"factor", "centre",
+                                                                            "end", "axes"},
+                   "blend": {"positions", "offsets", "leader_offsets", "end"}}[kind]
+        for k in table:
+            if k not in allowed | {"kind", "start"}:
+                raise r.fail(f"{at}.{k}", f"does not apply to kind = {kind!r} (its keys: "
+                                          f"start, {', '.join(sorted(allowed))})")
+        start = r.real(table["start"], at + ".start")
+        if start < 0:
+            raise r.fail(at + ".start", f"must be >= 0 (seconds), got {start!r}")
+        end = None
+        if "end" in table:
+            end = r.real(table["end"], at + ".end")
+            if not end > start:
+                raise r.fail(at + ".end", f"must be > start = {start!r} (the manoeuvre's "
+                                          f"window), got {end!r}")
+        elif kind != "rotate" or start != 0:
+            raise r.fail(at + ".end", "missing required key (the window [start, end] of the "
+                                      "smooth profile; only a rotation from start = 0 may go "
+                                      "on at a constant rate without end)")
+        step = _step_text(start, end, n) if end is not None else ""
+        if "centre" in table and not positions:
+            raise r.fail(at + ".centre", "applies to formation.positions only (offsets "
+                                         "rotate and scale about themselves)")
+        centre = (r.vector(table["centre"], at + ".centre", d, f"d = {d}")
+                  if "centre" in table else (0.0,) * d)
+        axes = None
+        if kind in ("rotate", "scale"):
+            if kind == "rotate" and d < 2:
+                raise r.fail(at + ".kind", "a rotation needs dim >= 2")
+            default = [1, 2] if kind == "rotate" else list(range(1, d + 1))
+            axes_raw = table.get("axes", default)
+            size = 2 if kind == "rotate" else None
+            if (not isinstance(axes_raw, list) or not axes_raw
+                    or (size and len(axes_raw) != size)
+                    or not all(is_integer(a) and 1 <= a <= d for a in axes_raw)
+                    or len(set(axes_raw)) != len(axes_raw)):
+                raise r.fail(at + ".axes", f"must be {'two' if size else 'a list of'} "
+                                           f"distinct axes 1..{d}"
+                                           f"{' (the plane of the rotation)' if size else ''}, "
+                                           f"got {axes_raw!r}")
+            axes = [int(a) - 1 for a in axes_raw]
+        if kind == "rotate":
+            if "rate" not in table:
+                raise r.fail(at + ".rate", "missing required key (rad/s; the mean rate over "
+                                           "the window)")
+            rate = r.real(table["rate"], at + ".rate")
+            angle = (f"{_paren(rate)}*t" if end is None
+                     else f"{_paren(rate * (end - start))}*{step}")
+            a, b = axes
+            ca_, cb = _paren(centre[a]), _paren(centre[b])
+            for row in out:
+                xa, xb = ((f"({row[a]})", f"({row[b]})") if not positions or
+                          (centre[a] == 0 and centre[b] == 0)
+                          else (f"(({row[a]}) - {ca_})", f"(({row[b]}) - {cb})"))
+                row[a], row[b] = (f"cos({angle})*{xa} - sin({angle})*{xb}",
+                                  f"sin({angle})*{xa} + cos({angle})*{xb}")
+                if positions and (centre[a] != 0 or centre[b] != 0):
+                    row[a], row[b] = f"{ca_} + {row[a]}", f"{cb} + {row[b]}"
+            for row in lead or []:
+                xa, xb = f"({row[a]})", f"({row[b]})"
+                row[a], row[b] = (f"cos({angle})*{xa} - sin({angle})*{xb}",
+                                  f"sin({angle})*{xa} + cos({angle})*{xb}")
+        elif kind == "scale":
+            if "factor" not in table:
+                raise r.fail(at + ".factor", "missing required key (> 0: the size at the "
+                                             "window's end relative to its start)")
+            factor = r.positive(table["factor"], at + ".factor")
+            size_t = f"(1 + {_paren(factor - 1.0)}*{step})"
+            for rows_of, about in ((out, centre if positions else (0.0,) * d),
+                                   (lead or [], (0.0,) * d)):
+                for row in rows_of:
+                    for a in axes:
+                        c = about[a]
+                        row[a] = (f"{size_t}*({row[a]})" if c == 0 else
+                                  f"{_paren(c)} + {size_t}*(({row[a]}) - {_paren(c)})")
+        else:
+            if ("positions" in table) == ("offsets" in table) or key not in table:
+                raise r.fail(at, f"a blend gives the target formation.{key} (the same key as "
+                                 f"[formation]) as {key} = [...]")
+            for s0, e0, where in blends:
+                if start < e0 and s0 < end:
+                    raise r.fail(at + ".start", f"its window [{start:g}, {end:g}] overlaps "
+                                                f"the blend {where} [{s0:g}, {e0:g}]; blends "
+                                                "must not overlap (let one end before the "
+                                                "next starts)")
+            blends.append((start, end, at))
+            target = _time_matrix(r, table[key], f"{at}.{key}", len(out), d,
+                                  f"{len(out)} rows as formation.{key}")
+            for row, goal in zip(out, target, strict=True):
+                for a in range(d):
+                    row[a] = f"(1 - {step})*({row[a]}) + {step}*({goal[a]})"
+            if "leader_offsets" in table:
+                if lead is None:
+                    raise r.fail(at + ".leader_offsets", "there is no [leader]")
+                goals = _time_matrix(r, table["leader_offsets"], f"{at}.leader_offsets",
+                                     len(lead), d, f"one per follower, {len(lead)}")
+                for row, goal in zip(lead, goals, strict=True):
+                    for a in range(d):
+                        row[a] = f"(1 - {step})*({row[a]}) + {step}*({goal[a]})"
+        for i, row in enumerate(out + (lead or []), start=1):
+            for a in range(d):
+                _checked_text(r, row[a], at, f"composing it into row {i}, axis {a + 1}")
+    return (tuple(tuple(row) for row in out),
+            tuple(tuple(row) for row in lead) if lead is not None else ())
+
+
 def _leader(r: _Reader, table: dict, N: int, d: int, n: int, edges: tuple[tuple[int, int], ...],
             directed: bool, duration: float
             ) -> tuple[tuple[str, ...], tuple[int, ...], tuple[tuple[str, ...], ...]]:
@@ -1337,13 +1554,25 @@ def _leader(r: _Reader, table: dict, N: int, d: int, n: int, edges: tuple[tuple[
     added (the leader is the root of a directed spanning tree of the augmented graph;
     docs/moving-formations.md)."""
     r.table(table, "leader.", allowed_keys("leader"))
-    raw = table["trajectory"]
-    if not isinstance(raw, list) or len(raw) != d:
-        raise r.fail("leader.trajectory", f"must be a list of d = {d} formulas of t (or "
-                                          f"numbers), got {raw!r}")
-    trajectory = tuple(_time_entry(r, v, f"leader.trajectory[{a}]")
-                       for a, v in enumerate(raw, start=1))
-    _check_signal_rows(r, (trajectory,), "leader.trajectory", "the leader", n, duration)
+    if ("trajectory" in table) == ("waypoints" in table):
+        raise r.fail("leader", "give exactly one of trajectory (d formulas of t) or waypoints "
+                               "([[t, x_1, .., x_d], ...])")
+    if "waypoints" in table:
+        points = _timed_rows(r, table["waypoints"], "leader.waypoints", d, "x_1, .., x_d")
+        trajectory = tuple(_checked_text(r, _profile_text([(tk, row[a]) for tk, row in points],
+                                                          n), "leader.waypoints",
+                                         "the smooth profile between the waypoints")
+                           for a in range(d))
+        key = "leader.waypoints"
+    else:
+        raw = table["trajectory"]
+        if not isinstance(raw, list) or len(raw) != d:
+            raise r.fail("leader.trajectory", f"must be a list of d = {d} formulas of t (or "
+                                              f"numbers), got {raw!r}")
+        trajectory = tuple(_time_entry(r, v, f"leader.trajectory[{a}]")
+                           for a, v in enumerate(raw, start=1))
+        key = "leader.trajectory"
+    _check_signal_rows(r, (trajectory,), key, "the leader", n, duration)
     followers_raw = table["followers"]
     if (not isinstance(followers_raw, list) or not followers_raw
             or not all(is_integer(v) for v in followers_raw)):
@@ -1376,7 +1605,34 @@ def _leader(r: _Reader, table: dict, N: int, d: int, n: int, edges: tuple[tuple[
                                          "along the graph's edges; the leader must be the root "
                                          "of a spanning tree of the graph with its edges [0, j] "
                                          "added (name a follower upstream of them)")
+    _check_leader_condition(r, N, edges, directed, followers)
     return trajectory, followers, offsets
+
+
+def _check_leader_condition(r: _Reader, N: int, edges: tuple[tuple[int, int], ...],
+                            directed: bool, followers: tuple[int, ...]) -> None:
+    """The edge-Laplacian condition with the leader (docs/moving-formations.md, section 3):
+    a directed graph whose augmented graph is a directed spanning tree rooted at the leader is
+    the paper's Case 1 (Lemma 1 reported by --check); any other graph needs
+    L^s = sym(E_f^T M) positive semidefinite of rank N (Cases 2-3 with E_f = E_t R)."""
+    fed = {}
+    for i, j in edges + tuple((0, f) for f in followers):
+        fed.setdefault(j, []).append(i)
+    if directed and all(len(fed.get(j, [])) == 1 for j in range(1, N + 1)):
+        return  # the augmented graph is a directed spanning tree rooted at the leader
+    cond = leader_condition(N, edges, directed, followers)
+    if cond.covered:
+        return
+    twice = [j for j in followers if len(fed[j]) > 1]
+    why = (f"agents {twice} receive both the leader and a neighbour over directed edges"
+           if directed and twice else "the graph with the leader's edges")
+    raise r.fail("leader.followers", f"not covered by the edge-Laplacian design: {why}, so "
+                                     "sym(E_f^T E_odot,f) is "
+                                     f"{'indefinite' if cond.lower < 0 else 'singular'} "
+                                     f"(lambda_min = {cond.lower:.3g}, rank {cond.rank} of "
+                                     f"N = {N} needed); with a directed graph let the leader "
+                                     "feed only the root of a directed tree, or make the graph "
+                                     "undirected (docs/moving-formations.md section 3)")
 
 
 def _check_reachable(r: _Reader, edges: tuple[tuple[int, int], ...],
@@ -1428,10 +1684,14 @@ def _performance(r: _Reader, table: dict, m: int, order: int = 2, duration: floa
     checked under the key it was written at (returned too, per edge). A formula ``beta``
     replaces beta0/beta_inf/decay (SPEC 1a): in one table one or the other; an override's
     choice replaces the inherited one."""
-    r.table(table, "performance.", allowed_keys("performance", beta="beta" in table))
+    r.table(table, "performance.", allowed_keys("performance", beta="beta" in table
+                                                or "schedule" in table))
     _refuse_both(r, table, "performance.")
     keys = PERFORMANCE_KEYS + ("beta",)
     defaults = {k: (table[k], f"performance.{k}") for k in keys if k in table}
+    if "schedule" in table:
+        defaults["beta"] = (_schedule(r, table["schedule"], "performance.schedule", order),
+                            "performance.schedule")
     _edge_performance(r, defaults, order, duration)  # valid even if every edge overrides
     per_edge = [dict(defaults) for _ in range(m)]
     overrides = table.get("edges", [])
@@ -1451,12 +1711,16 @@ def _performance(r: _Reader, table: dict, m: int, order: int = 2, duration: floa
             raise r.fail(key + ".edge", f"edge {k} is overridden twice; give one "
                                         "[[performance.edges]] table per edge")
         overridden.add(k)
-        if "beta" in o:  # the override's formula replaces an inherited exponential
+        if "beta" in o or "schedule" in o:  # the override's formula replaces an exponential
             for kk in EXP_KEYS:
                 per_edge[k - 1].pop(kk, None)
         elif any(kk in o for kk in EXP_KEYS):  # and its exponential an inherited formula
             per_edge[k - 1].pop("beta", None)
-        per_edge[k - 1].update({kk: (v, f"{key}.{kk}") for kk, v in o.items() if kk != "edge"})
+        per_edge[k - 1].update({kk: (v, f"{key}.{kk}") for kk, v in o.items()
+                                if kk not in ("edge", "schedule")})
+        if "schedule" in o:
+            per_edge[k - 1]["beta"] = (_schedule(r, o["schedule"], f"{key}.schedule", order),
+                                       f"{key}.schedule")
     return (tuple(_edge_performance(r, p, order, duration) for p in per_edge),
             tuple(tuple(p[k][1] if k in p else p["beta"][1] for k in PERFORMANCE_KEYS)
                   for p in per_edge))
@@ -1468,6 +1732,24 @@ def _refuse_both(r: _Reader, table: dict, prefix: str) -> None:
     if "beta" in table and given:
         raise r.fail(prefix + given[0], "a formula beta replaces beta0, beta_inf and decay; "
                                         "give one or the other in a table")
+    if "schedule" in table and ("beta" in table or given):
+        raise r.fail(prefix + "schedule", "a schedule replaces beta (and beta0, beta_inf, "
+                                          f"decay); give one of them in a table, not "
+                                          f"{'beta' if 'beta' in table else given[0]} too")
+
+
+def _schedule(r: _Reader, raw: Any, key: str, order: int) -> str:
+    """A piecewise funnel [[t_0, beta_0], [t_1, beta_1], ...] as a formula of t: beta_k held
+    between the rows' smooth C^n joins (each value > 0; the formula's checks follow)."""
+    if order > expressions.MAX_SMOOTHSTEP:
+        raise r.fail(key, f"the joins must be C^n; smoothstep goes to "
+                          f"C^{expressions.MAX_SMOOTHSTEP}, the order is n = {order}")
+    points = _timed_rows(r, raw, key, 1, "beta")
+    for i, (_, (beta,)) in enumerate(points, start=1):
+        if not beta > 0:
+            raise r.fail(f"{key}[{i}]", f"beta must be > 0, got {beta!r}")
+    return _checked_text(r, _profile_text([(t, v[0]) for t, v in points], order), key,
+                         "the smooth joins of the schedule")
 
 
 def _edge_performance(r: _Reader, p: dict[str, tuple[Any, str]], order: int = 2,
@@ -1520,6 +1802,11 @@ def _formula_performance(r: _Reader, p: dict[str, tuple[Any, str]], fn: str, iot
     if not beta[0] <= iota:
         raise r.fail(key, f"beta(0) = {float(beta[0])!r} must be <= iota = {iota!r} for function "
                           f"{fn!r} (the bound at t = 0 is P(delta beta(0)))")
+    high = int(np.argmax(beta))
+    if not beta[high] <= iota:
+        raise r.fail(key, f"beta(t) = {float(beta[high])!r} at t = {times[high]:.6g} s exceeds "
+                          f"iota = {iota!r} for function {fn!r} (the bound P(delta beta(t)) "
+                          "must stay defined over [0, duration])")
     low = int(np.argmin(beta))
     if not beta[low] > 0:
         raise r.fail(key, f"beta(t) = {float(beta[low])!r} at t = {times[low]:.6g} s; a "

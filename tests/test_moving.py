@@ -265,9 +265,11 @@ def test_offsets_that_stop_closing_name_the_edge_and_the_time() -> None:
 
 
 def test_leader_offsets_around_a_cycle_through_the_leader_are_checked() -> None:
-    """Two followers of the leader with an edge between them close a cycle through agent 0."""
+    """Two followers of the leader with an edge between them close a cycle through agent 0
+    (undirected: a directed agent 2 fed by the leader and agent 1 is refused, see
+    tests/test_manoeuvres.py)."""
     data = cycle([[1.0], [1.0], [-2.0]])
-    data["graph"] = {"directed": True, "edges": [[1, 2], [2, 3]]}
+    data["graph"] = {"directed": False, "edges": [[1, 2], [2, 3]]}
     data["formation"] = {"offsets": [[1.0], [1.0]]}
     data["leader"] = {"trajectory": ["0.1*t"], "followers": [1, 2], "offsets": [[0.0], [-1.0]]}
     parse(data, "ok")  # p_2 - p_0 = (p_1 - p_0) - e^d_1 = -1: consistent
