@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .graph import DIRECTED_CYCLE, DIRECTED_TREE, GraphError, SensingGraph
+from .graph import DIRECTED_CYCLE, DIRECTED_TREE, GraphError, SensingGraph, leader_condition
 from .scenario import Scenario
 
 
@@ -116,6 +116,7 @@ def design_report(scn: Scenario) -> DesignReport:
         lines.append("    " + fixes_text(scn))
     else:
         lines.append("  initial constraint: holds on every edge and axis")
+    leader_case = None
     if scn.leader_trajectory:
         # the leader is never a terminal node: its row of E_odot is zero, so E^T E_odot of the
         # graph with the leader as agent N + 1 is E_f^T E_odot,f (docs/moving-formations.md)
@@ -126,13 +127,39 @@ def design_report(scn: Scenario) -> DesignReport:
         except GraphError:
             augmented = None
         if augmented is None or not scn.directed:
-            lines.append("  gain condition and Lemma 1: not proved for this graph with the "
-                         "leader's edges (below: the graph without them)")
+            augmented = None
+            cond = leader_condition(scn.agents, scn.edges, scn.directed, scn.leader_followers)
+            lo, hi = cond.tree_eigenvalues
+            case = "Case 3" if not scn.directed else "Case 2's form"
+            lines.append(f"  with the leader's edges: L^s = sym(E_f^T M) positive semidefinite "
+                         f"of rank N = {scn.agents}, L^s >= kappa E_f^T E_f with kappa = "
+                         f"{cond.kappa:.6g} (the paper's {case} with E_f = E_t R; "
+                         "docs/moving-formations.md section 3)")
+            leader_case = (lo, hi, cond.kappa)
         else:
             g = augmented
             lines.append(f"  with the leader as agent {scn.agents + 1}: {g.kind} of "
                          f"{g.m} edges (the gain condition and Lemma 1 below are of it)")
 
+    if leader_case is not None:  # the augmented graph's tree and kappa decide
+        lo, hi, kappa = leader_case
+        # per-agent gains: the smallest c_1 and c_2 of the agents (conservative)
+        c1 = min(scn.gains_of(i)[0] for i in range(1, scn.agents + 1))
+        c2 = min(scn.gains_of(i)[1] for i in range(1, scn.agents + 1))
+        needed = hi / (4 * c1 * kappa * lo)
+        formula = "lambda_max(Et'Et) / (4 c1 kappa lambda_min(Et'Et))"
+        holds = bool(c2 > needed)
+        lines.append(f"  gain condition (sufficient): c_2 > {formula} = {needed:.6g}; "
+                     f"c_2 = {c2:g}{' (smallest of the agents)' if scn.agent_gains else ''}: "
+                     f"{'holds' if holds else 'FAILS'}")
+        lines.append(f"  E_t^T E_t of the spanning tree rooted at the leader: positive "
+                     f"definite, eigenvalues in [{lo:.6g}, {hi:.6g}]")
+        warnings = []
+        if not holds:
+            warnings.append(f"{scn.path}: control.gains: c_2 = {c2:g} does not satisfy the "
+                            f"sufficient gain condition c_2 > {needed:.6g} (stability is not "
+                            "guaranteed by the proof, but may still hold)")
+        return DesignReport("\n".join(lines), not violations, holds, tuple(warnings))
     if scn.agent_gains:
         needed, formula, c2, line = per_agent_gain_condition(scn)
         holds = bool(c2 > needed)
