@@ -1629,8 +1629,9 @@ def _check_leader_condition(r: _Reader, N: int, edges: tuple[tuple[int, int], ..
     raise r.fail("leader.followers", f"not covered by the edge-Laplacian design: {why}, so "
                                      "sym(E_f^T E_odot,f) is "
                                      f"{'indefinite' if cond.lower < 0 else 'singular'} "
-                                     f"(lambda_min = {cond.lower:.3g}, rank {cond.rank} of "
-                                     f"N = {N} needed); with a directed graph let the leader "
+                                     f"(lambda_min = {cond.lower:.3g}, rank {cond.rank}; "
+                                     f"positive semidefinite of rank N = {N} needed); with a "
+                                     "directed graph let the leader "
                                      "feed only the root of a directed tree, or make the graph "
                                      "undirected (docs/moving-formations.md section 3)")
 
