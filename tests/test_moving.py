@@ -27,7 +27,7 @@ from codegen.scenario import Scenario, load, parse
 from sim.firmware.inputs import random_inside
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
-MOVING = ("pentagon_rotating_circle", "line_to_wedge", "docking_funnel")
+MOVING = ("pentagon_rotating_circle", "line_to_wedge", "docking_funnel", "square_tour")
 #: central-difference step (s) along a trajectory: truncation ~h^2 |s'''| ~ 1e-10 relative,
 #: rounding ~1e-16 / h ~ 1e-11; a missing term (e^d', p_0', beta', the feedforward) is O(0.1).
 STEP = 1e-5
@@ -352,7 +352,7 @@ def test_the_c_bound_check_uses_the_references_at_t(tmp_path: Path) -> None:
 #: runs in double and float (measured); --find-rate's transient rates over the presets' own
 #: durations are lower (100, 392, 100 Hz) and fail over 60 s
 STATED_RATES = {"pentagon_rotating_circle": 200.0, "line_to_wedge": 1000.0,
-                "docking_funnel": 200.0}
+                "docking_funnel": 200.0, "square_tour": 200.0}
 
 
 @pytest.mark.parametrize("name", MOVING)
