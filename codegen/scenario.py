@@ -1323,6 +1323,8 @@ def _check_signal_rows(r: _Reader, rows: tuple[tuple[str, ...], ...], key: str, 
     times = _grid(duration)
     for i, row in enumerate(rows, start=1):
         for a, text in enumerate(row, start=1):
+            if "smoothstep" not in text:
+                continue
             orders: list[int] = []
             expressions.parse(text, {reference.TIME: _T}, orders)
             if orders and min(orders) < order:
