@@ -27,7 +27,7 @@ from codegen.scenario import Scenario, load, parse
 from sim.firmware.inputs import random_inside
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
-MOVING = ("pentagon_rotating_circle", "line_to_wedge", "docking_funnel")
+MOVING = ("pentagon_rotating_circle", "line_to_wedge", "docking_funnel", "square_tour")
 #: central-difference step (s) along a trajectory: truncation ~h^2 |s'''| ~ 1e-10 relative,
 #: rounding ~1e-16 / h ~ 1e-11; a missing term (e^d', p_0', beta', the feedforward) is O(0.1).
 STEP = 1e-5
@@ -265,9 +265,11 @@ def test_offsets_that_stop_closing_name_the_edge_and_the_time() -> None:
 
 
 def test_leader_offsets_around_a_cycle_through_the_leader_are_checked() -> None:
-    """Two followers of the leader with an edge between them close a cycle through agent 0."""
+    """Two followers of the leader with an edge between them close a cycle through agent 0
+    (undirected: a directed agent 2 fed by the leader and agent 1 is refused, see
+    tests/test_manoeuvres.py)."""
     data = cycle([[1.0], [1.0], [-2.0]])
-    data["graph"] = {"directed": True, "edges": [[1, 2], [2, 3]]}
+    data["graph"] = {"directed": False, "edges": [[1, 2], [2, 3]]}
     data["formation"] = {"offsets": [[1.0], [1.0]]}
     data["leader"] = {"trajectory": ["0.1*t"], "followers": [1, 2], "offsets": [[0.0], [-1.0]]}
     parse(data, "ok")  # p_2 - p_0 = (p_1 - p_0) - e^d_1 = -1: consistent
@@ -350,7 +352,7 @@ def test_the_c_bound_check_uses_the_references_at_t(tmp_path: Path) -> None:
 #: runs in double and float (measured); --find-rate's transient rates over the presets' own
 #: durations are lower (100, 392, 100 Hz) and fail over 60 s
 STATED_RATES = {"pentagon_rotating_circle": 200.0, "line_to_wedge": 1000.0,
-                "docking_funnel": 200.0}
+                "docking_funnel": 200.0, "square_tour": 200.0}
 
 
 @pytest.mark.parametrize("name", MOVING)
