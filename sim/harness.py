@@ -177,6 +177,51 @@ def reference_function(scn: Scenario) -> ca.Function:
                        ["t"], ["offset", "beta", "leader"])
 
 
+#: the largest integer ratio k_hi / k_lo of the friction rates whose exp(-2 k_hi |v|) the
+#: sampled plant forms as a power of exp(-2 k_lo |v|) (square and multiply: at most
+#: 2 log2(ratio) products, fewer than an exp's cost, each adding half an ulp of relative error)
+FRICTION_MAX_POWER = 64
+
+
+def _power(q: ca.SX, k: int) -> ca.SX:
+    """q^k for an integer k >= 1 by squaring and multiplying (no pow call in the C)."""
+    out, square = None, q
+    while k:
+        if k & 1:
+            out = square if out is None else out * square
+        k >>= 1
+        if k:
+            square = square * square
+    return out
+
+
+def friction_terms(v: ca.SX, k1: float, k2: float) -> ca.SX:
+    """tanh(k2 v) - tanh(k1 v), the friction's phi on one axis (codegen/regressors.py writes
+    it sign(v) ((1 - tanh k1|v|) - (1 - tanh k2|v|)), 1 - tanh x = 2 q / (1 + q), q = exp(-2x)),
+    as the sampled plant evaluates it: the two fractions over one division,
+    sign(v) 2 (q1 - q2) / ((1 + q1) (1 + q2)), and, when one rate is an integer multiple m of
+    the other (the paper's k1 = 10, k2 = 100), one exp per axis, the other q as its m-th
+    power. Same values to a few ulp of the terms (tests/test_sampled_plant.py)."""
+    a = ca.fabs(v)
+    lo, hi = sorted((float(k1), float(k2)))
+    ratio = hi / lo
+    q_lo = ca.exp(-2.0 * lo * a)
+    m = round(ratio)
+    q_hi = (_power(q_lo, m) if m == ratio and m <= FRICTION_MAX_POWER
+            else ca.exp(-2.0 * hi * a))
+    q1, q2 = (q_lo, q_hi) if float(k1) <= float(k2) else (q_hi, q_lo)
+    return ca.sign(v) * (2.0 * (q1 - q2)) / ((1.0 + q1) * (1.0 + q2))
+
+
+def _plant_term(scn: Scenario, state: ca.SX, theta: ca.SX) -> ca.SX:
+    """phi_i(x_i)^T theta_i of one agent (d x 1), state n x d: the regressor's own formula,
+    or for ``friction`` (phi diagonal: theta_a acts on axis a) :func:`friction_terms`."""
+    if scn.regressor == "friction":
+        p = dict(scn.regressor_parameters)
+        return friction_terms(state[1, :].T, p["k1"], p["k2"]) * theta
+    return ca.mtimes(scn.phi(state).T, theta)
+
+
 def plant_block_function(scn: Scenario) -> ca.Function:
     """phi_i^T theta_i of every agent in one call, from the sampled loop's positions-first
     state y = [x_{1..N,1}; ...; x_{1..N,n}] (one foreign call per plant right-hand side)."""
@@ -186,8 +231,8 @@ def plant_block_function(scn: Scenario) -> ca.Function:
     w = []
     for i in range(N):
         state = ca.vertcat(*[y[q * N * d + i * d:q * N * d + (i + 1) * d].T for q in range(n)])
-        w.append(ca.mtimes(scn.phi(state).T,
-                           theta[i * nu:(i + 1) * nu]) if nu else ca.SX.zeros(d))
+        w.append(_plant_term(scn, state, theta[i * nu:(i + 1) * nu]) if nu
+                 else ca.SX.zeros(d))
     return ca.Function(PLANT_BLOCK, [y, theta], [ca.densify(ca.cse(ca.vertcat(*w)))],
                        ["y", "theta"], ["w"])
 

@@ -52,16 +52,23 @@ static const double ef_p[EF_NSTAGES][4] = {
 /* Result of one stage evaluation. */
 enum { EF_EVAL_OK = 0, EF_EVAL_OUTSIDE = 1, EF_EVAL_NONFINITE = 2, EF_EVAL_RHS_ERROR = -1 };
 
-/* 1 if every v[i] is finite: v * 0 is 0 for a finite v and NaN for +-inf or NaN, so one
-   branch-free sum decides (IEEE arithmetic; no -ffast-math) */
+/* 1 if every v[i] is finite: v * 0 is 0 for a finite v and NaN for +-inf or NaN, so
+   branch-free sums decide (IEEE arithmetic; no -ffast-math); four partial sums, as a NaN
+   reaches the total in any order, so the adds do not wait on each other */
 static int ef_all_finite(int ny, const double *v)
 {
-    double probe = 0.0;
+    double p0 = 0.0, p1 = 0.0, p2 = 0.0, p3 = 0.0;
     int i;
-    for (i = 0; i < ny; ++i) {
-        probe += v[i] * 0.0;
+    for (i = 0; i + 3 < ny; i += 4) {
+        p0 += v[i] * 0.0;
+        p1 += v[i + 1] * 0.0;
+        p2 += v[i + 2] * 0.0;
+        p3 += v[i + 3] * 0.0;
     }
-    return probe == 0.0;
+    for (; i < ny; ++i) {
+        p0 += v[i] * 0.0;
+    }
+    return (p0 + p1) + (p2 + p3) == 0.0;
 }
 
 /* Evaluate k = f(t, y) with the finiteness and barrier checks. */
@@ -163,13 +170,21 @@ static int ef_trial_step(ef_rhs_fn f, void *ctx, int ny, double t, double t_new,
 {
     int s, j, i, r;
     const size_t n = (size_t)ny;
+    /* the stage sums run over the components innermost (they vectorize); each component
+       still adds its terms from 0.0 in the order j = 0, 1, ...: the same bits as one
+       component at a time */
     for (s = 1; s < EF_NSTAGES - 1; ++s) {
         for (i = 0; i < ny; ++i) {
-            double acc = 0.0;
-            for (j = 0; j < s; ++j) {
-                acc += ef_a[s][j] * K[(size_t)j * n + (size_t)i];
+            ytmp[i] = 0.0;
+        }
+        for (j = 0; j < s; ++j) {
+            const double a = ef_a[s][j], *Kj = K + (size_t)j * n;
+            for (i = 0; i < ny; ++i) {
+                ytmp[i] += a * Kj[i];
             }
-            ytmp[i] = y[i] + h * acc;
+        }
+        for (i = 0; i < ny; ++i) {
+            ytmp[i] = y[i] + h * ytmp[i];
         }
         r = ef_eval(f, ctx, ny, t + ef_c[s] * h, ytmp, K + (size_t)s * n, st);
         if (r != EF_EVAL_OK) {
@@ -177,28 +192,40 @@ static int ef_trial_step(ef_rhs_fn f, void *ctx, int ny, double t, double t_new,
         }
     }
     for (i = 0; i < ny; ++i) {
-        double acc = 0.0;
-        for (j = 0; j < EF_NSTAGES - 1; ++j) {
-            acc += ef_b[j] * K[(size_t)j * n + (size_t)i];
+        ynew[i] = 0.0;
+    }
+    for (j = 0; j < EF_NSTAGES - 1; ++j) {
+        const double b = ef_b[j], *Kj = K + (size_t)j * n;
+        for (i = 0; i < ny; ++i) {
+            ynew[i] += b * Kj[i];
         }
-        ynew[i] = y[i] + h * acc;
+    }
+    for (i = 0; i < ny; ++i) {
+        ynew[i] = y[i] + h * ynew[i];
     }
     return ef_eval(f, ctx, ny, t_new, ynew, K + (size_t)(EF_NSTAGES - 1) * n, st);
 }
 
+/* err[0..ny) is scratch: the per-component error sums (components innermost, each summed
+   in stage order as before) */
 static double ef_error_norm(int ny, double h, const double *K, const double *y,
-                            const double *ynew, double rtol, double atol)
+                            const double *ynew, double rtol, double atol, double *err)
 {
     const size_t n = (size_t)ny;
     double sum = 0.0;
     int i, j;
     for (i = 0; i < ny; ++i) {
-        double err = 0.0, ya = fabs(y[i]), yb = fabs(ynew[i]), q;
-        for (j = 0; j < EF_NSTAGES; ++j) {
-            err += ef_e[j] * K[(size_t)j * n + (size_t)i];
+        err[i] = 0.0;
+    }
+    for (j = 0; j < EF_NSTAGES; ++j) {
+        const double e = ef_e[j], *Kj = K + (size_t)j * n;
+        for (i = 0; i < ny; ++i) {
+            err[i] += e * Kj[i];
         }
-        err *= h;
-        q = err / (atol + rtol * (ya > yb ? ya : yb));
+    }
+    for (i = 0; i < ny; ++i) {
+        const double ya = fabs(y[i]), yb = fabs(ynew[i]);
+        const double q = err[i] * h / (atol + rtol * (ya > yb ? ya : yb));
         sum += q * q;
     }
     return sqrt(sum / (double)ny);
@@ -208,16 +235,24 @@ static void ef_dense_coeffs(int ny, int count, double h, const double *K, const 
                             double *c)
 {
     const size_t n = (size_t)ny;
-    int i, j, k;
+    int i, j;
     for (i = 0; i < count; ++i) {
         c[i] = y[i];
-        for (k = 0; k < 4; ++k) {
-            double acc = 0.0;
-            for (j = 0; j < EF_NSTAGES; ++j) {
-                acc += K[(size_t)j * n + (size_t)i] * ef_p[j][k];
-            }
-            c[(size_t)(k + 1) * n + (size_t)i] = h * acc;
+    }
+    for (i = 0; i < count; ++i) {  /* the four sums of a component side by side, each in
+                                       stage order */
+        double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
+        for (j = 0; j < EF_NSTAGES; ++j) {
+            const double kj = K[(size_t)j * n + (size_t)i];
+            a0 += kj * ef_p[j][0];
+            a1 += kj * ef_p[j][1];
+            a2 += kj * ef_p[j][2];
+            a3 += kj * ef_p[j][3];
         }
+        c[n + (size_t)i] = h * a0;
+        c[2 * n + (size_t)i] = h * a1;
+        c[3 * n + (size_t)i] = h * a2;
+        c[4 * n + (size_t)i] = h * a3;
     }
 }
 
@@ -371,7 +406,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
                 h *= EF_BARRIER_FACTOR;
                 continue;
             }
-            err = ef_error_norm(ny, hs, K, y, ynew, rtol, atol);
+            err = ef_error_norm(ny, hs, K, y, ynew, rtol, atol, ytmp);
             if (err <= 1.0) {
                 break;
             }

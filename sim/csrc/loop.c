@@ -246,17 +246,40 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     const double fade = c->lag > 0.0 ? exp(-(t - c->t_start) / c->lag) : 0.0;
     long k;
     *margin = 1.0;
-    memcpy(dydt, y + block, (size_t)((n - 1) * block) * sizeof(double));
+    for (k = 0; k < (n - 1) * block; ++k) {
+        dydt[k] = y[block + k];
+    }
     if (m->plant_all(y, c->theta, dydt + (n - 1) * block)) {
         return 1;
     }
-    for (k = 0; k < block; ++k) {
-        const double u = fade > 0.0 ? c->u_held[k] + (c->u_start[k] - c->u_held[k]) * fade
-                                    : c->u_held[k];
-        dydt[(n - 1) * block + k] += u
-            + ef_disturbance_at(c->disturbance, m->dim, (int)(k / m->dim), (int)(k % m->dim), t);
+    if (c->disturbance == NULL && !(fade > 0.0)) {  /* the held u alone (the common case) */
+        double *acc = dydt + (n - 1) * block;
+        for (k = 0; k < block; ++k) {
+            acc[k] += c->u_held[k] + 0.0;  /* + 0.0: the bits of the general form below */
+        }
+        return 0;
+    }
+    {
+        const int d = m->dim;
+        int i, a;
+        for (i = 0, k = 0; i < m->agents; ++i) {
+            for (a = 0; a < d; ++a, ++k) {
+                const double u = fade > 0.0
+                                 ? c->u_held[k] + (c->u_start[k] - c->u_held[k]) * fade
+                                 : c->u_held[k];
+                dydt[(n - 1) * block + k] += u
+                    + ef_disturbance_at(c->disturbance, d, i, a, t);
+            }
+        }
     }
     return 0;
+}
+
+/* the sampled plant's phi_i^T theta_i of every agent at y (positions-first), as its
+   right-hand side evaluates it (for the tests' comparison with the reference plant) */
+int edgeform_plant_terms(const double *y, const double *theta, double *w)
+{
+    return edgeform_model()->plant_all(y, theta, w);
 }
 
 /* agent-major x (x_i = [x_{i,1}; ...; x_{i,n}]) <-> positions-first y (the plant's layout):
@@ -265,12 +288,15 @@ static void ef_relayout(const ef_model *m, double *x, double *y, int to_plant)
 {
     const int d = m->dim, n = m->order, nx = n * d;
     const long block = (long)m->agents * d;
-    const size_t bytes = (size_t)d * sizeof(double);
-    int i, q;
-    for (i = 0; i < m->agents; ++i) {
+    int i, q, a;
+    for (i = 0; i < m->agents; ++i) {  /* d doubles at a time: a loop, not a memcpy call */
         for (q = 0; q < n; ++q) {
             double *agent = x + i * nx + q * d, *plant = y + q * block + i * d;
-            memcpy(to_plant ? plant : agent, to_plant ? agent : plant, bytes);
+            double *to = to_plant ? plant : agent;
+            const double *from = to_plant ? agent : plant;
+            for (a = 0; a < d; ++a) {
+                to[a] = from[a];
+            }
         }
     }
 }
@@ -569,6 +595,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
     double theta_hat[EF_MAX_THD], u_applied[EF_MAX_U];
+    double noise[EF_MAX_NX]; /* the noise std of each state component of an agent */
     double h_next = 0.0, t_stop = 0.0, squares[2] = {0.0, 0.0};
     long counts[2] = {0, 0};
     ef_context ctx;
@@ -585,9 +612,12 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     }
     if (opt->rate <= 0.0 || !(T > 0.0) || opt->delay < 0 || opt->record_stride < 1 ||
         opt->points_per_step < 1 || work_size < edgeform_sampled_work_size(opt) ||
-        nth > EF_MAX_THD || (long)N * d > EF_MAX_U) {
+        nth > EF_MAX_THD || (long)N * d > EF_MAX_U || nx > EF_MAX_NX) {
         st->status = EF_RUN_ERROR;
         return st->status;
+    }
+    for (c = 0; c < nx; ++c) {
+        noise[c] = opt->noise[c / d];
     }
     x = work;
     xq = x + nxs;
@@ -654,7 +684,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             const uint64_t base = ((uint64_t)k * (uint64_t)N + (uint64_t)i)
                                   * (uint64_t)(m->max_neighbours + 1);
             for (c = 0; c < nx; ++c) {
-                const double s = opt->noise[c / d];
+                const double s = noise[c];
                 meas[c] = x[i * nx + c]
                           + (s > 0.0 ? s * edgeform_normal(opt->seed, base * (uint64_t)nx
                                                            + (uint64_t)c) : 0.0);
@@ -663,7 +693,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 const int slot = p - m->nbr_start[i] + 1;
                 const double *xj = hist + src * nxs + (long)m->nbr[p] * nx;
                 for (c = 0; c < nx; ++c) {
-                    const double s = opt->noise[c / d];
+                    const double s = noise[c];
                     nbr[(slot - 1) * nx + c] = xj[c]
                         + (s > 0.0 ? s * edgeform_normal(opt->seed, (base + (uint64_t)slot)
                                                          * (uint64_t)nx + (uint64_t)c) : 0.0);
@@ -736,8 +766,10 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         for (c = 0; c < nth; ++c) {
             ef_track(theta_hat[c], &st->max_abs_theta_hat, squares, counts, in_head);
         }
-        for (c = 0; c < nxs; ++c) {  /* velocities and higher orders judge growth */
-            ef_track(x[c], &st->max_abs_x, c % nx >= d ? squares : NULL, counts, in_head);
+        for (i = 0, c = 0; i < N; ++i) {  /* velocities and higher orders judge growth */
+            for (a = 0; a < nx; ++a, ++c) {
+                ef_track(x[c], &st->max_abs_x, a >= d ? squares : NULL, counts, in_head);
+            }
         }
         if (!in_head) {  /* the edge errors' envelope over the last quarter, per window */
             long w = (long)((tk - chk.head_end) / (T - chk.head_end) * EF_GROWTH_WINDOWS);

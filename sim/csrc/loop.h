@@ -92,6 +92,8 @@ int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *mar
  * x_{1..N,2}; ...; x_{1..N,n}] (so that dense output is needed for the first N*d components
  * only); margin is always 1 (the sampled loop checks the bounds on dense output). */
 int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, double *margin);
+/* phi_i^T theta_i of every agent at the positions-first y, as edgeform_plant_rhs adds it */
+int edgeform_plant_terms(const double *y, const double *theta, double *w);
 
 /* u (count * N * d) and margin (count * N) of every agent at count points (t[k], y[k]) of the
  * continuous layout; returns nonzero on failure. */
