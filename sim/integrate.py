@@ -351,6 +351,10 @@ def run_cancellable(call: Any, cancel: ctypes.c_int, poll_s: float = 0.05) -> An
     waits for the C code to stop at its next step, and propagates."""
     import threading
 
+    if threading.current_thread() is not threading.main_thread():
+        # signals reach the main thread only: a thread of our own would add nothing but its
+        # start (a campaign worker's runs, each a fraction of a millisecond)
+        return call()
     box: dict[str, Any] = {}
 
     def work() -> None:

@@ -34,7 +34,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 import scipy.special
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from codegen import export
 from codegen.scenario import Scenario
@@ -110,6 +110,8 @@ class Linearizer:
     agent_jacobians: tuple[ca.Function, ...]
     plant_jacobian: ca.Function
     _mapped: dict = field(default_factory=dict, repr=False)
+    # certify's rows by their inputs: a campaign's runs share the true theta's (ROWS_KEPT)
+    _rows: dict = field(default_factory=dict, repr=False)
 
     def mapped(self, which: int, count: int) -> ca.Function:
         """The Jacobian function of agent ``which`` (or the plant, -1) mapped over count points."""
@@ -118,6 +120,19 @@ class Linearizer:
             f = self.plant_jacobian if which < 0 else self.agent_jacobians[which]
             self._mapped[key] = f.map(count)
         return self._mapped[key]
+
+
+ROWS_KEPT = 64  # certify's rows a linearizer keeps (the oldest go first)
+_THREADPOOLS: list[ThreadpoolController] = []
+
+
+def threadpool_limits(limits: int):
+    """threadpoolctl's limit on the BLAS threads, from one controller made on first use
+    (``threadpoolctl.threadpool_limits`` looks up the loaded libraries on every call: 0.9 ms
+    measured, once per run of a campaign; this 0.02 ms)."""
+    if not _THREADPOOLS:
+        _THREADPOOLS.append(ThreadpoolController())
+    return _THREADPOOLS[0].limit(limits=limits)
 
 
 def linearizer(scn: Scenario, controller: str = "edge", method: str = "taylor") -> Linearizer:
@@ -197,11 +212,45 @@ def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray
     theta_hat (N, nu) and true theta (N, nu)."""
     scn = lin.scenario
     N, n, d = scn.agents, scn.order, scn.dim
-    x = np.zeros((1, N, n * d))
-    x[0, :, :d] = formation_positions(scn)
-    return linearize_at(lin, np.array([steady_time(scn)]), x,
-                        np.asarray(theta_hat, dtype=float).reshape(1, N, scn.nu),
-                        np.asarray(theta, dtype=float).reshape(N, scn.nu))[0]
+    if "operating" not in lin._mapped:
+        lin._mapped["operating"] = _operating_function(lin)
+    f, x0, shapes = lin._mapped["operating"]
+    flat = np.asarray(f(x0, np.asarray(theta_hat, dtype=float).reshape(-1),
+                        np.asarray(theta, dtype=float).reshape(-1))).reshape(-1)
+    blocks, start = [], 0
+    for rows, cols in shapes:
+        blocks.append(flat[start:start + rows * cols].reshape(rows, cols, order="F"))
+        start += rows * cols
+    chain = _chain(n, d)
+    plants = []
+    for i in range(N):
+        a = chain.copy()
+        a[(n - 1) * d:, :] += blocks[N + i]
+        plants.append(a)
+    return Linearization(scn, lin.neighbours, tuple(blocks[:N]), tuple(plants))
+
+
+def _operating_function(lin: Linearizer) -> tuple[ca.Function, np.ndarray]:
+    """Every agent's and plant's Jacobian at the converged formation in one CasADi call of
+    (x, theta_hat, theta) (the per-agent functions called inside it, as linearize_at calls
+    them one by one: the same values) as one column (each block column-major), that x (N n d,
+    agent-major) and the blocks' shapes."""
+    scn = lin.scenario
+    N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    x0 = np.zeros((N, n * d))
+    x0[:, :d] = formation_positions(scn)
+    t = ca.MX(steady_time(scn))
+    x = ca.MX.sym("x", N * n * d)
+    th = ca.MX.sym("theta_hat", max(N * nu, 1))
+    true = ca.MX.sym("theta", max(N * nu, 1))
+    xs = [x[i * n * d:(i + 1) * n * d] for i in range(N)]
+    ths = [th[i * nu:(i + 1) * nu] for i in range(N)]
+    outs = [lin.agent_jacobians[i](t, xs[i], ca.vertcat(*[xs[j - 1] for j in lin.neighbours[i]])
+                                   if lin.neighbours[i] else ca.MX(0, 1), ths[i])
+            for i in range(N)]
+    outs += [lin.plant_jacobian(xs[i], true[i * nu:(i + 1) * nu]) for i in range(N)]
+    f = ca.Function("operating_point", [x, th, true], [ca.vertcat(*[ca.vec(o) for o in outs])])
+    return f, x0.reshape(-1), [o.shape for o in outs]
 
 
 @dataclass(frozen=True)
@@ -867,11 +916,8 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
         labels = {label for label, _ in theta_hats}
         for label, th in [*theta_hats, *((k, t) for k, t in (rate_hats or ())
                                          if k not in labels)]:
-            lz = operating_point(lin, th, theta)
-            v = verdict(lz, rate, delay) if label in labels else None
-            bound = (steady_rate(lz, delay, noise=noise if rate is not None else None)
-                     if find_rate else None)
-            rows.append((label, lz, v, bound))
+            rows.append((label, *_row(lin, th, theta, rate, delay, label in labels,
+                                      find_rate, noise)))
         bounds = [r[3] for r in rows if r[3] is not None]
         listed = tuple({"label": r[0], **({"value": r[2].value} if r[2] is not None else {}),
                         **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})}
@@ -890,6 +936,24 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
         return Certificate(
             rate, delay, v.value, label, listed, bound, _dominant(v, scn), describe_unseen(v),
             prediction)
+
+
+def _row(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None, delay: int,
+         judge: bool, find_rate: bool, noise: Sequence[float] | None) -> tuple:
+    """(linearization, verdict if judge, rate bound if find_rate) at estimate th: a pure
+    function of its inputs, kept on the linearizer (a campaign's runs share the true
+    theta's row; each run's final estimate is its own)."""
+    noise = tuple(noise) if noise is not None and rate is not None else None
+    th = np.asarray(th, dtype=float)
+    key = (th.shape, th.tobytes(), theta.tobytes(), rate, delay, judge, find_rate, noise)
+    if key not in lin._rows:
+        lz = operating_point(lin, th, theta)
+        v = verdict(lz, rate, delay) if judge else None
+        bound = steady_rate(lz, delay, noise=noise) if find_rate else None
+        if len(lin._rows) >= ROWS_KEPT:
+            lin._rows.pop(next(iter(lin._rows)))
+        lin._rows[key] = (lz, v, bound)
+    return lin._rows[key]
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,115 @@
+"""A campaign run's per-run work (issue 21): the certificate's rows are kept on the harness's
+linearizer (the true theta's row is computed once per campaign, each run's final estimate is
+its own), the operating point's Jacobians come from one CasADi call, BLAS is limited through
+one threadpoolctl controller, and a worker thread calls the C directly. Every run's row of
+runs.csv equals the one of the unoptimised path: a fresh linearizer per run, the
+operating point by :func:`sim.steady.linearize_at` agent by agent."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen.scenario import load
+from sim import steady
+from sim.campaign.__main__ import libraries
+from sim.campaign.spec import parse_campaign
+from sim.campaign.worker import harness, row
+from sim.integrate import run_cancellable
+from sim.simulate import Settings
+
+ROOT = Path(__file__).resolve().parents[1]
+PRESETS = ["paper_tree_global", "paper_cycle_asymmetric", "ring4_order3_tan", "line4_order4"]
+
+
+def _reference_operating_point(lin, theta_hat, theta):
+    """The operating point as it was computed before: linearize_at at the formation."""
+    scn = lin.scenario
+    N, n, d = scn.agents, scn.order, scn.dim
+    x = np.zeros((1, N, n * d))
+    x[0, :, :d] = steady.formation_positions(scn)
+    return steady.linearize_at(lin, np.array([steady.steady_time(scn)]), x,
+                               np.asarray(theta_hat, dtype=float).reshape(1, N, scn.nu),
+                               np.asarray(theta, dtype=float).reshape(N, scn.nu))[0]
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_operating_point_in_one_call_is_bitwise_linearize_at(name: str) -> None:
+    scn = load(ROOT / "scenarios" / f"{name}.toml")
+    lin = steady.linearizer(scn)
+    rng = np.random.default_rng(3)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    for _ in range(2):
+        th = rng.uniform(-1.0, 1.0, (scn.agents, scn.nu))
+        got = steady.operating_point(lin, th, theta)
+        ref = _reference_operating_point(lin, th, theta)
+        assert all(np.array_equal(a, b) for a, b in zip(got.gains, ref.gains, strict=True))
+        assert all(np.array_equal(a, b) for a, b in zip(got.plant, ref.plant, strict=True))
+
+
+@pytest.mark.parametrize("deployment", [None, {"rate": 1000.0}])
+def test_campaign_rows_equal_the_unoptimised_path(deployment, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    data = {"name": "speed", "scenario": str(ROOT / "scenarios" / "paper_tree_global.toml"),
+            "runs": 4, "seed": 5, "initial": {"positions": {"around": "scenario",
+                                                             "scale": 0.1}},
+            "model": {"theta": {"low": 0.2, "high": 0.3}}}
+    if deployment:
+        data["deployment"] = deployment
+    c = parse_campaign(data, str(tmp_path / "speed.toml"))
+    lib = libraries(c, tmp_path / "generated", tmp_path / "build", True)["double"]
+    h = harness(lib, c.scenario, str(tmp_path / "build"))
+    settings = Settings()
+    runs = [0, 1, 2, 1]  # a repeated run hits the kept rows
+    fast = [row(c, 0, k, h, settings) for k in runs]
+    assert h.linearizer()._rows  # the rows were kept
+    assert len({r["theta_1_1"] for r in fast}) == 3  # each run its own true theta
+
+    monkeypatch.setattr(steady, "operating_point", _reference_operating_point)
+    slow = []
+    for k in runs:
+        fresh = dataclasses.replace(h, memo={})  # a new linearizer, no kept rows
+        slow.append(row(c, 0, k, fresh, settings))
+    for a, b in zip(fast, slow, strict=True):
+        a, b = dict(a), dict(b)
+        a.pop("wall_time_s"), b.pop("wall_time_s")
+        assert a == b
+    assert {**fast[1], "wall_time_s": 0} == {**fast[3], "wall_time_s": 0}
+
+
+def test_a_worker_thread_calls_directly() -> None:
+    """Off the main thread no signal can arrive: run_cancellable calls in this thread."""
+    import ctypes
+
+    seen = {}
+
+    def work() -> None:
+        seen["value"] = run_cancellable(lambda: threading.current_thread().name,
+                                        ctypes.c_int(0))
+
+    t = threading.Thread(target=work, name="a-worker")
+    t.start()
+    t.join()
+    assert seen["value"] == "a-worker"
+    assert run_cancellable(lambda: threading.current_thread().name,
+                           ctypes.c_int(0)) == "edgeform-integration"
+
+
+@pytest.mark.parametrize("rate", [None, 500.0])
+def test_kept_rows_give_each_estimate_its_own_certificate(rate) -> None:
+    """certify on one linearizer over changing estimates and true thetas: every certificate
+    equals the one of a fresh linearizer (nothing of another run's row leaks in)."""
+    scn = load(ROOT / "scenarios" / "paper_tree_global.toml")
+    shared = steady.linearizer(scn)
+    rng = np.random.default_rng(11)
+    draws = [rng.uniform(0.0, 0.5, (2, scn.agents, scn.nu)) for _ in range(3)]
+    for th, theta in [*draws, draws[0]]:
+        hats = [("final", th), ("true", theta)]
+        got = steady.certify(shared, theta, rate, 0, hats, find_rate=False)
+        ref = steady.certify(steady.linearizer(scn), theta, rate, 0, hats, find_rate=False)
+        assert got.value == ref.value and got.theta_hat_used == ref.theta_hat_used
+        assert got.candidates == ref.candidates and got.dominant == ref.dominant
