@@ -113,3 +113,41 @@ def test_kept_rows_give_each_estimate_its_own_certificate(rate) -> None:
         ref = steady.certify(steady.linearizer(scn), theta, rate, 0, hats, find_rate=False)
         assert got.value == ref.value and got.theta_hat_used == ref.theta_hat_used
         assert got.candidates == ref.candidates and got.dominant == ref.dominant
+
+
+def _rows_without_wall(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in csv.DictReader(fh)]
+
+
+def test_a_small_campaign_runs_in_process_with_the_clusters_rows(tmp_path: Path) -> None:
+    """At most IN_PROCESS_ROWS rows and no --workers: no cluster is started, and every file
+    but the timing equals the one a local cluster (--workers 1) writes."""
+    import subprocess
+    import sys
+
+    import tomli_w
+
+    from sim.campaign.__main__ import IN_PROCESS_ROWS
+
+    data = {"name": "small", "scenario": str(ROOT / "scenarios" / "paper_tree_global.toml"),
+            "runs": 6, "seed": 3, "initial": {"positions": {"around": "scenario",
+                                                             "scale": 0.1}}}
+    assert data["runs"] <= IN_PROCESS_ROWS
+    file = tmp_path / "small.toml"
+    file.write_text(tomli_w.dumps(data))
+    outs = {}
+    for label, extra in (("here", []), ("cluster", ["--workers", "1"])):
+        out = tmp_path / label
+        proc = subprocess.run([sys.executable, "-m", "sim.campaign", str(file), "--out",
+                               str(out), "--build", str(tmp_path / "build"), *extra],
+                              capture_output=True, text=True, cwd=tmp_path, check=False)
+        assert proc.returncode in (0, 3), proc.stderr
+        outs[label] = (proc.stdout, out / "small")
+    assert "in this process" in outs["here"][0] and "local cluster" in outs["cluster"][0]
+    here, cluster = outs["here"][1], outs["cluster"][1]
+    assert _rows_without_wall(here / "runs.csv") == _rows_without_wall(cluster / "runs.csv")
+    for name in ("summary.json", "margin_histogram.png", "start_vs_min_margin.png"):
+        assert (here / name).read_bytes() == (cluster / name).read_bytes(), name

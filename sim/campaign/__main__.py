@@ -44,6 +44,11 @@ from .worker import Batch, Library
 # balance. Small campaigns use smaller batches (at least 4 per worker and grid point).
 BATCH_SIZE = 32
 BATCHES_PER_WORKER = 4
+# Without --workers or --scheduler, a campaign of at most this many rows to run runs in the
+# command's own process, without Dask: the local cluster's start (about 3 s of its processes'
+# imports, measured) costs more than such a campaign's runs (a continuous paper_tree_global
+# run takes 8 ms). The rows are the same (the same worker function, the same draws).
+IN_PROCESS_ROWS = 16
 
 
 def parser() -> Parser:
@@ -58,7 +63,9 @@ def parser() -> Parser:
                    help="number of runs (default: the file's runs); run k keeps its draws")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--workers", type=workers, metavar="K",
-                       help="worker processes of the local cluster (default: one per core)")
+                       help="worker processes of the local cluster (default: one per core; "
+                            f"without it, a campaign of at most {IN_PROCESS_ROWS} rows to run "
+                            "runs in this process, with no cluster)")
     where.add_argument("--scheduler", metavar="ADDRESS",
                        help="run on an existing Dask cluster (e.g. tcp://host:8786); its "
                             "workers compile the shipped C into their own build cache "
@@ -226,7 +233,7 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
             f"{len(c.grid)} deployment grid point(s)")
     print(f"campaign {c.name}: {c.runs} runs of {c.scenario.name}, {mode}", flush=True)
 
-    from .engine import CampaignError, Progress, cluster, execute
+    from .engine import CampaignError, Progress, cluster, execute, in_process
 
     store = resumed
     progress = None
@@ -246,15 +253,20 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
         print(f"  controllers ready ({', '.join(libs)}): {time.perf_counter() - start:.2f} s",
               flush=True)
 
+    todo = len(store.missing()) if store is not None else c.rows
+    here = args.workers is None and args.scheduler is None and todo <= IN_PROCESS_ROWS
     try:
-        with cluster(args.workers, args.scheduler, prepare) as cl:
+        with (in_process(prepare) if here else cluster(args.workers, args.scheduler,
+                                                       prepare)) as cl:
             if store is None:
                 store = Store.create(out, c, settings)
                 stores.append(store)
             missing = store.missing()
             size = batch_size(args.batch_size, len(missing), len(c.grid), cl.workers)
-            print(f"  {len(missing)} of {c.rows} rows to run on {cl.workers} worker(s) "
-                  f"({'local cluster' if cl.local else cl.address}), {size} runs per batch",
+            where = (f"in this process (at most {IN_PROCESS_ROWS} rows: no cluster)"
+                     if cl.client is None else
+                     f"on {cl.workers} worker(s) ({'local cluster' if cl.local else cl.address})")
+            print(f"  {len(missing)} of {c.rows} rows to run {where}, {size} runs per batch",
                   flush=True)
             progress = Progress(c.name, c.rows, len(store.rows),
                                 sum(bool(r["passed"]) for r in store.rows.values()),

@@ -157,6 +157,16 @@ def cluster(workers: int | None = None, scheduler: str | None = None,
 
 
 @contextmanager
+def in_process(while_starting: Callable[[], None] | None = None) -> Iterator[Cluster]:
+    """No cluster: the batches run one after another in this process (a campaign too small
+    for a local cluster's start, see ``sim.campaign.__main__.IN_PROCESS_ROWS``), on the same
+    worker function, so the rows are those any cluster computes."""
+    if while_starting is not None:
+        while_starting()
+    yield Cluster(None, 1, True, "this process")
+
+
+@contextmanager
 def local_cluster(count: int, while_starting: Callable[[], None] | None = None
                   ) -> Iterator[str]:
     """The address of a local cluster of ``count`` workers run by ``sim.campaign.localcluster``
@@ -211,6 +221,16 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
     """Run every batch on the cluster, at most ``in_flight`` submitted at a time (the tasks
     carry their sources: the bound keeps the scheduler's memory small), calling ``done``
     with each batch's rows in the order they finish."""
+    if c.client is None:  # in_process
+        for batch in batches:
+            try:
+                rows = run_batch(batch)
+            except Exception as exc:  # noqa: BLE001 - a run's own error, said in one line
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                raise CampaignError(f"a batch failed: {type(exc).__name__}"
+                                    + (f": {first}" if first else "")) from None
+            done(rows)
+        return
     from distributed import KilledWorker, as_completed
 
     limit = in_flight or IN_FLIGHT_PER_WORKER * c.workers + 1

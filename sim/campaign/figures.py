@@ -10,13 +10,9 @@ import io
 import math
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.ticker import MaxNLocator, ScalarFormatter  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure  # Figures of their own, no pyplot (0.5 s of import)
+from matplotlib.ticker import MaxNLocator, ScalarFormatter
 
 
 class SignedZeroFormatter(ScalarFormatter):
@@ -36,8 +32,9 @@ def _panels(count: int) -> tuple[Figure, list]:
     shown = min(count, MAX_PANELS)
     cols = min(shown, 4)
     rows = math.ceil(shown / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(max(3.6 * cols + 0.6, 6.0), 2.9 * rows + 0.6),
-                             squeeze=False, constrained_layout=True)
+    fig = Figure(figsize=(max(3.6 * cols + 0.6, 6.0), 2.9 * rows + 0.6),
+                 constrained_layout=True)
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax in axes.flat[shown:]:
         ax.set_visible(False)
     return fig, list(axes.flat[:shown])
@@ -96,7 +93,8 @@ def pass_rate_figure(summary: dict[str, Any]) -> Figure | None:
     points = [p for p in summary["points"] if p["deployment"] is not None]
     if not points:
         return None
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
+    fig = Figure(figsize=(6.4, 4.0), constrained_layout=True)
+    ax = fig.subplots()
     series: dict[str, list[dict[str, Any]]] = {}
     for p in points:
         d = p["deployment"]
@@ -160,6 +158,5 @@ def pngs(summary: dict[str, Any], rows: list[dict[str, Any]]) -> dict[str, bytes
             continue
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
-        plt.close(fig)
         out[name] = buf.getvalue()
     return out
