@@ -177,10 +177,11 @@ def reference_function(scn: Scenario) -> ca.Function:
                        ["t"], ["offset", "beta", "leader"])
 
 
-#: the largest integer ratio k_hi / k_lo of the friction rates whose exp(-2 k_hi |v|) the
-#: sampled plant forms as a power of exp(-2 k_lo |v|) (square and multiply: at most
-#: 2 log2(ratio) products, fewer than an exp's cost, each adding half an ulp of relative error)
-FRICTION_MAX_POWER = 64
+#: the largest integer ratio m = k_hi / k_lo of the friction rates whose exp(-2 k_hi |v|) the
+#: sampled plant forms as the m-th power of exp(-2 k_lo |v|) (square and multiply: at most
+#: 2 log2 m products, cheaper than an exp); the power carries m times the base's relative
+#: error, so m stays small (16: below 20 ulp of a term at most 1)
+FRICTION_MAX_POWER = 16
 
 
 def _power(q: ca.SX, k: int) -> ca.SX:

@@ -951,7 +951,7 @@ def _row(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None,
         v = verdict(lz, rate, delay) if judge else None
         bound = steady_rate(lz, delay, noise=noise) if find_rate else None
         if len(lin._rows) >= ROWS_KEPT:
-            lin._rows.pop(next(iter(lin._rows)))
+            lin._rows.pop(next(iter(lin._rows)), None)
         lin._rows[key] = (lz, v, bound)
     return lin._rows[key]
 
