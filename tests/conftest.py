@@ -7,8 +7,10 @@ writing), so a tolerance that is loose or tight by orders of magnitude stands ou
 
 from __future__ import annotations
 
+import os
 import zlib
 from collections.abc import Callable
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -127,6 +129,26 @@ def simulated(scenario_of) -> Callable[..., tuple[ClosedLoop, Any]]:
             _LOOPS[key] = (loop, loop.simulate(HORIZON))
         return _LOOPS[key]
     return get
+
+
+# ---------------------------------------------------------------------- one build cache
+@pytest.fixture(scope="session")
+def shared_build(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One build cache for the whole session, shared by the pytest-xdist workers (the folder
+    above each worker's base folder), so a controller is compiled once however many test
+    files run it. edgeform's cache is safe under concurrent builds (test_reliability's race
+    tests); tests of the cache itself keep folders of their own."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    path = root / "shared-build"
+    path.mkdir(mode=0o700, exist_ok=True)
+    return path
+
+
+@pytest.fixture(scope="session")
+def build_root(shared_build: Path) -> Path:
+    """The build cache of the simulation tests (see shared_build)."""
+    return shared_build
 
 
 # ---------------------------------------------------------------------- worst-error report

@@ -75,11 +75,6 @@ def _scenario(name: str, control: dict | None = None, model: dict | None = None,
     return parse(data, f"<{name}>")
 
 
-@pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 def _harness(scn: Scenario, build_root: Path, real: str = "double"):
     return build(scn, build_root / "no-generated", build_root, export.ExportOptions(real=real))
 

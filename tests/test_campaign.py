@@ -140,9 +140,9 @@ class Done:
 
 
 @pytest.fixture(scope="module")
-def build(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One build cache for the module: each library is compiled once."""
-    return tmp_path_factory.mktemp("build")
+def build(shared_build: Path) -> Path:
+    """The session's build cache: each library is compiled once."""
+    return shared_build
 
 
 @pytest.fixture(scope="module")

@@ -61,11 +61,6 @@ def _with_plant(name: str, plant: dict | None, duration: float | None = None) ->
     return parse(data, f"<{name}>")
 
 
-@pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 def _harness(scn: Scenario, build_root: Path):
     return build(scn, build_root / "no-generated", build_root, export.ExportOptions())
 

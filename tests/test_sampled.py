@@ -41,11 +41,6 @@ LOOP_RTOL = 1e-7
 GENERATOR_SIGMAS = 4.0
 
 
-@pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 # ---------------------------------------------------------------------- high rate
 def test_high_rate_reproduces_the_continuous_run(build_root: Path) -> None:
     scn = preset("paper_cycle_asymmetric")

@@ -23,11 +23,6 @@ CASES = [("paper_tree_global", 1000.0), ("paper_tree_global", 100.0),
          ("pentagon_rotating_circle", 200.0), ("docking_funnel", 200.0)]
 
 
-@pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 @pytest.mark.parametrize(("name", "rate"), CASES)
 def test_proven_steps_keep_the_first_violation_and_the_minimum(name: str, rate: float,
                                                                build_root: Path) -> None:

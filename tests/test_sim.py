@@ -38,11 +38,6 @@ def empty_folder(tmp_path: Path) -> Path:
     return folder
 
 
-@pytest.fixture(scope="session")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 def simulate(scn: Scenario, build_root: Path, settings: Settings | None = None) -> Result:
     # generated_root points nowhere: every test compiles a fresh export of its scenario
     return run(scn, settings or Settings(), generated_root=build_root / "none",

@@ -38,11 +38,6 @@ STATIONARY_STD_RTOL = 0.15
 TRANSIENT_STD_RTOL = 0.25
 
 
-@pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 # ------------------------------------------------------------------ discretization, closed form
 @pytest.mark.parametrize("k1, k2", [(400.0, 5.0), (30.0, 40.0), (100.0, 1.0)])
 def test_zoh_stability_boundary_of_a_double_integrator(k1: float, k2: float) -> None:

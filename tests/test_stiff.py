@@ -27,9 +27,11 @@ PRESETS = sorted(p.stem for p in SCENARIOS.glob("*.toml"))
 # errors, measured up to 3e-6 relative on the presets; 1e-4 leaves room and still fails any
 # real disagreement (a missed step's margin, another edge)
 AGREE_RTOL = 1e-4
-# final errors below this are rounding noise of a converged state (the directed trees reach
-# ~1e-13 with one integrator and ~1e-12 with the other)
-CONVERGED_FLOOR = 1e-10
+# final errors are differences of positions; each integrator's absolute error on them is
+# about rtol 1e-8 times the positions' size (up to ~10 m on the moving presets, which still
+# track at t_end: square_tour ends at 1.1e-6 with 1.4e-8 between the two), while converged
+# fixed formations reach ~1e-13 with one integrator and ~1e-12 with the other
+CONVERGED_FLOOR = 1e-7
 # y' = 1 from y = 0 with the barrier margin 1 - y: the feasible set ends at t = 1
 BARRIER_RHS_C = """
 int barrier_rhs(void *ctx, double t, const double *y, double *dydt, double *margin)
@@ -43,8 +45,8 @@ int barrier_rhs(void *ctx, double t, const double *y, double *dydt, double *marg
 
 
 @pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("build")
+def build_root(shared_build: Path) -> Path:
+    root = shared_build
     if not stiff.available(root):
         if os.environ.get("CI") == "true":
             pytest.fail(f"SUNDIALS CVODES missing: {stiff.library(root)}")

@@ -25,11 +25,6 @@ POST_ALL_POINTS = simulate.MAX_DENSE_SAMPLES // simulate.DENSE_POINTS_PER_STEP
 PRESETS = sorted(p.stem for p in SCENARIOS.glob("*.toml"))
 
 
-@pytest.fixture(scope="module")
-def build_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("build")
-
-
 def close(a: float, b: float) -> bool:
     return a == b or math.isclose(a, b, rel_tol=SAME_RTOL, abs_tol=0.0)
 
