@@ -62,7 +62,8 @@ SCHEMA: dict[str, dict[str, bool | str]] = {
     "": SECTIONS,
     "system": {"agents": True, "order": True, "dim": True},
     "graph": {"directed": True, "edges": True},
-    "formation": {"positions": False, "offsets": False},  # exactly one of them
+    "formation": {"positions": False, "offsets": False,  # exactly one of them
+                  "period": False},  # a moving formation's period (the periodic certificate)
     "performance": {k: (BETA if k in EXP_KEYS else True) for k in PERFORMANCE_KEYS}
     | {"beta": False, "edges": False},
     "performance.edges": {"edge": True} | {k: False for k in PERFORMANCE_KEYS} | {"beta": False},
@@ -275,6 +276,9 @@ class Scenario:
     # [formation] as written when it has formulas: ("positions" | "offsets", rows of texts)
     formation_texts: tuple[str, tuple[tuple[str, ...], ...]] | None = field(
         default=None, compare=False, repr=False)
+    # [formation] period: the stated period T of a periodic manoeuvre (sim.steady checks that
+    # every formula of t repeats with it); None: not stated
+    period: float | None = None
 
     @property
     def all_edges(self) -> tuple[tuple[int, int], ...]:
@@ -529,7 +533,8 @@ class Scenario:
         this scenario's offsets exactly, else the offsets."""
         if self.formation_texts is not None:
             key, rows = self.formation_texts
-            return {key: [[_number_or_text(v) for v in row] for row in rows]}
+            return {key: [[_number_or_text(v) for v in row] for row in rows]} | (
+                {"period": self.period} if self.period is not None else {})
         p = self.formation_positions
         if p is not None and len(p) == self.agents:
             derived = tuple(tuple(float(v) for v in np.asarray(p[i - 1]) - np.asarray(p[j - 1]))
@@ -869,6 +874,11 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         _check_reachable(r, edges, offsets)
     if formation_texts is None:
         offset_terms = ()
+    period = (r.positive(formation["period"], "formation.period", MAX_DURATION, " s")
+              if "period" in formation else None)
+    if period is not None and formation_texts is None:
+        raise r.fail("formation.period", "states the period of a moving formation: give it "
+                                         "with formulas of t in [formation] or a [leader]")
 
     m_all = m + (len(leader[1]) if leader else 0)
     performance, performance_keys = _performance(r, r.section(data, "performance"), m_all,
@@ -950,7 +960,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         initial_positions=x0, initial_velocities=v0, initial_theta_hat=theta_hat0,
         duration=duration, deployment=deployment, performance_keys=performance_keys,
         formation_positions=formation_positions, formation_texts=formation_texts,
-        offset_terms=offset_terms,
+        offset_terms=offset_terms, period=period,
         leader_trajectory=leader[0] if leader else (),
         leader_followers=leader[1] if leader else (),
         leader_offsets=leader[2] if leader else (),

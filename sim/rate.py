@@ -177,7 +177,7 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
         at = results[float(f"{at_rate:.6g}")]
         s = dataclasses.replace(scn, deployment=dataclasses.replace(deployment, rate=at_rate))
         final = harness.theta_hat(at.states[-1])
-        cert = certificate(harness, s, final, find_rate=True)
+        cert = certificate(harness, s, final, find_rate=True, periodic_search=True)
         steady_hz = cert.rate_hz
         if steady_hz is None or steady_hz <= chosen:
             break
@@ -189,7 +189,8 @@ def find_rate(scn: Scenario, deployment: Deployment, settings: Settings, harness
                           _unconfirmed(attempt, trials, transient), transient, None,
                           "transient", cert.to_dict(), key, None)
     rates = np.geomspace(LOWEST_HZ, HIGHEST_HZ, CURVE_POINTS)
-    curves = {"rates": rates.tolist(), **radius_curves(harness, s, final, rates)}
+    curves = ({"rates": rates.tolist(), **radius_curves(harness, s, final, rates)}
+              if getattr(cert, "periodic", None) is None else None)  # a monodromy costs T f
     if steady_hz is None:  # unstable at every rate: nothing is safe for ever
         return RateSearch(scn.name, None, (low, None), tuple(trials.values()), (), transient,
                           None, "steady_state", cert.to_dict(), key, curves)

@@ -168,6 +168,16 @@ def linearize_at(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.nd
     """The linearizations at T points: t (T,), x (T, N, n*d) order-major per agent, theta_hat
     (T, N, nu), true theta (N, nu); the neighbours' states ``delay`` points late (clamped at
     the first), as the sampled loop reads them."""
+    gains, plants = jacobian_arrays(lin, t, x, theta_hat, theta, delay)
+    return [Linearization(lin.scenario, lin.neighbours, tuple(g[k] for g in gains),
+                          tuple(p[k] for p in plants)) for k in range(len(t))]
+
+
+def jacobian_arrays(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.ndarray,
+                    theta: np.ndarray, delay: int = 0
+                    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """:func:`linearize_at`'s pieces stacked over the T points: per agent its K (T, d + nu,
+    columns) and its plant's A (T, nx, nx)."""
     scn = lin.scenario
     T = len(t)
     N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
@@ -187,8 +197,7 @@ def linearize_at(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.nd
         a = np.repeat(chain[None], T, axis=0)
         a[:, (n - 1) * d:, :] += jw
         plants.append(a)
-    return [Linearization(scn, lin.neighbours, tuple(g[k] for g in gains),
-                          tuple(p[k] for p in plants)) for k in range(T)]
+    return gains, plants
 
 
 def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray
@@ -769,6 +778,7 @@ class Certificate:
     excluded: dict
     noise: NoisePrediction | None = None
     transient: dict | None = None
+    periodic: dict | None = None  # a periodic manoeuvre's monodromy (certify_periodic)
 
     @property
     def stable(self) -> bool:
@@ -796,6 +806,8 @@ class Certificate:
             out |= self.noise.to_dict()
         if self.transient is not None:
             out["transient"] = self.transient
+        if self.periodic is not None:
+            out["periodic"] = self.periodic
         return out
 
     def detail(self) -> str:
@@ -804,7 +816,10 @@ class Certificate:
                 else f"max real eigenvalue {self.value:.6g}")
         others = [f"{c['label']} {c['value']:.6g}" for c in self.candidates
                   if c["label"] != self.theta_hat_used and "value" in c]
-        text = (f"the loop linearized at the converged formation (beta = beta_inf): {what} "
+        where = ("at the converged formation (beta = beta_inf)" if self.periodic is None else
+                 f"along the converged orbit over its period {self.periodic['period_s']:.6g} s "
+                 f"(monodromy of {self.periodic['samples']} samples; per-sample growth)")
+        text = (f"the loop linearized {where}: {what} "
                 f"with theta_hat = {self.theta_hat_used}"
                 + (f" ({', '.join(others)})" if others else "")
                 + f"; {self.excluded['count']} unseen mode(s) excluded")
@@ -902,7 +917,8 @@ class NotApplicable:
     rate: float | None
     reason: str = ("does not apply: the scenario moves without settling (a leader, or formulas "
                    "of t still changing at t = 1e4 s), so there is no fixed operating point to "
-                   "linearize at; the periodic (monodromy) certificate is not implemented")
+                   "linearize at, and no [formation] period is stated for the periodic "
+                   "(monodromy) certificate")
     applies = False
     rate_hz = None
     rate_bound = None
@@ -925,16 +941,20 @@ class NotApplicable:
 
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
                 find_rate: bool = False,
-                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                ) -> Certificate:
+                noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                periodic_search: bool = False) -> Certificate:
     """The certificate of one run of scn on the harness's controllers: at the run's rate
     (continuous: eigenvalues), over its final estimate and the true theta;
     with the deployment's noise, the stationary prediction, and along ``noise_free`` (times,
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
-    propagated one."""
+    propagated one. A periodic manoeuvre's rate search (tens of monodromies of T rate
+    samples each) runs only with ``periodic_search`` (``--find-rate``), not in every run."""
     dep = scn.deployment
     if scn.moving and not settles(scn):
-        return NotApplicable(dep.rate if dep else None)
+        if scn.period is None:
+            return NotApplicable(dep.rate if dep else None)
+        return periodic_certificate(harness, scn, final_theta_hat,
+                                    find_rate and periodic_search)
     final = None
     if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
         final = final_theta_hat
@@ -964,3 +984,434 @@ def radius_curves(harness, scn: Scenario, final_theta_hat: np.ndarray | None,
             lz = operating_point(lin, th, theta)
             out[label] = [verdict(lz, float(r), delay).value for r in rates]
     return out
+
+
+# --- The periodic certificate (docs/rate-certificate.md, "A periodic manoeuvre") -------------
+
+PERIOD_RTOL = 1e-9  # the formulas repeat to this, relative to their largest value over a period
+PERIOD_CHECKS = 97  # times per period at which the repetition is checked (values, derivatives)
+PERIOD_REPEATS = 3  # ... against each of this many later periods
+#: the samples of one period the monodromy is built from, at most: a rate above
+#: MAX_PERIOD_STEPS / T is not evaluated (the run's check says so; the rate search stops there)
+MAX_PERIOD_STEPS = 100_000
+CHUNK = 1024  # one-sample maps built at once
+CACHE_ENTRIES = 10_000_000  # a period's maps (K size^2 numbers) up to this are kept between passes
+PERIODIC_CONFIRM = 2  # grid rates above the first stable one that must hold too
+
+
+def _time_rows(scn: Scenario) -> list[tuple[str, tuple[str, ...]]]:
+    """Every formula of t the closed loop reads, with where it is written."""
+    rows = [(f"the offset of edge {k + 1}", row) for k, row in enumerate(scn.offset_terms)]
+    if scn.leader_trajectory:
+        rows.append(("leader.trajectory", tuple(scn.leader_trajectory)))
+    rows += [(f"the funnel beta of edge {k + 1}", (p.beta_expr,))
+             for k, p in enumerate(scn.performance) if p.beta_expr is not None]
+    return rows
+
+
+def orbit_start(scn: Scenario, period: float) -> float:
+    """A multiple of the period at which every exponential beta(t) equals beta_inf."""
+    decays = [p.decay for p in scn.performance if p.beta_expr is None and p.decay > 0]
+    settled = EXP_ZERO / min(decays) if decays else 0.0
+    return period * max(1.0, math.ceil(settled / period))
+
+
+def period_mismatch(scn: Scenario, period: float) -> str | None:
+    """None when every formula of t (values and derivatives up to order n) repeats with
+    ``period`` to PERIOD_RTOL at PERIOD_CHECKS times of a period over PERIOD_REPEATS later
+    periods; else what differs, where."""
+    from codegen import reference
+    t0 = orbit_start(scn, period)
+    ts = t0 + period * np.arange(PERIOD_CHECKS) / PERIOD_CHECKS
+    for where, row in _time_rows(scn):
+        sig = reference.signal(row)
+        for q in range(scn.order + 1):
+            base = sig.values(ts, q)
+            scale = max(1.0, float(np.max(np.abs(base))))
+            for p in range(1, PERIOD_REPEATS + 1):
+                diff = np.abs(sig.values(ts + p * period, q) - base)
+                k = int(np.argmax(np.max(diff, axis=1)))
+                if not float(np.max(diff)) <= PERIOD_RTOL * scale:
+                    what = "its value" if q == 0 else f"its derivative of order {q}"
+                    return (f"[formation] period = {period:.10g} s, but {where}: {what} at "
+                            f"t = {ts[k]:.6g} s and {p} period(s) later differ by "
+                            f"{float(np.max(diff)):.3g} (tolerance {PERIOD_RTOL:g} x "
+                            f"{scale:.3g}): the formulas do not repeat with that period")
+    return None
+
+
+def periodic_orbit(scn: Scenario, period: float, steps: int, delay: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The converged orbit at ``steps`` evenly spaced times of one period (and ``delay``
+    before it): every edge error 0, x_{i,q} = d^(q-1)/dt^(q-1) p^d_i; times (delay + steps,)
+    from orbit_start - delay T / steps, x (delay + steps, N, n*d)."""
+    n, d = scn.order, scn.dim
+    tau = orbit_start(scn, period) + period * np.arange(-delay, steps) / steps
+    x = np.zeros((len(tau), scn.agents, n * d))
+    for i, sig in enumerate(scn.desired_positions):
+        for q in range(n):
+            x[:, i, q * d:(q + 1) * d] = sig.values(tau, q)
+    return tau, x
+
+
+def sampled_maps(lin: Linearizer, gains: Sequence[np.ndarray], plants: Sequence[np.ndarray],
+                 rate: float, delay: int = 0) -> np.ndarray:
+    """:func:`sampled_map`'s Phi at K points at once (K, size, size) from
+    :func:`jacobian_arrays`' stacked pieces."""
+    scn = lin.scenario
+    N, nx, d, nu = scn.agents, scn.order * scn.dim, scn.dim, scn.nu
+    h = 1.0 / rate
+    lay = Layout(N, nx, nu, delay)
+    count = plants[0].shape[0]
+    phi = np.zeros((count, lay.size, lay.size))
+    widths = [nx * (1 + len(nb)) for nb in lin.neighbours]
+    for i in range(N):
+        ad, bd = zoh_batched(plants[i], d, h)
+        ku, kt = gains[i][:, :d], gains[i][:, d:]
+        xi, ti = lay.x(i), lay.theta(i)
+        phi[:, xi, xi] += ad
+        blocks = [(lay.x(i), slice(0, nx))] + [
+            (lay.x(j - 1, delay), slice(nx * (p + 1), nx * (p + 2)))
+            for p, j in enumerate(lin.neighbours[i])]
+        for target, cols in blocks:
+            phi[:, xi, target] += bd @ ku[:, :, cols]
+            phi[:, ti, target] += h * kt[:, :, cols]
+        own = slice(widths[i], widths[i] + nu)
+        phi[:, xi, ti] += bd @ ku[:, :, own]
+        phi[:, ti, ti] += np.eye(nu) + h * kt[:, :, own]
+    for slot in range(1, delay + 1):
+        for i in range(N):
+            phi[:, lay.x(i, slot), lay.x(i, slot - 1)] = np.eye(nx)
+    return phi
+
+
+EXPM_THETA = 0.25  # scaled to this 1-norm, the degree-EXPM_DEGREE Taylor remainder is < 1e-17
+EXPM_DEGREE = 12
+
+
+def expm_batched(m: np.ndarray) -> np.ndarray:
+    """exp of each matrix of m (K, s, s) at once by scaling and squaring a Taylor polynomial
+    (remainder <= theta^13 / 13! e^theta < 3e-18 at theta = 0.25 in the 1-norm); scipy's expm
+    takes a stack too, but one matrix at a time (0.2 ms per 6 x 6 matrix, measured), too slow
+    for the tens of thousands of maps of a period. Tested against scipy.linalg.expm."""
+    norm = float(np.max(np.sum(np.abs(m), axis=-2))) if m.size else 0.0
+    squarings = max(0, math.ceil(math.log2(norm / EXPM_THETA))) if norm > 0 else 0
+    a = m / 2.0 ** squarings
+    eye = np.eye(m.shape[-1])
+    out = eye + a / EXPM_DEGREE
+    for k in range(EXPM_DEGREE - 1, 0, -1):  # Horner: I + a/1 (I + a/2 (I + ...))
+        out = eye + (a @ out) / k
+    for _ in range(squarings):
+        out = out @ out
+    return out
+
+
+def zoh_batched(plant: np.ndarray, d: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`zoh` of a stack of plants (K, nx, nx) with :func:`expm_batched`."""
+    nx = plant.shape[-1]
+    m = np.zeros(plant.shape[:-2] + (nx + d, nx + d))
+    m[..., :nx, :nx] = plant * h
+    m[..., nx - d:nx, nx:] = np.eye(d) * h
+    e = expm_batched(m)
+    return e[..., :nx, :nx], e[..., :nx, nx:]
+
+
+def ordered_product(mats: np.ndarray) -> tuple[np.ndarray, float]:
+    """(P, s) with mats[-1] @ ... @ mats[0] = exp(s) P: pairwise products level by level,
+    each level rescaled to max |entry| 1 (no overflow over many samples)."""
+    log = 0.0
+    while len(mats) > 1:
+        carry = mats[-1:] if len(mats) % 2 else mats[:0]
+        even = mats[: len(mats) - len(carry)]
+        mats = np.concatenate([even[1::2] @ even[0::2], carry])
+        norms = np.max(np.abs(mats), axis=(1, 2))
+        norms[norms == 0] = 1.0
+        mats = mats / norms[:, None, None]
+        log += float(np.sum(np.log(norms)))
+    return mats[0], log
+
+
+def _leader_edge_map(scn: Scenario, lay: Layout) -> np.ndarray:
+    """C with the leader's edges [0, j] too: e~ = p_j - p_0(t) - e^d linearizes to p_j."""
+    rows = [edge_map(scn, lay)]
+    for j in scn.leader_followers:
+        r = np.zeros((scn.dim, lay.size))
+        r[:, lay.x(j - 1).start:lay.x(j - 1).start + scn.dim] = np.eye(scn.dim)
+        rows.append(r)
+    return np.vstack(rows)
+
+
+@dataclass(frozen=True, eq=False)
+class Monodromy:
+    """The sampled loop over one period of the orbit: its seen Floquet multipliers."""
+
+    rate: float
+    period: float
+    steps: int  # K = round(T rate) one-sample maps
+    phase_error_s: float  # |K / rate - T|: the largest phase shift of a map's evaluation time
+    value: float  # the seen per-sample growth exp(max log|mu| / K) (<1: stable)
+    log_multiplier: float  # max log|mu| over the seen multipliers (-inf: none)
+    dominant: dict
+    excluded: dict
+
+    @property
+    def stable(self) -> bool:
+        return self.value < 1.0
+
+
+def monodromy(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray, rate: float,
+              period: float, delay: int = 0, steps: int | None = None) -> Monodromy:
+    """The monodromy of the sampled loop linearized along the converged orbit with estimate
+    theta_hat (N, nu) (held: at e~ = 0 the adaptation is still) over one period of K =
+    round(T rate) samples (``steps`` overrides K), the maps at K evenly spaced times of the
+    period; its quotient by the modes no edge error sees at any sample (the largest subspace
+    of the candidates inside ker C invariant under every map) and their multipliers."""
+    with threadpool_limits(1):  # small dense matrices: threads only contend
+        return _monodromy(lin, theta_hat, theta, rate, period, delay, steps)
+
+
+def _monodromy(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray, rate: float,
+               period: float, delay: int, steps: int | None) -> Monodromy:
+    scn = lin.scenario
+    N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    K = steps if steps is not None else max(1, round(period * rate))
+    lay = Layout(N, n * d, nu, delay)
+    followers = set(scn.leader_followers)
+    roots = root_coordinates(lay, [nb or ((0,) if i + 1 in followers else ())
+                                   for i, nb in enumerate(lin.neighbours)])
+    keep = np.setdiff1d(np.arange(lay.size), roots)
+    c = _leader_edge_map(scn, lay)[:, keep]
+    candidates = common_motion(lay, n, d)[keep]
+    motion = (delay + 1) * n * d
+    if roots.size or scn.leader_trajectory:  # the team moving together is seen (or held)
+        candidates, motion = candidates[:, motion:], 0
+    candidates = candidates[:, np.linalg.norm(candidates, axis=0) > 0]
+    v = candidates @ _null(c @ candidates, max(1.0, float(np.linalg.norm(c, 1))))
+    tau, x = periodic_orbit(scn, period, K, delay)
+    th = np.broadcast_to(np.asarray(theta_hat, dtype=float).reshape(1, N, nu),
+                         (len(tau), N, nu))
+    theta = np.asarray(theta, dtype=float).reshape(N, nu)
+    cache: list | None = [] if K * lay.size ** 2 <= CACHE_ENTRIES else None
+    for _ in range(v.shape[1] + 1):
+        q = _null(v.T, 1.0) if v.shape[1] else np.eye(len(keep))
+        sweep = _sweep(lin, tau, x, th, theta, rate, delay, keep, roots, q, v, cache)
+        w = _null(sweep["residual"], sweep["scale"]) if v.shape[1] else v[:0, :0]
+        if w.shape[1] == v.shape[1]:
+            break
+        v = v @ w
+    mu, vec = np.linalg.eig(sweep["seen"][0])
+    full = q @ vec
+    seen = np.linalg.norm(c @ full, axis=0) > HIDDEN_TOL * np.linalg.norm(c, 2)
+    if motion:
+        xs = slice(0, len(keep) - (candidates.shape[1] - motion))
+        together, states = candidates[xs, :motion], full[xs]
+        share = (np.sum(np.abs(together.T @ states) ** 2, axis=0)
+                 / np.maximum(np.sum(np.abs(states) ** 2, axis=0), 1e-300))
+        seen &= share < COMMON_SHARE
+    with np.errstate(divide="ignore"):
+        logs = np.log(np.abs(mu)) + sweep["seen"][1]
+    best = float(np.max(logs[seen])) if np.any(seen) else -math.inf
+    dominant: dict = {"agents": [], "edges": [], "growth_per_sample": None}
+    if np.any(seen):
+        k = int(np.flatnonzero(seen)[np.argmax(logs[seen])])
+        vz = np.zeros(lay.size, dtype=complex)
+        vz[keep] = full[:, k]
+        agent_share = np.array([np.linalg.norm(vz[lay.x(i)]) for i in range(N)])
+        m_all = len(scn.all_edges)
+        edge_share = np.linalg.norm((c @ full[:, k]).reshape(m_all, d), axis=1)
+        dominant = {"agents": _named(agent_share), "edges": _named(edge_share),
+                    "growth_per_sample": math.exp(best / K),
+                    "log_floquet_multiplier": best,
+                    "multiplier_angle": float(np.angle(mu[k]))}
+    hidden = logs[~seen]
+    unseen_logs = [hidden]
+    for key in ("unseen", "roots"):
+        if sweep[key] is not None:
+            with np.errstate(divide="ignore"):
+                unseen_logs.append(np.log(np.abs(np.linalg.eigvals(sweep[key][0])))
+                                   + sweep[key][1])
+    logs_u = np.concatenate(unseen_logs)
+    xs_kept = int(np.sum(keep < (delay + 1) * N * n * d))
+    n_th = (int(np.sum(np.linalg.svd(v[xs_kept:], compute_uv=False) > 1 - 1e-6))
+            if v.size else 0)
+    parts = []
+    if v.shape[1] - n_th:
+        parts.append(f"the formation's common motion ({v.shape[1] - n_th}: every agent alike)")
+    if n_th:
+        parts.append(f"estimates the regressor does not feed along the orbit ({n_th})")
+    if roots.size:
+        parts.append(f"a tree root's own unforced motion ({roots.size})")
+    if len(hidden):
+        parts.append(f"the team moving together ({len(hidden)})")
+    excluded = {"count": int(v.shape[1] + len(hidden) + roots.size),
+                "common_motion": int(v.shape[1] - n_th), "theta_hat": n_th,
+                "root": int(roots.size), "other": int(len(hidden)),
+                "largest_growth": (math.exp(float(np.max(logs_u)) / K) if len(logs_u)
+                                   else None),
+                "description": "; ".join(parts) if parts else "none"}
+    return Monodromy(rate, period, K, abs(K / rate - period),
+                     math.exp(best / K) if best > -math.inf else 0.0, best, dominant, excluded)
+
+
+def _named(share: np.ndarray) -> list[int]:
+    """1-based indices with at least PARTICIPATION of the largest share, largest first."""
+    top = float(np.max(share)) if share.size else 0.0
+    return [int(i) + 1 for i in np.argsort(-share) if top > 0 and share[i] >= PARTICIPATION * top]
+
+
+def _sweep(lin: Linearizer, tau: np.ndarray, x: np.ndarray, th: np.ndarray, theta: np.ndarray,
+           rate: float, delay: int, keep: np.ndarray, roots: np.ndarray, q: np.ndarray,
+           v: np.ndarray, cache: list | None = None) -> dict:
+    """One pass over the period's maps: the ordered products of Q^T Phi Q (seen), V^T Phi V
+    (unseen) and the roots' block, each as (P, log scale); the R factor of the stacked
+    (I - V V^T) Phi V (V is invariant under every map iff it is 0) and the largest 1-norm.
+    ``cache``: a list that keeps the maps for the next pass (empty on the first)."""
+    K = len(tau) - delay
+    acc: dict = {"seen": None, "unseen": None, "roots": None}
+    residual = np.zeros((0, v.shape[1]))
+    scale = 1.0
+
+    def fold(key: str, mats: np.ndarray) -> None:
+        p, log = ordered_product(mats)
+        if acc[key] is not None:
+            p, log2 = ordered_product(np.stack([acc[key][0], p]))
+            log += acc[key][1] + log2
+        acc[key] = (p, log)
+
+    for index, start in enumerate(range(0, K, CHUNK)):
+        if cache is not None and index < len(cache):
+            full = cache[index]
+        else:
+            part = slice(start, min(K, start + CHUNK) + delay)
+            gains, plants = jacobian_arrays(lin, tau[part], x[part], th[part], theta, delay)
+            full = sampled_maps(lin, [g[delay:] for g in gains], [p[delay:] for p in plants],
+                                rate, delay)
+            if cache is not None:
+                cache.append(full)
+        if roots.size:
+            fold("roots", full[:, roots][:, :, roots])
+        phi = full[:, keep][:, :, keep]
+        scale = max(scale, float(np.max(np.sum(np.abs(phi), axis=1))))
+        fold("seen", q.T[None] @ phi @ q[None])
+        if v.shape[1]:
+            pv = phi @ v[None]
+            vt_pv = v.T[None] @ pv
+            fold("unseen", vt_pv)
+            res = (pv - v[None] @ vt_pv).reshape(-1, v.shape[1])
+            residual = np.linalg.qr(np.vstack([residual, res]), mode="r")
+    acc |= {"residual": residual, "scale": scale}
+    return acc
+
+
+PERIODIC_RTOL = 1e-3  # the periodic rate's bisection stops at this bracket ratio - 1
+
+
+def periodic_highest(period: float) -> float:
+    """The highest rate whose monodromy is evaluated (MAX_PERIOD_STEPS samples a period)."""
+    return min(HIGHEST_HZ, MAX_PERIOD_STEPS / period)
+
+
+def periodic_rate(growth: Callable[[float], float], period: float) -> RateBound:
+    """The smallest stable rate of a periodic orbit: the GRID_POINTS log-spaced rates of
+    [LOWEST_HZ, HIGHEST_HZ] up to :func:`periodic_highest` scanned upwards to the first
+    stable one whose next PERIODIC_CONFIRM grid rates hold too (a failing one restarts the
+    scan above it), then geometric bisection below it to PERIODIC_RTOL. Upwards, because
+    a monodromy costs T rate samples."""
+    grid = [float(f) for f in np.geomspace(LOWEST_HZ, HIGHEST_HZ, GRID_POINTS)
+            if f <= periodic_highest(period) * (1 + 1e-12)]
+    count = 0
+    values: dict[int, float] = {}
+
+    def value(i: int) -> float:
+        nonlocal count
+        if i not in values:
+            values[i] = growth(grid[i])
+            count += 1
+        return values[i]
+
+    i = 0
+    while i < len(grid):
+        if value(i) >= 1.0:
+            i += 1
+            continue
+        bad = next((j for j in range(i + 1, min(len(grid), i + 1 + PERIODIC_CONFIRM))
+                    if value(j) >= 1.0), None)
+        if bad is None:
+            break
+        i = bad + 1
+    if i >= len(grid):
+        return RateBound(None, False, grid[-1] if grid else None,
+                         values.get(len(grid) - 1), count)
+    if i == 0:
+        return RateBound(LOWEST_HZ, True, None, None, count)
+    low, high, r_low = grid[i - 1], grid[i], values[i - 1]
+    while high / low > 1 + PERIODIC_RTOL:
+        mid = math.sqrt(low * high)
+        r = growth(mid)
+        count += 1
+        if r >= 1.0:
+            low, r_low = mid, r
+        else:
+            high = mid
+    return RateBound(high, False, low, r_low, count)
+
+
+def certify_periodic(lin: Linearizer, theta: np.ndarray, rate: float, period: float,
+                     delay: int = 0, theta_hats: Sequence[tuple[str, np.ndarray]] = (),
+                     find_rate: bool = True,
+                     rate_hats: Sequence[tuple[str, np.ndarray]] | None = None
+                     ) -> Certificate:
+    """:func:`certify` for a periodic manoeuvre: the monodromy over one period along the
+    converged orbit at ``rate``, per estimate (the worst decides); ``find_rate``: also the
+    smallest stable rate (:func:`periodic_rate`, the largest over ``rate_hats``)."""
+    scn = lin.scenario
+    theta = np.asarray(theta, dtype=float).reshape(scn.agents, scn.nu)
+    labels = {label for label, _ in theta_hats}
+    rows = []
+    for label, th in [*theta_hats, *((k, t) for k, t in (rate_hats or ()) if k not in labels)]:
+        m = monodromy(lin, th, theta, rate, period, delay) if label in labels else None
+        bound = (periodic_rate(lambda f, th=th: monodromy(lin, th, theta, f, period,
+                                                          delay).value, period)
+                 if find_rate else None)
+        rows.append((label, m, bound))
+    bounds = [r[2] for r in rows if r[2] is not None]
+    listed = tuple({"label": r[0], **({"value": r[1].value} if r[1] is not None else {}),
+                    **({"rate_hz": r[2].rate_hz} if r[2] is not None else {})} for r in rows)
+    label, m, _ = max((r for r in rows if r[1] is not None), key=lambda r: r[1].value)
+    bound = None
+    if bounds:
+        bound = (next((b for b in bounds if b.rate_hz is None), None)
+                 or max(bounds, key=lambda b: b.rate_hz))
+    facts = {"period_s": period, "samples": m.steps, "phase_error_s": m.phase_error_s,
+             "log_floquet_multiplier": m.log_multiplier,
+             "highest_rate_evaluated_hz": periodic_highest(period)}
+    return Certificate(rate, delay, m.value, label, listed, bound, m.dominant, m.excluded,
+                       periodic=facts)
+
+
+def periodic_certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
+                         find_rate: bool = False) -> Certificate | NotApplicable:
+    """:func:`certificate` of a scenario with a stated [formation] period: the monodromy at
+    the run's rate over its final estimate and the true theta; NotApplicable (saying why) when
+    the formulas do not repeat with the period, in continuous time, or above the highest rate
+    evaluated."""
+    dep = scn.deployment
+    rate = dep.rate if dep else None
+    period = float(scn.period)
+    mismatch = period_mismatch(scn, period)
+    if mismatch is not None:
+        return NotApplicable(rate, "does not apply: " + mismatch)
+    if rate is None:
+        return NotApplicable(None, "does not apply in continuous time: the periodic "
+                                   "(monodromy) certificate is of the sampled loop")
+    if rate > periodic_highest(period) * (1 + 1e-12):
+        return NotApplicable(rate, f"not evaluated: at {rate:g} Hz a period of {period:g} s "
+                                   f"is {round(rate * period)} samples, more than "
+                                   f"{MAX_PERIOD_STEPS} (rates up to "
+                                   f"{periodic_highest(period):.6g} Hz are evaluated)")
+    final = None
+    if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
+        final = final_theta_hat
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    return certify_periodic(harness.linearizer(), theta, rate, period, dep.delay,
+                            estimates(scn, final), find_rate, estimates(scn, final, bounds=True))
