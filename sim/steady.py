@@ -782,6 +782,8 @@ class Certificate:
 
     @property
     def stable(self) -> bool:
+        if self.periodic is not None and not self.periodic["amplification_ok"]:
+            return False
         return self.value < 1.0 if self.rate is not None else self.value < 0.0
 
     @property
@@ -834,6 +836,13 @@ class Certificate:
                      f"{NOISE_SIGMAS:g} standard deviations of final margin")
         elif self.rate_bound is not None:
             text += f"; unstable even at {HIGHEST_HZ:g} Hz"
+        if self.periodic is not None:
+            per = self.periodic
+            text += (f"; largest amplification within a period e^{per['log_amplification']:.3g}"
+                     f" (t = {per['amplification_window_s'][0]:.4g} .. "
+                     f"{per['amplification_window_s'][1]:.4g} s of it), allowed "
+                     f"e^{per['log_amplification_limit']:.3g} (a {per['perturbation_floor']:g} "
+                     f"perturbation within {AMPLIFIED_SHARE:g} of the funnel margin)")
         if not self.stable and self.dominant.get("edges"):
             text += (f"; growing mode on edge(s) {self.dominant['edges'][:4]}, agent(s) "
                      f"{self.dominant['agents'][:4]}")
@@ -995,7 +1004,7 @@ PERIOD_REPEATS = 3  # ... against each of this many later periods
 #: MAX_PERIOD_STEPS / T is not evaluated (the run's check says so; the rate search stops there)
 MAX_PERIOD_STEPS = 100_000
 CHUNK = 1024  # one-sample maps built at once
-CACHE_ENTRIES = 10_000_000  # a period's maps (K size^2 numbers) up to this are kept between passes
+CACHE_ENTRIES = 20_000_000  # a period's maps (K size^2 numbers) up to this are kept between passes
 PERIODIC_CONFIRM = 2  # grid rates above the first stable one that must hold too
 
 
@@ -1153,6 +1162,8 @@ class Monodromy:
     log_multiplier: float  # max log|mu| over the seen multipliers (-inf: none)
     dominant: dict
     excluded: dict
+    log_amplification: float = 0.0  # log of the largest ||C Phi(k, j)||_2 found (a window)
+    window_s: tuple[float, float] = (0.0, 0.0)  # that window's [start, end] in the period
 
     @property
     def stable(self) -> bool:
@@ -1249,14 +1260,80 @@ def _monodromy(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray, rate: 
                 "largest_growth": (math.exp(float(np.max(logs_u)) / K) if len(logs_u)
                                    else None),
                 "description": "; ".join(parts) if parts else "none"}
+    def reduced(index: int) -> np.ndarray:
+        if sweep["reduced"] is not None:
+            return sweep["reduced"][index]
+        phi = _chunk(lin, tau, x, th, theta, rate, delay, index)[:, keep][:, :, keep]
+        return q.T[None] @ phi @ q[None]
+
+    amp, window = (_amplification(reduced, K, c @ q) if best < 0.0  # unstable: the
+                   else (math.inf, (0, K)))  # multiplier decides already
     return Monodromy(rate, period, K, abs(K / rate - period),
-                     math.exp(best / K) if best > -math.inf else 0.0, best, dominant, excluded)
+                     math.exp(best / K) if best > -math.inf else 0.0, best, dominant, excluded,
+                     amp, (window[0] * period / K, window[1] * period / K))
+
+
+def _amplification(chunk: Callable[[int], np.ndarray], steps: int, cq: np.ndarray
+                   ) -> tuple[float, tuple[int, int]]:
+    """log max ||C Phi(k, j)||_2 (a perturbation of the seen state at sample j, in the edge
+    errors at k <= j + one period) over the starts j tried, and that window: the profile
+    L_k = log ||Phi(k, 0)|| over two periods (windows across the period's end too) names the
+    start of its steepest rise (||Phi(k, j)|| >= exp(L_k - L_j)); from it and from 0 the maps
+    are multiplied out over a period with C applied at every sample. A lower bound of the
+    largest amplification over all windows, exact for the one it names. ``chunk(i)``: the
+    seen maps of samples [i CHUNK, (i + 1) CHUNK) of the period."""
+    held: dict[int, np.ndarray] = {}
+
+    def at(k: int) -> np.ndarray:
+        index = (k % steps) // CHUNK
+        if index not in held:
+            held.clear()
+            held[index] = chunk(index)
+        return held[index][(k % steps) - index * CHUNK]
+
+    s = cq.shape[1]
+    profile = np.zeros(2 * steps + 1)
+    p, log = np.eye(s), 0.0
+    for k in range(2 * steps):
+        p = at(k) @ p
+        n = float(np.max(np.abs(p)))
+        if n == 0.0:
+            profile[k + 1:] = profile[k]
+            break
+        p, log = p / n, log + math.log(n)
+        profile[k + 1] = log
+    rise = profile[steps:] - np.minimum.accumulate(profile)[steps:]  # windows ending late
+    end = steps + int(np.argmax(rise))
+    first = end - steps + int(np.argmin(profile[end - steps:end + 1]))
+    best, window = -math.inf, (0, 0)
+    for j in sorted({0, first % steps}):
+        p, log = np.eye(s), 0.0
+        for k in range(j, j + steps):
+            p = at(k) @ p
+            n = float(np.max(np.abs(p)))
+            if n == 0.0:
+                break
+            p, log = p / n, log + math.log(n)
+            value = log + math.log(max(float(np.linalg.norm(cq @ p, 2)), 1e-300))
+            if value > best:
+                best, window = value, (j, k + 1)
+    return best, window
 
 
 def _named(share: np.ndarray) -> list[int]:
     """1-based indices with at least PARTICIPATION of the largest share, largest first."""
     top = float(np.max(share)) if share.size else 0.0
     return [int(i) + 1 for i in np.argsort(-share) if top > 0 and share[i] >= PARTICIPATION * top]
+
+
+def _chunk(lin: Linearizer, tau: np.ndarray, x: np.ndarray, th: np.ndarray,
+           theta: np.ndarray, rate: float, delay: int, index: int) -> np.ndarray:
+    """The one-sample maps of samples [index CHUNK, (index + 1) CHUNK) of the orbit."""
+    start, stop = index * CHUNK, min(len(tau) - delay, (index + 1) * CHUNK)
+    part = slice(start, stop + delay)
+    gains, plants = jacobian_arrays(lin, tau[part], x[part], th[part], theta, delay)
+    return sampled_maps(lin, [g[delay:] for g in gains], [p[delay:] for p in plants], rate,
+                        delay)
 
 
 def _sweep(lin: Linearizer, tau: np.ndarray, x: np.ndarray, th: np.ndarray, theta: np.ndarray,
@@ -1270,6 +1347,7 @@ def _sweep(lin: Linearizer, tau: np.ndarray, x: np.ndarray, th: np.ndarray, thet
     acc: dict = {"seen": None, "unseen": None, "roots": None}
     residual = np.zeros((0, v.shape[1]))
     scale = 1.0
+    kept: list[np.ndarray] = []
 
     def fold(key: str, mats: np.ndarray) -> None:
         p, log = ordered_product(mats)
@@ -1278,32 +1356,42 @@ def _sweep(lin: Linearizer, tau: np.ndarray, x: np.ndarray, th: np.ndarray, thet
             log += acc[key][1] + log2
         acc[key] = (p, log)
 
-    for index, start in enumerate(range(0, K, CHUNK)):
+    for index in range(-(-K // CHUNK)):
         if cache is not None and index < len(cache):
             full = cache[index]
         else:
-            part = slice(start, min(K, start + CHUNK) + delay)
-            gains, plants = jacobian_arrays(lin, tau[part], x[part], th[part], theta, delay)
-            full = sampled_maps(lin, [g[delay:] for g in gains], [p[delay:] for p in plants],
-                                rate, delay)
+            full = _chunk(lin, tau, x, th, theta, rate, delay, index)
             if cache is not None:
                 cache.append(full)
         if roots.size:
             fold("roots", full[:, roots][:, :, roots])
         phi = full[:, keep][:, :, keep]
         scale = max(scale, float(np.max(np.sum(np.abs(phi), axis=1))))
-        fold("seen", q.T[None] @ phi @ q[None])
+        reduced = q.T[None] @ phi @ q[None]
+        fold("seen", reduced)
+        if cache is not None:
+            kept.append(reduced)
         if v.shape[1]:
             pv = phi @ v[None]
             vt_pv = v.T[None] @ pv
             fold("unseen", vt_pv)
             res = (pv - v[None] @ vt_pv).reshape(-1, v.shape[1])
             residual = np.linalg.qr(np.vstack([residual, res]), mode="r")
-    acc |= {"residual": residual, "scale": scale}
+    acc |= {"residual": residual, "scale": scale,
+            "reduced": kept if cache is not None else None}
     return acc
 
 
 PERIODIC_RTOL = 1e-3  # the periodic rate's bisection stops at this bracket ratio - 1
+#: a periodic orbit can be Floquet-stable and still amplify a perturbation by e^27 within a
+#: period (the pentagon at 105 Hz: the friction's negative slope where a velocity crosses 0);
+#: a rate holds when the largest amplification found keeps the perturbations every run has
+#: (this floor, or the deployment's noise) below this share of the smallest funnel margin
+AMPLIFIED_SHARE = 0.1
+#: the perturbations a run always has: double, the sampled run's integration error (rtol
+#: 1e-10 on states of size ~1, 1e-12 measured as the error floor); float, its rounding of
+#: states of size ~10 (6e-8 x 10 = 6e-7, rounded up)
+PERTURBATION_FLOOR = {"double": 1e-12, "float": 1e-6}
 
 
 def periodic_highest(period: float) -> float:
@@ -1311,79 +1399,110 @@ def periodic_highest(period: float) -> float:
     return min(HIGHEST_HZ, MAX_PERIOD_STEPS / period)
 
 
-def periodic_rate(growth: Callable[[float], float], period: float) -> RateBound:
+def periodic_rate(check: Callable[[float], tuple[bool, float, str]], period: float
+                  ) -> RateBound:
     """The smallest stable rate of a periodic orbit: the GRID_POINTS log-spaced rates of
     [LOWEST_HZ, HIGHEST_HZ] up to :func:`periodic_highest` scanned upwards to the first
-    stable one whose next PERIODIC_CONFIRM grid rates hold too (a failing one restarts the
-    scan above it), then geometric bisection below it to PERIODIC_RTOL. Upwards, because
-    a monodromy costs T rate samples."""
+    that holds (``check(rate)``: (holds, per-sample growth, what fails)) whose next
+    PERIODIC_CONFIRM grid rates hold too (a failing one restarts the scan above it), then
+    geometric bisection below it to PERIODIC_RTOL. Upwards, because a monodromy costs
+    T rate samples."""
     grid = [float(f) for f in np.geomspace(LOWEST_HZ, HIGHEST_HZ, GRID_POINTS)
             if f <= periodic_highest(period) * (1 + 1e-12)]
     count = 0
-    values: dict[int, float] = {}
+    values: dict[int, tuple[bool, float, str]] = {}
 
-    def value(i: int) -> float:
+    def holds(i: int) -> bool:
         nonlocal count
         if i not in values:
-            values[i] = growth(grid[i])
+            values[i] = check(grid[i])
             count += 1
-        return values[i]
+        return values[i][0]
 
     i = 0
     while i < len(grid):
-        if value(i) >= 1.0:
+        if not holds(i):
             i += 1
             continue
         bad = next((j for j in range(i + 1, min(len(grid), i + 1 + PERIODIC_CONFIRM))
-                    if value(j) >= 1.0), None)
+                    if not holds(j)), None)
         if bad is None:
             break
         i = bad + 1
     if i >= len(grid):
-        return RateBound(None, False, grid[-1] if grid else None,
-                         values.get(len(grid) - 1), count)
+        last = values.get(len(grid) - 1, (False, None, "stability"))
+        return RateBound(None, False, grid[-1] if grid else None, last[1], count, last[2])
     if i == 0:
         return RateBound(LOWEST_HZ, True, None, None, count)
-    low, high, r_low = grid[i - 1], grid[i], values[i - 1]
+    low, high = grid[i - 1], grid[i]
+    _, r_low, why = values[i - 1]
     while high / low > 1 + PERIODIC_RTOL:
         mid = math.sqrt(low * high)
-        r = growth(mid)
+        ok, r, why_mid = check(mid)
         count += 1
-        if r >= 1.0:
-            low, r_low = mid, r
+        if not ok:
+            low, r_low, why = mid, r, why_mid
         else:
             high = mid
-    return RateBound(high, False, low, r_low, count)
+    return RateBound(high, False, low, r_low, count, why)
+
+
+def amplification_limit(scn: Scenario, period: float, floor: float) -> float:
+    """log of the largest amplification a certified orbit may have: AMPLIFIED_SHARE of the
+    smallest funnel margin along the orbit (where every e~ = 0) over the perturbation floor."""
+    tau = orbit_start(scn, period) + period * np.arange(PERIOD_CHECKS) / PERIOD_CHECKS
+    margin = min(float(min(np.min(-lo), np.min(up)))
+                 for lo, up in (p.bounds(tau) for p in scn.performance))
+    return math.log(AMPLIFIED_SHARE * margin / floor)
+
+
+def perturbation_floor(real: str, noise: Sequence[float]) -> float:
+    """The size of the perturbations a run always has (PERTURBATION_FLOOR of its precision)
+    or the deployment's position noise, the larger."""
+    return max(PERTURBATION_FLOOR[real], float(noise[0]) if noise else 0.0)
 
 
 def certify_periodic(lin: Linearizer, theta: np.ndarray, rate: float, period: float,
                      delay: int = 0, theta_hats: Sequence[tuple[str, np.ndarray]] = (),
                      find_rate: bool = True,
-                     rate_hats: Sequence[tuple[str, np.ndarray]] | None = None
-                     ) -> Certificate:
+                     rate_hats: Sequence[tuple[str, np.ndarray]] | None = None,
+                     floor: float = PERTURBATION_FLOOR["double"]) -> Certificate:
     """:func:`certify` for a periodic manoeuvre: the monodromy over one period along the
-    converged orbit at ``rate``, per estimate (the worst decides); ``find_rate``: also the
-    smallest stable rate (:func:`periodic_rate`, the largest over ``rate_hats``)."""
+    converged orbit at ``rate``, per estimate (the worst decides); a rate holds when the
+    monodromy is stable and the largest amplification within a period keeps a perturbation
+    of ``floor`` below AMPLIFIED_SHARE of the funnel margin. ``find_rate``: also the smallest
+    rate that holds (:func:`periodic_rate`, the largest over ``rate_hats``)."""
     scn = lin.scenario
     theta = np.asarray(theta, dtype=float).reshape(scn.agents, scn.nu)
+    limit = amplification_limit(scn, period, floor)
+
+    def check(th: np.ndarray, f: float) -> tuple[bool, float, str]:
+        m = monodromy(lin, th, theta, f, period, delay)
+        if not m.stable:
+            return False, m.value, "stability"
+        return m.log_amplification <= limit, m.value, "amplification"
+
     labels = {label for label, _ in theta_hats}
     rows = []
     for label, th in [*theta_hats, *((k, t) for k, t in (rate_hats or ()) if k not in labels)]:
         m = monodromy(lin, th, theta, rate, period, delay) if label in labels else None
-        bound = (periodic_rate(lambda f, th=th: monodromy(lin, th, theta, f, period,
-                                                          delay).value, period)
-                 if find_rate else None)
+        bound = (periodic_rate(lambda f, th=th: check(th, f), period) if find_rate else None)
         rows.append((label, m, bound))
     bounds = [r[2] for r in rows if r[2] is not None]
     listed = tuple({"label": r[0], **({"value": r[1].value} if r[1] is not None else {}),
                     **({"rate_hz": r[2].rate_hz} if r[2] is not None else {})} for r in rows)
-    label, m, _ = max((r for r in rows if r[1] is not None), key=lambda r: r[1].value)
+    label, m, _ = max((r for r in rows if r[1] is not None),
+                      key=lambda r: (r[1].value, r[1].log_amplification))
     bound = None
     if bounds:
         bound = (next((b for b in bounds if b.rate_hz is None), None)
                  or max(bounds, key=lambda b: b.rate_hz))
     facts = {"period_s": period, "samples": m.steps, "phase_error_s": m.phase_error_s,
              "log_floquet_multiplier": m.log_multiplier,
+             "log_amplification": m.log_amplification, "amplification_window_s": m.window_s,
+             "log_amplification_limit": limit, "perturbation_floor": floor,
+             "amplification_ok": bool(max(r[1].log_amplification for r in rows
+                                          if r[1] is not None) <= limit),
              "highest_rate_evaluated_hz": periodic_highest(period)}
     return Certificate(rate, delay, m.value, label, listed, bound, m.dominant, m.excluded,
                        periodic=facts)
@@ -1414,4 +1533,5 @@ def periodic_certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | N
         final = final_theta_hat
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     return certify_periodic(harness.linearizer(), theta, rate, period, dep.delay,
-                            estimates(scn, final), find_rate, estimates(scn, final, bounds=True))
+                            estimates(scn, final), find_rate, estimates(scn, final, bounds=True),
+                            perturbation_floor(dep.real, dep.noise))
