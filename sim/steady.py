@@ -1103,15 +1103,17 @@ def expm_batched(m: np.ndarray) -> np.ndarray:
     (remainder <= theta^13 / 13! e^theta < 3e-18 at theta = 0.25 in the 1-norm); scipy's expm
     takes a stack too, but one matrix at a time (0.2 ms per 6 x 6 matrix, measured), too slow
     for the tens of thousands of maps of a period. Tested against scipy.linalg.expm."""
-    norm = float(np.max(np.sum(np.abs(m), axis=-2))) if m.size else 0.0
-    squarings = max(0, math.ceil(math.log2(norm / EXPM_THETA))) if norm > 0 else 0
-    a = m / 2.0 ** squarings
+    norm = np.max(np.sum(np.abs(m), axis=-2), axis=-1)  # per matrix
+    with np.errstate(divide="ignore"):
+        squarings = np.maximum(0, np.ceil(np.log2(norm / EXPM_THETA))).astype(int)
+    a = m / (2.0 ** squarings)[..., None, None]
     eye = np.eye(m.shape[-1])
     out = eye + a / EXPM_DEGREE
     for k in range(EXPM_DEGREE - 1, 0, -1):  # Horner: I + a/1 (I + a/2 (I + ...))
         out = eye + (a @ out) / k
-    for _ in range(squarings):
-        out = out @ out
+    for r in range(int(np.max(squarings, initial=0))):  # each matrix its own squarings
+        more = squarings > r
+        out[more] = out[more] @ out[more]
     return out
 
 
