@@ -136,9 +136,13 @@ def main(argv: list[str] | None = None) -> int:
         rates5 = certificate.run_rates(OUT)
         sensors = certificate.run_sensors(OUT, rates5)
         ensemble = certificate.run_ensemble(OUT)
-        results["table5"] = certificate.as_dict(timing, rates5, sensors, ensemble)
+        periodic = certificate.run_periodic(OUT)
+        results["table5"] = certificate.as_dict(timing, rates5, sensors, ensemble) | {
+            "periodic": [asdict(r) for r in periodic]}
         tables += certificate.tables(timing, rates5, sensors, ensemble)
+        tables.append(certificate.periodic_table(periodic))
         targets += certificate.targets(timing, rates5, ensemble)
+        targets += certificate.periodic_targets(periodic)
 
     if "6" in sections:
         progress(f"table 6: build time vs N (rings {args.build_rings}), per-agent vs shared")

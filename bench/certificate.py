@@ -248,3 +248,71 @@ def as_dict(timing, rates, sensors, ensemble) -> dict:
     return {"timing": [dataclasses.asdict(r) for r in timing],
             "rates": [dataclasses.asdict(r) for r in rates],
             "sensors": [dataclasses.asdict(r) for r in sensors], "ensemble": ensemble}
+
+
+# ----------------------------------------------------- table 5e: the periodic certificate
+PERIODIC_PRESET = "pentagon_rotating_circle"
+PERIODIC_FACTORS = (0.97, 0.99, 1.01, 1.03)  # around the certified rate
+PERIODIC_RUN = 120.0  # s: ~2 periods of the pentagon, 15x its duration
+
+
+@dataclass
+class PeriodicRow:
+    real: str
+    certified_hz: float | None
+    limited_by: str | None
+    certify_s: float
+    factor: float
+    rate_hz: float
+    growth_per_sample: float
+    log_amplification: float
+    passed: bool
+    left_at_s: float | None
+
+
+def run_periodic(out: Path) -> list[PeriodicRow]:
+    """The pentagon's periodic certificate (its rate search, final and true estimate after a
+    run at 200 Hz) in double and float, and PERIODIC_RUN s sampled runs at PERIODIC_FACTORS x
+    the certified rate."""
+    rows = []
+    scn = load(ROOT / "scenarios" / f"{PERIODIC_PRESET}.toml")
+    for real in ("double", "float"):
+        h = build(scn, out / "no-generated", out, export.ExportOptions(real=real))
+        at = dataclasses.replace(scn, deployment=_deployment(scn, real, 0.0, 200.0))
+        final = h.theta_hat(run(at, Settings(), harness=h, record=False).states[-1])
+        start = time.perf_counter()
+        cert = steady.certificate(h, at, final, find_rate=True, periodic_search=True)
+        took = time.perf_counter() - start
+        theta = steady.estimates(scn, None)[0][1]
+        for factor in PERIODIC_FACTORS:
+            rate = factor * cert.rate_hz
+            m = steady.monodromy(h.linearizer(), theta, theta, rate, scn.period)
+            long = dataclasses.replace(scn.replace(duration=PERIODIC_RUN),
+                                       deployment=_deployment(scn, real, 0.0, rate))
+            result = run(long, Settings(), harness=h, record=False)
+            left = result.summary.get("first_violation") or {}
+            rows.append(PeriodicRow(real, cert.rate_hz, cert.rate_bound.limited_by, took,
+                                    factor, rate, m.value, m.log_amplification,
+                                    result.passed, left.get("t")))
+            progress(f"  periodic {real}: {rows[-1]}")
+    return rows
+
+
+def periodic_table(rows: list[PeriodicRow]) -> Table:
+    return Table(f"Table 5e: the periodic (monodromy) certificate of {PERIODIC_PRESET}, and "
+                 f"{PERIODIC_RUN:g} s sampled runs around it",
+                 ["real", "certified [Hz]", "limited by", "certify [s]", "factor",
+                  "rate [Hz]", "growth / sample (theta)", "log amplification", "run",
+                  "left at [s]"],
+                 [[r.real, _hz(r.certified_hz), r.limited_by or "-", f"{r.certify_s:.1f}",
+                   f"{r.factor:g}", f"{r.rate_hz:.5g}", f"{r.growth_per_sample:.6g}",
+                   f"{r.log_amplification:.3g}", "passed" if r.passed else "FAILED",
+                   _hz(r.left_at_s)] for r in rows], [])
+
+
+def periodic_targets(rows: list[PeriodicRow]) -> list[Target]:
+    ok = all(r.passed == (r.factor > 1.0) for r in rows if r.factor in (0.97, 1.03))
+    return [Target("periodic certificate: 120 s runs fail at 0.97x and pass at 1.03x the "
+                   "certified rate", "PASS" if ok else "FAIL",
+                   ", ".join(f"{r.real} {r.factor:g}x {'passed' if r.passed else 'failed'}"
+                             for r in rows))]

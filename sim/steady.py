@@ -1001,10 +1001,12 @@ PERIOD_RTOL = 1e-9  # the formulas repeat to this, relative to their largest val
 PERIOD_CHECKS = 97  # times per period at which the repetition is checked (values, derivatives)
 PERIOD_REPEATS = 3  # ... against each of this many later periods
 #: the samples of one period the monodromy is built from, at most: a rate above
-#: MAX_PERIOD_STEPS / T is not evaluated (the run's check says so; the rate search stops there)
-MAX_PERIOD_STEPS = 100_000
+#: MAX_PERIOD_STEPS / T is not evaluated (the run's check says so; the rate search stops
+#: there: 398 Hz for the pentagon's 62.8 s). A sample costs ~0.3 ms (Jacobians, ZOH, product)
+MAX_PERIOD_STEPS = 25_000
 CHUNK = 1024  # one-sample maps built at once
-CACHE_ENTRIES = 20_000_000  # a period's maps (K size^2 numbers) up to this are kept between passes
+#: a period's maps (K size^2 numbers: 200 MB) up to this are kept between passes
+CACHE_ENTRIES = 25_000_000
 PERIODIC_CONFIRM = 2  # grid rates above the first stable one that must hold too
 
 

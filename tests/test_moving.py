@@ -364,8 +364,8 @@ def test_sampled_float_run_at_the_stated_rate_passes(name: str, tmp_path: Path) 
                  build_root=tmp_path / "build")
     assert result.passed, [c for c in result.checks if not c.passed]
     steady = result.summary["steady_state"]
-    if scn.leader_trajectory:  # the circle never settles: no certificate
-        assert steady["applies"] is False
+    if scn.leader_trajectory:  # the circle never settles: the periodic certificate
+        assert steady["stable"] and steady["periodic"]["period_s"] == scn.period
     else:  # the manoeuvre ends: certified at its final formation, stable at this rate
         assert "applies" not in steady and steady["stable"]
     if name == "docking_funnel":
@@ -459,13 +459,14 @@ def test_fixes_of_an_infeasible_start_never_name_beta0_of_a_formula() -> None:
 
 
 def test_find_rate_of_a_moving_preset_reports_the_transient_rate(tmp_path: Path) -> None:
-    """No certificate for a formation that never settles (the pentagon's leader circles):
-    --find-rate's rate is the transient one, and rate.json says why."""
+    """No certificate for a formation that never settles and states no period (the
+    pentagon's leader circles; its [formation] period removed): --find-rate's rate is the
+    transient one, and rate.json says why."""
     from codegen.scenario import Deployment
     from sim.harness import build
     from sim.rate import find_rate
     from sim.simulate import Settings
-    scn = load(SCENARIOS / "pentagon_rotating_circle.toml")
+    scn = load(SCENARIOS / "pentagon_rotating_circle.toml").replace(period=None)
     h = build(scn, tmp_path / "none", tmp_path / "build")
     deployment = Deployment(100.0, noise=(0.0,) * scn.order)
     record = find_rate(scn, deployment, Settings(), h).as_dict(deployment)
