@@ -1277,14 +1277,19 @@ def _monodromy(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray, rate: 
                      amp, (window[0] * period / K, window[1] * period / K))
 
 
+AMPLIFICATION_STARTS = 64  # starts j on an even grid of the period, then as many again
+AMPLIFICATION_REFINE = 32  # ... evenly over the two grid intervals around the best start
+
+
 def _amplification(chunk: Callable[[int], np.ndarray], steps: int, cq: np.ndarray
                    ) -> tuple[float, tuple[int, int]]:
-    """log max ||C Phi(k, j)||_2 (a perturbation of the seen state at sample j, in the edge
-    errors at k <= j + one period) over the starts j tried, and that window: the profile
-    L_k = log ||Phi(k, 0)|| over two periods (windows across the period's end too) names the
-    start of its steepest rise (||Phi(k, j)|| >= exp(L_k - L_j)); from it and from 0 the maps
-    are multiplied out over a period with C applied at every sample. A lower bound of the
-    largest amplification over all windows, exact for the one it names. ``chunk(i)``: the
+    """log max ||C Phi(k, j)||_F over windows j < k <= j + one period and the best window:
+    every start of an even grid of AMPLIFICATION_STARTS over the period is multiplied out
+    over a period at once (batched), with C applied at every sample; then
+    AMPLIFICATION_REFINE starts evenly over the grid intervals either side of the best one.
+    The Frobenius norm bounds the 2-norm from above (by <= sqrt(rank)); the grid of starts
+    from below (a burst that begins between two starts is entered late: the refinement's
+    spacing, K / (16 AMPLIFICATION_STARTS) samples, times its growth rate). ``chunk(i)``: the
     seen maps of samples [i CHUNK, (i + 1) CHUNK) of the period."""
     held: dict[int, np.ndarray] = {}
 
@@ -1295,33 +1300,45 @@ def _amplification(chunk: Callable[[int], np.ndarray], steps: int, cq: np.ndarra
             held[index] = chunk(index)
         return held[index][(k % steps) - index * CHUNK]
 
-    s = cq.shape[1]
-    profile = np.zeros(2 * steps + 1)
-    p, log = np.eye(s), 0.0
-    for k in range(2 * steps):
-        p = at(k) @ p
-        n = float(np.max(np.abs(p)))
-        if n == 0.0:
-            profile[k + 1:] = profile[k]
-            break
-        p, log = p / n, log + math.log(n)
-        profile[k + 1] = log
-    rise = profile[steps:] - np.minimum.accumulate(profile)[steps:]  # windows ending late
-    end = steps + int(np.argmax(rise))
-    first = end - steps + int(np.argmin(profile[end - steps:end + 1]))
-    best, window = -math.inf, (0, 0)
-    for j in sorted({0, first % steps}):
-        p, log = np.eye(s), 0.0
-        for k in range(j, j + steps):
-            p = at(k) @ p
-            n = float(np.max(np.abs(p)))
-            if n == 0.0:
-                break
-            p, log = p / n, log + math.log(n)
-            value = log + math.log(max(float(np.linalg.norm(cq @ p, 2)), 1e-300))
-            if value > best:
-                best, window = value, (j, k + 1)
-    return best, window
+    def run(starts: np.ndarray) -> tuple[float, tuple[int, int]]:
+        s = cq.shape[1]
+        starts = np.unique(starts % steps)
+        p = np.zeros((len(starts), s, s))
+        logs = np.zeros(len(starts))
+        active = np.zeros(len(starts), dtype=bool)
+        best, window = -math.inf, (0, 0)
+        first, last = int(starts[0]), int(starts[-1])
+        for k in range(first, first + 2 * steps):
+            if k > last and not active.any():
+                break  # every start has run its period
+            new = starts == k % steps
+            new &= (k - starts) < steps  # each start once
+            p[new] = np.eye(s)
+            active |= new
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                continue
+            q = at(k) @ p[idx]
+            n = np.max(np.abs(q), axis=(1, 2))
+            n[n == 0] = 1.0
+            q /= n[:, None, None]
+            logs[idx] += np.log(n)
+            p[idx] = q
+            with np.errstate(divide="ignore"):
+                value = logs[idx] + np.log(np.linalg.norm(cq[None] @ q, axis=(1, 2)))
+            b = int(np.argmax(value))
+            if value[b] > best:
+                j = int(starts[idx[b]])
+                best, window = float(value[b]), (j, j + (k - j) % steps + 1)
+            ended = idx[((k - starts[idx]) % steps) + 1 >= steps]
+            active[ended] = False
+        return best, window
+
+    grid = max(1, steps // AMPLIFICATION_STARTS)
+    best, window = run(np.arange(0, steps, grid))
+    fine = max(1, 2 * grid // AMPLIFICATION_REFINE)
+    refined = run(np.arange(window[0] - grid, window[0] + grid + 1, fine))
+    return max((best, window), refined)
 
 
 def _named(share: np.ndarray) -> list[int]:
