@@ -214,9 +214,9 @@ def test_long_runs_fail_below_and_pass_above_the_certified_rate(triangle: Scenar
     assert high.summary["steady_state"]["periodic"]["period_s"] == triangle.period
 
 
-#: the pentagon between its multiplier's threshold (104.0 Hz, docs) and its certified rate:
-#: the multiplier is < 1 at both; the amplification within a period differs (measured e^30
-#: and e^4 against the double floor's allowed e^23)
+#: the pentagon above its multiplier's threshold (104.0 Hz, docs), below and above its
+#: certified rate (106.9 Hz double): the multiplier is < 1 at both; the amplification within
+#: a period differs (measured e^54 and e^20.6 against the double floor's allowed e^23.0)
 AMPLIFYING_HZ, CERTIFIED_HZ = 105.08, 107.16
 PENTAGON_RUN = 120.0  # s: the run at AMPLIFYING_HZ leaves at t = 95.6 s (measured)
 
