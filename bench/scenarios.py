@@ -3,16 +3,19 @@
 * :func:`pentagon_order` -- the paper's undirected pentagon (scenarios/paper_undirected_global:
   sqrt performance function, global behaviour, friction regressor) lifted to order n; agent 1
   has two neighbours (2 and 5), the 2-neighbour 2-D agent of table 1.
-* :func:`ring` -- a directed cycle of N agents on a regular polygon (unit side length),
-  n = 2, d = 2, global performance, small seeded perturbation of the initial positions.
+* :func:`ring` (:func:`ring_dict`, :func:`write_ring`: its file) -- a directed cycle of N
+  agents on a regular polygon (unit side length), n = 2, d = 2, global performance, small
+  seeded perturbation of the initial positions.
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from codegen.scenario import Scenario, parse
 
@@ -43,16 +46,17 @@ def pentagon_order(order: int) -> Scenario:
     return parse(raw, f"<bench pentagon n={order}>")
 
 
-def ring(agents: int, duration: float = 5.0, seed: int = 1, perturbation: float = 0.1
-         ) -> Scenario:
-    """Directed cycle 2 -> 1, 3 -> 2, ..., 1 -> N (the paper's cycle pattern) of N agents."""
+def ring_dict(agents: int, duration: float = 5.0, seed: int = 1, perturbation: float = 0.1
+              ) -> dict[str, Any]:
+    """The scenario file (TOML-shaped dict) of a directed cycle 2 -> 1, 3 -> 2, ..., 1 -> N
+    (the paper's cycle pattern) of N agents: identical agents, one structure."""
     radius = 0.5 / math.sin(math.pi / agents)  # unit side length
     positions = [[radius * math.cos(2 * k * math.pi / agents),
                   radius * math.sin(2 * k * math.pi / agents)] for k in range(agents)]
     rng = np.random.default_rng(seed)
     x0 = (np.array(positions) + rng.uniform(-perturbation, perturbation, (agents, 2))).tolist()
     edges = [[k, k - 1] for k in range(2, agents + 1)] + [[1, agents]]
-    raw: dict[str, Any] = {
+    return {
         "name": f"bench_ring_{agents}",
         "description": f"directed ring of {agents} agents (benchmark)",
         "system": {"agents": agents, "order": 2, "dim": 2},
@@ -64,4 +68,18 @@ def ring(agents: int, duration: float = 5.0, seed: int = 1, perturbation: float 
         "initial": {"positions": x0, "velocities": [[0.0, 0.0]] * agents},
         "simulation": {"duration": duration},
     }
+
+
+def ring(agents: int, duration: float = 5.0, seed: int = 1, perturbation: float = 0.1
+         ) -> Scenario:
+    """The validated scenario of :func:`ring_dict`."""
+    raw = ring_dict(agents, duration, seed, perturbation)
     return parse(raw, f"<bench ring N={agents}>")
+
+
+def write_ring(path: Path, agents: int, duration: float = 5.0, seed: int = 1,
+               perturbation: float = 0.1) -> Path:
+    """:func:`ring_dict` written as a scenario file (what a user runs with python -m sim)."""
+    path.write_text(tomli_w.dumps(ring_dict(agents, duration, seed, perturbation)),
+                    encoding="utf-8")
+    return path

@@ -179,7 +179,7 @@ def build_agent(scn: Scenario, agent: int, method: str = "taylor",
 
     c = scn.gains_of(agent)
     coefficient = {k: (lambda v: v if isinstance(v, ca.SX) else float(v))(
-        graph.alpha_matrix[agent - 1, k]) for k in used if k < graph.m}
+        graph.alpha_coefficient(agent, k)) for k in used if k < graph.m}
     coefficient |= {k: -1.0 for k in leader_edges}
 
     def edge_error(positions, k, ops=CASADI, time=t):

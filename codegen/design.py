@@ -54,8 +54,7 @@ def per_agent_gain_condition(scn: Scenario) -> tuple[float, str, float, str]:
     g = scn.graph
     c1 = np.array([scn.gains_of(i)[0] for i in range(1, scn.agents + 1)])
     c2 = min(scn.gains_of(i)[1] for i in range(1, scn.agents + 1))
-    Et = g.tree_incidence
-    lam_max = float(np.linalg.eigvalsh(Et.T @ Et)[-1])
+    lam_max = g.tree_gram_max()
     if g.kind == DIRECTED_TREE:
         weighted = g.incidence.T @ np.diag(c1) @ g.in_incidence
         lam = float(np.linalg.eigvalsh(0.5 * (weighted + weighted.T))[0])

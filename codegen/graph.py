@@ -12,10 +12,24 @@ from functools import cached_property
 
 import networkx as nx
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
 DIRECTED_TREE = "directed spanning tree"
 DIRECTED_CYCLE = "directed cycle"
 UNDIRECTED = "connected undirected graph"
+
+#: from this many edges on, Lemma 1's and the gain condition's eigenvalues come from sparse
+#: solvers (the extremes only, by Lanczos on the sparse matrices): the dense eigvalsh costs
+#: O(m^3) time and m^2 memory (10,000 edges: 800 MB, minutes); below it the dense one, as
+#: before (every preset and test graph is far below)
+SPARSE_EDGES = 500
+#: the sparse extremes' relative tolerance (ARPACK), far below the 1e-12 the checks compare to
+#: relative to lambda_max: rounding of the dense solver is ~1e-16 lambda_max
+EIGSH_TOL = 1e-14
+#: from this many agents on, positions from offsets (E^T p = e^d) by a spanning tree's walk in
+#: O(N) (:meth:`SensingGraph.tree_positions`), not a dense N x m least squares
+SPARSE_POSITIONS = 500
 
 
 class GraphError(ValueError):
@@ -92,6 +106,25 @@ class SensingGraph:
     def m(self) -> int:
         return len(self.edges)
 
+    def _sparse(self, rows: list[int], values: list[float]) -> scipy.sparse.csr_array:
+        return scipy.sparse.csr_array((values, (rows, list(range(self.m)))),
+                                      shape=(self.agents, self.m))
+
+    @cached_property
+    def sparse_in_incidence(self) -> scipy.sparse.csr_array:
+        """E_odot, sparse (2 m entries however large N)."""
+        return self._sparse([j - 1 for _, j in self.edges], [-1.0] * self.m)
+
+    @cached_property
+    def sparse_out_incidence(self) -> scipy.sparse.csr_array:
+        """E_otimes, sparse."""
+        return self._sparse([i - 1 for i, _ in self.edges], [1.0] * self.m)
+
+    @cached_property
+    def sparse_incidence(self) -> scipy.sparse.csr_array:
+        """E, sparse."""
+        return (self.sparse_out_incidence + self.sparse_in_incidence).tocsr()
+
     @cached_property
     def incidence(self) -> np.ndarray:
         """E (N x m): +1 at the initial node, -1 at the terminal node of each edge."""
@@ -100,18 +133,12 @@ class SensingGraph:
     @cached_property
     def in_incidence(self) -> np.ndarray:
         """E_odot (N x m): -1 at the terminal node."""
-        E = np.zeros((self.agents, self.m))
-        for k, (_, j) in enumerate(self.edges):
-            E[j - 1, k] = -1.0
-        return E
+        return self.sparse_in_incidence.toarray()
 
     @cached_property
     def out_incidence(self) -> np.ndarray:
         """E_otimes (N x m): +1 at the initial node."""
-        E = np.zeros((self.agents, self.m))
-        for k, (i, _) in enumerate(self.edges):
-            E[i - 1, k] = 1.0
-        return E
+        return self.sparse_out_incidence.toarray()
 
     @cached_property
     def edge_laplacian(self) -> np.ndarray:
@@ -130,6 +157,23 @@ class SensingGraph:
         """M of alpha_1 = -c_1 M W z_1: E_odot (eq. alpha1) or E (eq. alpha1undirected)."""
         return self.in_incidence if self.directed else self.incidence
 
+    def alpha_coefficient(self, agent: int, k: int) -> float:
+        """M_ik (agent 1-based, edge k 0-based) without the dense M: -1 at the terminal node,
+        +1 at the initial node of an undirected edge, 0 elsewhere."""
+        tail, head = self.edges[k]
+        if agent == head:
+            return -1.0
+        return 1.0 if agent == tail and not self.directed else 0.0
+
+    @cached_property
+    def _used(self) -> dict[int, tuple[int, ...]]:
+        used: dict[int, list[int]] = {a: [] for a in range(1, self.agents + 1)}
+        for k, (tail, head) in enumerate(self.edges):
+            used[head].append(k)
+            if not self.directed and tail != head:
+                used[tail].append(k)
+        return {a: tuple(ks) for a, ks in used.items()}
+
     @cached_property
     def tree_edges(self) -> tuple[int, ...]:
         """0-based edges of a spanning tree G_t, chosen greedily in file order."""
@@ -144,13 +188,20 @@ class SensingGraph:
     @cached_property
     def edge_permutation(self) -> tuple[int, ...]:
         """Edge order [tree edges, remaining edges] with E[:, perm] = [E_t E_c]."""
-        rest = [k for k in range(self.m) if k not in self.tree_edges]
+        tree = set(self.tree_edges)
+        rest = [k for k in range(self.m) if k not in tree]
         return self.tree_edges + tuple(rest)
 
     @cached_property
     def tree_incidence(self) -> np.ndarray:
         """E_t (N x (N-1)), full column rank."""
         return self.incidence[:, list(self.tree_edges)]
+
+    @cached_property
+    def tree_gram(self) -> scipy.sparse.csr_array:
+        """E_t^T E_t, sparse (positive definite: E_t has full column rank)."""
+        et = self.sparse_incidence[:, list(self.tree_edges)]
+        return (et.T @ et).tocsr()
 
     @cached_property
     def T(self) -> np.ndarray:
@@ -164,10 +215,32 @@ class SensingGraph:
         """R = [I_{N-1} T], so that E[:, perm] = E_t R."""
         return np.hstack([np.eye(len(self.tree_edges)), self.T])
 
+    def tree_positions(self, offsets: np.ndarray) -> np.ndarray:
+        """The least-squares solution p (N, d) of E^T p = offsets (m, d) for consistent
+        offsets, in O(N): walk the spanning tree from agent 1 (p_tail - p_head = e^d_k on its
+        edges), then remove the mean (the minimum-norm solution, as lstsq's)."""
+        offsets = np.asarray(offsets, dtype=float)
+        adjacent: dict[int, list[tuple[int, int, float]]] = {a: [] for a in range(self.agents)}
+        for k in self.tree_edges:
+            tail, head = self.edges[k]
+            adjacent[tail - 1].append((head - 1, k, -1.0))  # p_head = p_tail - e^d_k
+            adjacent[head - 1].append((tail - 1, k, 1.0))
+        p = np.zeros((self.agents, offsets.shape[1]))
+        seen = {0}
+        stack = [0]
+        while stack:
+            a = stack.pop()
+            for b, k, sign in adjacent[a]:
+                if b not in seen:
+                    seen.add(b)
+                    p[b] = p[a] + sign * offsets[k]
+                    stack.append(b)
+        return p - p.mean(axis=0)
+
     def used_edges(self, agent: int) -> tuple[int, ...]:
-        """0-based edges agent i uses: incoming [j, i] (directed) or all containing i."""
-        column = self.alpha_matrix[agent - 1]
-        return tuple(int(k) for k in np.flatnonzero(column))
+        """0-based edges agent i uses: incoming [j, i] (directed) or all containing i
+        (the nonzero entries of row i of M, ascending)."""
+        return self._used[agent]
 
     def neighbours(self, agent: int) -> tuple[int, ...]:
         """N_i (SPEC section 2): the other agents of the edges agent i uses, ascending."""
@@ -176,22 +249,34 @@ class SensingGraph:
 
     def lemma1_eigenvalues(self) -> np.ndarray:
         """Eigenvalues of the matrix Lemma 1 says is positive definite: L_e^s for a directed
-        tree, E_t^T E_t otherwise.
+        tree, E_t^T E_t otherwise; from SPARSE_EDGES edges on only the two extremes
+        [lambda_min, lambda_max] (sparse Lanczos).
 
         For a directed tree L_e^s = I - (P + P^T)/2 (P: which edge feeds which), so it is
         positive definite only while the largest eigenvalue of P + P^T is below 2; a tree
         with an agent of four or more outgoing edges, fed by another, violates the lemma.
         """
+        if self.m < SPARSE_EDGES:
+            if self.kind == DIRECTED_TREE:
+                return np.linalg.eigvalsh(0.5 * (self.edge_laplacian + self.edge_laplacian.T))
+            Et = self.tree_incidence
+            return np.linalg.eigvalsh(Et.T @ Et)
         if self.kind == DIRECTED_TREE:
-            return np.linalg.eigvalsh(0.5 * (self.edge_laplacian + self.edge_laplacian.T))
-        Et = self.tree_incidence
-        return np.linalg.eigvalsh(Et.T @ Et)
+            le = (self.sparse_incidence.T @ self.sparse_in_incidence).tocsr()
+            return sparse_extremes((0.5 * (le + le.T)).tocsr(), definite=False)
+        return sparse_extremes(self.tree_gram, definite=True)
+
+    def tree_gram_max(self) -> float:
+        """lambda_max(E_t^T E_t) (sparse from SPARSE_EDGES edges on)."""
+        if self.m < SPARSE_EDGES:
+            Et = self.tree_incidence
+            return float(np.linalg.eigvalsh(Et.T @ Et)[-1])
+        return float(sparse_extremes(self.tree_gram, definite=True)[-1])
 
     def gain_condition(self, c1: float) -> tuple[float, str]:
         """Smallest c_2 of the proof's sufficient condition (c'_1 > 0 and c'_2 > 0), and its
         formula; inf when Lemma 1 fails for this graph (no c_2 satisfies the proof)."""
-        Et = self.tree_incidence
-        lam_max = np.linalg.eigvalsh(Et.T @ Et)[-1]
+        lam_max = self.tree_gram_max()
         lam_min = self.lemma1_eigenvalues()[0]
         if lam_min <= 1e-12:
             bound = float("inf")
@@ -207,3 +292,21 @@ class SensingGraph:
             UNDIRECTED: "lambda_max(Et'Et) / (4 c1 lambda_min(Et'Et))",
         }[self.kind]
         return float(bound), formula
+
+
+def sparse_extremes(a: scipy.sparse.csr_array, definite: bool) -> np.ndarray:
+    """[lambda_min, lambda_max] of a sparse symmetric matrix by Lanczos (ARPACK): the largest
+    directly, the smallest by shift-invert at 0 when a is known positive definite (fast and
+    accurate even when lambda_min is tiny, as a long path's (pi/N)^2), else directly."""
+    if a.shape[0] == 1:
+        v = float(a.toarray()[0, 0])
+        return np.array([v, v])
+    top = scipy.sparse.linalg.eigsh(a, k=1, which="LA", tol=EIGSH_TOL,
+                                    return_eigenvectors=False)[0]
+    if definite:
+        low = scipy.sparse.linalg.eigsh(a.tocsc(), k=1, sigma=0.0, which="LM", tol=EIGSH_TOL,
+                                        return_eigenvectors=False)[0]
+    else:
+        low = scipy.sparse.linalg.eigsh(a, k=1, which="SA", tol=EIGSH_TOL, maxiter=100 * a.shape[0],
+                                        return_eigenvectors=False)[0]
+    return np.array([float(low), float(top)])

@@ -65,7 +65,7 @@ def numbers_of(scn: Scenario, agent: int) -> list[float]:
     Gamma's diagonal (nu); with projection theta_min and theta_max (nu each)."""
     out = [float(v) for v in scn.gains_of(agent)]
     for k in scn.graph.used_edges(agent):
-        out.append(float(scn.graph.alpha_matrix[agent - 1, k]))
+        out.append(scn.graph.alpha_coefficient(agent, k))
         out += [float(v) for v in scn.offsets[k]]
         out += [float(getattr(scn.performance[k], f)) for f in BOUND_FIELDS]
     if scn.nu:
@@ -101,6 +101,10 @@ class _Graph:
         if row != self._agent - 1 or k not in self._coefficients:
             raise KeyError(index)
         return self._coefficients[k]
+
+    def alpha_coefficient(self, agent: int, k: int) -> ca.SX:
+        """M_ik as the symbol of p (SensingGraph.alpha_coefficient)."""
+        return self[agent - 1, k]
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._graph, name)

@@ -92,8 +92,8 @@ def allowed_keys(table: str, nu: int = 0, regressor: str | None = None, beta: bo
 
 # Sizes edgeform can build: each limit says why (the loader refuses larger inputs).
 MAX_NAME = 64  # output folders, temporary folders and library names stay under 255 bytes
-MAX_AGENTS = 1000  # one C function per agent is generated and compiled; dense N x m matrices
-MAX_EDGES = 4000  # the design report analyses the m x m edge Laplacian densely
+MAX_AGENTS = 10_000  # the steady certificate and the graph analysis scale to here (docs/scaling.md)
+MAX_EDGES = 20_000  # the design report's eigenvalues are sparse from graph.SPARSE_EDGES on
 MAX_ORDER = 35  # the C carries p! and 1/p! for p < n; float holds 34! = 3.0e38, not 35!
 MAX_FILE_BYTES = 4 << 20  # a scenario is a small text file; larger input is refused unread
 MAX_DURATION = 1e6  # seconds of simulated time
@@ -788,7 +788,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     system = r.section(data, "system")
     r.table(system, "system.", allowed_keys("system"))
     N = r.integer(system["agents"], "system.agents", 2, MAX_AGENTS,
-                  " (edgeform compiles one C function per agent)")
+                  " (the largest swarm measured end to end, docs/scaling.md)")
     n = r.integer(system["order"], "system.order", 2, MAX_ORDER,
                   " (the C carries (n-1)! and 1/(n-1)!, which must stay representable in "
                   "single precision)")
@@ -1212,8 +1212,8 @@ def _edges(r: _Reader, raw: Any, N: int, directed: bool) -> tuple[tuple[int, int
         raise r.fail("graph.edges", f"{len(raw)} edges cannot connect {N} agents; Assumption 1 "
                                     f"needs at least N - 1 = {N - 1} edges")
     if len(raw) > MAX_EDGES:
-        raise r.fail("graph.edges", f"{len(raw)} edges; at most {MAX_EDGES} (the design report "
-                                    "analyses the m x m edge Laplacian densely)")
+        raise r.fail("graph.edges", f"{len(raw)} edges; at most {MAX_EDGES} (the largest "
+                                    "graph analysis measured, docs/scaling.md)")
     edges: list[tuple[int, int]] = []
     seen: dict[Any, int] = {}
     for k, e in enumerate(raw, start=1):

@@ -18,6 +18,7 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from codegen import reference  # noqa: E402
+from codegen.graph import SPARSE_POSITIONS  # noqa: E402
 
 from .timeseries import TimeSeries  # noqa: E402
 
@@ -50,7 +51,10 @@ def desired_shape(series: TimeSeries, index: int = -1) -> np.ndarray:
     m = scn.graph.m
     offsets = (np.asarray(scn.offsets[:m]) if not scn.offset_terms else
                np.stack([reference.signal(row).values(t) for row in scn.offset_terms[:m]]))
-    p, *_ = np.linalg.lstsq(scn.graph.incidence.T, offsets, rcond=None)
+    if scn.agents >= SPARSE_POSITIONS:  # O(N), not a dense N x m least squares
+        p = scn.graph.tree_positions(offsets)
+    else:
+        p, *_ = np.linalg.lstsq(scn.graph.incidence.T, offsets, rcond=None)
     if scn.leader_trajectory:
         j = scn.leader_followers[0]
         anchor = (reference.signal(scn.leader_trajectory).values(t)

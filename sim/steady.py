@@ -37,6 +37,7 @@ import scipy.special
 from threadpoolctl import threadpool_limits
 
 from codegen import export
+from codegen.graph import SPARSE_POSITIONS
 from codegen.scenario import Scenario
 
 LOWEST_HZ = 10.0
@@ -50,6 +51,19 @@ PARTICIPATION = 0.1  # agents and edges named in a mode: at least this share of 
 LIKELY = 0.01  # a per-sample exceedance probability from which leaving is "likely"
 NOISE_SIGMAS = 5.0  # with noise, the steady-state rate keeps this final margin (in std)
 EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at decay * t >= this
+#: above this many states (the map's size: delay slots and estimates included) the dense path
+#: (eig O(s^3) per rate: 8.5 s per certificate at N = 200, 1,200 states) gives way to the
+#: block-circulant one for a ring of identical agents (:func:`ring_blocks`); any other loop
+#: this large is refused with :class:`TooLarge` (docs/scaling.md)
+DENSE_STATES = 1500
+#: agents' linearized blocks count as identical when they differ by at most this relative to
+#: the largest entry: the formation's positions (a least-squares solve) leave edge errors of
+#: rounding size, which enter the Jacobians at ~1e-15 relative
+STRUCTURE_RTOL = 1e-10
+#: from this many agents on, the Jacobians are built once per agent structure
+#: (codegen.kernels.structure) with the agent's numbers as an input p, instead of once per
+#: agent (26 s at N = 1,000); below it per agent, as before (every preset)
+SHARED_JACOBIANS = 100
 
 
 #: a moving formation without a leader whose formulas of t have settled by this time (their
@@ -93,11 +107,14 @@ def formation_positions(scn: Scenario) -> np.ndarray:
     if scn.offset_terms:
         t = steady_time(scn)
         return np.array([sig.values(t) for sig in scn.desired_positions])
+    offsets = np.asarray(scn.offsets, dtype=float)
+    if scn.agents >= SPARSE_POSITIONS:
+        return scn.graph.tree_positions(offsets)
     et = np.zeros((scn.graph.m, scn.agents))
     for k, (tail, head) in enumerate(scn.edges):
         et[k, tail - 1] += 1.0
         et[k, head - 1] -= 1.0
-    return np.linalg.lstsq(et, np.asarray(scn.offsets, dtype=float), rcond=None)[0]
+    return np.linalg.lstsq(et, offsets, rcond=None)[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,34 +127,73 @@ class Linearizer:
     agent_jacobians: tuple[ca.Function, ...]
     plant_jacobian: ca.Function
     _mapped: dict = field(default_factory=dict, repr=False)
+    #: per agent its numbers p when its function is a structure's, shared (SHARED_JACOBIANS)
+    numbers: tuple[np.ndarray, ...] = ()
 
-    def mapped(self, which: int, count: int) -> ca.Function:
-        """The Jacobian function of agent ``which`` (or the plant, -1) mapped over count points."""
-        key = (which, count)
+    def mapped(self, which: int, count: int) -> Callable[..., object]:
+        """The Jacobian function of agent ``which`` (or the plant, -1) mapped over count
+        points, called with (t, x, x_nbr, theta_hat) (a shared one with the agent's p)."""
+        f = self.plant_jacobian if which < 0 else self.agent_jacobians[which]
+        key = (id(f), count)
         if key not in self._mapped:
-            f = self.plant_jacobian if which < 0 else self.agent_jacobians[which]
             self._mapped[key] = f.map(count)
-        return self._mapped[key]
+        m = self._mapped[key]
+        if which < 0 or not self.numbers:
+            return m
+        p = np.tile(self.numbers[which][:, None], (1, count))
+        return lambda *args: m(*args, p)
+
+
+def _jacobian(f: ca.Function, name: str, wrt: int) -> ca.Function:
+    """d[u; theta_hat_dot] / d[inputs 1..wrt] of a controller function, dense."""
+    f = f if f.is_a("SXFunction") else f.expand()
+    args = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    out = f(*args)
+    jac = ca.jacobian(ca.vertcat(out[0], out[1]), ca.vertcat(*args[1:wrt + 1]))
+    return ca.Function(name, args, [ca.densify(jac)])
+
+
+def _shared_jacobians(scn: Scenario, method: str) -> tuple[tuple[ca.Function, ...],
+                                                             tuple[np.ndarray, ...]]:
+    """One Jacobian function per agent structure (inputs t, x, x_nbr, theta_hat, p) and
+    every agent's p (codegen.kernels: the same graph as each agent's own, numbers as input)."""
+    from codegen.backstepping import build_agent
+    from codegen.kernels import Numbers, numbers_of, structure
+    from codegen.signals import deferred
+
+    built: dict[tuple, ca.Function] = {}
+    functions, numbers = [], []
+    for i in range(1, scn.agents + 1):
+        key = structure(scn, i, method)
+        if key not in built:
+            with deferred():
+                ctrl = build_agent(scn, i, method, f"structure_{len(built) + 1}",
+                                   smooth=True, numbers=Numbers(scn, i))
+            built[key] = _jacobian(ctrl.function, f"structure_{len(built) + 1}_jacobian", 3)
+        functions.append(built[key])
+        numbers.append(np.array(numbers_of(scn, i), dtype=float))
+    return tuple(functions), tuple(numbers)
 
 
 def linearizer(scn: Scenario, controller: str = "edge", method: str = "taylor") -> Linearizer:
     """The Jacobian functions of scn's controllers (``controller`` as in
     :data:`codegen.export.CONTROLLERS`), built symbolically with the smooth regressor."""
-    ctrls = export.CONTROLLERS[controller](scn, method, "", smooth=True)
-    jacobians = []
-    for c in ctrls:
-        f = c.function if c.function.is_a("SXFunction") else c.function.expand()
-        args = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
-        out = f(*args)
-        jac = ca.jacobian(ca.vertcat(out[0], out[1]), ca.vertcat(*args[1:]))
-        jacobians.append(ca.Function(f"{f.name()}_jacobian", args, [ca.densify(jac)]))
+    numbers: tuple[np.ndarray, ...] = ()
+    if controller == "edge" and not scn.moving and scn.agents >= SHARED_JACOBIANS:
+        jacobians, numbers = _shared_jacobians(scn, method)
+        neighbours = tuple(scn.graph.neighbours(i) for i in range(1, scn.agents + 1))
+    else:
+        ctrls = export.CONTROLLERS[controller](scn, method, "", smooth=True)
+        jacobians = tuple(_jacobian(c.function, f"{c.function.name()}_jacobian", 3)
+                          for c in ctrls)
+        neighbours = tuple(c.neighbours for c in ctrls)
     n, d = scn.order, scn.dim
     x = ca.SX.sym("x", n * d)
     theta = ca.SX.sym("theta", scn.nu)
     w = ca.mtimes(scn.phi(ca.reshape(x, d, n).T, smooth=True).T, theta) if scn.nu \
         else ca.SX.zeros(d)
     plant = ca.Function("plant_jacobian", [x, theta], [ca.densify(ca.jacobian(w, x))])
-    return Linearizer(scn, tuple(c.neighbours for c in ctrls), tuple(jacobians), plant)
+    return Linearizer(scn, neighbours, jacobians, plant, numbers=numbers)
 
 
 @dataclass(frozen=True, eq=False)
@@ -321,7 +377,7 @@ def _null(m: np.ndarray, scale: float) -> np.ndarray:
         return np.eye(m.shape[1])
     _, s, vt = np.linalg.svd(m, full_matrices=True)
     rank = int(np.sum(s > SEEN_TOL * scale))
-    return vt[rank:].T.copy()
+    return vt[rank:].conj().T.copy()  # conj: complex blocks of a ring (ring_verdict)
 
 
 def common_motion(lay: Layout, order: int, dim: int) -> np.ndarray:
@@ -351,7 +407,7 @@ def unseen_subspace(a: np.ndarray, c: np.ndarray, candidates: np.ndarray) -> np.
     v = candidates @ _null(c @ candidates, max(1.0, float(np.linalg.norm(c, 1))))
     while v.shape[1]:
         av = a @ v
-        w = _null(av - v @ (v.T @ av), scale)
+        w = _null(av - v @ (v.conj().T @ av), scale)
         if w.shape[1] == v.shape[1]:
             break
         v = v @ w
@@ -540,6 +596,213 @@ def verdict(lz: Linearization, rate: float | None, delay: int = 0,
     return Verdict(rate, value, m, lay, c, a, gamma, keep, root_values)
 
 
+class TooLarge(Exception):
+    """The certificate is not computed: the loop has more than DENSE_STATES states and no
+    structure the scalable path uses; the message says what and the cutoff."""
+
+
+def state_count(scn: Scenario, delay: int = 0) -> int:
+    """The size of the sampled map (delay slots and estimates included)."""
+    return (delay + 1) * scn.agents * scn.order * scn.dim + scn.agents * scn.nu
+
+
+def too_large(scn: Scenario, delay: int, why: str) -> TooLarge:
+    """The cutoff's message for scn (why: what the structured path lacks)."""
+    return TooLarge(
+        f"not computed: {scn.agents} agents make a {state_count(scn, delay)}-state loop, above "
+        f"the dense cutoff of {DENSE_STATES} states (O(states^3) eigenvalues), and {why}; only "
+        "a directed ring of identical agents scales (docs/scaling.md)")
+
+
+@dataclass(frozen=True, eq=False)
+class RingBlocks:
+    """A directed ring whose agents' linearized blocks are identical (verified): agent
+    order[a] sees order[a - 1] (cyclically); the map of any rate is block-circulant in that
+    order, so its eigenvalues are those of D + w^-k S, w = exp(2 pi i / N), k = 0..N-1
+    (the k-th Fourier mode, every agent alike up to the phase w^(a k))."""
+
+    order: tuple[int, ...]  # 0-based agents along the ring
+    proxy: Linearization  # the same blocks on a ring of three agents
+
+
+@dataclass(frozen=True)
+class _Sizes:
+    """The stand-in scenario of a RingBlocks proxy (Linearization.sizes reads these)."""
+
+    agents: int
+    order: int
+    dim: int
+    nu: int
+
+
+def ring_blocks(lz: Linearization) -> RingBlocks | None:
+    """The block-circulant structure of lz, or None: every agent sees exactly one other, the
+    edges form one directed cycle through all agents, and every agent's controller and plant
+    Jacobians equal the first's to STRUCTURE_RTOL relative (checked, not assumed)."""
+    scn = lz.scenario
+    N = scn.agents
+    if N < 3 or any(len(nb) != 1 for nb in lz.neighbours):
+        return None
+    follower: dict[int, int] = {}
+    for i, (j,) in enumerate(lz.neighbours):
+        if j - 1 in follower or j - 1 == i:
+            return None
+        follower[j - 1] = i
+    order = [0]
+    while len(order) < N:
+        nxt = follower.get(order[-1])
+        if nxt is None or nxt == 0:
+            return None
+        order.append(nxt)
+    if follower.get(order[-1]) != 0:
+        return None
+    ring_edges = {(order[a - 1] + 1, order[a] + 1) for a in range(N)}
+    if len(scn.edges) != N or set(map(tuple, scn.edges)) != ring_edges:
+        return None
+    for parts in (lz.gains, lz.plant):
+        stack = np.stack(parts)
+        scale = max(1.0, float(np.max(np.abs(stack[0]))))
+        if float(np.max(np.abs(stack - stack[0]))) > STRUCTURE_RTOL * scale:
+            return None
+    first = order[0]
+    proxy = Linearization(_Sizes(3, scn.order, scn.dim, scn.nu), ((3,), (1,), (2,)),
+                          (lz.gains[first],) * 3, (lz.plant[first],) * 3)
+    return RingBlocks(tuple(order), proxy)
+
+
+def _agent_coordinates(lay: Layout, agent: int) -> np.ndarray:
+    idx = [c for slot in range(lay.delay + 1) for c in range(lay.x(agent, slot).start,
+                                                             lay.x(agent, slot).stop)]
+    return np.array(idx + list(range(lay.theta(agent).start, lay.theta(agent).stop)))
+
+
+@dataclass(frozen=True, eq=False)
+class RingVerdict:
+    """:class:`Verdict`'s numbers for a ring of identical agents, from its N Fourier blocks:
+    the same seen spectrum (the unseen subspace and the hidden modes decided block by block,
+    with the dense path's tolerances), the dominant mode and the excluded ones."""
+
+    rate: float | None
+    value: float
+    dominant: dict
+    excluded: dict
+
+    @property
+    def stable(self) -> bool:
+        return self.value < 1.0 if self.rate is not None else self.value < 0.0
+
+
+def ring_verdict(lz: Linearization, ring: RingBlocks, rate: float | None, delay: int = 0
+                 ) -> RingVerdict:
+    """The verdict of :func:`verdict` from the Fourier blocks A_k = D + w^-k S (see
+    :class:`RingBlocks`); equal to the dense one to rounding (tests/test_scaling.py).
+
+    Per block, as the dense path on the whole: the candidates for unseen modes are, at k = 0,
+    every coordinate (the team moving together, and the estimates), elsewhere the estimates;
+    the edge map is (w^-k - 1) times the block's positions (zero at k = 0: block 0 is the
+    formation's common motion, all excluded); a quotient mode is hidden when its edge errors
+    are below HIDDEN_TOL of the whole edge map's norm."""
+    scn = lz.scenario
+    N, d, nu = scn.agents, scn.dim, scn.nu
+    if rate is None:
+        a3, lay = continuous_matrix(ring.proxy)
+    else:
+        a3, _, lay = sampled_map(ring.proxy, rate, delay)
+    own, prev, other = (_agent_coordinates(lay, i) for i in (0, 2, 1))
+    dblock, sblock = a3[np.ix_(own, own)], a3[np.ix_(own, prev)]
+    assert not np.any(a3[np.ix_(own, other)]), "a ring proxy's agent sees one neighbour"
+    nb = len(own)
+    xs = np.arange(nb - nu)  # the block's x coordinates (slots), then its estimates
+    th = np.arange(nb - nu, nb)
+    k = np.arange(N)
+    phase = np.exp(-2j * np.pi * k / N)
+    blocks = dblock[None] + phase[:, None, None] * sblock[None]
+    c_gain = np.abs(phase - 1.0)  # |w^-k - 1|: the edge map on a block's positions
+    c_norm = float(np.max(c_gain))  # ||C||_2
+    scale = max(1.0, float(np.max(np.sum(np.abs(dblock), axis=0)
+                                  + np.sum(np.abs(sblock), axis=0))))  # ||A||_1
+    # the estimates are unseen in block k != 0 when A_k maps them into themselves
+    leak = np.abs(dblock[np.ix_(xs, th)]).sum() + np.abs(sblock[np.ix_(xs, th)]).sum()
+    unseen_values = [np.linalg.eigvals(blocks[0])]  # block 0: every coordinate unseen
+    n_theta = nu
+    if leak <= SEEN_TOL * scale:
+        values, vectors = np.linalg.eig(blocks[1:][:, xs[:, None], xs[None, :]])
+        unseen_values.append(np.linalg.eigvals(blocks[1:][:, th[:, None], th[None, :]]
+                                               ).ravel() if nu else np.zeros(0))
+        n_theta += (N - 1) * nu
+        edge = c_gain[1:, None] * np.linalg.norm(vectors[:, :d, :], axis=1)
+        seen = edge > HIDDEN_TOL * c_norm
+        hidden = values[~seen]
+        seen_values = values[seen]
+        seen_k = np.broadcast_to(k[1:, None], seen.shape)[seen]
+    else:  # general per block (slow: N small eigen-problems with SVDs)
+        cand = np.eye(nb)[:, th]
+        hidden_list: list[complex] = []
+        vals_l: list[complex] = []
+        ks_l: list[int] = []
+        for kk in range(1, N):
+            a = blocks[kk]
+            c = c_gain[kk] * np.eye(nb)[:d]
+            m = modes(a, c, cand, 0)
+            v = m.v
+            n_theta += int(np.sum(np.linalg.svd(v[th], compute_uv=False) > 1 - 1e-6)) \
+                if v.size else 0
+            if v.shape[1]:
+                unseen_values.append(np.linalg.eigvals(v.conj().T @ a @ v))
+            hidden_list += list(m.hidden)
+            vals_l += list(m.eigenvalues)
+            ks_l += [kk] * len(m.eigenvalues)
+        hidden = np.array(hidden_list, dtype=complex)
+        seen_values, seen_k = np.array(vals_l, dtype=complex), np.array(ks_l)
+    if len(seen_values) == 0:
+        value = 0.0 if rate is not None else -math.inf
+        dominant: dict = {"agents": [], "edges": [], "growth_per_sample": None}
+    else:
+        best = int(np.argmax(np.abs(seen_values) if rate is not None else seen_values.real))
+        lam = complex(seen_values[best])
+        value = abs(lam) if rate is not None else lam.real
+        everyone = list(range(1, N + 1))  # a Fourier mode: every agent and edge alike
+        dominant = {"agents": everyone, "edges": everyone, "fourier_mode": int(seen_k[best])}
+        if rate is None:
+            dominant |= {"eigenvalue": [lam.real, lam.imag],
+                         "frequency_hz": abs(lam.imag) / (2 * math.pi)}
+        else:
+            dominant |= {"growth_per_sample": abs(lam), "eigenvalue": [lam.real, lam.imag],
+                         "frequency_hz": abs(math.atan2(lam.imag, lam.real)) * rate
+                         / (2 * math.pi)}
+    unseen = np.concatenate([*unseen_values, hidden])
+    growth = np.abs(unseen) if rate is not None else unseen.real
+    n_motion = nb - nu
+    count_v = n_motion + n_theta  # block 0 whole, then the estimates of the others
+    parts = [f"the formation's common motion ({n_motion}: translation and its derivatives, "
+             "every agent alike)"]
+    if n_theta:
+        parts.append(f"estimates the regressor does not feed at the operating point ({n_theta})")
+    if len(hidden):
+        parts.append(f"the team moving together ({len(hidden)}: common motion under unequal "
+                     "estimates, its edge errors a small by-product)")
+    excluded = {"count": int(count_v + len(hidden)), "common_motion": n_motion,
+                "theta_hat": n_theta, "root": 0, "other": len(hidden),
+                "largest_growth": float(np.max(growth)) if len(growth) else None,
+                "description": "; ".join(parts)}
+    return RingVerdict(rate, float(value), dominant, excluded)
+
+
+def seen_verdict(lz: Linearization, rate: float | None, delay: int = 0,
+                 basis: tuple[np.ndarray, np.ndarray] | None = None,
+                 ring: RingBlocks | None = None) -> Verdict | RingVerdict:
+    """:func:`verdict` up to DENSE_STATES states; above, :func:`ring_verdict` for a ring of
+    identical agents (``ring``: its verified blocks), else :class:`TooLarge`."""
+    scn = lz.scenario
+    if state_count(scn, delay if rate is not None else 0) <= DENSE_STATES:
+        return verdict(lz, rate, delay, basis)
+    ring = ring or ring_blocks(lz)
+    if ring is None:
+        raise too_large(scn, delay, "its agents' linearized blocks are not those of a directed "
+                        "ring of identical agents (no block-circulant structure)")
+    return ring_verdict(lz, ring, rate, delay)
+
+
 @dataclass(frozen=True)
 class RateBound:
     """The smallest rate with spectral radius < 1 (None: not even HIGHEST_HZ)."""
@@ -560,16 +823,22 @@ def steady_rate(lz: Linearization, delay: int = 0,
     rate holds when the spectral radius is < 1 and, with ``noise``, the predicted final
     margin is at least NOISE_SIGMAS standard deviations of the measured edge error."""
     basis: list = [None]
+    ring = (ring_blocks(lz) if radius is None
+            and state_count(lz.scenario, delay) > DENSE_STATES else None)
 
     def check(rate: float) -> tuple[bool, float, str]:
         if radius is not None:
             r = radius(rate)
             return r < 1.0, r, "stability"
-        v = verdict(lz, rate, delay, basis[0])
-        basis[0] = (v.modes.v, v.modes.q)
+        v = seen_verdict(lz, rate, delay, basis[0], ring)
+        if isinstance(v, Verdict):
+            basis[0] = (v.modes.v, v.modes.q)
         if v.value >= 1.0:
             return False, v.value, "stability"
         if noise is not None and any(noise):
+            if not isinstance(v, Verdict):
+                raise too_large(lz.scenario, delay, "the noise prediction needs the dense "
+                                "covariance")
             if stationary_noise(v, lz, noise).margin_in_std < NOISE_SIGMAS:
                 return False, v.value, "noise"
         return True, v.value, "stability"
@@ -769,6 +1038,7 @@ class Certificate:
     excluded: dict
     noise: NoisePrediction | None = None
     transient: dict | None = None
+    skipped: tuple[dict, ...] = ()  # estimates not certified (TooLarge), with why
 
     @property
     def stable(self) -> bool:
@@ -796,6 +1066,8 @@ class Certificate:
             out |= self.noise.to_dict()
         if self.transient is not None:
             out["transient"] = self.transient
+        if self.skipped:
+            out["skipped"] = list(self.skipped)
         return out
 
     def detail(self) -> str:
@@ -822,6 +1094,8 @@ class Certificate:
         if not self.stable and self.dominant.get("edges"):
             text += (f"; growing mode on edge(s) {self.dominant['edges'][:4]}, agent(s) "
                      f"{self.dominant['agents'][:4]}")
+        for skip in self.skipped:
+            text += f"; theta_hat = {skip['label']} {skip['skipped']}"
         growth = self.excluded.get("largest_growth")
         if growth is not None and (growth > 1.0 + 1e-9 if self.rate is not None else growth > 1e-9):
             text += (f"; note: an unseen mode grows ({growth:.4g}"
@@ -864,18 +1138,25 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
     theta = np.asarray(theta, dtype=float).reshape(scn.agents, scn.nu)
     with threadpool_limits(1):  # small dense matrices: threads only contend
         rows = []
+        skipped: list[dict] = []
         labels = {label for label, _ in theta_hats}
         for label, th in [*theta_hats, *((k, t) for k, t in (rate_hats or ())
                                          if k not in labels)]:
             lz = operating_point(lin, th, theta)
-            v = verdict(lz, rate, delay) if label in labels else None
-            bound = (steady_rate(lz, delay, noise=noise if rate is not None else None)
-                     if find_rate else None)
+            try:
+                v = seen_verdict(lz, rate, delay) if label in labels else None
+                bound = (steady_rate(lz, delay, noise=noise if rate is not None else None)
+                         if find_rate else None)
+            except TooLarge as exc:  # this estimate's blocks differ: said, never guessed
+                skipped.append({"label": label, "skipped": str(exc)})
+                continue
             rows.append((label, lz, v, bound))
+        if not any(r[2] is not None for r in rows):
+            raise TooLarge(skipped[0]["skipped"])
         bounds = [r[3] for r in rows if r[3] is not None]
         listed = tuple({"label": r[0], **({"value": r[2].value} if r[2] is not None else {}),
                         **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})}
-                       for r in rows)
+                       for r in rows) + tuple(skipped)
         rows = [r for r in rows if r[2] is not None]
         worst = max(rows, key=lambda r: r[2].value)
         label, lz, v, _ = worst
@@ -886,10 +1167,15 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
         prediction = None
         own = rows[0][2]
         if noise is not None and rate is not None and any(noise) and own.stable:
+            if not isinstance(own, Verdict):
+                raise too_large(scn, delay, "the noise prediction needs the dense covariance")
             prediction = stationary_noise(own, rows[0][1], noise)
-        return Certificate(
-            rate, delay, v.value, label, listed, bound, _dominant(v, scn), describe_unseen(v),
-            prediction)
+        if isinstance(v, Verdict):
+            dominant, excluded = _dominant(v, scn), describe_unseen(v)
+        else:
+            dominant, excluded = v.dominant, v.excluded
+        return Certificate(rate, delay, v.value, label, listed, bound, dominant, excluded,
+                           prediction, skipped=tuple(skipped))
 
 
 @dataclass(frozen=True)
@@ -940,10 +1226,16 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
         final = final_theta_hat
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     lin = harness.linearizer()
-    cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
-                   estimates(scn, final), find_rate, dep.noise if dep else None,
-                   estimates(scn, final, bounds=True))
+    try:
+        cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
+                       estimates(scn, final), find_rate, dep.noise if dep else None,
+                       estimates(scn, final, bounds=True))
+    except TooLarge as exc:
+        return NotApplicable(dep.rate if dep else None, str(exc))
     if noise_free is not None and dep is not None and any(dep.noise):
+        if state_count(scn, dep.delay) > DENSE_STATES:
+            return dataclasses.replace(cert, transient={"skipped": str(too_large(
+                scn, dep.delay, "the propagated covariance is dense"))})
         times, x, theta_hat = noise_free
         transient = propagate_noise(lin, times, x, theta_hat, theta, dep.rate, dep.noise,
                                     dep.delay)
@@ -962,5 +1254,5 @@ def radius_curves(harness, scn: Scenario, final_theta_hat: np.ndarray | None,
     with threadpool_limits(1):
         for label, th in estimates(scn, final_theta_hat):
             lz = operating_point(lin, th, theta)
-            out[label] = [verdict(lz, float(r), delay).value for r in rates]
+            out[label] = [seen_verdict(lz, float(r), delay).value for r in rates]
     return out
