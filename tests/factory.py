@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.scenarios import ring_dict  # noqa: F401  (the directed ring, shared with bench)
 from codegen.scenario import Scenario, load, parse
 
 KINDS = ("tree", "cycle", "undirected")

@@ -1,0 +1,217 @@
+"""Issue 21 (scale): the scalable forms equal the dense ones where both are affordable.
+
+* the steady certificate of a directed ring of identical agents from its N Fourier blocks
+  (sim.steady.ring_verdict) against the dense eigendecomposition (sim.steady.verdict), and the
+  whole certificate (rate search included) with the dense cutoff forced to 0;
+* the cutoff's message where the structure does not hold (never a silent answer);
+* one Jacobian function per agent structure against one per agent;
+* the sparse graph analysis (Lemma 1, the gain condition, used edges, positions from offsets)
+  against the dense one on the presets and random graphs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from factory import KINDS, SCENARIO_DIR, make_scenario, random_graph, ring_dict
+
+import codegen.graph as graph_mod
+from codegen.graph import SensingGraph
+from codegen.scenario import load, parse
+from sim import steady
+
+#: the two eigendecompositions (N blocks of 6 x 6 against one of 6N x 6N) differ by rounding
+#: only: observed <= 5e-14 relative on rings of 5 to 30 agents; 1e-10 leaves room for the
+#: conditioning of a ring's clustered spectrum and is far below any margin a verdict turns on
+EIG_RTOL = 1e-10
+#: the rate search bisects to RATE_RTOL; equal radii give the same bracket, rounding may move
+#: one bisection step
+RATE_RTOL = 2 * steady.RATE_RTOL
+#: Lanczos (ARPACK) extremes against LAPACK's eigvalsh: both accurate to ~1e-14 lambda_max
+SPARSE_RTOL = 1e-9
+#: shared Jacobians (numbers as an input) against folded constants: the same expression graph,
+#: evaluated with other rounding
+JACOBIAN_RTOL = 1e-12
+RATES = (None, 30.0, 100.0, 400.0, 1000.0)
+PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def _ring(agents: int):
+    return parse(ring_dict(agents), f"<ring {agents}>")
+
+
+def _operating_point(scn, scale: float = 1.0):
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    return lin, steady.operating_point(lin, scale * theta, theta)
+
+
+def _same_verdict(dense: steady.Verdict, ring: steady.RingVerdict, scn) -> None:
+    assert ring.value == pytest.approx(dense.value, rel=EIG_RTOL, abs=EIG_RTOL)
+    assert ring.stable == dense.stable
+    unseen = steady.describe_unseen(dense)
+    for key in ("count", "common_motion", "theta_hat", "other"):
+        assert ring.excluded[key] == unseen[key], key
+    assert ring.excluded["largest_growth"] == pytest.approx(unseen["largest_growth"],
+                                                            rel=EIG_RTOL, abs=EIG_RTOL)
+    mode = steady._dominant(dense, scn)
+    if "eigenvalue" in mode:  # a conjugate pair: either member
+        assert ring.dominant["eigenvalue"][0] == pytest.approx(mode["eigenvalue"][0],
+                                                               rel=EIG_RTOL, abs=EIG_RTOL)
+        assert abs(ring.dominant["eigenvalue"][1]) == pytest.approx(
+            abs(mode["eigenvalue"][1]), rel=EIG_RTOL, abs=1e-9)
+
+
+@pytest.mark.parametrize("agents", [3, 5, 8, 13])
+@pytest.mark.parametrize("delay", [0, 1, 2])
+def test_ring_verdict_equals_the_dense_one(agents: int, delay: int) -> None:
+    scn = _ring(agents)
+    _, lz = _operating_point(scn, 0.4)
+    blocks = steady.ring_blocks(lz)
+    assert blocks is not None
+    for rate in RATES:
+        if rate is None and delay:
+            continue
+        _same_verdict(steady.verdict(lz, rate, delay),
+                      steady.ring_verdict(lz, blocks, rate, delay), scn)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_ring_verdict_or_no_structure(name: str) -> None:
+    """A preset that is a ring of identical agents gets the dense verdict from its blocks;
+    any other has no structure (above the cutoff it would be refused, not guessed)."""
+    scn = load(SCENARIO_DIR / f"{name}.toml")
+    if scn.moving and not steady.settles(scn):
+        pytest.skip("no operating point (moving without settling)")
+    _, lz = _operating_point(scn)
+    blocks = steady.ring_blocks(lz)
+    if blocks is None:
+        assert (scn.graph.kind != graph_mod.DIRECTED_CYCLE
+                or len({tuple(g.ravel()) for g in lz.gains}) > 1)
+        return
+    for rate in RATES:
+        _same_verdict(steady.verdict(lz, rate), steady.ring_verdict(lz, blocks, rate), scn)
+
+
+def test_some_preset_is_a_ring_of_identical_agents() -> None:
+    """The preset comparison above is not vacuous."""
+    rings = [name for name in PRESETS if steady.ring_blocks(
+        _operating_point(load(SCENARIO_DIR / f"{name}.toml"))[1]) is not None]
+    assert "paper_cycle_global" in rings or "ring4_order3_tan" in rings, rings
+
+
+def test_structured_certificate_equals_the_dense_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The whole certificate (continuous verdict, the sampled rate search) of a 12-agent
+    ring with the cutoff forced to 0 (every verdict from the blocks) against the dense."""
+    scn = _ring(12)
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    hats = [("true", theta)]
+    for rate in (None, 300.0):
+        dense = steady.certify(lin, theta, rate, 0, hats)
+        with monkeypatch.context() as m:
+            m.setattr(steady, "DENSE_STATES", 0)
+            ring = steady.certify(lin, theta, rate, 0, hats)
+        assert ring.value == pytest.approx(dense.value, rel=EIG_RTOL, abs=EIG_RTOL)
+        assert ring.rate_hz == pytest.approx(dense.rate_hz, rel=RATE_RTOL)
+        assert ring.excluded["count"] == dense.excluded["count"]
+        assert ring.stable == dense.stable
+        assert "fourier_mode" in ring.dominant and "fourier_mode" not in dense.dominant
+
+
+def test_unequal_blocks_are_refused_with_the_cutoff(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Above the cutoff a ring whose estimates differ per agent has no block-circulant
+    structure: that estimate is named as not computed (the identical one still is), and a
+    loop with no structure at all gets the message instead of a verdict."""
+    monkeypatch.setattr(steady, "DENSE_STATES", 0)
+    scn = _ring(6)
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    uneven = theta * np.linspace(0.5, 1.5, scn.agents)[:, None]
+    cert = steady.certify(lin, theta, None, 0, [("final", uneven), ("true", theta)],
+                          find_rate=False)
+    assert cert.theta_hat_used == "true"
+    assert [s["label"] for s in cert.skipped] == ["final"]
+    assert "dense cutoff of 0 states" in cert.skipped[0]["skipped"]
+    assert "theta_hat = final not computed" in cert.detail()
+    assert cert.to_dict()["skipped"][0]["label"] == "final"
+    with pytest.raises(steady.TooLarge, match="not those of a directed ring of identical"):
+        steady.certify(lin, theta, None, 0, [("final", uneven)], find_rate=False)
+
+    class Fleet:  # what sim.steady.certificate reads of a harness
+        def linearizer(self):
+            return steady.linearizer(tree)
+
+    tree = load(SCENARIO_DIR / "paper_tree_global.toml")
+    out = steady.certificate(Fleet(), tree)
+    assert out.applies is False and out.stable
+    assert out.reason.startswith("not computed: 5 agents make a")
+    assert "docs/scaling.md" in out.detail()
+
+
+@pytest.mark.parametrize("case", ["ring", "random"])
+def test_shared_jacobians_equal_per_agent_ones(case: str,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """One Jacobian function per structure (the agent's numbers as input) gives every
+    agent's gains as its own function does, on a ring and a random heterogeneous graph."""
+    rng = np.random.default_rng(21)
+    scn = _ring(7) if case == "ring" else make_scenario(rng, agents=8, kind="tree")
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    hat = theta * rng.uniform(0.2, 1.5, theta.shape)
+    per_agent = steady.operating_point(steady.linearizer(scn), hat, theta)
+    monkeypatch.setattr(steady, "SHARED_JACOBIANS", 0)
+    lin = steady.linearizer(scn)
+    assert lin.numbers and len({id(f) for f in lin.agent_jacobians}) < scn.agents
+    shared = steady.operating_point(lin, hat, theta)
+    assert shared.neighbours == per_agent.neighbours
+    for a, b in zip(shared.gains, per_agent.gains, strict=True):
+        np.testing.assert_allclose(a, b, rtol=JACOBIAN_RTOL,
+                                   atol=JACOBIAN_RTOL * np.max(np.abs(b)))
+
+
+def _graphs():
+    for name in PRESETS:
+        scn = load(SCENARIO_DIR / f"{name}.toml")
+        yield name, scn.graph
+    rng = np.random.default_rng(7)
+    for kind in KINDS:
+        for agents in (3, 9, 40):
+            edges, directed = random_graph(rng, kind, agents)
+            yield f"{kind}{agents}", SensingGraph(agents, tuple(map(tuple, edges)), directed)
+
+
+@pytest.mark.parametrize("name,graph", list(_graphs()), ids=lambda v: v if isinstance(v, str)
+                         else "")
+def test_sparse_graph_analysis_equals_the_dense(name: str, graph: SensingGraph,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    dense = graph.lemma1_eigenvalues()
+    gain = graph.gain_condition(2.0)[0]
+    used = [tuple(int(k) for k in np.flatnonzero(graph.alpha_matrix[i - 1]))
+            for i in range(1, graph.agents + 1)]
+    assert [graph.used_edges(i) for i in range(1, graph.agents + 1)] == used
+    for i in range(1, graph.agents + 1):
+        for k in graph.used_edges(i):
+            assert graph.alpha_coefficient(i, k) == graph.alpha_matrix[i - 1, k]
+    np.testing.assert_array_equal(graph.sparse_incidence.toarray(), graph.incidence)
+    np.testing.assert_array_equal(graph.sparse_in_incidence.toarray(), graph.in_incidence)
+    fresh = SensingGraph(graph.agents, graph.edges, graph.directed)
+    monkeypatch.setattr(graph_mod, "SPARSE_EDGES", 0)
+    sparse = fresh.lemma1_eigenvalues()
+    scale = max(1.0, float(dense[-1]))
+    assert sparse[0] == pytest.approx(dense[0], abs=SPARSE_RTOL * scale)
+    assert sparse[-1] == pytest.approx(dense[-1], rel=SPARSE_RTOL)
+    if np.isfinite(gain) and dense[0] > 1e-6:
+        assert fresh.gain_condition(2.0)[0] == pytest.approx(gain, rel=1e-6)
+    else:  # Lemma 1 fails: both say no c_2 satisfies the proof
+        assert (fresh.gain_condition(2.0)[0] == gain) or dense[0] <= 1e-6
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_tree_positions_equal_least_squares(name: str) -> None:
+    scn = load(SCENARIO_DIR / f"{name}.toml")
+    if scn.offset_terms:
+        pytest.skip("offsets of t")
+    offsets = np.asarray(scn.offsets, dtype=float)
+    et = scn.graph.incidence.T
+    expected = np.linalg.lstsq(et, offsets, rcond=None)[0]
+    np.testing.assert_allclose(scn.graph.tree_positions(offsets), expected, atol=1e-12)
