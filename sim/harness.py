@@ -177,10 +177,28 @@ def reference_function(scn: Scenario) -> ca.Function:
                        ["t"], ["offset", "beta", "leader"])
 
 
+#: from this many agents on the plant block is one agent's function mapped over the agents (a
+#: loop in C): unrolled, its C grows with N (700 kB and 20 s of gcc -O3 at N = 1,000)
+MAPPED_PLANT = 64
+
+
 def plant_block_function(scn: Scenario) -> ca.Function:
     """phi_i^T theta_i of every agent in one call, from the sampled loop's positions-first
-    state y = [x_{1..N,1}; ...; x_{1..N,n}] (one foreign call per plant right-hand side)."""
+    state y = [x_{1..N,1}; ...; x_{1..N,n}] (one foreign call per plant right-hand side);
+    from MAPPED_PLANT agents on, one agent's expressions in a loop (the same operations)."""
     N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    if N >= MAPPED_PLANT and nu:
+        s = ca.SX.sym("s", d, n)  # column q: x_{i,q+1}
+        th = ca.SX.sym("th", nu)
+        one = ca.Function(f"{PLANT_BLOCK}_agent", [s, th],
+                          [ca.densify(ca.mtimes(scn.phi(s.T).T, th))])
+        y = ca.MX.sym("y", N * n * d)
+        theta = ca.MX.sym("theta", N * nu)
+        columns = ca.reshape(y, d, N * n)  # column q N + i: x_{i,q+1}
+        agent_major = columns[:, [q * N + i for i in range(N) for q in range(n)]]
+        w = one.map(N, "serial")(agent_major, ca.reshape(theta, nu, N))
+        return ca.Function(PLANT_BLOCK, [y, theta], [ca.reshape(w, N * d, 1)],
+                           ["y", "theta"], ["w"])
     y = ca.SX.sym("y", N * n * d)
     theta = ca.SX.sym("theta", max(N * nu, 1))
     w = []

@@ -84,8 +84,10 @@ def steady_lines(ss: dict | None) -> list[str]:
     value = (f"spectral radius {_fmt(ss['spectral_radius'], '.6g')} at {ss['rate']:g} Hz"
              if "spectral_radius" in ss else
              f"max real eigenvalue {_fmt(ss['max_real_eigenvalue'], '.6g')}")
+    verdict = ("stable" if ss["stable"] else "NOT certified (an estimate not computed)"
+               if ss.get("skipped") else "NOT stable")
     lines = ["## Steady state (linearized at the converged formation, beta = beta_inf)", "",
-             f"- {'stable' if ss['stable'] else 'NOT stable'}: {value}, estimate "
+             f"- {verdict}: {value}, estimate "
              f"`{ss['theta_hat_used']}` (of "
              f"{', '.join(c['label'] for c in ss['candidates'] if 'value' in c)})",
              f"- excluded: {ss['excluded_modes']['description']}"]

@@ -1042,7 +1042,10 @@ class Certificate:
 
     @property
     def stable(self) -> bool:
-        return self.value < 1.0 if self.rate is not None else self.value < 0.0
+        """The verdict holds for every estimate: an estimate not computed (``skipped``) is
+        not certified, so the check does not pass (docs/scaling.md)."""
+        return (self.value < 1.0 if self.rate is not None else self.value < 0.0) \
+            and not self.skipped
 
     @property
     def rate_hz(self) -> float | None:
@@ -1209,6 +1212,21 @@ class NotApplicable:
         return self.reason
 
 
+@dataclass(frozen=True)
+class NotComputed(NotApplicable):
+    """A certificate that exists but is not computed at this size (:class:`TooLarge`): not
+    certified, so the steady_state check fails with the reason (never a guess)."""
+
+    reason: str = "not computed"
+
+    @property
+    def stable(self) -> bool:
+        return False
+
+    def to_dict(self) -> dict:
+        return super().to_dict() | {"computed": False}
+
+
 def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None,
                 find_rate: bool = False,
                 noise_free: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -1231,7 +1249,7 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
                        estimates(scn, final), find_rate, dep.noise if dep else None,
                        estimates(scn, final, bounds=True))
     except TooLarge as exc:
-        return NotApplicable(dep.rate if dep else None, str(exc))
+        return NotComputed(dep.rate if dep else None, str(exc))
     if noise_free is not None and dep is not None and any(dep.noise):
         if state_count(scn, dep.delay) > DENSE_STATES:
             return dataclasses.replace(cert, transient={"skipped": str(too_large(
@@ -1254,5 +1272,8 @@ def radius_curves(harness, scn: Scenario, final_theta_hat: np.ndarray | None,
     with threadpool_limits(1):
         for label, th in estimates(scn, final_theta_hat):
             lz = operating_point(lin, th, theta)
-            out[label] = [seen_verdict(lz, float(r), delay).value for r in rates]
+            try:
+                out[label] = [seen_verdict(lz, float(r), delay).value for r in rates]
+            except TooLarge:  # that estimate's certificate says so; no curve
+                continue
     return out

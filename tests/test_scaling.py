@@ -131,6 +131,7 @@ def test_unequal_blocks_are_refused_with_the_cutoff(monkeypatch: pytest.MonkeyPa
     cert = steady.certify(lin, theta, None, 0, [("final", uneven), ("true", theta)],
                           find_rate=False)
     assert cert.theta_hat_used == "true"
+    assert cert.value < 0 and not cert.stable  # stable where computed; not certified
     assert [s["label"] for s in cert.skipped] == ["final"]
     assert "dense cutoff of 0 states" in cert.skipped[0]["skipped"]
     assert "theta_hat = final not computed" in cert.detail()
@@ -144,7 +145,7 @@ def test_unequal_blocks_are_refused_with_the_cutoff(monkeypatch: pytest.MonkeyPa
 
     tree = load(SCENARIO_DIR / "paper_tree_global.toml")
     out = steady.certificate(Fleet(), tree)
-    assert out.applies is False and out.stable
+    assert out.applies is False and not out.stable and out.to_dict()["computed"] is False
     assert out.reason.startswith("not computed: 5 agents make a")
     assert "docs/scaling.md" in out.detail()
 
