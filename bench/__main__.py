@@ -21,6 +21,7 @@ from . import (
     integrators,
     report,
     sampled,
+    scaling,
     simulation,
     tune,
 )
@@ -31,11 +32,12 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true",
                    help="smoke run: n <= 4, SymPy n <= 3, rings N = 5, 50, short caps")
-    p.add_argument("--sections", default="1,2,3,4,5,6,7",
+    p.add_argument("--sections", default="1,2,3,4,5,6,7,8",
                    help="which tables: 1 (alpha-dot), 2 (closed loop), 3 (sampled loop), "
                         "4 (campaigns), 5 (the certified rate), 6 (build time vs N, per-agent "
-                        "vs shared kernels), 7 (tuning), comma-separated (default "
-                        "1,2,3,4,5,6,7)")
+                        "vs shared kernels), 7 (tuning), 8 (swarm scale: rings from TOML to a "
+                        "verified run; alone: python -m bench.scaling), comma-separated "
+                        "(default 1,2,3,4,5,6,7,8)")
     p.add_argument("--tune-presets", action="store_true",
                    help="table 7 also tunes every paper preset for 200 Hz and 500 Hz, in double "
                         "and in float with 1 mm noise and one sample of delay (long)")
@@ -54,6 +56,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="table 6 ring sizes (10,100,1000)")
     p.add_argument("--ring-build-cap", type=float, default=300.0,
                    help="ring: larger N are skipped once codegen + compile exceeds this, s (300)")
+    p.add_argument("--scale-rings", default="10,100,1000,10000",
+                   help="table 8 ring sizes (10,100,1000,10000)")
+    p.add_argument("--scale-validate", default="6,300", metavar="N,..",
+                   help="table 8b: ring sizes of the certified-rate validation (6,300)")
     p.add_argument("--stream-rings", default="1000",
                    help="table 2d: ring sizes run from TOML to a verified 10 s run (1000)")
     return p
@@ -69,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         args.rings = "5,50"
         args.build_rings = "10,100"
         args.stream_rings = "50"
+        args.scale_rings, args.scale_validate = "10,100", "6"
     OUT.mkdir(parents=True, exist_ok=True)
     start_load = load_text()
     info = machine()
@@ -154,6 +161,19 @@ def main(argv: list[str] | None = None) -> int:
         results["table7"] = tune.as_dict(target, presets)
         tables += tune.tables(target, presets)
         targets += tune.targets(target)
+
+    if "8" in sections:
+        progress(f"table 8: swarm scale (rings {args.scale_rings}), python -m sim from TOML")
+        rows8, checks8 = scaling.run(
+            OUT, [int(v) for v in args.scale_rings.split(",") if v.strip()],
+            [int(v) for v in args.scale_validate.split(",") if v.strip()])
+        results["table8"] = scaling.as_dict(rows8, checks8)
+        tables += scaling.tables(rows8, checks8)
+        targets += scaling.targets(rows8)
+        try:
+            scaling.plot(rows8, OUT / "scaling.png")
+        except Exception as exc:  # noqa: BLE001
+            progress(f"plot failed: {type(exc).__name__}: {exc}")
 
     end_load = load_text()
     results["load_end"] = end_load

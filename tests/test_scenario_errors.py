@@ -230,7 +230,7 @@ CASES = [
     # sizes edgeform cannot build (issue 12): refused with the reason, before any allocation
     Case("name_too_long", "name", "at most 64 characters", setting("name", "a" * 300)),
     Case("order_too_high", "system.order", "must be <= 35", setting("system.order", 172)),
-    Case("agents_too_many", "system.agents", "must be <= 1000",
+    Case("agents_too_many", "system.agents", "must be <= 10000",
          combined(setting("system.agents", 100_000),
                   graph([[k, k + 1] for k in range(1, 100_000)]))),
     Case("duration_too_long", "simulation.duration", "must be <= 1e+06",
