@@ -698,7 +698,8 @@ def ring_verdict(lz: Linearization, ring: RingBlocks, rate: float | None, delay:
     :class:`RingBlocks`); equal to the dense one to rounding (tests/test_scaling.py).
 
     Per block, as the dense path on the whole: the candidates for unseen modes are, at k = 0,
-    every coordinate (the team moving together, and the estimates), elsewhere the estimates;
+    every coordinate (the team moving together, and the estimates), elsewhere the estimates,
+    unseen when the block maps them into themselves (else :class:`TooLarge`: not decomposed);
     the edge map is (w^-k - 1) times the block's positions (zero at k = 0: block 0 is the
     formation's common motion, all excluded); a quotient mode is hidden when its edge errors
     are below HIDDEN_TOL of the whole edge map's norm."""
@@ -723,37 +724,19 @@ def ring_verdict(lz: Linearization, ring: RingBlocks, rate: float | None, delay:
                                   + np.sum(np.abs(sblock), axis=0))))  # ||A||_1
     # the estimates are unseen in block k != 0 when A_k maps them into themselves
     leak = np.abs(dblock[np.ix_(xs, th)]).sum() + np.abs(sblock[np.ix_(xs, th)]).sum()
+    if leak > SEEN_TOL * scale:  # the estimates feed the loop here: not decomposed
+        raise too_large(scn, delay, "its estimates feed the loop at the operating point (the "
+                        "block-circulant form takes them as unseen)")
     unseen_values = [np.linalg.eigvals(blocks[0])]  # block 0: every coordinate unseen
-    n_theta = nu
-    if leak <= SEEN_TOL * scale:
-        values, vectors = np.linalg.eig(blocks[1:][:, xs[:, None], xs[None, :]])
-        unseen_values.append(np.linalg.eigvals(blocks[1:][:, th[:, None], th[None, :]]
-                                               ).ravel() if nu else np.zeros(0))
-        n_theta += (N - 1) * nu
-        edge = c_gain[1:, None] * np.linalg.norm(vectors[:, :d, :], axis=1)
-        seen = edge > HIDDEN_TOL * c_norm
-        hidden = values[~seen]
-        seen_values = values[seen]
-        seen_k = np.broadcast_to(k[1:, None], seen.shape)[seen]
-    else:  # general per block (slow: N small eigen-problems with SVDs)
-        cand = np.eye(nb)[:, th]
-        hidden_list: list[complex] = []
-        vals_l: list[complex] = []
-        ks_l: list[int] = []
-        for kk in range(1, N):
-            a = blocks[kk]
-            c = c_gain[kk] * np.eye(nb)[:d]
-            m = modes(a, c, cand, 0)
-            v = m.v
-            n_theta += int(np.sum(np.linalg.svd(v[th], compute_uv=False) > 1 - 1e-6)) \
-                if v.size else 0
-            if v.shape[1]:
-                unseen_values.append(np.linalg.eigvals(v.conj().T @ a @ v))
-            hidden_list += list(m.hidden)
-            vals_l += list(m.eigenvalues)
-            ks_l += [kk] * len(m.eigenvalues)
-        hidden = np.array(hidden_list, dtype=complex)
-        seen_values, seen_k = np.array(vals_l, dtype=complex), np.array(ks_l)
+    values, vectors = np.linalg.eig(blocks[1:][:, xs[:, None], xs[None, :]])
+    unseen_values.append(np.linalg.eigvals(blocks[1:][:, th[:, None], th[None, :]]).ravel()
+                         if nu else np.zeros(0))
+    n_theta = N * nu
+    edge = c_gain[1:, None] * np.linalg.norm(vectors[:, :d, :], axis=1)
+    seen = edge > HIDDEN_TOL * c_norm
+    hidden = values[~seen]
+    seen_values = values[seen]
+    seen_k = np.broadcast_to(k[1:, None], seen.shape)[seen]
     if len(seen_values) == 0:
         value = 0.0 if rate is not None else -math.inf
         dominant: dict = {"agents": [], "edges": [], "growth_per_sample": None}

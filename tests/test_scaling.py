@@ -216,3 +216,18 @@ def test_tree_positions_equal_least_squares(name: str) -> None:
     et = scn.graph.incidence.T
     expected = np.linalg.lstsq(et, offsets, rcond=None)[0]
     np.testing.assert_allclose(scn.graph.tree_positions(offsets), expected, atol=1e-12)
+
+
+def test_estimates_that_feed_the_loop_are_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A constant-bias regressor feeds theta_hat into u at rest: the block-circulant form
+    (which takes the estimates as unseen) is not used; the cutoff says why."""
+    raw = ring_dict(6)
+    raw["model"] = {"regressor": "bias", "theta": [0.25, 0.25]}
+    scn = parse(raw, "<bias ring>")
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    lz = steady.operating_point(lin, theta, theta)
+    assert steady.ring_blocks(lz) is not None  # identical agents, but ...
+    monkeypatch.setattr(steady, "DENSE_STATES", 0)
+    with pytest.raises(steady.TooLarge, match="estimates feed the loop"):
+        steady.certify(lin, theta, None, 0, [("true", theta)], find_rate=False)
