@@ -1077,7 +1077,8 @@ class Certificate:
                      f"{NOISE_SIGMAS:g} standard deviations of final margin")
         elif self.rate_bound is not None:
             text += f"; unstable even at {HIGHEST_HZ:g} Hz"
-        if not self.stable and self.dominant.get("edges"):
+        grows = self.value >= 1.0 if self.rate is not None else self.value >= 0.0
+        if grows and self.dominant.get("edges"):
             text += (f"; growing mode on edge(s) {self.dominant['edges'][:4]}, agent(s) "
                      f"{self.dominant['agents'][:4]}")
         for skip in self.skipped:

@@ -135,6 +135,7 @@ def test_unequal_blocks_are_refused_with_the_cutoff(monkeypatch: pytest.MonkeyPa
     assert [s["label"] for s in cert.skipped] == ["final"]
     assert "dense cutoff of 0 states" in cert.skipped[0]["skipped"]
     assert "theta_hat = final not computed" in cert.detail()
+    assert "growing mode" not in cert.detail()  # stable where computed
     assert cert.to_dict()["skipped"][0]["label"] == "final"
     with pytest.raises(steady.TooLarge, match="not those of a directed ring of identical"):
         steady.certify(lin, theta, None, 0, [("final", uneven)], find_rate=False)
