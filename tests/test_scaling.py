@@ -232,3 +232,21 @@ def test_estimates_that_feed_the_loop_are_refused(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setattr(steady, "DENSE_STATES", 0)
     with pytest.raises(steady.TooLarge, match="estimates feed the loop"):
         steady.certify(lin, theta, None, 0, [("true", theta)], find_rate=False)
+
+
+def test_mapped_plant_block_equals_the_unrolled_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    """From MAPPED_PLANT agents on the plant block is one agent's function in a loop: the
+    same operations per agent, so the same bits as the unrolled block."""
+    from sim import harness
+
+    scn = _ring(harness.MAPPED_PLANT + 6)
+    mapped = harness.plant_block_function(scn)
+    monkeypatch.setattr(harness, "MAPPED_PLANT", 10 ** 9)
+    unrolled = harness.plant_block_function(scn)
+    assert mapped.n_instructions() < unrolled.n_instructions() / 10
+    rng = np.random.default_rng(3)
+    for scale in (1e-4, 1e-2, 1.0):
+        y = rng.normal(scale=scale, size=mapped.size1_in(0))
+        theta = rng.normal(size=mapped.size1_in(1))
+        np.testing.assert_array_equal(np.asarray(mapped(y, theta)),
+                                      np.asarray(unrolled(y, theta)))
