@@ -228,6 +228,8 @@ def linearize_at(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.nd
     T = len(t)
     N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
     late = np.maximum(np.arange(T) - delay, 0)
+    if lin.numbers:  # shared: one call per structure and one for every plant
+        return _linearize_batched(lin, t, x, theta_hat, theta, late)
     gains = []
     for i in range(N):
         nbr = lin.neighbours[i]
@@ -245,6 +247,50 @@ def linearize_at(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.nd
         plants.append(a)
     return [Linearization(scn, lin.neighbours, tuple(g[k] for g in gains),
                           tuple(p[k] for p in plants)) for k in range(T)]
+
+
+def _linearize_batched(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.ndarray,
+                       theta: np.ndarray, late: np.ndarray) -> list[Linearization]:
+    """:func:`linearize_at` with the calls of each structure's function (and of the plant's)
+    mapped over all its agents and points at once (10,000 separate calls took 9.7 s)."""
+    scn = lin.scenario
+    T = len(t)
+    N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    nx = n * d
+    groups: dict[int, list[int]] = {}
+    for i in range(N):
+        groups.setdefault(id(lin.agent_jacobians[i]), []).append(i)
+    gains: list[np.ndarray] = [np.zeros(0)] * N
+    for agents in groups.values():
+        f = lin.agent_jacobians[agents[0]]
+        calls = len(agents) * T
+        key = (id(f), calls)
+        if key not in lin._mapped:
+            lin._mapped[key] = f.map(calls)
+        xn = np.concatenate([x[late][:, [j - 1 for j in lin.neighbours[i]], :].reshape(T, -1)
+                             for i in agents])
+        own = x[:, agents, :].transpose(1, 0, 2).reshape(-1, nx)
+        hats = theta_hat[:, agents, :].transpose(1, 0, 2).reshape(-1, nu)
+        p = np.repeat(np.array([lin.numbers[i] for i in agents]), T, axis=0)
+        out = np.asarray(lin._mapped[key](np.tile(t, len(agents))[None, :], own.T, xn.T,
+                                          hats.T, p.T))
+        res = out.reshape(d + nu, len(agents), T, -1)
+        for r, i in enumerate(agents):
+            gains[i] = res[:, r].transpose(1, 0, 2)
+    key = (id(lin.plant_jacobian), N * T)
+    if key not in lin._mapped:
+        lin._mapped[key] = lin.plant_jacobian.map(N * T)
+    out = np.asarray(lin._mapped[key](x.transpose(1, 0, 2).reshape(-1, nx).T,
+                                      np.repeat(np.asarray(theta).reshape(N, nu), T, axis=0).T))
+    jw = out.reshape(d, N, T, nx)
+    chain = _chain(n, d)
+    plants = []
+    for i in range(N):
+        a = np.repeat(chain[None], T, axis=0)
+        a[:, (n - 1) * d:, :] += jw[:, i].transpose(1, 0, 2)
+        plants.append(a)
+    return [Linearization(scn, lin.neighbours, tuple(g[k] for g in gains),
+                          tuple(q[k] for q in plants)) for k in range(T)]
 
 
 def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray

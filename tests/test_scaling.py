@@ -169,6 +169,22 @@ def test_shared_jacobians_equal_per_agent_ones(case: str,
     for a, b in zip(shared.gains, per_agent.gains, strict=True):
         np.testing.assert_allclose(a, b, rtol=JACOBIAN_RTOL,
                                    atol=JACOBIAN_RTOL * np.max(np.abs(b)))
+    # several points, the neighbours one point late (the batched calls of linearize_at)
+    T, nx = 3, scn.order * scn.dim
+    t = np.array([0.5, 1.0, 1.5])
+    x = np.zeros((T, scn.agents, nx))
+    x[:, :, :scn.dim] = steady.formation_positions(scn)
+    x += rng.normal(scale=0.02, size=x.shape)
+    hats = np.repeat(hat[None], T, axis=0)
+    many = steady.linearize_at(lin, t, x, hats, theta, delay=1)
+    monkeypatch.setattr(steady, "SHARED_JACOBIANS", 10 ** 9)
+    alone = steady.linearize_at(steady.linearizer(scn), t, x, hats, theta, delay=1)
+    for a, b in zip(many, alone, strict=True):
+        for ga, gb in zip(a.gains, b.gains, strict=True):
+            np.testing.assert_allclose(ga, gb, rtol=JACOBIAN_RTOL,
+                                       atol=JACOBIAN_RTOL * np.max(np.abs(gb)))
+        for pa, pb in zip(a.plant, b.plant, strict=True):
+            np.testing.assert_array_equal(pa, pb)
 
 
 def _graphs():
