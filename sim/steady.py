@@ -274,8 +274,9 @@ def jacobian_arrays(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np
 
 
 def _linearize_batched(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat: np.ndarray,
-                       theta: np.ndarray, late: np.ndarray) -> list[Linearization]:
-    """:func:`linearize_at` with the calls of each structure's function (and of the plant's)
+                       theta: np.ndarray, late: np.ndarray
+                       ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """:func:`jacobian_arrays` with the calls of each structure's function (and of the plant's)
     mapped over all its agents and points at once (10,000 separate calls took 9.7 s)."""
     scn = lin.scenario
     T = len(t)
@@ -313,8 +314,7 @@ def _linearize_batched(lin: Linearizer, t: np.ndarray, x: np.ndarray, theta_hat:
         a = np.repeat(chain[None], T, axis=0)
         a[:, (n - 1) * d:, :] += jw[:, i].transpose(1, 0, 2)
         plants.append(a)
-    return [Linearization(scn, lin.neighbours, tuple(g[k] for g in gains),
-                          tuple(q[k] for q in plants)) for k in range(T)]
+    return gains, plants
 
 
 def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray
@@ -323,6 +323,12 @@ def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray
     theta_hat (N, nu) and true theta (N, nu)."""
     scn = lin.scenario
     N, n, d = scn.agents, scn.order, scn.dim
+    if lin.numbers:  # a structure's shared Jacobians: linearize_at's batched calls
+        x = np.zeros((1, N, n * d))
+        x[0, :, :d] = formation_positions(scn)
+        return linearize_at(lin, np.array([steady_time(scn)]), x,
+                            np.asarray(theta_hat, dtype=float).reshape(1, N, scn.nu),
+                            np.asarray(theta, dtype=float).reshape(N, scn.nu))[0]
     if "operating" not in lin._mapped:
         lin._mapped["operating"] = _operating_function(lin)
     f, x0, shapes = lin._mapped["operating"]
@@ -1289,7 +1295,9 @@ def _row(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None,
     theta's row; each run's final estimate is its own)."""
     noise = tuple(noise) if noise is not None and rate is not None else None
     th = np.asarray(th, dtype=float)
-    key = (th.shape, th.tobytes(), theta.tobytes(), rate, delay, judge, find_rate, noise)
+    # DENSE_STATES too: the same inputs above and below the scale cutoff are other verdicts
+    key = (th.shape, th.tobytes(), theta.tobytes(), rate, delay, judge, find_rate, noise,
+           DENSE_STATES)
     if key not in lin._rows:
         lz = operating_point(lin, th, theta)
         v = seen_verdict(lz, rate, delay) if judge else None

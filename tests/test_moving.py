@@ -366,8 +366,10 @@ def test_sampled_float_run_at_the_stated_rate_passes(name: str, tmp_path: Path) 
                  build_root=tmp_path / "build")
     assert result.passed, [c for c in result.checks if not c.passed]
     steady = result.summary["steady_state"]
-    if scn.leader_trajectory:  # the circle never settles: the periodic certificate
+    if scn.period is not None:  # the circle never settles: the periodic certificate
         assert steady["stable"] and steady["periodic"]["period_s"] == scn.period
+    elif scn.leader_trajectory:  # a waypoint leader: the certificate does not cover leaders
+        assert steady["applies"] is False
     else:  # the manoeuvre ends: certified at its final formation, stable at this rate
         assert "applies" not in steady and steady["stable"]
     if name == "docking_funnel":
