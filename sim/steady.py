@@ -1352,6 +1352,7 @@ class NotComputed(NotApplicable):
         return False
 
     def to_dict(self) -> dict:
+        """report.json's ``steady_state``: NotApplicable's fields with computed false."""
         return super().to_dict() | {"computed": False}
 
 
