@@ -69,6 +69,7 @@ class _Options(ctypes.Structure):
         ("dense_components", ctypes.c_int),
         ("on_step", ctypes.c_void_p),  # streaming callback (sim.simulate's C loop sets it)
         ("user", ctypes.c_void_p),
+        ("k0", ctypes.c_void_p),  # NULL: f(t0, y0) is evaluated
     ]
 
 

@@ -271,6 +271,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
     int dense = 0;
     int (*on_step)(void *, double, double, const double *, const double *) = NULL;
     void *user = NULL;
+    const double *k0 = NULL;
     double dir, t, h;
     double *K, *ytmp, *ynew;
     size_t n;
@@ -295,6 +296,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         dense = opt->dense_components;
         on_step = opt->on_step;
         user = opt->user;
+        k0 = opt->k0;
     }
     if (f == NULL || ny < 1 || y0 == NULL || cap < 1 || t_out == NULL || y_out == NULL ||
         dense_out == NULL || work == NULL || !isfinite(t0) || !isfinite(tf) ||
@@ -317,7 +319,14 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
     }
     n_out = 1;
 
-    r = ef_eval(f, ctx, ny, t0, y0, K, stats);
+    if (k0 != NULL) {  /* the caller's f(t0, y0): the checks of ef_eval, no evaluation */
+        for (i = 0; i < ny; ++i) {
+            K[i] = k0[i];
+        }
+        r = ef_all_finite(ny, y0) && ef_all_finite(ny, K) ? EF_EVAL_OK : EF_EVAL_NONFINITE;
+    } else {
+        r = ef_eval(f, ctx, ny, t0, y0, K, stats);
+    }
     if (r == EF_EVAL_RHS_ERROR) {
         status = EF_STATUS_RHS_ERROR;
         goto done;

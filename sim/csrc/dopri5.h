@@ -63,6 +63,11 @@ typedef struct {
        EF_STATUS_RHS_ERROR. */
     int (*on_step)(void *user, double t0, double t1, const double *y1, const double *dense);
     void *user;
+    /* NULL, or f(t0, y0) as the caller knows it (the same bits f would return there, e.g. a
+       previous call's last derivative): used as the first stage instead of evaluating f
+       (not counted in n_rhs; still checked finite). After a call with n_accepted > 0,
+       work[0..ny) holds f(t_end, y_end) (the last accepted step's FSAL stage). */
+    const double *k0;
 } ef_options;
 
 typedef struct {

@@ -254,6 +254,9 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     }
     if (c->disturbance == NULL && !(fade > 0.0)) {  /* the held u alone (the common case) */
         double *acc = dydt + (n - 1) * block;
+        if (c->terms != NULL) {
+            memcpy(c->terms, acc, (size_t)block * sizeof(double));
+        }
         for (k = 0; k < block; ++k) {
             acc[k] += c->u_held[k] + 0.0;  /* + 0.0: the bits of the general form below */
         }
@@ -323,7 +326,7 @@ long edgeform_sampled_work_size(const ef_sampled_options *opt)
     const long nxs = (long)m->agents * m->order * m->dim;
     const long md = (long)m->edges * m->dim;
     const long cap = EF_INTERVAL_CAP;
-    return nxs * (opt->delay + 2) + 3 * nxs + 2 * md + cap * (1 + 6 * nxs) + 9 * nxs;
+    return nxs * (opt->delay + 2) + 3 * nxs + 2 * md + cap * (1 + 6 * nxs) + 9 * nxs + nxs;
 }
 
 typedef struct {
@@ -592,7 +595,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
        rate below 1 / duration samples at t = 0 and holds that u to the end */
     const double intervals = ceil(T * opt->rate - 1e-9);
     const long K = intervals < 1.0 ? 1 : (long)intervals;
-    double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork;
+    double *x, *xq, *hist, *meas, *nbr, *gapbuf, *normbuf, *t_out, *y_out, *dense, *dwork, *k0;
+    double terms[EF_MAX_U], kept_terms[EF_MAX_U];
+    int have_k0 = 0; /* k0 holds f(t, xq) but for the held u's term, kept_terms phi^T theta */
     double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS];
     double theta_hat[EF_MAX_THD], u_applied[EF_MAX_U];
     double noise[EF_MAX_NX]; /* the noise std of each state component of an agent */
@@ -630,6 +635,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     y_out = t_out + cap;
     dense = y_out + cap * nxs;
     dwork = dense + cap * 5 * nxs;
+    k0 = dwork + 9 * nxs;
 
     memcpy(x, y0, (size_t)nxs * sizeof(double));
     memcpy(theta_hat, y0 + nxs, (size_t)nth * sizeof(double));
@@ -640,6 +646,10 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     ctx.lag = opt->actuator_lag > 0.0 ? opt->actuator_lag : 0.0;
     ctx.u_start = u_applied;
     ctx.t_start = 0.0;
+    /* with u held alone (no disturbance, no actuator lag) the plant's derivative at a
+       sample's start is its FSAL stage at the previous sample's end but for the held u's
+       term, which ctx.terms keeps: one evaluation fewer per sample, the same bits */
+    ctx.terms = opt->disturbance == NULL && !(ctx.lag > 0.0) ? terms : NULL;
     memset(u_applied, 0, sizeof(u_applied)); /* the actuator starts at rest */
     io.rtol = opt->rtol;
     io.atol = opt->atol;
@@ -649,6 +659,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     io.dense_components = N * d; /* the bound check needs positions only */
     io.on_step = NULL;
     io.user = NULL;
+    io.k0 = NULL;
     chk.m = m;
     chk.st = st;
     chk.gap = gapbuf;
@@ -818,8 +829,31 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                     t_stop = t;
                     break;
                 }
+                io.k0 = NULL;
+                if (have_k0) {  /* f(t, xq) = [higher orders; phi^T theta + u + 0.0] */
+                    double *acc = k0 + (n - 1) * (long)N * d;
+                    for (c = 0; c < (long)N * d; ++c) {
+                        acc[c] = kept_terms[c] + u[c] + 0.0;
+                    }
+                    io.k0 = k0;
+                }
+                have_k0 = 0;
                 rc = ef_integrate(edgeform_plant_rhs, &ctx, (int)nxs, t, tk1, xq, &io, cap,
                                   t_out, y_out, dense, dwork, &is);
+                if (ctx.terms != NULL && is.n_accepted > 0
+                    && (rc == EF_STATUS_OK || rc == EF_STATUS_BUFFER_FULL)) {
+                    /* dwork[0..nxs) = f(t_end, y_end), its last evaluation: keep it when
+                       its phi^T theta term is the one ctx.terms holds */
+                    const double *acc = dwork + (n - 1) * (long)N * d;
+                    have_k0 = 1;
+                    for (c = 0; c < (long)N * d; ++c) {
+                        have_k0 &= terms[c] + u[c] + 0.0 == acc[c];
+                    }
+                    if (have_k0) {
+                        memcpy(k0, dwork, (size_t)nxs * sizeof(double));
+                        memcpy(kept_terms, terms, (size_t)(N * d) * sizeof(double));
+                    }
+                }
                 st->n_rhs += is.n_rhs;
                 st->n_steps += is.n_steps;
                 st->n_rejected += is.n_rejected;
@@ -1221,6 +1255,7 @@ int edgeform_continuous(const ef_continuous_options *opt, const double *y0, cons
     ctx.lag = 0.0;
     ctx.u_start = NULL;
     ctx.t_start = 0.0;
+    ctx.terms = NULL;
     io.rtol = opt->rtol;
     io.atol = opt->atol;
     io.h0 = io.hmax = io.hmin = 0.0;
@@ -1229,6 +1264,7 @@ int edgeform_continuous(const ef_continuous_options *opt, const double *y0, cons
     io.dense_components = 0;
     io.on_step = ef_stream_step;
     io.user = &c;
+    io.k0 = NULL;
     rc = ef_integrate(edgeform_rhs, &ctx, (int)ny, 0.0, opt->duration, y0, &io, 2, t_ring,
                       y_ring, dense, dwork, &is);
     return edgeform_stream_end(&c, rc, &is);

@@ -82,6 +82,9 @@ typedef struct {
                                   u is u_held + (u_start - u_held) exp(-(t - t_start) / lag) */
     const double *u_start;     /* [agents * dim] the applied u at t_start */
     double t_start;
+    double *terms;             /* NULL, or [agents * dim]: edgeform_plant_rhs leaves there the
+                                  phi^T theta of its last call with the held u alone (the
+                                  sampled loop's first stage of the next sample from it) */
 } ef_context;
 
 /* Continuous time: y = [x_1..x_N (order-major, n*d each); theta_hat_1..theta_hat_N]. The
