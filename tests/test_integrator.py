@@ -157,7 +157,7 @@ int main(void)
 {
     double A[10] = {3.0, -0.1, 2.0, 0.0, -2.0, -0.1, 0.0, 0.5, 0.0, -0.7};
     double y0[3] = {1.0, 0.0, 2.0}, z0[1] = {0.0}, one[1] = {1.0};
-    ef_options opt = {1e-8, 1e-8, 0.0, 0.0, 0.0, 0, NULL, 0, NULL, NULL};
+    ef_options opt = {1e-8, 1e-8, 0.0, 0.0, 0.0, 0, NULL, 0, NULL, NULL, NULL};
     static volatile int stop = 1;
     ef_stats st;
     long cnt = 0;
