@@ -196,17 +196,31 @@ def _power(q: ca.SX, k: int) -> ca.SX:
     return out
 
 
-def friction_terms(v: ca.SX, k1: float, k2: float) -> ca.SX:
+def friction_exp_rate(scn: Scenario) -> float | None:
+    """c of the one exp per axis, q = exp(c |v|) (c = -2 k_lo), when the sampled plant's
+    friction needs no other (one rate an integer multiple m <= FRICTION_MAX_POWER of the
+    other); None otherwise. Then the loop's C evaluates those exps of all axes at once,
+    two at a time (loop.c edgeform_exp_scaled), and the plant block takes them as input q."""
+    if scn.regressor != "friction" or not scn.nu:
+        return None
+    p = dict(scn.regressor_parameters)
+    lo, hi = sorted((float(p["k1"]), float(p["k2"])))
+    m = round(hi / lo) if lo > 0 else 0
+    return -2.0 * lo if m == hi / lo and 1 <= m <= FRICTION_MAX_POWER else None
+
+
+def friction_terms(v: ca.SX, k1: float, k2: float, q: ca.SX | None = None) -> ca.SX:
     """tanh(k2 v) - tanh(k1 v), the friction's phi on one axis (codegen/regressors.py writes
     it sign(v) ((1 - tanh k1|v|) - (1 - tanh k2|v|)), 1 - tanh x = 2 q / (1 + q), q = exp(-2x)),
     as the sampled plant evaluates it: the two fractions over one division,
     sign(v) 2 (q1 - q2) / ((1 + q1) (1 + q2)), and, when one rate is an integer multiple m of
     the other (the paper's k1 = 10, k2 = 100), one exp per axis, the other q as its m-th
-    power. Same values to a few ulp of the terms (tests/test_sampled_plant.py)."""
+    power. Same values to a few ulp of the terms (tests/test_sampled_plant.py). ``q``: that
+    exp, exp(-2 k_lo |v|), given (:func:`friction_exp_rate`)."""
     a = ca.fabs(v)
     lo, hi = sorted((float(k1), float(k2)))
     ratio = hi / lo
-    q_lo = ca.exp(-2.0 * lo * a)
+    q_lo = ca.exp(-2.0 * lo * a) if q is None else q
     m = round(ratio)
     q_hi = (_power(q_lo, m) if m == ratio and m <= FRICTION_MAX_POWER
             else ca.exp(-2.0 * hi * a))
@@ -214,12 +228,12 @@ def friction_terms(v: ca.SX, k1: float, k2: float) -> ca.SX:
     return ca.sign(v) * (2.0 * (q1 - q2)) / ((1.0 + q1) * (1.0 + q2))
 
 
-def _plant_term(scn: Scenario, state: ca.SX, theta: ca.SX) -> ca.SX:
+def _plant_term(scn: Scenario, state: ca.SX, theta: ca.SX, q: ca.SX | None = None) -> ca.SX:
     """phi_i(x_i)^T theta_i of one agent (d x 1), state n x d: the regressor's own formula,
     or for ``friction`` (phi diagonal: theta_a acts on axis a) :func:`friction_terms`."""
     if scn.regressor == "friction":
         p = dict(scn.regressor_parameters)
-        return friction_terms(state[1, :].T, p["k1"], p["k2"]) * theta
+        return friction_terms(state[1, :].T, p["k1"], p["k2"], q) * theta
     return ca.mtimes(scn.phi(state).T, theta)
 
 
@@ -229,13 +243,18 @@ def plant_block_function(scn: Scenario) -> ca.Function:
     N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
     y = ca.SX.sym("y", N * n * d)
     theta = ca.SX.sym("theta", max(N * nu, 1))
+    given = friction_exp_rate(scn) is not None  # the exps of every axis: an input
+    qs = ca.SX.sym("q", N * d) if given else None
     w = []
     for i in range(N):
-        state = ca.vertcat(*[y[q * N * d + i * d:q * N * d + (i + 1) * d].T for q in range(n)])
-        w.append(_plant_term(scn, state, theta[i * nu:(i + 1) * nu]) if nu
+        state = ca.vertcat(*[y[k * N * d + i * d:k * N * d + (i + 1) * d].T for k in range(n)])
+        w.append(_plant_term(scn, state, theta[i * nu:(i + 1) * nu],
+                             qs[i * d:(i + 1) * d] if given else None) if nu
                  else ca.SX.zeros(d))
-    return ca.Function(PLANT_BLOCK, [y, theta], [ca.densify(ca.cse(ca.vertcat(*w)))],
-                       ["y", "theta"], ["w"])
+    out = [ca.densify(ca.cse(ca.vertcat(*w)))]
+    if given:
+        return ca.Function(PLANT_BLOCK, [y, theta, qs], out, ["y", "theta", "q"], ["w"])
+    return ca.Function(PLANT_BLOCK, [y, theta], out, ["y", "theta"], ["w"])
 
 
 def theta_axes(scn: Scenario) -> list[int]:
@@ -292,6 +311,7 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
     """C of the ef_model of this controller set (see sim/csrc/loop.h)."""
     n, d, nu, N = scn.order, scn.dim, scn.nu, scn.agents
     block = plant_block_function(scn)
+    rate = friction_exp_rate(scn)
     nx = n * d
     agents = manifest["agents"]
     single = manifest["options"]["real"] == "float"
@@ -373,10 +393,13 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "}",
         "",
         "static int ef_plant_all(const double *y, const double *theta, double *w) {",
-        "  const double *arg[2];",
+        "  const double *arg[3];",
         "  double *res[1];",
         f"  long long int iw[{max(int(block.sz_iw()), 1)}];",
         f"  double wk[{max(int(block.sz_w()), 1)}];",
+        *([f"  double q[{N * d}];",  # the velocities' exps, all axes in one call
+           f"  edgeform_exp_scaled({N * d}, {rate!r}, y + {N * d}, q);",
+           "  arg[2] = q;"] if rate is not None else []),
         "  arg[0] = y; arg[1] = theta; res[0] = w;",
         f"  return {PLANT_BLOCK}(arg, res, iw, wk, 0);",
         "}",

@@ -11,6 +11,7 @@ import ctypes
 import enum
 import functools
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -195,6 +196,10 @@ class Trajectory:
 # 25.2 ms (median of 15, this machine), bitwise the same results (-std=c99 keeps
 # floating-point contraction off)
 FLAGS = ("-O3", "-fPIC", "-std=c99")
+#: libraries every shared library links: libm, and on x86-64 glibc libmvec, whose SSE2 exp
+#: (every x86-64 has SSE2) the sampled plant calls (sim/csrc/loop.c, EF_MVEC: the same test)
+LIBS = ("-lmvec", "-lm") if (platform.machine() in ("x86_64", "AMD64")
+                             and platform.libc_ver()[0] == "glibc") else ("-lm",)
 
 
 @functools.cache
@@ -205,7 +210,7 @@ def toolchain(compiler: str | None = None) -> str:
     cc = _compiler(compiler)
     proc = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False)
     version = proc.stdout.splitlines()[0] if proc.stdout else ""
-    return "\0".join([cc, version, *FLAGS])
+    return "\0".join([cc, version, *FLAGS, *LIBS])
 
 
 def _compiler(compiler: str | None) -> str:
@@ -251,7 +256,7 @@ def build_shared_library(
             list(pool.map(run, [[cc, *flags, "-c", str(src), "-o", str(obj)]
                                 for src, obj in zip(sources, objects, strict=True)]))
         linked = Path(tmp) / out.name
-        run([cc, "-shared", *flags, *map(str, objects), "-o", str(linked), "-lm"])
+        run([cc, "-shared", *flags, *map(str, objects), "-o", str(linked), *LIBS])
         os.replace(linked, out)
     return out
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from codegen.scenario import Scenario, parse
-from sim.harness import FRICTION_MAX_POWER, build, plant_function
+from sim.harness import FRICTION_MAX_POWER, build, friction_exp_rate, plant_function
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,6 +25,11 @@ ROOT = Path(__file__).resolve().parents[1]
 #: ~10 ulp of q_hi <= 1, which enters the term with a slope <= 2), the reference's literal
 #: form its own few ulp; measured 0.5 eps against the exact value (mpmath), 64 leaves room
 PLANT_EPS = 64.0
+#: glibc documents libmvec's exp to <= 4 ulp (the manual's "Known Maximum Errors in Math
+#: Functions"; measured 3 ulp against glibc's exp over [-745, 0]). The plant's terms keep
+#: PLANT_EPS with it (q's 4 ulp enter q^10 as 40 ulp of q_hi <= 1, slope <= 2): measured
+#: 4.1 eps * |theta| from the reference at the paper's rates, against 2.5 with glibc's exp
+EXP_ULP = 4.0
 
 
 def _preset(name: str = "paper_tree_global") -> dict:
@@ -95,12 +100,34 @@ def test_sampled_friction_equals_the_reference_plant(rates, tmp_path: Path) -> N
 
 
 def test_one_exp_per_axis_for_the_papers_rates(tmp_path: Path) -> None:
-    """k2 = 10 k1: the plant block's C calls exp once per agent and axis (it was twice)."""
+    """k2 = 10 k1: one exp per agent and axis (it was twice), all of them in one call of
+    edgeform_exp_scaled before the plant block, which takes them as its input q."""
     scn = _scenario()
     assert 100.0 / 10.0 <= FRICTION_MAX_POWER
+    assert friction_exp_rate(scn) == -20.0
     h = build(scn, tmp_path / "no-generated", tmp_path)
     code = (h.path.parent / "edgeform_plant_block.c").read_text()
-    assert code.count("exp(") == scn.agents * scn.dim
+    assert code.count("exp(") == 0
+    loop = (h.path.parent / "closed_loop.c").read_text()
+    assert f"edgeform_exp_scaled({scn.agents * scn.dim}, -20.0, " in loop
+
+
+def test_the_exps_two_at_a_time_are_within_libmvecs_accuracy(tmp_path: Path) -> None:
+    """edgeform_exp_scaled (libmvec's SSE2 exp on x86-64 glibc, else exp) against numpy's
+    exp of the same arguments, over the friction's range (the knee, saturation, underflow),
+    an odd count (the last one by exp) and zero."""
+    h = build(_scenario(), tmp_path / "no-generated", tmp_path)
+    fn = h.library.edgeform_exp_scaled
+    fn.argtypes = [ctypes.c_long, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p]
+    fn.restype = None
+    v = np.concatenate([_velocities(), [0.01]])
+    assert len(v) % 2 == 1
+    q = np.empty_like(v)
+    fn(len(v), -20.0, v.ctypes.data, q.ctypes.data)
+    ref = np.exp(-20.0 * np.abs(v))
+    ulp = np.spacing(ref)
+    assert np.all(np.abs(q - ref) <= EXP_ULP * ulp)
+    assert q[np.flatnonzero(v == 0.0)].tolist() == [1.0] * int(np.sum(v == 0.0))
 
 
 def test_an_expression_regressor_keeps_its_formula(tmp_path: Path) -> None:

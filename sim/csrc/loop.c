@@ -19,6 +19,14 @@
 
 #include "ef_sizes.h" /* generated: EF_MAX_* stack buffer sizes of this controller set */
 
+/* x86-64 glibc: the friction plant's exps two at a time by libmvec (edgeform_exp_scaled) */
+#if defined(__x86_64__) && defined(__GLIBC__) && !defined(EF_NO_MVEC)
+#define EF_MVEC 1
+#include <emmintrin.h>
+#else
+#define EF_MVEC 0
+#endif
+
 #define EF_PI 3.14159265358979323846
 #define EF_INTERVAL_CAP 64 /* integrator points per call between two samples */
 /* relative rounding allowance of a quartic's evaluation (a few ulp of the sum of its terms'
@@ -276,6 +284,23 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
         }
     }
     return 0;
+}
+
+#if EF_MVEC
+__m128d _ZGVbN2v_exp(__m128d x); /* glibc's libmvec (linked with -lmvec: sim/integrate.py) */
+#endif
+
+void edgeform_exp_scaled(long count, double c, const double *v, double *q)
+{
+    long j = 0;
+#if EF_MVEC
+    for (; j + 1 < count; j += 2) {
+        _mm_storeu_pd(q + j, _ZGVbN2v_exp(_mm_set_pd(c * fabs(v[j + 1]), c * fabs(v[j]))));
+    }
+#endif
+    for (; j < count; ++j) {
+        q[j] = exp(c * fabs(v[j]));
+    }
 }
 
 /* the sampled plant's phi_i^T theta_i of every agent at y (positions-first), as its

@@ -95,6 +95,10 @@ int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *mar
  * x_{1..N,2}; ...; x_{1..N,n}] (so that dense output is needed for the first N*d components
  * only); margin is always 1 (the sampled loop checks the bounds on dense output). */
 int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, double *margin);
+/* q[j] = exp(c |v[j]|), j < count: the friction plant's one exp per axis, all axes of the
+ * plant at once. On x86-64 glibc two at a time by libmvec's SSE2 exp (_ZGVbN2v_exp, in every
+ * x86-64; glibc documents <= 4 ulp), elsewhere (and for an odd last one) by exp. */
+void edgeform_exp_scaled(long count, double c, const double *v, double *q);
 /* phi_i^T theta_i of every agent at the positions-first y, as edgeform_plant_rhs adds it */
 int edgeform_plant_terms(const double *y, const double *theta, double *w);
 
