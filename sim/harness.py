@@ -209,6 +209,43 @@ def friction_exp_rate(scn: Scenario) -> float | None:
     return -2.0 * lo if m == hi / lo and 1 <= m <= FRICTION_MAX_POWER else None
 
 
+def _friction_c(scn: Scenario) -> list[str]:
+    """The body of ef_plant_all for a friction with one exp per axis (friction_exp_rate): a
+    loop over every agent and axis doing the operations of :func:`friction_terms` in its
+    order (CasADi's block of it calls a function per sign and tests every argument)."""
+    N, d, nu = scn.agents, scn.dim, scn.nu
+    p = dict(scn.regressor_parameters)
+    k1, k2 = float(p["k1"]), float(p["k2"])
+    lo, hi = sorted((k1, k2))
+    k, power, square, out = round(hi / lo), [], "q", None
+    while k:  # q^m as _power forms it
+        if k & 1:
+            power.append(f"      const double p{len(power)} = "
+                         f"{square if out is None else f'{out} * {square}'};")
+            out = f"p{len(power) - 1}"
+        k >>= 1
+        if k:
+            power.append(f"      const double p{len(power)} = {square} * {square};")
+            square = f"p{len(power) - 1}"
+    q1, q2 = ("q", out) if k1 <= k2 else (out, "q")
+    return [
+        f"  double q_all[{N * d}];",
+        "  int i, a;",
+        f"  edgeform_exp_scaled({N * d}, {friction_exp_rate(scn)!r}, y + {N * d}, q_all);",
+        f"  for (i = 0; i < {N}; ++i) {{",
+        f"    for (a = 0; a < {d}; ++a) {{",
+        f"      const int j = i * {d} + a;",
+        f"      const double v = y[{N * d} + j], q = q_all[j];",
+        *power,
+        "      const double s = v < 0 ? -1.0 : v > 0 ? 1.0 : v;",
+        f"      w[j] = s * (2.0 * ({q1} - {q2})) / ((1.0 + {q1}) * (1.0 + {q2}))",
+        f"             * theta[i * {nu} + a];",
+        "    }",
+        "  }",
+        "  return 0;",
+    ]
+
+
 def friction_terms(v: ca.SX, k1: float, k2: float, q: ca.SX | None = None) -> ca.SX:
     """tanh(k2 v) - tanh(k1 v), the friction's phi on one axis (codegen/regressors.py writes
     it sign(v) ((1 - tanh k1|v|) - (1 - tanh k2|v|)), 1 - tanh x = 2 q / (1 + q), q = exp(-2x)),
@@ -393,15 +430,13 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         "}",
         "",
         "static int ef_plant_all(const double *y, const double *theta, double *w) {",
-        "  const double *arg[3];",
-        "  double *res[1];",
-        f"  long long int iw[{max(int(block.sz_iw()), 1)}];",
-        f"  double wk[{max(int(block.sz_w()), 1)}];",
-        *([f"  double q[{N * d}];",  # the velocities' exps, all axes in one call
-           f"  edgeform_exp_scaled({N * d}, {rate!r}, y + {N * d}, q);",
-           "  arg[2] = q;"] if rate is not None else []),
-        "  arg[0] = y; arg[1] = theta; res[0] = w;",
-        f"  return {PLANT_BLOCK}(arg, res, iw, wk, 0);",
+        *(_friction_c(scn) if rate is not None else [
+            "  const double *arg[2];",
+            "  double *res[1];",
+            f"  long long int iw[{max(int(block.sz_iw()), 1)}];",
+            f"  double wk[{max(int(block.sz_w()), 1)}];",
+            "  arg[0] = y; arg[1] = theta; res[0] = w;",
+            f"  return {PLANT_BLOCK}(arg, res, iw, wk, 0);"]),
         "}",
         "",
         "static const ef_model ef_the_model = {",
