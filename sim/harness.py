@@ -284,21 +284,24 @@ def plant_block_function(scn: Scenario) -> ca.Function:
     state y = [x_{1..N,1}; ...; x_{1..N,n}] (one foreign call per plant right-hand side);
     from MAPPED_PLANT agents on, one agent's expressions in a loop (the same operations)."""
     N, n, d, nu = scn.agents, scn.order, scn.dim, scn.nu
+    given = friction_exp_rate(scn) is not None  # the exps of every axis: an input
     if N >= MAPPED_PLANT and nu:
         s = ca.SX.sym("s", d, n)  # column q: x_{i,q+1}
         th = ca.SX.sym("th", nu)
-        one = ca.Function(f"{PLANT_BLOCK}_agent", [s, th],
-                          [ca.densify(_plant_term(scn, s.T, th))])
+        qa = [ca.SX.sym("qa", d)] if given else []
+        one = ca.Function(f"{PLANT_BLOCK}_agent", [s, th, *qa],
+                          [ca.densify(_plant_term(scn, s.T, th, *qa))])
         y = ca.MX.sym("y", N * n * d)
         theta = ca.MX.sym("theta", N * nu)
+        q_all = [ca.MX.sym("q", N * d)] if given else []
         columns = ca.reshape(y, d, N * n)  # column q N + i: x_{i,q+1}
         agent_major = columns[:, [q * N + i for i in range(N) for q in range(n)]]
-        w = one.map(N, "serial")(agent_major, ca.reshape(theta, nu, N))
-        return ca.Function(PLANT_BLOCK, [y, theta], [ca.reshape(w, N * d, 1)],
-                           ["y", "theta"], ["w"])
+        w = one.map(N, "serial")(agent_major, ca.reshape(theta, nu, N),
+                                 *[ca.reshape(v, d, N) for v in q_all])
+        return ca.Function(PLANT_BLOCK, [y, theta, *q_all], [ca.reshape(w, N * d, 1)],
+                           ["y", "theta", *(["q"] if given else [])], ["w"])
     y = ca.SX.sym("y", N * n * d)
     theta = ca.SX.sym("theta", max(N * nu, 1))
-    given = friction_exp_rate(scn) is not None  # the exps of every axis: an input
     qs = ca.SX.sym("q", N * d) if given else None
     w = []
     for i in range(N):

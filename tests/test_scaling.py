@@ -261,8 +261,10 @@ def test_mapped_plant_block_equals_the_unrolled_one(monkeypatch: pytest.MonkeyPa
     unrolled = harness.plant_block_function(scn)
     assert mapped.n_instructions() < unrolled.n_instructions() / 10
     rng = np.random.default_rng(3)
+    assert mapped.n_in() == unrolled.n_in()  # with the friction's exps as input q, or not
     for scale in (1e-4, 1e-2, 1.0):
         y = rng.normal(scale=scale, size=mapped.size1_in(0))
         theta = rng.normal(size=mapped.size1_in(1))
-        np.testing.assert_array_equal(np.asarray(mapped(y, theta)),
-                                      np.asarray(unrolled(y, theta)))
+        q = [np.exp(-rng.uniform(0.0, 5.0, mapped.size1_in(2)))] if mapped.n_in() > 2 else []
+        np.testing.assert_array_equal(np.asarray(mapped(y, theta, *q)),
+                                      np.asarray(unrolled(y, theta, *q)))
