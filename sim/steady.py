@@ -945,16 +945,7 @@ def steady_rate(lz: Linearization, delay: int = 0,
         if not ok:
             if stable_at is None:
                 return RateBound(None, False, float(rate), r, count, why)
-            low, high, r_low = float(rate), stable_at, r
-            while high / low > 1 + RATE_RTOL:
-                mid = math.sqrt(low * high)
-                ok_mid, r_mid, why_mid = check(mid)
-                count += 1
-                if not ok_mid:
-                    low, r_low, why = mid, r_mid, why_mid
-                else:
-                    high = mid
-            return RateBound(high, False, low, r_low, count, why)
+            return _bisect(check, float(rate), stable_at, r, why, RATE_RTOL, count)
         stable_at = float(rate)
     return RateBound(LOWEST_HZ, True, None, None, count)
 
@@ -1872,9 +1863,15 @@ def periodic_rate(check: Callable[[float], tuple[bool, float, str]], period: flo
         return RateBound(None, False, grid[-1] if grid else None, last[1], count, last[2])
     if i == 0:
         return RateBound(LOWEST_HZ, True, None, None, count)
-    low, high = grid[i - 1], grid[i]
     _, r_low, why = values[i - 1]
-    while high / low > 1 + PERIODIC_RTOL:
+    return _bisect(check, grid[i - 1], grid[i], r_low, why, PERIODIC_RTOL, count)
+
+
+def _bisect(check: Callable[[float], tuple], low: float, high: float, r_low: float | None,
+            why: str, rtol: float, count: int) -> RateBound:
+    """The rate bound between a failing ``low`` (its value r_low, failed check why) and a
+    passing ``high``, bisected geometrically to ``rtol``; ``count``: the checks so far."""
+    while high / low > 1 + rtol:
         mid = math.sqrt(low * high)
         ok, r, why_mid = check(mid)
         count += 1
