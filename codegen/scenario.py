@@ -840,6 +840,7 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
     leader = (_leader(r, r.section(data, "leader"), N, d, n, edges, directed, duration)
               if "leader" in data else None)
     key = "positions" if "positions" in formation else "offsets"
+    stated = formation  # the file's table (the lines below replace formation's rows)
     if "manoeuvre" in formation:
         base = _time_matrix(r, formation[key], f"formation.{key}", N if key == "positions"
                             else m, d, f"{N} agents" if key == "positions" else f"{m} edges")
@@ -894,8 +895,8 @@ def parse(data: dict[str, Any], file: str, r: _Reader | None = None) -> Scenario
         _check_reachable(r, edges, offsets)
     if formation_texts is None:
         offset_terms = ()
-    period = (r.positive(formation["period"], "formation.period", MAX_DURATION, " s")
-              if "period" in formation else None)
+    period = (r.positive(stated["period"], "formation.period", MAX_DURATION, " s")
+              if "period" in stated else None)
     if period is not None and formation_texts is None:
         raise r.fail("formation.period", "states the period of a moving formation: give it "
                                          "with formulas of t in [formation] or a [leader]")

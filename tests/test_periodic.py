@@ -191,6 +191,15 @@ def test_the_period_key_is_loaded_checked_and_written(tmp_path: Path) -> None:
     data["formation"]["period"] = -1.0
     with pytest.raises(ScenarioError, match="formation.period"):
         parse(data, "negative")
+    # with built-in manoeuvres too (their composed rows replaced the table it was read from,
+    # and a period of 0 loaded as no period at all)
+    data["formation"]["period"] = 0.0
+    data["formation"]["manoeuvre"] = [{"kind": "scale", "start": 1.0, "end": 2.0,
+                                       "factor": 1.5}]
+    with pytest.raises(ScenarioError, match="formation.period"):
+        parse(data, "zero")
+    data["formation"]["period"] = 2.0
+    assert parse(data, "kept").period == 2.0
 
 
 # --------------------------------------------------------------- against long simulations
