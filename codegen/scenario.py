@@ -432,7 +432,15 @@ class Scenario:
         return positions[..., tails, :] - positions[..., heads, :] - offsets
 
     def initial_violations(self) -> tuple[Violation, ...]:
-        """Every edge and axis outside P(-delta_lower beta0) < e~_k(0) < P(delta_upper beta0)."""
+        """Every edge and axis outside P(-delta_lower beta0) < e~_k(0) < P(delta_upper beta0);
+        computed once per scenario (it is frozen; a campaign run asks five times: 0.6 ms)."""
+        cached = self.__dict__.get("_initial_violations")
+        if cached is None:
+            cached = self._violations()
+            object.__setattr__(self, "_initial_violations", cached)
+        return cached
+
+    def _violations(self) -> tuple[Violation, ...]:
         errors = self.edge_errors(np.asarray(self.initial_positions, dtype=float))
         found = []
         for k, perf in enumerate(self.performance):

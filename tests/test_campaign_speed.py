@@ -151,3 +151,13 @@ def test_a_small_campaign_runs_in_process_with_the_clusters_rows(tmp_path: Path)
     assert _rows_without_wall(here / "runs.csv") == _rows_without_wall(cluster / "runs.csv")
     for name in ("summary.json", "margin_histogram.png", "start_vs_min_margin.png"):
         assert (here / name).read_bytes() == (cluster / name).read_bytes(), name
+
+
+def test_initial_violations_are_kept_per_scenario_and_never_carried_to_a_replaced_one() -> None:
+    """A run asks a scenario for its initial violations five times: computed once, kept on
+    the (frozen) scenario; a scenario made from it with other starts computes its own."""
+    scn = load(ROOT / "scenarios" / "paper_tree_asymmetric.toml")  # the printed, infeasible
+    assert scn.initial_violations() and scn.initial_violations() is scn.initial_violations()
+    at_formation = tuple(map(tuple, steady.formation_positions(scn).tolist()))
+    moved = dataclasses.replace(scn, initial_positions=at_formation)
+    assert moved.initial_violations() == () and scn.initial_violations()
