@@ -53,18 +53,25 @@ class _Options(ctypes.Structure):
     ]
 
 
+#: the run of fields ef_sampled_stats and ef_continuous_stats (loop.h) both hold, in this
+#: order: the smallest gap and normalized margin (when, where) and the first violation
+EXTREMA_FIELDS = [
+    ("min_gap", ctypes.c_double), ("min_gap_t", ctypes.c_double),
+    ("min_gap_edge", ctypes.c_int), ("min_gap_axis", ctypes.c_int),
+    ("min_norm", ctypes.c_double), ("min_norm_t", ctypes.c_double),
+    ("min_norm_edge", ctypes.c_int), ("min_norm_axis", ctypes.c_int),
+    ("violation_t", ctypes.c_double), ("violation_edge", ctypes.c_int),
+    ("violation_axis", ctypes.c_int),
+]
+
+
 class _Stats(ctypes.Structure):
     _fields_ = [
         ("status", ctypes.c_int), ("samples", ctypes.c_long), ("agent_samples", ctypes.c_long),
         ("saturated", ctypes.c_long), ("stop_cues", ctypes.c_long),
         ("min_measured_margin", ctypes.c_double), ("min_measured_t", ctypes.c_double),
         ("min_measured_agent", ctypes.c_int),
-        ("min_gap", ctypes.c_double), ("min_gap_t", ctypes.c_double),
-        ("min_gap_edge", ctypes.c_int), ("min_gap_axis", ctypes.c_int),
-        ("min_norm", ctypes.c_double), ("min_norm_t", ctypes.c_double),
-        ("min_norm_edge", ctypes.c_int), ("min_norm_axis", ctypes.c_int),
-        ("violation_t", ctypes.c_double), ("violation_edge", ctypes.c_int),
-        ("violation_axis", ctypes.c_int),
+        *EXTREMA_FIELDS,
         ("max_abs_u", ctypes.c_double), ("max_abs_x", ctypes.c_double),
         ("max_abs_theta_hat", ctypes.c_double), ("head_rms", ctypes.c_double),
         ("tail_rms", ctypes.c_double), ("final_max_abs_error", ctypes.c_double),

@@ -53,7 +53,7 @@ from codegen.scenario import Scenario, is_integer, is_number
 from . import plant
 from .harness import Harness, build
 from .integrate import Status, Trajectory, integrate, run_cancellable
-from .sampled import RunStatus, SampledRun, run_sampled
+from .sampled import EXTREMA_FIELDS, RunStatus, SampledRun, run_sampled
 from .steady import certificate
 from .timeseries import TimeSeries
 
@@ -277,12 +277,7 @@ class _StreamStats(ctypes.Structure):
         ("n_rejected", ctypes.c_long), ("n_rejected_barrier", ctypes.c_long),
         ("n_rhs", ctypes.c_long), ("t_end", ctypes.c_double), ("t_fail", ctypes.c_double),
         ("checked_points", ctypes.c_long), ("recorded", ctypes.c_long),
-        ("min_gap", ctypes.c_double), ("min_gap_t", ctypes.c_double),
-        ("min_gap_edge", ctypes.c_int), ("min_gap_axis", ctypes.c_int),
-        ("min_norm", ctypes.c_double), ("min_norm_t", ctypes.c_double),
-        ("min_norm_edge", ctypes.c_int), ("min_norm_axis", ctypes.c_int),
-        ("violation_t", ctypes.c_double), ("violation_edge", ctypes.c_int),
-        ("violation_axis", ctypes.c_int),
+        *EXTREMA_FIELDS,
         ("min_agent_margin", ctypes.c_double), ("min_agent_t", ctypes.c_double),
         ("min_agent", ctypes.c_int),
         ("max_abs_u", ctypes.c_double), ("max_abs_u_t", ctypes.c_double),

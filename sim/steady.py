@@ -406,13 +406,16 @@ def edge_map(scn: Scenario, layout: Layout) -> np.ndarray:
     return c
 
 
-def zoh(plant: np.ndarray, d: int, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """(Ad, Bd) of x' = A x + B u, B = [0; I_d] (the last d rows), u held over h."""
+def zoh(plant: np.ndarray, d: int, h: float,
+        expm: Callable[[np.ndarray], np.ndarray] = scipy.linalg.expm
+        ) -> tuple[np.ndarray, np.ndarray]:
+    """(Ad, Bd) of x' = A x + B u, B = [0; I_d] (the last d rows), u held over h (``expm``
+    of the augmented matrix, or of a stack of them)."""
     nx = plant.shape[-1]
     m = np.zeros(plant.shape[:-2] + (nx + d, nx + d))
     m[..., :nx, :nx] = plant * h
     m[..., nx - d:nx, nx:] = np.eye(d) * h
-    e = scipy.linalg.expm(m)
+    e = expm(m)
     return e[..., :nx, :nx], e[..., :nx, nx:]
 
 
@@ -1529,12 +1532,7 @@ def expm_batched(m: np.ndarray) -> np.ndarray:
 
 def zoh_batched(plant: np.ndarray, d: int, h: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`zoh` of a stack of plants (K, nx, nx) with :func:`expm_batched`."""
-    nx = plant.shape[-1]
-    m = np.zeros(plant.shape[:-2] + (nx + d, nx + d))
-    m[..., :nx, :nx] = plant * h
-    m[..., nx - d:nx, nx:] = np.eye(d) * h
-    e = expm_batched(m)
-    return e[..., :nx, :nx], e[..., :nx, nx:]
+    return zoh(plant, d, h, expm_batched)
 
 
 def ordered_product(mats: np.ndarray) -> tuple[np.ndarray, float]:
