@@ -216,6 +216,12 @@ def _reap(proc: subprocess.Popen) -> None:
     proc.stdout.close()
 
 
+def _batch_failed(exc: Exception, what: str) -> CampaignError:
+    """``what``, the exception's type and the first line of its message, as one line."""
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return CampaignError(f"{what}: {type(exc).__name__}" + (f": {first}" if first else ""))
+
+
 def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], None],
             in_flight: int | None = None) -> None:
     """Run every batch on the cluster, at most ``in_flight`` submitted at a time (the tasks
@@ -226,9 +232,7 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
             try:
                 rows = run_batch(batch)
             except Exception as exc:  # noqa: BLE001 - a run's own error, said in one line
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                raise CampaignError(f"a batch failed: {type(exc).__name__}"
-                                    + (f": {first}" if first else "")) from None
+                raise _batch_failed(exc, "a batch failed") from None
             done(rows)
         return
     from distributed import KilledWorker, as_completed
@@ -250,9 +254,7 @@ def execute(c: Cluster, batches: Iterator[Batch], done: Callable[[list[dict]], N
                 raise CampaignError(f"{exc} (out of memory, or a crash in the compiled "
                                     "closed loop for some start)") from None
             except Exception as exc:  # noqa: BLE001 - a task's own error, said in one line
-                first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                raise CampaignError(f"a batch failed on a worker: {type(exc).__name__}"
-                                    + (f": {first}" if first else "")) from None
+                raise _batch_failed(exc, "a batch failed on a worker") from None
             future.release()
             done(rows)
             nxt = next(pending, None)
