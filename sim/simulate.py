@@ -54,7 +54,7 @@ from . import plant
 from .harness import Harness, build
 from .integrate import Status, Trajectory, integrate, run_cancellable
 from .sampled import EXTREMA_FIELDS, RunStatus, SampledRun, run_sampled
-from .steady import certificate
+from .steady import certificate, quick_certificate
 from .timeseries import TimeSeries
 
 DENSE_POINTS_PER_STEP = 8  # dense-output samples per accepted step for the bound checks
@@ -77,6 +77,7 @@ HEAD_FRACTION = 0.75  # boundedness: the last quarter is compared with the first
 GROWTH_WINDOWS = 8  # windows of the last quarter whose edge-error envelopes are fitted
 GROWTH_RATIO = 10.0  # the fitted envelope rising by this much over the last quarter: growth
 GROWTH_FIT = 0.9  # ... with at least this correlation of log envelope and time
+GROWTH_SHORTCUT = 0.999  # exponential_growth skips the fit below this share of the rise
 
 
 class InfeasibleStart(ScenarioError):
@@ -376,7 +377,8 @@ def streamed_run(status: int, st: _StreamStats, rec_t: np.ndarray, rec_y: np.nda
 
 def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
         build_root: Path = Path("build"), harness: Harness | None = None, record: bool = True,
-        controller: str = "edge", steady_rate: bool | None = None) -> Result:
+        controller: str = "edge", steady_rate: bool | None = None, lean: bool = False
+        ) -> Result:
     """Compile (if needed), run and verify one scenario: sampled when it has a deployment,
     else continuous; with the paper's controller, or the consensus-error baseline
     (``controller="consensus"``, or a harness built for it). Refuses an infeasible initial
@@ -385,7 +387,8 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
     the extremes' states) in the time series; the checks still see every point.
     ``steady_rate`` (default: ``record``): the report's steady-state section also gives the
     smallest stable rate and, with noise, the prediction along the run (a noise-free twin
-    run); without it only the verdict at the run's rate."""
+    run); without it only the verdict at the run's rate. ``lean`` (a campaign row, with
+    record=False): what the row keeps, the same values, cheaper (see :func:`_finish`)."""
     steady_rate = record if steady_rate is None else steady_rate
     controller = harness.options.controller if harness is not None else controller
     message = infeasible_message(scn, controller)
@@ -401,10 +404,10 @@ def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = P
                          f"({'its deployment' if scn.deployment else 'continuous time'}); "
                          f"build one with real={scn.real!r}")
     if scn.deployment is not None:
-        return _run_sampled(scn, settings, h, record, steady_rate)
+        return _run_sampled(scn, settings, h, record, steady_rate, lean)
     if controller == "consensus":  # its own funnels are judged on the whole series
-        return _run_continuous_post(scn, settings, h, steady_rate)
-    return _run_continuous(scn, settings, h, steady_rate, build_root, record)
+        return _run_continuous_post(scn, settings, h, steady_rate, lean)
+    return _run_continuous(scn, settings, h, steady_rate, build_root, record, lean)
 
 
 def consensus_funnels(scn: Scenario, times: np.ndarray, positions: np.ndarray) -> dict:
@@ -496,6 +499,18 @@ def exponential_growth(envelope: list[float]) -> float | None:
     """The factor by which the fitted log-linear envelope rises over the last quarter when it
     rises like an exponential (correlation >= GROWTH_FIT), else None; not judged when a window
     is empty, zero or not finite."""
+    n = len(envelope)
+    if n >= 3 and all(0.0 < v < math.inf for v in envelope):
+        # no fit when even the steepest line the envelope allows rises by less than
+        # GROWTH_RATIO: |slope| <= ptp(y) / 2 * sum |k - mean k| / sum (k - mean k)^2 (the
+        # fit's None, with a margin of GROWTH_SHORTCUT far above its rounding: 0.25 ms of
+        # numpy per campaign run)
+        y = [math.log(v) for v in envelope]
+        centred = [k - (n - 1) / 2 for k in range(n)]
+        steepest = ((max(y) - min(y)) / 2 * sum(abs(c) for c in centred)
+                    / sum(c * c for c in centred))
+        if steepest * (n - 1) < math.log(GROWTH_RATIO) * GROWTH_SHORTCUT:
+            return None
     env = np.asarray(envelope, dtype=float)
     if len(env) < 3 or not np.all(np.isfinite(env)) or np.any(env <= 0):
         return None
@@ -555,7 +570,8 @@ def _integrate_streaming(h: Harness, settings: Settings, scn: Scenario, build_ro
 
 
 def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool,
-                    build_root: Path = Path("build"), record: bool = True) -> Result:
+                    build_root: Path = Path("build"), record: bool = True, lean: bool = False
+                    ) -> Result:
     """The continuous run checked in C while it is integrated (stream_continuous): every
     number of the checks comes from all checked points, the time series is the recorded
     grid (record=False: the start, the end and the extremes)."""
@@ -600,11 +616,11 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: 
         facts["stop_detail"] = _stop_detail(st, settings, int(s["n_accepted"]),
                                             float(s["t_end"]))
     return _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, sr.wall_s,
-                   facts)
+                   facts, lean=lean)
 
 
-def _run_continuous_post(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool
-                         ) -> Result:
+def _run_continuous_post(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool,
+                         lean: bool = False) -> Result:
     """The continuous run integrated first and checked after, in Python, on 8 points of
     every step (the consensus baseline, whose own funnels need the whole series)."""
     traj, wall = integrate_scenario(h, settings, scn)
@@ -646,7 +662,7 @@ def _run_continuous_post(scn: Scenario, settings: Settings, h: Harness, steady_r
     if st.status != Status.OK:
         facts["stop_detail"] = _stop_detail(st.status, settings, st.n_accepted, st.t_end)
     return _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, wall, facts,
-                   trajectory=traj)
+                   trajectory=traj, lean=lean)
 
 
 def _underflow_detail(settings: Settings) -> str:
@@ -658,7 +674,7 @@ def _underflow_detail(settings: Settings) -> str:
 
 
 def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool,
-                 steady_rate: bool) -> Result:
+                 steady_rate: bool, lean: bool = False) -> Result:
     dep = scn.deployment
     assert dep is not None
     start = time.perf_counter()
@@ -716,16 +732,21 @@ def _run_sampled(scn: Scenario, settings: Settings, h: Harness, record: bool,
             facts["noise_free"] = (twin.t[:-1], h.states(twin.y[:-1]).reshape(
                 len(twin.t) - 1, scn.agents, -1), h.theta_hat(twin.y[:-1]))
     return _finish(scn, settings, h, times, states, sr.u, sr.margin, gap, norm, wall, facts,
-                   sampled=sr)
+                   sampled=sr, lean=lean)
 
 
 def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
             states: np.ndarray, u: np.ndarray, agent_margin: np.ndarray, gap: np.ndarray,
             norm: np.ndarray, wall: float, facts: dict, trajectory: Trajectory | None = None,
-            sampled: SampledRun | None = None) -> Result:
-    """The checks and the summary (SPEC section 4) from one run's facts."""
+            sampled: SampledRun | None = None, lean: bool = False) -> Result:
+    """The checks and the summary (SPEC section 4) from one run's facts. ``lean`` (a
+    campaign row): every check's verdict and every summary value as without it, but the
+    steady_state check's certificate is :func:`sim.steady.quick_certificate` (the same
+    verdict; its value, modes and detail only when the full one decides) and the Result's
+    ``lower`` and ``upper`` are not computed (empty, shape (T, 0))."""
     errors = scn.edge_errors(h.positions(states), times)
-    lower, upper = _bounds(scn, times)
+    lower, upper = (_bounds(scn, times) if not lean else
+                    (np.empty((len(times), 0)), np.empty((len(times), 0))))
     min_margin, at = _where(gap, times)
     min_norm, norm_at = _where(norm, times)
     if "run_min" in facts:  # the sampled loop saw every checked point, not only the records
@@ -812,8 +833,9 @@ def _finish(scn: Scenario, settings: Settings, h: Harness, times: np.ndarray,
                            f"(x{growth:.3g}, envelope {facts['tail_error'][0]:.3g} -> "
                            f"{facts['tail_error'][-1]:.3g})" if growth is not None else "")
                         + ("" if finite else " (non-finite)")))
-    cert = certificate(h, scn, h.theta_hat(states[-1]), facts["steady_rate"],
-                       facts.get("noise_free"))
+    cert = (quick_certificate(h, scn, h.theta_hat(states[-1])) if lean and not
+            facts["steady_rate"] else certificate(h, scn, h.theta_hat(states[-1]),
+                                                  facts["steady_rate"], facts.get("noise_free")))
     checks.append(Check("steady_state", cert.stable, cert.detail()))
     passed = all(c.passed for c in checks)
     failed_for_sure = (not inside or facts["status"] in ("left_funnel", "nonfinite")

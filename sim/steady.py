@@ -1289,9 +1289,7 @@ def _row(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None,
     theta's row; each run's final estimate is its own)."""
     noise = tuple(noise) if noise is not None and rate is not None else None
     th = np.asarray(th, dtype=float)
-    # DENSE_STATES too: the same inputs above and below the scale cutoff are other verdicts
-    key = (th.shape, th.tobytes(), theta.tobytes(), rate, delay, judge, find_rate, noise,
-           DENSE_STATES)
+    key = _row_key(th, theta, rate, delay, judge, find_rate, noise)
     if key not in lin._rows:
         lz = operating_point(lin, th, theta)
         v = seen_verdict(lz, rate, delay) if judge else None
@@ -1300,6 +1298,14 @@ def _row(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None,
             lin._rows.pop(next(iter(lin._rows)), None)
         lin._rows[key] = (lz, v, bound)
     return lin._rows[key]
+
+
+def _row_key(th: np.ndarray, theta: np.ndarray, rate: float | None, delay: int, judge: bool,
+             find_rate: bool, noise: tuple | None) -> tuple:
+    """The key of :func:`_row`'s cache (``noise`` as _row makes it: a tuple or None)."""
+    # DENSE_STATES too: the same inputs above and below the scale cutoff are other verdicts
+    return (th.shape, th.tobytes(), theta.tobytes(), rate, delay, judge, find_rate, noise,
+            DENSE_STATES)
 
 
 @dataclass(frozen=True)
@@ -1386,6 +1392,129 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
                                     dep.delay)
         cert = dataclasses.replace(cert, transient=transient.summary(cert.noise))
     return cert
+
+
+# --- A campaign row's verdict (issue 21: a run's CPU near its C's) --------------------------
+
+#: quick_certificate claims stability only when every eigenvalue of the quotient by an
+#: earlier verdict's unseen subspace lies this far inside (real part below -QUICK_MARGIN *
+#: max(1, ||A||_1) continuous, modulus below 1 - QUICK_MARGIN * max(1, ||Phi||_1) sampled).
+#: The seen eigenvalues of the full verdict are among the eigenvalues of its own quotient, a
+#: quotient of the same matrix by a subspace at least as large; the two are backward-stable
+#: computations of eigenvalues (LAPACK's QR algorithm, each exact for a matrix within about
+#: n eps ||A|| of its own), on subspaces invariant to SEEN_TOL: they differ by far less than
+#: this margin unless an eigenvalue's condition number exceeds about 1e3. Closer calls (and
+#: an unstable estimate) take the full verdict.
+QUICK_MARGIN = 1e-6
+#: ... and stops trying (for a rate and delay) once its bound has failed this many times more
+#: often than it decided (the team's unstable common motion under unequal estimates, which
+#: only the full verdict's modes exclude, in every run): then each run costs what it did
+QUICK_GIVE_UP = 8
+
+
+@dataclass(frozen=True)
+class QuickCertificate:
+    """:func:`quick_certificate`'s answer when every estimate's loop is stable by the margin:
+    the verdict is ``stable`` (the full certificate's), its value and modes not computed."""
+
+    rate: float | None
+    delay: int
+    bound: float  # the largest quotient eigenvalue's real part (continuous) or modulus
+    theta_hat_used: str  # the estimate with that bound
+
+    stable = True
+
+    def to_dict(self) -> dict:
+        """A campaign run's ``steady_state``: the verdict and the bound, no modes."""
+        what = "spectral_radius_bound" if self.rate is not None else "max_real_eigenvalue_bound"
+        return {"stable": True, "quick": True, "theta_hat_used": self.theta_hat_used,
+                "delay": self.delay, what: self.bound,
+                **({"rate": self.rate} if self.rate is not None else {})}
+
+    def detail(self) -> str:
+        """The steady_state check's one line."""
+        what = (f"spectral radius <= {self.bound:.6g} at {self.rate:g} Hz"
+                if self.rate is not None else f"max real eigenvalue <= {self.bound:.6g}")
+        return (f"the loop linearized at the converged formation (beta = beta_inf): {what} "
+                f"with theta_hat = {self.theta_hat_used} (the quotient by the unseen modes; "
+                "python -m sim names the dominant mode)")
+
+
+def _quick_bound(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None,
+                 delay: int, basis: tuple) -> float | None:
+    """The largest eigenvalue (real part, or modulus sampled) of the loop's quotient at
+    estimate th by ``basis``'s unseen subspace (keep, C, V, Q of an earlier verdict at this
+    rate and delay) when it is inside by QUICK_MARGIN; None when not (or V no longer
+    invariant)."""
+    keep, c, v, q = basis
+    lz = operating_point(lin, th, theta)
+    a = continuous_matrix(lz)[0] if rate is None else sampled_map(lz, rate, delay)[0]
+    a = a[np.ix_(keep, keep)]
+    if not _still_invariant(a, c, v):
+        return None
+    values = np.linalg.eigvals(q.T @ a @ q) if q.shape[1] else np.zeros(0)
+    margin = QUICK_MARGIN * max(1.0, float(np.linalg.norm(a, 1)))
+    if rate is None:
+        bound = float(np.max(values.real)) if len(values) else -math.inf
+        return bound if bound < -margin else None
+    bound = float(np.max(np.abs(values))) if len(values) else 0.0
+    return bound if bound < 1.0 - margin else None
+
+
+def quick_certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = None
+                      ) -> Certificate | NotApplicable | QuickCertificate:
+    """What a campaign row keeps of :func:`certificate` (``harness, scn, final_theta_hat``,
+    no rate search): its ``stable``, the same verdict, cheaper. Each estimate's loop is
+    bounded on the quotient by an earlier run's unseen subspace (one matrix, its eigenvalues
+    without vectors, no modes named) while that subspace is still invariant; a
+    :class:`QuickCertificate` when every estimate is stable by QUICK_MARGIN, else (and for a
+    first run, a moving formation, a loop above DENSE_STATES) the full certificate, whose
+    unseen subspace later runs reuse. The true theta's row is computed once per campaign."""
+    dep = scn.deployment
+    rate, delay = (dep.rate, dep.delay) if dep is not None else (None, 0)
+    if (scn.moving and not settles(scn)) or state_count(scn, delay) > DENSE_STATES:
+        return certificate(harness, scn, final_theta_hat)
+    final = None
+    if final_theta_hat is not None and np.all(np.isfinite(final_theta_hat)):
+        final = final_theta_hat
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    lin = harness.linearizer()
+    noise = tuple(dep.noise) if dep is not None else None
+    quick = lin._mapped.setdefault("quick_certificate", {})  # row key -> bound
+    basis = lin._mapped.get(("quick_certificate", rate, delay))
+    tally = lin._mapped.setdefault(("quick_certificate tally", rate, delay), [0, 0])
+    if tally[1] > tally[0] + QUICK_GIVE_UP:  # [decided, failed]
+        basis = None
+    worst: tuple[float, str] | None = None
+    items = [(label, th, _row_key(th, theta, rate, delay, True, False, noise))
+             for label, th in estimates(scn, final)]
+    if any(key in lin._rows and not lin._rows[key][1].stable for _, _, key in items):
+        return certificate(harness, scn, final_theta_hat)  # an estimate known unstable
+    with threadpool_limits(1):
+        for label, th, key in items:
+            if key in lin._rows:  # the full verdict of this estimate (the true theta's)
+                bound = lin._rows[key][1].value
+            elif key in quick:
+                bound = quick[key]
+            else:
+                bound = (_quick_bound(lin, th, theta, rate, delay, basis)
+                         if basis is not None else None)
+                if basis is not None:
+                    tally[bound is None] += 1
+                if bound is None:  # the full verdict decides (and lends its subspace)
+                    cert = certificate(harness, scn, final_theta_hat)
+                    v = lin._rows.get(key, (None, None))[1]
+                    if isinstance(v, Verdict):
+                        lin._mapped[("quick_certificate", rate, delay)] = (
+                            v.keep, v.edges, v.modes.v, v.modes.q)
+                    return cert
+                if len(quick) >= ROWS_KEPT:
+                    quick.pop(next(iter(quick)))
+                quick[key] = bound
+            if worst is None or bound > worst[0]:
+                worst = (bound, label)
+    assert worst is not None  # the true theta is always an estimate
+    return QuickCertificate(rate, delay, worst[0], worst[1])
 
 
 def radius_curves(harness, scn: Scenario, final_theta_hat: np.ndarray | None,

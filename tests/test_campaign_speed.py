@@ -161,3 +161,180 @@ def test_initial_violations_are_kept_per_scenario_and_never_carried_to_a_replace
     at_formation = tuple(map(tuple, steady.formation_positions(scn).tolist()))
     moved = dataclasses.replace(scn, initial_positions=at_formation)
     assert moved.initial_violations() == () and scn.initial_violations()
+
+
+# --- issue 21 (21i): the quick steady-state verdict, the lean finish, the growth fit's
+# shortcut, the compile order ---------------------------------------------------------------
+
+#: two LAPACK eigenvalue computations of similar small matrices (the quotient in two
+#: orthonormal bases of one subspace): their eigenvalues agree to a few ulps of ||A||
+EIGEN_ATOL = 1e-9
+
+
+class _Stub:
+    """What certificate and quick_certificate use of a harness: its linearizer."""
+
+    def __init__(self, lin) -> None:
+        self.lin = lin
+
+    def linearizer(self):
+        return self.lin
+
+
+def _at_rate(scn, rate):
+    from codegen.scenario import Deployment
+
+    return scn if rate is None else dataclasses.replace(scn, deployment=Deployment(rate=rate))
+
+
+@pytest.mark.parametrize("rate", [None, 100.0, 1000.0])
+@pytest.mark.parametrize("name", ["paper_tree_global", "paper_cycle_asymmetric",
+                                  "ring4_order3_tan", "line4_order4"])
+def test_the_quick_verdict_is_the_full_one(name: str, rate) -> None:
+    """Over random estimates (and true thetas) on one linearizer: quick_certificate's
+    verdict equals certificate's on a fresh one, every time; where it answers itself, its
+    bound is at least the full verdict's value (the seen modes are among the quotient's)."""
+    scn0 = _at_rate(load(ROOT / "scenarios" / f"{name}.toml"), rate)
+    shared = _Stub(steady.linearizer(scn0))
+    rng = np.random.default_rng(7)
+    theta0 = np.asarray(scn0.theta, dtype=float).reshape(scn0.agents, scn0.nu)
+    answered = 0
+    for k in range(8):
+        theta = theta0 * (1 + rng.uniform(-0.2, 0.2, theta0.shape)) if k % 3 == 2 else theta0
+        scn = dataclasses.replace(scn0, theta=tuple(map(tuple, theta.tolist())))
+        th = theta0 * (1 + rng.uniform(-0.5, 0.5, theta0.shape)) + rng.uniform(-0.1, 0.1,
+                                                                              theta0.shape)
+        quick = steady.quick_certificate(shared, scn, th)
+        full = steady.certificate(_Stub(steady.linearizer(scn)), scn, th)
+        assert quick.stable == full.stable, k
+        if isinstance(quick, steady.QuickCertificate):
+            answered += 1
+            assert quick.bound >= full.value - EIGEN_ATOL
+        else:
+            assert quick.value == full.value and quick.dominant == full.dominant
+    # the structures whose every estimate is stable at this rate are answered quickly
+    # (paper_cycle_asymmetric's unequal estimates leave unstable common motion, which only
+    # the full verdict's modes exclude; at 100 Hz most loops are unstable)
+    if name != "paper_cycle_asymmetric" and (rate != 100.0 or name == "line4_order4"):
+        assert answered >= 5
+
+
+@pytest.mark.parametrize("deployment", [None, {"rate": 1000.0}])
+def test_a_lean_run_keeps_every_row_value(deployment, tmp_path: Path) -> None:
+    """run(lean=True) (what a campaign row runs: the quick verdict, no bounds arrays) gives
+    the same row as the full run, run after run on one harness; the quick verdict answers."""
+    from sim.campaign.worker import outcome
+    from sim.simulate import run
+
+    data = {"name": "lean", "scenario": str(ROOT / "scenarios" / "paper_tree_global.toml"),
+            "runs": 6, "seed": 2, "initial": {"positions": {"around": "scenario",
+                                                             "scale": 0.1}}}
+    if deployment:
+        data["deployment"] = deployment
+    c = parse_campaign(data, str(tmp_path / "lean.toml"))
+    lib = libraries(c, tmp_path / "generated", tmp_path / "build", True)["double"]
+    h = harness(lib, c.scenario, str(tmp_path / "build"))
+    quick = 0
+    from sim.campaign.draw import draw, run_scenario
+
+    for k in range(c.runs):
+        scn = run_scenario(draw(c, k), c.grid[0])
+        lean = run(scn, Settings(), harness=h, record=False, lean=True)
+        full = run(scn, Settings(), harness=dataclasses.replace(h, memo={}), record=False)
+        a, b = outcome(lean), outcome(full)
+        a.pop("wall_time_s"), b.pop("wall_time_s")
+        assert a == b, k
+        assert [(x.name, x.passed) for x in lean.checks] == [(x.name, x.passed)
+                                                              for x in full.checks]
+        quick += bool(lean.summary["steady_state"].get("quick"))
+    assert quick >= c.runs - 1  # the first run's full verdict lends its unseen subspace
+
+
+def _fitted_growth(envelope: list[float]) -> float | None:
+    """exponential_growth as it was: the fit on every envelope."""
+    import math
+
+    from sim.simulate import GROWTH_FIT, GROWTH_RATIO
+
+    env = np.asarray(envelope, dtype=float)
+    if len(env) < 3 or not np.all(np.isfinite(env)) or np.any(env <= 0):
+        return None
+    k = np.arange(len(env), dtype=float)
+    y = np.log(env)
+    if np.ptp(y) == 0:
+        return None
+    slope = float(np.polyfit(k, y, 1)[0])
+    fit = float(np.corrcoef(k, y)[0, 1])
+    ratio = math.exp(slope * (len(env) - 1))
+    return ratio if fit >= GROWTH_FIT and ratio >= GROWTH_RATIO else None
+
+
+def test_the_growth_shortcut_gives_the_fits_answer(monkeypatch: pytest.MonkeyPatch) -> None:
+    """exponential_growth skips the fit only where the fit says None (random envelopes, some
+    just above and below the ratio), and skips it for a converged run's flat envelope."""
+    from sim import simulate
+
+    rng = np.random.default_rng(5)
+    cases = [list(3e-12 * (1 + 0.2 * rng.random(8)))]
+    for _ in range(400):
+        rise = rng.uniform(0.5, 40.0)
+        n = int(rng.integers(3, 12))
+        env = 1e-9 * rise ** (np.arange(n) / (n - 1)) * np.exp(rng.normal(0, rng.uniform(0, 1),
+                                                                          n))
+        cases.append(list(env))
+    cases += [[1e-3, -1.0, 2e-3], [1.0, float("nan"), 2.0, 3.0], [1e-12] * 8]
+    for env in cases:
+        assert simulate.exponential_growth(env) == _fitted_growth(env), env
+    assert any(_fitted_growth(env) is not None for env in cases)
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted")
+
+    monkeypatch.setattr(simulate.np, "polyfit", no_fit)
+    assert simulate.exponential_growth(cases[0]) is None
+
+
+def test_the_largest_sources_compile_first_into_the_serial_builds_library(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """build_shared_library submits the largest source first (on 2 cores the closed loop's
+    loop.c no longer starts last) and links in the given order: the library is byte for byte
+    the one of a build that compiles one file after another in that order."""
+    import os
+    import subprocess
+
+    from sim import integrate
+
+    sizes = {"small": 1, "large": 400, "middle": 40}
+    sources = []
+    for name, count in sizes.items():
+        body = "".join(f"double {name}_{k}(double x) {{ return x * {k + 1}.0; }}\n"
+                       for k in range(count))
+        (tmp_path / f"{name}.c").write_text(body)
+        sources.append(tmp_path / f"{name}.c")
+    compiled: list[str] = []
+    real = subprocess.run
+
+    def record(cmd, *args, **kwargs):
+        if "-c" in cmd:
+            compiled.append(Path(cmd[cmd.index("-c") + 1]).stem)
+        return real(cmd, *args, **kwargs)
+
+    monkeypatch.setattr(integrate.subprocess, "run", record)
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)  # one at a time: the submission order
+    integrate.build_shared_library(sources, tmp_path / "a" / "lib.so")
+    assert compiled == ["large", "middle", "small"]
+    monkeypatch.setattr(integrate.subprocess, "run", real)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    integrate.build_shared_library(sources, tmp_path / "b" / "lib.so")
+    serial = tmp_path / "serial"
+    serial.mkdir()
+    objects = []
+    for k, src in enumerate(sources):  # the reference: compiled in order, linked in order
+        objects.append(serial / f"{k}_{src.stem}.o")
+        real([integrate._compiler(None), *integrate.FLAGS, "-c", str(src), "-o",
+              str(objects[-1])], check=True)
+    real([integrate._compiler(None), "-shared", *integrate.FLAGS, *map(str, objects), "-o",
+          str(serial / "lib.so"), *integrate.LIBS], check=True)
+    reference = (serial / "lib.so").read_bytes()
+    assert (tmp_path / "a" / "lib.so").read_bytes() == reference
+    assert (tmp_path / "b" / "lib.so").read_bytes() == reference

@@ -112,7 +112,7 @@ def row(c: Campaign, point: int, k: int, h: Harness, settings: Settings) -> dict
     if not d.feasible:
         return out | {"outcome": "infeasible", "passed": False}
     try:
-        return out | outcome(run(scn, settings, harness=h, record=False))
+        return out | outcome(run(scn, settings, harness=h, record=False, lean=True))
     except InfeasibleStart:  # the baseline: inside every edge funnel, not its own
         return out | {"outcome": "infeasible", "passed": False}
 
