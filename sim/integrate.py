@@ -252,9 +252,13 @@ def build_shared_library(
 
     with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent) as tmp:
         objects = [Path(tmp) / f"{k}_{Path(src).stem}.o" for k, src in enumerate(sources)]
+        jobs = [[cc, *flags, "-c", str(src), "-o", str(obj)]
+                for src, obj in zip(sources, objects, strict=True)]
+        # the largest sources first (linked in the given order): on 2 cores the closed loop's
+        # loop.c (most of its -O3 time) no longer waits for the agents' files
+        first = sorted(range(len(jobs)), key=lambda k: -os.path.getsize(sources[k]))
         with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-            list(pool.map(run, [[cc, *flags, "-c", str(src), "-o", str(obj)]
-                                for src, obj in zip(sources, objects, strict=True)]))
+            list(pool.map(run, [jobs[k] for k in first]))
         linked = Path(tmp) / out.name
         run([cc, "-shared", *flags, *map(str, objects), "-o", str(linked), *LIBS])
         os.replace(linked, out)

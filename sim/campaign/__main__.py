@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -232,6 +234,10 @@ def _main(argv: list[str] | None, stores: list[Store]) -> int:
     mode = ("continuous time" if not c.sampled else
             f"{len(c.grid)} deployment grid point(s)")
     print(f"campaign {c.name}: {c.runs} runs of {c.scenario.name}, {mode}", flush=True)
+    # the figures' matplotlib (about 0.6 s of imports, needed at the end) loads in a thread of
+    # its own while this one waits on gcc or the cluster's start
+    threading.Thread(target=importlib.import_module, args=(f"{__package__}.figures",),
+                     name="import-figures", daemon=True).start()
 
     from .engine import CampaignError, Progress, cluster, execute, in_process
 
