@@ -334,6 +334,13 @@ def operating_point(lin: Linearizer, theta_hat: np.ndarray, theta: np.ndarray
     f, x0, shapes = lin._mapped["operating"]
     flat = np.asarray(f(x0, np.asarray(theta_hat, dtype=float).reshape(-1),
                         np.asarray(theta, dtype=float).reshape(-1))).reshape(-1)
+    return _from_flat(lin, flat, shapes)
+
+
+def _from_flat(lin: Linearizer, flat: np.ndarray, shapes: list) -> Linearization:
+    """The Linearization of _operating_function's column ``flat`` (blocks of ``shapes``)."""
+    scn = lin.scenario
+    N, n, d = scn.agents, scn.order, scn.dim
     blocks, start = [], 0
     for rows, cols in shapes:
         blocks.append(flat[start:start + rows * cols].reshape(rows, cols, order="F"))
@@ -1440,6 +1447,57 @@ class QuickCertificate:
                 "python -m sim names the dominant mode)")
 
 
+QUICK_SCATTER_ENTRIES = 20_000  # the operating column's entries mapped by probing, at most
+
+
+def _quick_scatter(lin: Linearizer, keep: np.ndarray) -> tuple | None:
+    """(base, src, dst): continuous_matrix(operating point)[keep][:, keep] is base plus the
+    operating column's entries src placed at the flat positions dst. continuous_matrix
+    places each entry of that column once, unscaled, the plants' before the agents' gains
+    where both add to one place (found once per linearizer block by block, each by a column
+    of distinct integers; checked bitwise on a random column); None for a structure's shared
+    Jacobians, a column above QUICK_SCATTER_ENTRIES, or another placement."""
+    key = ("quick_certificate scatter", keep.tobytes())
+    if key not in lin._mapped:
+        lin._mapped[key] = None
+        if lin.numbers:
+            return None
+        if "operating" not in lin._mapped:
+            lin._mapped["operating"] = _operating_function(lin)
+        _f, _x0, shapes = lin._mapped["operating"]
+        size = sum(r * c for r, c in shapes)
+        if size > QUICK_SCATTER_ENTRIES:
+            return None
+        kept = np.ix_(keep, keep)
+
+        def matrix(column: np.ndarray) -> np.ndarray:
+            return continuous_matrix(_from_flat(lin, column, shapes))[0][kept]
+
+        base = matrix(np.zeros(size))
+        starts = np.cumsum([0] + [r * c for r, c in shapes])
+        N = lin.scenario.agents
+        srcs, dsts = [], []
+        for b in [*range(N, len(shapes)), *range(N)]:  # the plants', then the agents' blocks
+            column = np.zeros(size)
+            column[starts[b]:starts[b + 1]] = np.arange(1.0, starts[b + 1] - starts[b] + 1.0)
+            moved = (matrix(column) - base).ravel()
+            where = np.flatnonzero(moved)
+            entry = moved[where] - 1.0
+            if (np.any(entry != np.round(entry)) or np.any(entry < 0)
+                    or np.any(entry >= starts[b + 1] - starts[b])
+                    or len(np.unique(entry)) != len(entry)):
+                return None
+            srcs.append(starts[b] + entry.astype(int))
+            dsts.append(where)
+        src, dst = np.concatenate(srcs), np.concatenate(dsts)
+        column = np.random.default_rng(0).uniform(-1.0, 1.0, size)
+        if not np.array_equal(matrix(column),
+                              base + np.bincount(dst, column[src], base.size).reshape(base.shape)):
+            return None
+        lin._mapped[key] = (base, src, dst)
+    return lin._mapped[key]
+
+
 def _quick_bound(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None,
                  delay: int, basis: tuple) -> float | None:
     """The largest eigenvalue (real part, or modulus sampled) of the loop's quotient at
@@ -1447,9 +1505,17 @@ def _quick_bound(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float
     rate and delay) when it is inside by QUICK_MARGIN; None when not (or V no longer
     invariant)."""
     keep, c, v, q = basis
-    lz = operating_point(lin, th, theta)
-    a = continuous_matrix(lz)[0] if rate is None else sampled_map(lz, rate, delay)[0]
-    a = a[np.ix_(keep, keep)]
+    scatter = _quick_scatter(lin, keep) if rate is None else None
+    if scatter is not None:  # the kept continuous matrix straight from the CasADi column
+        base, src, dst = scatter
+        f, x0, _shapes = lin._mapped["operating"]
+        flat = np.asarray(f(x0, np.asarray(th, dtype=float).reshape(-1),
+                            np.asarray(theta, dtype=float).reshape(-1))).reshape(-1)
+        a = base + np.bincount(dst, flat[src], base.size).reshape(base.shape)
+    else:
+        lz = operating_point(lin, th, theta)
+        a = continuous_matrix(lz)[0] if rate is None else sampled_map(lz, rate, delay)[0]
+        a = a[np.ix_(keep, keep)]
     if not _still_invariant(a, c, v):
         return None
     values = np.linalg.eigvals(q.T @ a @ q) if q.shape[1] else np.zeros(0)

@@ -219,6 +219,28 @@ def test_the_quick_verdict_is_the_full_one(name: str, rate) -> None:
         assert answered >= 5
 
 
+@pytest.mark.parametrize("name", ["paper_tree_global", "paper_cycle_asymmetric",
+                                  "ring4_order3_tan", "octahedron_3d"])
+def test_the_quick_verdicts_matrix_is_the_continuous_one(name: str) -> None:
+    """The quick verdict's continuous matrix, placed straight from the operating point's
+    CasADi column, is bitwise continuous_matrix's at the same estimates (kept coordinates)."""
+    scn = load(ROOT / "scenarios" / f"{name}.toml")
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    keep = steady.verdict(steady.operating_point(lin, theta, theta), None).keep
+    scatter = steady._quick_scatter(lin, keep)
+    assert scatter is not None
+    base, src, dst = scatter
+    f, x0, _shapes = lin._mapped["operating"]
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        th = theta * rng.uniform(0.5, 1.5, theta.shape)
+        flat = np.asarray(f(x0, th.reshape(-1), theta.reshape(-1))).reshape(-1)
+        got = base + np.bincount(dst, flat[src], base.size).reshape(base.shape)
+        ref = steady.continuous_matrix(steady.operating_point(lin, th, theta))[0]
+        assert np.array_equal(got, ref[np.ix_(keep, keep)])
+
+
 @pytest.mark.parametrize("deployment", [None, {"rate": 1000.0}])
 def test_a_lean_run_keeps_every_row_value(deployment, tmp_path: Path) -> None:
     """run(lean=True) (what a campaign row runs: the quick verdict, no bounds arrays) gives
