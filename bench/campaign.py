@@ -8,6 +8,7 @@ does), round-robin, median of the rounds; then one 10,000-run campaign through
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -77,6 +78,8 @@ class SmallCommand:
 
     warm: list[float] = field(default_factory=list)  # the build cache filled
     cold: list[float] = field(default_factory=list)  # an empty build cache (codegen + gcc)
+    # the cold command's own "controllers ready" time (export or reuse of the C, then gcc)
+    cold_controllers: list[float] = field(default_factory=list)
     load: str = ""
 
 
@@ -176,6 +179,9 @@ def small_command(work: Path, rounds: int) -> SmallCommand:
                 shutil.rmtree(build, ignore_errors=True)
             if k > 0 or label == "cold":  # the first warm round fills the cache
                 getattr(out, label).append(wall)
+            ready = re.search(r"controllers ready \([^)]*\): ([0-9.]+) s", proc.stdout)
+            if label == "cold" and ready:
+                out.cold_controllers.append(float(ready.group(1)))
     return out
 
 
@@ -258,7 +264,9 @@ def tables(rows: list[ThroughputRow], big: BigRun | None) -> list[Table]:
         notes.append(f"python -m sim.campaign <continuous file> --runs {SMALL_RUNS} (no "
                      f"--workers: in this process), whole command: {median(small.warm):.2f} s "
                      f"with the build cache warm (rounds {each}), {median(small.cold):.2f} s "
-                     f"cold; load {small.load}")
+                     f"cold" + (f" (of which the controllers' export or reuse and gcc "
+                                f"{median(small.cold_controllers):.2f} s)"
+                                if small.cold_controllers else "") + f"; load {small.load}")
     if big is not None:
         notes.append(f"{big.runs} continuous runs through python -m sim.campaign on 2 "
                      f"workers, whole command (start-up, compile check, runs, final files): "
