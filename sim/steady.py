@@ -1435,7 +1435,8 @@ class QuickCertificate:
         """A campaign run's ``steady_state``: the verdict and the bound, no modes."""
         what = "spectral_radius_bound" if self.rate is not None else "max_real_eigenvalue_bound"
         return {"stable": True, "quick": True, "theta_hat_used": self.theta_hat_used,
-                "delay": self.delay, what: self.bound,
+                "delay": self.delay,
+                what: self.bound if math.isfinite(self.bound) else None,  # none seen: None
                 **({"rate": self.rate} if self.rate is not None else {})}
 
     def detail(self) -> str:
