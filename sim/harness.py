@@ -50,6 +50,9 @@ LOOP_HEADER = CSRC_DIR / "loop.h"
 LIBRARY = "libclosed_loop.so"
 LIBRARY_DIGEST = f"{LIBRARY}.sha256"  # the SHA-256 of the library, recorded when it was built
 KEY_CHARS = 20  # hex digits of a key in a folder name (80 bits)
+#: the closed-loop library's own flags: OpenMP for the continuous run's per-agent and per-edge
+#: loops (loop.c; threads: EDGEFORM_THREADS, docs/scaling.md), which changes no arithmetic
+LOOP_FLAGS = ("-fopenmp",)
 
 
 class GeneratedError(ScenarioError):
@@ -667,7 +670,37 @@ def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
         raise ScenarioError(str(lib), flag, "differs from the SHA-256 recorded when it was "
                                             "built (changed or planted); it is not loaded: "
                                             f"delete {lib.parent}")
-    return ctypes.CDLL(str(lib.resolve()))
+    # libgomp reads its wait policy once, when first loaded: threads that sleep at the end of
+    # a parallel region instead of spinning (spinning costs 8x the CPU on a shared, loaded
+    # machine; docs/scaling.md), unless the user chose otherwise
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    library = ctypes.CDLL(str(lib.resolve()))
+    _LOADED[str(lib.resolve())] = library
+    return library
+
+
+#: every closed-loop library loaded in this process: a forked child runs them on one thread
+#: (OpenMP's thread pool does not survive a fork)
+_LOADED: dict[str, ctypes.CDLL] = {}
+
+
+def set_threads(library: ctypes.CDLL, threads: int = 0, min_agents: int = 0) -> int:
+    """The threads of library's continuous per-agent and per-edge loops (loop.h
+    edgeform_set_threads; 0: the default, EDGEFORM_THREADS or every core), used from
+    min_agents agents on (0: the default, 256); the threads now in effect."""
+    fn = library.edgeform_set_threads
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_int, ctypes.c_int]
+    return int(fn(int(threads), int(min_agents)))
+
+
+def _one_thread_after_fork() -> None:
+    for library in _LOADED.values():
+        set_threads(library, 1)
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_one_thread_after_fork)
 
 
 def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
@@ -683,7 +716,8 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
     both), with the SHA-256 of the library beside it (checked by :func:`load_library`); its
     path. ``root`` lies in a :func:`private_cache`. A worker of a campaign on another
     machine compiles the shipped files here too."""
-    digest = hashlib.sha256(toolchain().encode() + b"\0")
+    digest = hashlib.sha256(toolchain().encode() + b"\0" + " ".join(LOOP_FLAGS).encode()
+                            + b"\0")
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
     lib_dir = Path(root) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"
@@ -694,7 +728,7 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
                 (tmp / name).write_bytes(data)
             try:
                 build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
-                                     include_dirs=(tmp,))
+                                     include_dirs=(tmp,), extra_flags=LOOP_FLAGS)
             except RuntimeError as exc:  # e.g. no space left for the objects: one line
                 lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
                 first = next((line for line in lines if "error" in line.lower()),

@@ -15,7 +15,12 @@
 #include "loop.h"
 
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 
 #include "ef_sizes.h" /* generated: EF_MAX_* stack buffer sizes of this controller set */
 
@@ -32,6 +37,64 @@
 /* relative rounding allowance of a quartic's evaluation (a few ulp of the sum of its terms'
    magnitudes, times 1e3 for safety) in the proof that a step stays inside its bounds */
 #define EF_INSIDE_SLACK 1e-12
+
+/* ------------------------------------------------------------------ threads */
+/* The continuous run's per-agent loops (controls and plant in the right-hand side, the
+   controls at every checked point) and per-edge loop (the true-state bound check) run on
+   ef_threads_setting threads from EF_PARALLEL_AGENTS agents on (built with -fopenmp; without
+   it, or below the threshold, on the calling thread). Each agent and edge writes only its own
+   outputs and every reduction (min, argmin, sums) stays serial in index order, so the results
+   are bit-identical for any thread count. The setting is process-wide configuration, not run
+   state: EDGEFORM_THREADS (an integer >= 1) when set, else every core OpenMP may use
+   (omp_get_max_threads: OMP_NUM_THREADS, the affinity mask); edgeform_set_threads changes it. */
+#ifndef EF_PARALLEL_AGENTS
+#define EF_PARALLEL_AGENTS 256
+#endif
+
+static int ef_threads_setting = 0;          /* 0: not read yet */
+static int ef_min_agents = EF_PARALLEL_AGENTS;
+
+static int ef_default_threads(void)
+{
+    const char *env = getenv("EDGEFORM_THREADS");
+    if (env != NULL && *env != '\0') {
+        char *end = NULL;
+        const long v = strtol(env, &end, 10);
+        if (end != NULL && *end == '\0' && v >= 1 && v <= 4096) {
+            return (int)v;
+        }
+    }
+#ifdef _OPENMP
+    return omp_get_max_threads();
+#else
+    return 1;
+#endif
+}
+
+int edgeform_threads(void)
+{
+    if (ef_threads_setting < 1) {
+        ef_threads_setting = ef_default_threads();
+    }
+#ifdef _OPENMP
+    return ef_threads_setting;
+#else
+    return 1;
+#endif
+}
+
+int edgeform_set_threads(int threads, int min_agents)
+{
+    ef_threads_setting = threads >= 1 ? threads : ef_default_threads();
+    ef_min_agents = min_agents >= 1 ? min_agents : EF_PARALLEL_AGENTS;
+    return edgeform_threads();
+}
+
+/* threads for a loop over `agents` agents (or their edges) */
+static int ef_team(int agents)
+{
+    return agents >= ef_min_agents ? edgeform_threads() : 1;
+}
 
 /* ------------------------------------------------------------------ noise */
 static uint64_t ef_splitmix(uint64_t seed, uint64_t counter)
@@ -110,14 +173,14 @@ static double ef_edge_error(const ef_model *m, const ef_ref *r, const double *x,
 /* gap and normalized margin of every edge and axis at (t, x) (agent i's position at
    x + i * stride), ref the references at t (ef_reference_at). beta(t) and the bounds are
    computed once for a run of consecutive edges with the same bound (the usual case). */
-static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const double *x,
-                          long stride, double *gap, double *norm)
+static void ef_margins_range(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                             long stride, double *gap, double *norm, int k0, int k1)
 {
     const int d = m->dim;
     const double *prev = NULL;
     double inv_beta = 0.0, lower = 0.0, upper = 0.0, inv_width = 0.0;
     int k, a, prev_fn = -1;
-    for (k = 0; k < m->edges; ++k) {
+    for (k = k0; k < k1; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
         const double dl = b[0], du = b[1];
@@ -153,6 +216,34 @@ static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const 
     }
 }
 
+static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                          long stride, double *gap, double *norm)
+{
+    ef_margins_range(m, ref, t, x, stride, gap, norm, 0, m->edges);
+}
+
+/* ef_margins_at with the edges split into one contiguous range per thread (the continuous
+   run's checks): each range recomputes its first edge's bound, the same operations on the
+   same numbers, so the same bits as one range */
+static void ef_margins_par(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                           long stride, double *gap, double *norm)
+{
+    const int ef_nt = ef_team(m->agents);
+    if (ef_nt <= 1) {
+        ef_margins_range(m, ref, t, x, stride, gap, norm, 0, m->edges);
+        return;
+    }
+#ifdef _OPENMP
+#pragma omp parallel num_threads(ef_nt)
+    {
+        const int nt = omp_get_num_threads(), id = omp_get_thread_num();
+        const int k0 = (int)((long)m->edges * id / nt);
+        const int k1 = (int)((long)m->edges * (id + 1) / nt);
+        ef_margins_range(m, ref, t, x, stride, gap, norm, k0, k1);
+    }
+#endif
+}
+
 void edgeform_edge_margins(long count, const double *t, const double *y, long stride,
                            double *gap, double *norm)
 {
@@ -162,29 +253,50 @@ void edgeform_edge_margins(long count, const double *t, const double *y, long st
     ef_ref ref;
     for (k = 0; k < count; ++k) {
         ef_reference_at(m, t[k], &ref);
-        ef_margins_at(m, &ref, t[k], y + k * stride, (long)m->order * m->dim,
-                      gap != NULL ? gap + k * md : NULL, norm != NULL ? norm + k * md : NULL);
+        ef_margins_par(m, &ref, t[k], y + k * stride, (long)m->order * m->dim,
+                       gap != NULL ? gap + k * md : NULL, norm != NULL ? norm + k * md : NULL);
     }
 }
 
 /* ------------------------------------------------------------------ continuous time */
-static int ef_all_agents(const ef_model *m, double t, const double *x, const double *theta_hat,
-                         double *u, double *thd, double *margin)
+/* agent i's controls at (t, x, theta_hat): its neighbours' states gathered, one agent call */
+static int ef_one_agent(const ef_model *m, int i, double t, const double *x,
+                        const double *theta_hat, double *u, double *thd, double *margin)
 {
     const int nx = m->order * m->dim;
     double x_nbr[EF_MAX_NBR_X];
-    int i, p;
-    for (i = 0; i < m->agents; ++i) {
-        for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
-            memcpy(x_nbr + (p - m->nbr_start[i]) * nx, x + m->nbr[p] * nx,
-                   (size_t)nx * sizeof(double));
+    int p;
+    for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
+        memcpy(x_nbr + (p - m->nbr_start[i]) * nx, x + m->nbr[p] * nx,
+               (size_t)nx * sizeof(double));
+    }
+    return m->agent(i, t, x + i * nx, x_nbr, theta_hat + i * m->nu, u + i * m->dim,
+                    thd + i * m->nu, margin + i) != 0;
+}
+
+/* every agent's controls (on ef_team threads; each agent writes its own outputs) */
+static int ef_all_agents(const ef_model *m, double t, const double *x, const double *theta_hat,
+                         double *u, double *thd, double *margin)
+{
+    const int ef_nt = ef_team(m->agents);
+    int i, failed = 0;
+    if (ef_nt <= 1) {
+        for (i = 0; i < m->agents; ++i) {
+            if (ef_one_agent(m, i, t, x, theta_hat, u, thd, margin)) {
+                return 1;
+            }
         }
-        if (m->agent(i, t, x + i * nx, x_nbr, theta_hat + i * m->nu, u + i * m->dim,
-                     thd + i * m->nu, margin + i)) {
-            return 1;
+        return 0;
+    }
+#ifdef _OPENMP
+#pragma omp parallel for num_threads(ef_nt) schedule(static) reduction(| : failed)
+#endif
+    for (i = 0; i < m->agents; ++i) {
+        if (!failed) {
+            failed |= ef_one_agent(m, i, t, x, theta_hat, u, thd, margin);
         }
     }
-    return 0;
+    return failed;
 }
 
 /* the disturbance on agent i, axis a at t (0 without one) */
@@ -211,9 +323,36 @@ int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *mar
     const ef_context *c = (const ef_context *)ctx;
     const int nx = m->order * m->dim, d = m->dim, n = m->order;
     const double *theta_hat = y + m->agents * nx;
-    double u[EF_MAX_U], thd[EF_MAX_THD], am[EF_MAX_AGENTS], w[EF_MAX_DIM], mm;
-    int i, q, a;
-    if (ef_all_agents(m, t, y, theta_hat, u, thd, am)) {
+    double *thd = dydt + (long)m->agents * nx; /* theta_hat_dot: the agents write it there */
+    double u[EF_MAX_U], am[EF_MAX_AGENTS], mm;
+    const int ef_nt = ef_team(m->agents);
+    int i, failed = 0;
+    /* agent i's controls and plant in one pass (one parallel region per right-hand side) */
+#ifdef _OPENMP
+#pragma omp parallel for num_threads(ef_nt) if (ef_nt > 1) schedule(static) \
+    reduction(| : failed)
+#endif
+    for (i = 0; i < m->agents; ++i) {
+        const double *x = y + i * nx;
+        double *dx = dydt + i * nx;
+        double w[EF_MAX_DIM];
+        int q, a;
+        if (failed || ef_one_agent(m, i, t, y, theta_hat, u, thd, am)
+            || m->plant(i, x, c->theta + i * m->nu, w)) {
+            failed = 1;
+            continue;
+        }
+        for (q = 0; q + 1 < n; ++q) {
+            for (a = 0; a < d; ++a) {
+                dx[q * d + a] = x[(q + 1) * d + a];
+            }
+        }
+        for (a = 0; a < d; ++a) {
+            dx[(n - 1) * d + a] = u[i * d + a] + w[a]
+                                  + ef_disturbance_at(c->disturbance, d, i, a, t);
+        }
+    }
+    if (failed) {
         return 1;
     }
     mm = am[0];
@@ -223,25 +362,6 @@ int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *mar
         }
     }
     *margin = c->enforce ? mm : 1.0;
-    for (i = 0; i < m->agents; ++i) {
-        const double *x = y + i * nx;
-        double *dx = dydt + i * nx;
-        for (q = 0; q + 1 < n; ++q) {
-            for (a = 0; a < d; ++a) {
-                dx[q * d + a] = x[(q + 1) * d + a];
-            }
-        }
-        if (m->plant(i, x, c->theta + i * m->nu, w)) {
-            return 1;
-        }
-        for (a = 0; a < d; ++a) {
-            dx[(n - 1) * d + a] = u[i * d + a] + w[a]
-                                  + ef_disturbance_at(c->disturbance, d, i, a, t);
-        }
-    }
-    for (i = 0; i < m->agents * m->nu; ++i) {
-        dydt[m->agents * nx + i] = thd[i];
-    }
     return 0;
 }
 
@@ -996,6 +1116,41 @@ static int ef_peak(double v, double *peak)
     return 0;
 }
 
+/* every agent's controls (ef_all_agents) and the margins of every edge and axis
+   (ef_margins_at) at (t, y) of the continuous layout, in one parallel region: the agents
+   split by OpenMP's static schedule, the edges in one contiguous range per thread */
+static int ef_agents_and_margins(const ef_model *m, const ef_ref *ref, double t,
+                                 const double *y, double *u, double *thd, double *am,
+                                 double *gap, double *norm)
+{
+    const int ef_nt = ef_team(m->agents);
+    const double *theta_hat = y + (long)m->agents * m->order * m->dim;
+    int failed = 0;
+    if (ef_nt <= 1) {
+        if (ef_all_agents(m, t, y, theta_hat, u, thd, am)) {
+            return 1;
+        }
+        ef_margins_range(m, ref, t, y, m->order * m->dim, gap, norm, 0, m->edges);
+        return 0;
+    }
+#ifdef _OPENMP
+#pragma omp parallel num_threads(ef_nt) reduction(| : failed)
+    {
+        const int nt = omp_get_num_threads(), id = omp_get_thread_num();
+        int i;
+#pragma omp for schedule(static) nowait
+        for (i = 0; i < m->agents; ++i) {
+            if (!failed) {
+                failed |= ef_one_agent(m, i, t, y, theta_hat, u, thd, am);
+            }
+        }
+        ef_margins_range(m, ref, t, y, m->order * m->dim, gap, norm,
+                         (int)((long)m->edges * id / nt), (int)((long)m->edges * (id + 1) / nt));
+    }
+#endif
+    return failed;
+}
+
 /* every check at one point (t, c->point) of the continuous layout; nonzero: stop (an agent
    call failed, or the record buffer is full) */
 static int ef_check_point(ef_streamer *c, double t)
@@ -1011,7 +1166,8 @@ static int ef_check_point(ef_streamer *c, double t)
     ef_ref ref;
 
     st->checked_points += 1;
-    if (ef_all_agents(m, t, y, y + c->nxs, u, thd, am)) {
+    ef_reference_at(m, t, &ref);  /* once: the margins and the growth envelope below */
+    if (ef_agents_and_margins(m, &ref, t, y, u, thd, am, c->gap, c->norm)) {
         return 1;
     }
     for (i = 0; i < N; ++i) {
@@ -1029,8 +1185,6 @@ static int ef_check_point(ef_streamer *c, double t)
             kept_u = 1;
         }
     }
-    ef_reference_at(m, t, &ref);  /* once: the margins and the growth envelope below */
-    ef_margins_at(m, &ref, t, y, nx, c->gap, c->norm);
     for (k = 0; k < c->md; ++k) {
         if (st->min_gap_edge == 0 || c->gap[k] < st->min_gap) {
             st->min_gap = c->gap[k];

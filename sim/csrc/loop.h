@@ -59,6 +59,14 @@ typedef struct {
 
 const ef_model *edgeform_model(void);
 
+/* Threads of the continuous run's per-agent and per-edge loops (loop.c, built with -fopenmp):
+ * EDGEFORM_THREADS (an integer >= 1) when set, else every core OpenMP may use; loops over
+ * fewer than min_agents agents (default EF_PARALLEL_AGENTS, 256) run on the calling thread.
+ * The results are bit-identical for any thread count. threads < 1 or min_agents < 1: the
+ * default. Returns the threads now in effect (1 without OpenMP). Process-wide. */
+int edgeform_set_threads(int threads, int min_agents);
+int edgeform_threads(void);
+
 /* The plant's acceleration disturbance ([plant], never seen by the controller): on agent i,
  * axis a (index i * dim + a),
  *   bias[ia] + amplitude[ia] sin(2 pi frequency t)
