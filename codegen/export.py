@@ -655,6 +655,17 @@ def _table_literal(value: float, real: str) -> str:
     return _float_literal(repr(float(value))) if real == "float" else repr(float(value))
 
 
+def fleet_table(fleet_c: str, kernel: str) -> str:
+    """Kernel ``kernel``'s table as written in fleet.c (layout "shared"): the C definition
+    ``static const casadi_real <kernel>_table[rows][numbers] = {...};``, verbatim (the
+    simulator's closed loop compiles the same literals: the same numbers, bit for bit)."""
+    match = re.search(rf"^static const casadi_real {re.escape(kernel)}_table\[\d+\]\[\d+\] = "
+                      r"\{\n.*?^\};$", fleet_c, flags=re.M | re.S)
+    if match is None:
+        raise ValueError(f"fleet.c has no table of {kernel}")
+    return match.group(0)
+
+
 def _renamed_header(kernel_header: str, kernel: re.Pattern, sz_arg: str, fname: str) -> str:
     """The kernel's CasADi header as agent fname's: its API under fname (``kernel``: the
     kernel's name as a pattern), four inputs (``sz_arg``: the kernel's SZ_ARG line)."""

@@ -368,8 +368,60 @@ def sizes_header(scn: Scenario, manifest: dict) -> str:
         "#endif", ""])
 
 
-def closed_loop_source(scn: Scenario, manifest: dict) -> str:
-    """C of the ef_model of this controller set (see sim/csrc/loop.h)."""
+#: the closed loop of a shared set calls the structures' kernels with each agent's table row
+#: (copied from fleet.c) instead of compiling fleet.c's N wrappers and including N agent
+#: headers (the same kernel calls on the same numbers: the same bits); False: the wrappers
+DIRECT_KERNELS = True
+
+
+def direct_kernels(manifest: dict) -> bool:
+    """Whether the closed loop of this generated set calls its kernels directly
+    (:data:`DIRECT_KERNELS`, layout "shared")."""
+    return DIRECT_KERNELS and manifest.get("layout") == "shared" and bool(manifest.get("kernels"))
+
+
+def _direct_call(manifest: dict, fleet_c: str) -> tuple[list[str], list[str], list[str]]:
+    """(includes, tables and index arrays, the call) of ef_agent calling the kernels of a
+    shared set directly: agent i's callee c = ef_callee[i] is kernel c with row ef_row[i] of
+    its table (arg[4]), or an agent exported on its own (its function, four inputs)."""
+    kernels = manifest["kernels"]
+    index = {k["name"]: c for c, k in enumerate(kernels)}
+    own = [a for a in manifest["agents"] if a.get("kernel") is None]
+    callee, row = [], []
+    for a in manifest["agents"]:
+        if a.get("kernel") is None:
+            callee.append(len(kernels) + own.index(a))
+            row.append(0)
+        else:
+            callee.append(index[a["kernel"]])
+            row.append(int(a["table_row"]))
+    includes = [f'#include "{k["header"]}"' for k in kernels]
+    includes += [f'#include "{a["header"]}"' for a in own]
+    tables = [export.fleet_table(fleet_c, k["name"]) for k in kernels]
+    tables += [_array("ef_callee", "int", callee), _array("ef_row", "int", row)]
+    cases = [f"  case {c}: arg[4] = {k['name']}_table[ef_row[i]]; "
+             f"rc = {k['name']}(arg, res, iw, w, 0); break;" for c, k in enumerate(kernels)]
+    cases += [f"  case {len(kernels) + j}: rc = {a['function']}(arg, res, iw, w, 0); break;"
+              for j, a in enumerate(own)]
+    call = ["  switch (ef_callee[i]) {", *cases, "  default: rc = 1;", "  }",
+            "  if (rc) return 1;"]
+    return includes, tables, call
+
+
+def _work_size(manifest: dict, key: str, macro: str) -> str:
+    """The C constant expression of ef_agent's work array ``key`` (sz_arg, ...): the largest
+    of the kernels' (their header macros ``<kernel>_SZ_<macro>``) and the other agents'."""
+    own = [a["work"][key] for a in manifest["agents"] if a.get("kernel") is None]
+    expr = str(max([*own, 1]))
+    for k in manifest["kernels"]:
+        expr = f"EF_MAX2({k['name']}_SZ_{macro}, {expr})"
+    return expr
+
+
+def closed_loop_source(scn: Scenario, manifest: dict, fleet_c: str | None = None) -> str:
+    """C of the ef_model of this controller set (see sim/csrc/loop.h); fleet_c: the text of
+    a shared set's fleet.c, whose tables the closed loop calls the kernels with
+    (:func:`direct_kernels`)."""
     n, d, nu, N = scn.order, scn.dim, scn.nu, scn.agents
     block = plant_block_function(scn)
     rate = friction_exp_rate(scn)
@@ -388,10 +440,22 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
     projection = scn.adaptation_law == "projection"
     bounds = [v for p in scn.performance
               for v in (p.delta_lower, p.delta_upper, p.beta0, p.beta_inf, p.decay)]
+    direct = fleet_c is not None and direct_kernels(manifest)
+    if direct:
+        includes, tables, call = _direct_call(manifest, fleet_c)
+        work = {k: _work_size(manifest, k, k[3:].upper()) for k in work}
+        callees = [*tables, "#define EF_MAX2(a, b) ((a) > (b) ? (a) : (b))"]
+    else:
+        includes = [f'#include "{a["header"]}"' for a in agents]
+        call = ["  if (ef_agents[i](arg, res, iw, w, 0)) return 1;"]
+        callees = ["typedef int (*ef_agent_fn)(const casadi_real**, casadi_real**, "
+                   "casadi_int*, casadi_real*, int);",
+                   "static const ef_agent_fn ef_agents[EF_N] = {"
+                   + ", ".join(a["function"] for a in agents) + "};"]
     lines = [
         f"/* {export.banner(scn)} (closed-loop harness) */",
         "#include <string.h>",
-        *[f'#include "{a["header"]}"' for a in agents],
+        *includes,
         '#include "loop.h"',
         "",
         "/* the plant's uncertain term, generated in double (its header is not included: it",
@@ -404,10 +468,7 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         f"#define EF_NX {nx}",
         f"#define EF_NU {max(nu, 1)}",
         f"#define EF_DIM {d}",
-        "typedef int (*ef_agent_fn)(const casadi_real**, casadi_real**, casadi_int*, "
-        "casadi_real*, int);",
-        "static const ef_agent_fn ef_agents[EF_N] = {"
-        + ", ".join(a["function"] for a in agents) + "};",
+        *callees,
         _array("ef_nbr_start", "int", offsets),
         _array("ef_nbr", "int", flat),
         _array("ef_edge_tail", "int", [i - 1 for i, _ in scn.all_edges]),  # leader: -1
@@ -431,12 +492,13 @@ def closed_loop_source(scn: Scenario, manifest: dict) -> str:
         f"  casadi_real w[{work['sz_w']}];",
         "  const int nn = (ef_nbr_start[i + 1] - ef_nbr_start[i]) * EF_NX;",
         "  int k;",
+        *(["  int rc;"] if direct else []),
         "  for (k = 0; k < EF_NX; ++k) a_x[k] = (casadi_real)x[k];",
         "  for (k = 0; k < nn; ++k) a_nbr[k] = (casadi_real)x_nbr[k];",
         f"  for (k = 0; k < {nu}; ++k) a_th[k] = (casadi_real)theta_hat[k];",
         "  arg[0] = &a_t; arg[1] = a_x; arg[2] = a_nbr; arg[3] = a_th;",
         "  res[0] = r_u; res[1] = r_thd; res[2] = &r_m;",
-        "  if (ef_agents[i](arg, res, iw, w, 0)) return 1;",
+        *call,
         "  for (k = 0; k < EF_DIM; ++k) u[k] = (double)r_u[k];",
         f"  for (k = 0; k < {nu}; ++k) thd[k] = (double)r_thd[k];",
         "  *margin = (double)r_m;",
@@ -615,6 +677,9 @@ def _publish(target: Path, fill) -> None:
 def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, bytes]:
     """Every source of the closed-loop library by file name (agent C from folder)."""
     banner = f"{export.banner(scn)} (plant model, simulation only)"
+    direct = direct_kernels(manifest)
+    fleet_c = ((folder / manifest["fleet"]["source"]).read_text(encoding="utf-8") if direct
+               else None)
     with deferred():  # CasADi: see codegen.signals
         code, _header = export.c_source(plant_function(scn), "double", banner)
         block, _header = export.c_source(plant_block_function(scn), "double", banner)
@@ -624,10 +689,16 @@ def library_sources(scn: Scenario, manifest: dict, folder: Path) -> dict[str, by
         else:
             files_ref = {}
         files = files_ref | {f"{PLANT}.c": code.encode(), f"{PLANT_BLOCK}.c": block.encode(),
-                 "closed_loop.c": closed_loop_source(scn, manifest).encode(),
+                 "closed_loop.c": closed_loop_source(scn, manifest, fleet_c).encode(),
                  "ef_sizes.h": sizes_header(scn, manifest).encode()}
-    for name in [*(n for a in manifest["agents"] for n in (a["source"], a["header"])),
-                 *_shared_files(manifest)]:
+    if direct:  # the kernels and the agents exported on their own: no fleet.c, no headers
+        names = [n for k in manifest["kernels"] for n in (k["source"], k["header"])]
+        names += [n for a in manifest["agents"] if a.get("kernel") is None
+                  for n in (a["source"], a["header"])]
+    else:
+        names = [*(n for a in manifest["agents"] for n in (a["source"], a["header"])),
+                 *_shared_files(manifest)]
+    for name in names:
         if name not in files:
             files[name] = (folder / name).read_bytes()
     for p in (LOOP_SOURCE, LOOP_HEADER, DOPRI5_SOURCE, DOPRI5_HEADER):
@@ -706,7 +777,7 @@ if hasattr(os, "register_at_fork"):
 def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
     """The C files of :func:`library_sources` in the order they are compiled and linked:
     the agents (manifest order), then the others in the order library_sources lists them."""
-    agents = c_sources(manifest)
+    agents = [name for name in c_sources(manifest) if name in files]
     return agents + [name for name in files if name.endswith(".c") and name not in agents]
 
 
