@@ -17,6 +17,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -666,6 +667,33 @@ def fleet_table(fleet_c: str, kernel: str) -> str:
     return match.group(0)
 
 
+#: from this many agents on a shared set's manifest is indented two levels deep only (each
+#: agent, kernel and scenario parameter on one line, by json's C encoder): the fully indented
+#: dump of 10,000 agents is the pure-Python encoder, several seconds
+MANIFEST_LINES = 200
+
+
+def _manifest_text(data: dict) -> str:
+    """manifest.json of layout "shared": indented; from MANIFEST_LINES agents on, indented
+    to the second level, the rest of each value on its line (the same JSON data)."""
+    if len(data["agents"]) < MANIFEST_LINES:
+        return json.dumps(data, indent=2, allow_nan=False) + "\n"
+
+    def dump(value: Any, depth: int) -> str:
+        pad = "  " * (depth + 1)
+        if depth < 2 and isinstance(value, dict) and value:
+            rows = [f"{pad}{json.dumps(k)}: {dump(v, depth + 1)}" for k, v in value.items()]
+        elif depth < 2 and isinstance(value, list) and value:
+            rows = [f"{pad}{dump(v, 2)}" for v in value]
+        else:
+            return json.dumps(value, allow_nan=False)
+        close = "}" if isinstance(value, dict) else "]"
+        return ("{" if close == "}" else "[") + "\n" + ",\n".join(rows) + "\n" + "  " * depth \
+            + close
+
+    return dump(data, 0) + "\n"
+
+
 def _renamed_header(kernel_header: str, kernel: re.Pattern, sz_arg: str, fname: str) -> str:
     """The kernel's CasADi header as agent fname's: its API under fname (``kernel``: the
     kernel's name as a pattern), four inputs (``sz_arg``: the kernel's SZ_ARG line)."""
@@ -753,9 +781,8 @@ def _generate_shared(scn: Scenario, options: ExportOptions) -> GeneratedSet:
     files[f"{fleet}.c"] = "\n".join(body)
     files[f"{fleet}.h"] = _fleet_header(scn, options, kset)
     with deferred():
-        files["manifest.json"] = json.dumps(_shared_manifest(scn, options, kset, entries,
-                                                             files), indent=2,
-                                            allow_nan=False) + "\n"
+        files["manifest.json"] = _manifest_text(_shared_manifest(scn, options, kset, entries,
+                                                                 files))
     sources = [f"{k.name}" for k in kset.kernels] + [fleet] + [c.function.name()
                                                                for c in fallback]
     files["Makefile"] = _makefile(scn, sources, library_name(scn, options))
