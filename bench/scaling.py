@@ -43,22 +43,26 @@ CHILD = r"""
 import json, resource, sys, time
 start = time.perf_counter()
 import sim.harness as H, sim.simulate as S
-phases = {"build": 0.0, "certificate": 0.0}
+phases = {"build": 0.0, "certificate": 0.0, "integration": 0.0, "integration_cpu": 0.0}
 def timed(name, f):
     def g(*a, **k):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
             return f(*a, **k)
         finally:
             phases[name] += time.perf_counter() - t
+            if name + "_cpu" in phases:
+                phases[name + "_cpu"] += time.process_time() - c
     return g
 H.build = timed("build", H.build)
 S.certificate = timed("certificate", S.certificate)
+S.stream_continuous = timed("integration", S.stream_continuous)
 from sim.__main__ import main
 code = main(sys.argv[1:])
 wall = time.perf_counter() - start
 me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-print(json.dumps({"code": code, "wall": wall, **phases,
+threads = next((H.set_threads(lib) for lib in getattr(H, "_LOADED", {}).values()), None)
+print(json.dumps({"code": code, "wall": wall, **phases, "threads": threads,
                   "cpu": me.ru_utime + me.ru_stime, "gcc_cpu": kids.ru_utime + kids.ru_stime,
                   "rss_kb": me.ru_maxrss}))
 """
@@ -70,6 +74,9 @@ class ScaleRow:
     total_wall_s: float | None = None
     build_wall_s: float | None = None  # codegen + gcc
     certificate_wall_s: float | None = None
+    integration_wall_s: float | None = None  # the C integration and its checks
+    integration_cpu_s: float | None = None  # every thread's
+    threads: int | None = None  # of the integration (EDGEFORM_THREADS, else every core)
     cpu_s: float | None = None  # this process
     gcc_cpu_s: float | None = None
     peak_rss_mb: float | None = None
@@ -106,6 +113,9 @@ def measure(agents: int, folder: Path, duration: float = DURATION) -> ScaleRow:
         return row
     row.total_wall_s, row.build_wall_s = got["wall"], got["build"]
     row.certificate_wall_s = got["certificate"]
+    row.integration_wall_s = got.get("integration")
+    row.integration_cpu_s = got.get("integration_cpu")
+    row.threads = got.get("threads")
     row.cpu_s, row.gcc_cpu_s, row.peak_rss_mb = got["cpu"], got["gcc_cpu"], got["rss_kb"] / 1024
     out = work / "results" / f"bench_ring_{agents}"
     try:
@@ -176,13 +186,16 @@ def _f(v: float | None, fmt: str = ".1f") -> str:
 
 
 def tables(rows: list[ScaleRow], checks: list[ValidationRow]) -> list[Table]:
-    body = [[str(r.agents), _f(r.build_wall_s), _f(r.run_wall_s), _f(r.certificate_wall_s, ".2f"),
+    body = [[str(r.agents), _f(r.build_wall_s), _f(r.run_wall_s),
+             f"{_f(r.integration_wall_s)} / {_f(r.integration_cpu_s)} ({r.threads or '-'})",
+             _f(r.certificate_wall_s, ".2f"),
              _f(r.total_wall_s), f"{_f(r.cpu_s)} + {_f(r.gcc_cpu_s)}", _f(r.peak_rss_mb, ".0f"),
              _f(r.series_mb, ".0f"), r.outcome if r.status == "ok" else r.status,
              r.load_before.split(" (")[0]] for r in rows]
     out = [Table(f"Table 8: directed ring (n = 2, d = 2, {DURATION:g} s), python -m sim FILE.toml, "
                  "cold build",
-                 ["N", "codegen + gcc [s]", "run + checks + outputs [s]", "certificate [s]",
+                 ["N", "codegen + gcc [s]", "run + checks + outputs [s]",
+                  "of it integration + checks, wall / CPU (threads) [s]", "certificate [s]",
                   "total wall [s]", "CPU python + gcc [s]", "peak RSS [MB]",
                   "timeseries.npz [MB]", "outcome", "load at start"], body,
                  ["wall times of one fresh process each; the machine is shared (load average "
