@@ -114,3 +114,37 @@ def test_thread_count_from_the_environment(tmp_path: Path,
         assert default == len(os.sched_getaffinity(0)) or "OMP_NUM_THREADS" in os.environ
     finally:
         harness.set_threads(h.library)
+
+
+def test_a_forked_child_runs_on_one_thread(tmp_path: Path) -> None:
+    """OpenMP's pool does not survive a fork: harness sets a child's libraries to 1 thread."""
+    h = harness.build(ring(5, 1.0), tmp_path / "none", tmp_path / "build")
+    threads = h.library.edgeform_threads
+    threads.restype = ctypes.c_int
+    harness.set_threads(h.library, 2)
+    try:
+        read, write = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child: report its thread count, leave at once
+            os.write(write, bytes([threads()]))
+            os._exit(0)
+        os.close(write)
+        got = os.read(read, 1)
+        os.waitpid(pid, 0)
+        assert got == bytes([1])
+        assert threads() == 2
+    finally:
+        harness.set_threads(h.library)
+
+
+def test_a_large_shared_manifest_is_one_line_per_agent(monkeypatch: pytest.MonkeyPatch) -> None:
+    """From export.MANIFEST_LINES agents on: the same JSON data, each agent on one line."""
+    scn = ring(12, 1.0)
+    indented = export.generate(scn, export.ExportOptions(layout="shared")).files["manifest.json"]
+    monkeypatch.setattr(export, "MANIFEST_LINES", 10)
+    text = export.generate(scn, export.ExportOptions(layout="shared")).files["manifest.json"]
+    assert json.loads(text) == json.loads(indented)
+    assert text.endswith("}\n")
+    agent_lines = [line for line in text.splitlines() if line.lstrip().startswith('{"id": ')]
+    assert len(agent_lines) == scn.agents
+    assert len(text.splitlines()) < len(indented.splitlines()) / 4
