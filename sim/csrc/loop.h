@@ -9,7 +9,8 @@
  * that controller set (initial state, true theta, duration, deployment settings) is run-time
  * data passed to the functions below, so one compiled library serves any number of runs.
  *
- * No heap, no global mutable state: callers own every buffer.
+ * No heap, no global mutable run state: callers own every buffer (the one process-wide
+ * setting is the continuous run's thread count, edgeform_set_threads).
  */
 #ifndef EF_LOOP_H
 #define EF_LOOP_H
