@@ -337,6 +337,9 @@ def _simulate(scn: Scenario, args: argparse.Namespace, settings: Settings, harne
     print(f" {folder}  {'PASSED' if result.passed else 'FAILED'} ({s['outcome']})")
     for c in result.checks:
         print(f"  {'ok  ' if c.passed else 'FAIL'} {c.name}: {c.detail}")
+    reduced = report.reduced_note(s, len(result.times), args.full_timeseries)
+    if reduced:
+        print(f"  note: timeseries.npz keeps {reduced}")
     if scn.deployment is not None and scn.deployment.u_max is not None:
         print(f"  saturated fraction {s['saturated_fraction']:.3g} (share of control samples "
               f"where |u| <= {scn.deployment.u_max:g} clipped an axis)")

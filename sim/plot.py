@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         print_errors(errors)
         return 2
     from .figures import make_figures
-    from .report import markdown
+    from .report import dumps, markdown
 
     for folder, series in loaded:
         lock = hold(folder)  # a run replacing the folder meanwhile is refused, not mixed in
@@ -68,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             (Path(tmp) / "report.md").write_text(markdown(series, names), encoding="utf-8")
             record = json.loads((folder / "report.json").read_text(encoding="utf-8"))
             record["figures"] = names  # the list of files edgeform owns in the folder
-            (Path(tmp) / "report.json").write_text(json.dumps(record, indent=2) + "\n",
-                                                   encoding="utf-8")
+            (Path(tmp) / "report.json").write_text(dumps(record), encoding="utf-8")
             for path in [*written, Path(tmp) / "report.md", Path(tmp) / "report.json"]:
                 try:
                     os.replace(path, folder / path.name)

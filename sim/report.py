@@ -11,7 +11,22 @@ from codegen.signals import deferred
 
 from .figures import make_figures
 from .simulate import Result
-from .timeseries import TimeSeries, json_safe
+from .timeseries import SAVED_POINTS, TimeSeries, json_safe
+
+
+def dumps(record) -> str:
+    """JSON as ``json.dumps(indent=2)`` writes it (floats exact, no NaN), except that a list
+    of numbers or strings stays on one line: a swarm's report names 10,000 agents, and a line
+    per number made report.json 1 MB at N = 10,000."""
+    def dump(v, pad: str) -> str:
+        inner = pad + "  "
+        if isinstance(v, dict) and v:
+            return "{\n" + ",\n".join(f"{inner}{json.dumps(str(k))}: {dump(x, inner)}"
+                                       for k, x in v.items()) + f"\n{pad}}}"
+        if isinstance(v, list) and v and any(isinstance(x, dict | list) for x in v):
+            return "[\n" + ",\n".join(inner + dump(x, inner) for x in v) + f"\n{pad}]"
+        return json.dumps(v, allow_nan=False)
+    return dump(json_safe(record), "") + "\n"
 
 
 def _fmt(value, spec: str) -> str:
@@ -121,12 +136,32 @@ def write_series(series: TimeSeries, folder: Path, gif: bool = False, figures: b
     """Figures (the GIF only with ``gif``), report.json, report.md and timeseries.npz (every
     point only with ``full_timeseries``) of one run into folder."""
     figures = [p.name for p in make_figures(series, folder, gif=gif)] if figures else []
-    summary = dict(series.summary, figures=figures)
-    (folder / "report.json").write_text(json.dumps(json_safe(summary), indent=2,
-                                                   allow_nan=False) + "\n", encoding="utf-8")
+    summary = dict(series.summary, figures=figures,
+                   timeseries=series_resolution(series, full_timeseries))
+    (folder / "report.json").write_text(dumps(summary), encoding="utf-8")
     (folder / "report.md").write_text(markdown(series, figures), encoding="utf-8")
     series.save(folder / "timeseries.npz", full=full_timeseries)
     return figures
+
+
+def series_resolution(series: TimeSeries, full: bool = False) -> dict:
+    """report.json's ``timeseries``: how many points of time timeseries.npz keeps, of how
+    many recorded, in which precision, and why fewer than documented when the memory budget
+    made it so (docs/outputs.md#timeseriesnpz)."""
+    recorded = len(series.t)
+    return {"points": recorded if full else len(series.kept()), "recorded": recorded,
+            "precision": "double" if full else "single",
+            "reduced": reduced_note(series.summary, recorded, full)}
+
+
+def reduced_note(summary: dict, recorded: int, full: bool = False) -> str | None:
+    """Why timeseries.npz keeps fewer than SAVED_POINTS points, or None (it keeps all
+    recorded points up to SAVED_POINTS, and at least SAVED_POINTS beyond)."""
+    limit = summary.get("record_limit")
+    if full or limit is None or recorded >= SAVED_POINTS:
+        return None
+    return (f"{recorded} points, not {SAVED_POINTS}: the memory budget "
+            f"(Settings.memory_budget) holds {limit} recorded points of this run's state")
 
 
 def write(result: Result, out: Path, figures: bool = True, gif: bool = False,

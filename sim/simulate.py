@@ -39,6 +39,7 @@ import ctypes
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,7 +56,7 @@ from .harness import Harness, build
 from .integrate import Status, Trajectory, integrate, run_cancellable
 from .sampled import EXTREMA_FIELDS, RunStatus, SampledRun, run_sampled
 from .steady import certificate
-from .timeseries import TimeSeries
+from .timeseries import CHUNK_BYTES, SAVED_POINTS, TimeSeries
 
 DENSE_POINTS_PER_STEP = 8  # dense-output samples per accepted step for the bound checks
 MAX_DENSE_SAMPLES = 400_000  # post-processed runs (the baseline): fewer points per step beyond
@@ -167,6 +168,9 @@ class Result:
     summary: dict = field(default_factory=dict)
     trajectory: Trajectory | None = None
     sampled: SampledRun | None = None
+    # a large continuous run (record_plan): errors, lower, upper, u, agent_margin and
+    # normalized are None, and derive(t, y, names) computes them for rows of times, states
+    derive: Callable[[np.ndarray, np.ndarray, tuple[str, ...]], dict] | None = None
 
     @property
     def passed(self) -> bool:
@@ -183,9 +187,12 @@ class Result:
     def series(self) -> TimeSeries:
         """The time series as the figures and timeseries.npz take it."""
         h = self.harness
+        lazy = self.derive is not None  # its record is the saved resolution: all kept
         return TimeSeries(self.scenario, self.summary, self.times, h.states(self.states),
                           h.theta_hat(self.states), self.u, self.errors, self.lower, self.upper,
-                          self.agent_margin, self.normalized)
+                          self.agent_margin, self.normalized, derive=self.derive,
+                          y=self.states if lazy else None,
+                          keep=np.arange(len(self.times)) if lazy else None)
 
 
 def infeasible_message(scn: Scenario, controller: str = "edge") -> str:
@@ -301,13 +308,32 @@ class StreamedRun:
     wall_s: float
 
 
+def derived_row_bytes(scn: Scenario) -> int:
+    """Bytes per recorded point of what is derived from the state (u, the C's margins, e~,
+    the gap and normalized margins, the bounds; in double, with a temporary each)."""
+    m = len(scn.all_edges)
+    return 16 * (scn.agents * (scn.dim + 1) + 3 * m * scn.dim + 2 * m)
+
+
+def record_plan(h: Harness, settings: Settings) -> tuple[int, bool]:
+    """(grid points a continuous run records, lazy): RECORD_POINTS with everything derived
+    from them in memory when that fits Settings.memory_budget; else (lazy) the run records
+    the resolution timeseries.npz keeps, SAVED_POINTS, or as many as fit, at least 16, and
+    the budget holds the recorded states (in double), one chunk of derived rows (CHUNK_BYTES)
+    and the C margins of the saved rows (float32, kept while u is written); the derived
+    arrays are computed a chunk at a time when needed (docs/outputs.md: below SAVED_POINTS,
+    report.json and the printed output say that fewer were kept)."""
+    state = 8 * h.ny
+    if RECORD_POINTS * (state + derived_row_bytes(h.scenario)) <= settings.memory_budget:
+        return RECORD_POINTS, False
+    per_point = state + 4 * h.scenario.agents
+    fit = (settings.memory_budget - CHUNK_BYTES) // per_point - 3 - EXTREMES
+    return int(np.clip(fit, 16, SAVED_POINTS)), True
+
+
 def record_points(h: Harness, settings: Settings) -> int:
-    """How many grid points a continuous run records: RECORD_POINTS, fewer when the series
-    and what _finish derives from it (u, errors, margins) would exceed the memory budget."""
-    scn = h.scenario
-    # doubles per point: the state, u, the margins and errors (and their temporaries: x2)
-    per_point = 16 * (h.ny + 6 * scn.graph.m * scn.dim + 3 * scn.agents * scn.dim)
-    return int(np.clip(settings.memory_budget // per_point, 16, RECORD_POINTS))
+    """How many grid points a continuous run records (:func:`record_plan`)."""
+    return record_plan(h, settings)[0]
 
 
 def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = None,
@@ -333,7 +359,7 @@ def stream_continuous(h: Harness, settings: Settings, scn: Scenario | None = Non
     size_fn.argtypes = []
     work = np.empty(int(size_fn()))
     rec_t = np.empty(cap)
-    rec_y = np.empty((cap, h.ny))
+    rec_y = np.empty((cap + EXTREMES, h.ny))  # room to merge the extremes in place
     ext_y = np.empty((EXTREMES, h.ny))
     y0 = np.ascontiguousarray(h.initial_state(scn), dtype=float)
     st = _StreamStats()
@@ -369,9 +395,31 @@ def streamed_run(status: int, st: _StreamStats, rec_t: np.ndarray, rec_y: np.nda
     ext_t = np.array(st.extreme_t)
     keep = ~np.isnan(ext_t)
     times = np.concatenate([rec_t[:r], ext_t[keep]])
-    states = np.concatenate([rec_y[:r], ext_y[keep]])
     times, first = np.unique(times, return_index=True)
-    return StreamedRun(times, states[first], stats, Status(status), wall)
+    if len(rec_y) < len(times):
+        states = np.concatenate([rec_y[:r], ext_y[keep]])[first]
+    else:  # without a copy of the (large) recorded series
+        states = merge_rows(rec_y, r, ext_y[keep], first)
+    return StreamedRun(times, states, stats, Status(status), wall)
+
+
+def merge_rows(rows: np.ndarray, r: int, extra: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """concatenate([rows[:r], extra])[order] in place in rows (which has room for the extra
+    rows after r): order is np.unique's first indices of the recorded times merged with a
+    few extremes, so a recorded row only moves down (else: the copy)."""
+    n = len(order)
+    recorded = order < r
+    if np.any(np.flatnonzero(recorded) < order[recorded]) or len(rows) < n:
+        return np.concatenate([rows[:r], extra])[order]
+    for p in range(n - 1, -1, -1):  # from the end: every source row is read before written
+        j = int(order[p])
+        if j >= r:
+            rows[p] = extra[j - r]
+        elif j == p and not np.any(order[:p] >= r):
+            break  # the rows before the first extreme stay where they are
+        else:
+            rows[p] = rows[j]
+    return rows[:n]
 
 
 def run(scn: Scenario, settings: Settings = Settings(), generated_root: Path = Path("generated"),
@@ -562,6 +610,11 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: 
     sr = _integrate_streaming(h, settings, scn, build_root, record)
     s = sr.stats
     times, states = sr.t, sr.y
+    derive = None
+    if record and record_plan(h, settings)[1]:  # the derived arrays do not fit: on demand
+        derive = deriver(h, scn)
+        rows = check_rows(h, times, states)
+        times, states = times[rows], states[rows]
     with np.errstate(all="ignore"):
         u, agent_margin = h.controls(times, states)
     gap, norm = h.edge_margins(times, states)
@@ -599,8 +652,78 @@ def _run_continuous(scn: Scenario, settings: Settings, h: Harness, steady_rate: 
     if st != Status.OK:
         facts["stop_detail"] = _stop_detail(st, settings, int(s["n_accepted"]),
                                             float(s["t_end"]))
-    return _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, sr.wall_s,
-                   facts)
+    result = _finish(scn, settings, h, times, states, u, agent_margin, gap, norm, sr.wall_s,
+                     facts)
+    if derive is None:
+        return result
+    points = record_plan(h, settings)[0]
+    if points < SAVED_POINTS:  # the memory budget held fewer: report.json's timeseries
+        result.summary["record_limit"] = points
+    return dataclasses.replace(result, times=sr.t, states=sr.y, errors=None, lower=None,
+                               upper=None, u=None, agent_margin=None, normalized=None,
+                               derive=derive)
+
+
+def deriver(h: Harness, scn: Scenario) -> Callable[[np.ndarray, np.ndarray, tuple[str, ...]],
+                                                    dict]:
+    """derive(t, y, names): the arrays ``names`` of :data:`sim.timeseries.DERIVED` at the
+    points (t, y), computed as _run_continuous and _finish compute them for a whole series
+    (each row on its own: the same numbers for any chunking)."""
+    def derive(t: np.ndarray, y: np.ndarray, names: tuple[str, ...]) -> dict:
+        out: dict = {}
+        if {"u", "agent_margin"} & set(names):
+            with np.errstate(all="ignore"):
+                out["u"], out["agent_margin"] = h.controls(t, y)
+        if "normalized" in names:
+            out["normalized"] = h.edge_margins(t, y)[1]
+        if "errors" in names:
+            out["errors"] = scn.edge_errors(h.positions(y), t)
+        if {"lower", "upper"} & set(names):
+            out["lower"], out["upper"] = shared_bounds(scn, t)
+        return {k: out[k] for k in names}
+    return derive
+
+
+def shared_bounds(scn: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """_bounds, each distinct edge performance evaluated once (a ring's 10,000 edges share
+    one: 10,000 evaluations per chunk took most of a chunked pass); the same numbers."""
+    lower = np.empty((len(times), len(scn.performance)))
+    upper = np.empty_like(lower)
+    groups: dict = {}
+    for k, perf in enumerate(scn.performance):
+        groups.setdefault(perf, []).append(k)
+    for perf, cols in groups.items():
+        lo, hi = perf.bounds(times)
+        lower[:, cols] = np.asarray(lo)[:, None]
+        upper[:, cols] = np.asarray(hi)[:, None]
+    return lower, upper
+
+
+def check_rows(h: Harness, times: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """The recorded points whose checks decide _finish's verdict on the whole series, found
+    in one chunked pass: the first and last, the first point of the smallest gap and of the
+    smallest normalized margin (as _where finds them) and the first point with a C margin
+    not > 0. _finish on these rows gives the summary it gives on all of them."""
+    step = max(1, CHUNK_BYTES // derived_row_bytes(h.scenario))
+    best = {"gap": (math.inf, 0), "norm": (math.inf, 0)}
+    bad = None
+    for start in range(0, len(times), step):
+        t, y = times[start:start + step], states[start:start + step]
+        with np.errstate(all="ignore"):
+            margin = h.controls(t, y)[1]
+        if bad is None and not np.all(margin > 0):
+            bad = start + int(np.argmax(~np.all(margin > 0, axis=1)))
+        gap, norm = h.edge_margins(t, y)
+        for name, v in (("gap", gap), ("norm", norm)):
+            v = np.where(np.isnan(v), -np.inf, v).reshape(len(t), -1)
+            low = v.min(axis=1) if v.size else np.full(len(t), math.inf)
+            k = int(np.argmin(low))
+            if low[k] < best[name][0]:
+                best[name] = (float(low[k]), start + k)
+    rows = {0, len(times) - 1, best["gap"][1], best["norm"][1]} | (
+        set() if bad is None else {bad})
+    return np.array(sorted(rows))
+
 
 
 def _run_continuous_post(scn: Scenario, settings: Settings, h: Harness, steady_rate: bool

@@ -7,10 +7,10 @@ without simulating again.
 
 from __future__ import annotations
 
-import io
 import json
 import tomllib
 import zipfile
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +24,12 @@ ARRAYS = ("t", "x", "theta_hat", "u", "errors", "lower", "upper", "agent_margin"
 # below), in single precision: a 1,000-pixel-wide figure shows fewer, and a run's numbers come
 # from the full series and are in report.json. full=True keeps every point in double.
 SAVED_POINTS = 2000
+#: the arrays computed from the recorded states (a lazy series derives them on demand)
+DERIVED = ("u", "errors", "lower", "upper", "agent_margin", "normalized")
+# a chunked pass (save, the large figures, the extremes) derives at most this many bytes of
+# rows at a time: the memory of a lazy series is its recorded states plus this
+CHUNK_BYTES = 16 << 20
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # every member's date: the same run gives the same bytes
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,6 +49,52 @@ class TimeSeries:
     upper: np.ndarray
     agent_margin: np.ndarray
     normalized: np.ndarray
+    # a lazy series (a large run, sim.simulate.record_points): the derived arrays above are
+    # None and derive(t, y, names) computes them for rows of the recorded states y (T, ny)
+    derive: Callable[[np.ndarray, np.ndarray, tuple[str, ...]], dict] | None = None
+    y: np.ndarray | None = None
+    # the time indices save keeps (default: kept()'s rule); a lazy run's record is already
+    # the saved resolution (SAVED_POINTS and the extremes, sim.simulate.record_plan)
+    keep: np.ndarray | None = None
+
+    @property
+    def lazy(self) -> bool:
+        return self.derive is not None
+
+    def _row_bytes(self) -> int:
+        scn = self.scenario
+        m = len(scn.all_edges)
+        # u, margins, errors, gap and normalized, bounds, in double (and a temporary each)
+        return 16 * (scn.agents * (scn.dim + 1) + 3 * m * scn.dim + 2 * m) + 1
+
+    def chunk_rows(self) -> int:
+        """Rows a chunked pass derives at a time (CHUNK_BYTES)."""
+        return max(1, CHUNK_BYTES // self._row_bytes())
+
+    def block(self, rows: np.ndarray, names: tuple[str, ...] = DERIVED
+              ) -> dict[str, np.ndarray]:
+        """The derived arrays ``names`` at time indices ``rows`` (stored, or derived)."""
+        if self.derive is None:
+            return {k: getattr(self, k)[rows] for k in names}
+        assert self.y is not None
+        return self.derive(self.t[rows], self.y[rows], tuple(names))
+
+    def blocks(self, rows: np.ndarray | None = None, names: tuple[str, ...] = DERIVED,
+               chunk: int | None = None) -> Iterator[tuple[np.ndarray, dict]]:
+        """(row indices, :meth:`block`) over ``rows`` (default all), ``chunk`` at a time."""
+        rows = np.arange(len(self.t)) if rows is None else np.asarray(rows)
+        step = max(1, chunk or self.chunk_rows())
+        for start in range(0, len(rows), step):
+            part = rows[start:start + step]
+            yield part, self.block(part, names)
+
+    def materialized(self) -> TimeSeries:
+        """This series with every derived array in memory (itself if it is not lazy)."""
+        if self.derive is None:
+            return self
+        every = self.block(np.arange(len(self.t)))
+        return TimeSeries(self.scenario, self.summary, self.t, self.x, self.theta_hat,
+                          **every, keep=self.keep)
 
     @property
     def sampled(self) -> bool:
@@ -57,36 +109,79 @@ class TimeSeries:
         in time, the first and last, and where each edge and axis came closest to a bound (its
         min normalized margin and min distance), each agent's smallest C margin and each agent
         and axis's largest |u|, so that the saved series shows every extreme the report names."""
+        cached = self.__dict__.get("_kept", self.keep)
+        if cached is not None:
+            return cached
         n = len(self.t)
         if n <= SAVED_POINTS:
-            return np.arange(n)
-        even = np.searchsorted(self.t, np.linspace(self.t[0], self.t[-1], SAVED_POINTS))
-        with np.errstate(invalid="ignore"):
-            gap = np.minimum(self.errors - self.lower[..., None], self.upper[..., None]
-                             - self.errors)
-        extremes = [np.nanargmin(np.where(np.isnan(a), -np.inf, a), axis=0).ravel()
-                    for a in (self.normalized, gap, self.agent_margin)
-                    if a.size and not np.all(np.isnan(a))]
-        if self.u.size:
-            extremes.append(np.nanargmax(np.abs(np.nan_to_num(self.u, nan=np.inf)),
-                                         axis=0).ravel())
-        return np.unique(np.concatenate([even, [0, n - 1], *extremes]).clip(0, n - 1))
+            keep = np.arange(n)
+        else:
+            even = np.searchsorted(self.t, np.linspace(self.t[0], self.t[-1], SAVED_POINTS))
+            keep = np.unique(np.concatenate([even, [0, n - 1], *self._extremes()]).clip(
+                0, n - 1))
+        object.__setattr__(self, "_kept", keep)
+        return keep
 
-    def save(self, path: Path, full: bool = False) -> None:
+    def _extremes(self) -> list[np.ndarray]:
+        """The time indices of kept()'s extremes, in one chunked pass (each the first index
+        where its minimum or maximum is reached, as np.nanargmin over the whole series)."""
+        best: list = [None] * 4  # (value, index) per quantity, each of shape (component,)
+        nan_only = [True] * 3
+        for rows, b in self.blocks():
+            with np.errstate(invalid="ignore"):
+                gap = np.minimum(b["errors"] - b["lower"][..., None], b["upper"][..., None]
+                                 - b["errors"])
+            values = [b["normalized"], gap, b["agent_margin"]]
+            for q, a in enumerate(values):
+                a = a.reshape(len(rows), -1)
+                nan_only[q] = nan_only[q] and bool(np.all(np.isnan(a)))
+                best[q] = _running(best[q], np.where(np.isnan(a), -np.inf, a), rows, min)
+            u = np.abs(np.nan_to_num(b["u"], nan=np.inf)).reshape(len(rows), -1)
+            best[3] = _running(best[3], u, rows, max)
+        extremes = [best[q][1] for q in range(3)
+                    if best[q] is not None and best[q][1].size and not nan_only[q]]
+        if best[3] is not None and best[3][1].size:
+            extremes.append(best[3][1])
+        return extremes
+
+    def save(self, path: Path, full: bool = False, chunk: int | None = None) -> None:
         """Write the npz, uncompressed (zlib took 53 of a 66 s run at N = 50; stored, the
         file is a third larger and written 15-30x faster, docs/outputs.md): every recorded
         point in double with ``full``, else :meth:`kept`'s in single precision (time stays
-        double)."""
-        keep = slice(None) if full else self.kept()
-        arrays = {k: getattr(self, k)[keep] for k in ARRAYS}
-        if not full:
-            arrays = {k: v if k == "t" else v.astype(np.float32) for k, v in arrays.items()}
-        buffer = io.BytesIO()
-        np.savez(
-            buffer, **arrays,
-            scenario=np.array(self.scenario.to_toml()),
-            summary=np.array(json.dumps(json_safe(self.summary))))
-        Path(path).write_bytes(buffer.getvalue())
+        double). Each member is streamed into the archive ``chunk`` rows at a time (default
+        :meth:`chunk_rows`), so that a lazy series never holds a whole derived array; the
+        file is the same for every chunk size (np.load reads it as np.savez's)."""
+        keep = np.arange(len(self.t)) if full else self.kept()
+        real = np.float64 if full else np.float32
+        step = max(1, chunk or self.chunk_rows())
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            _member(zf, "t", self.t[keep])
+            for name in ("x", "theta_hat"):
+                full_rows = getattr(self, name)
+                _stream(zf, name, (len(keep), *full_rows.shape[1:]), real,
+                        (full_rows[keep[i:i + step]] for i in range(0, len(keep), step)))
+            margins: list = []  # computed with u (one controls call a row), written after
+
+            def u_parts() -> Iterator[np.ndarray]:
+                for _, b in self.blocks(keep, ("u", "agent_margin"), step):
+                    margins.append(b["agent_margin"].astype(real))
+                    yield b["u"]
+
+            for name in DERIVED:
+                shape = (len(keep), *self._derived_shape(name))
+                parts = (u_parts() if name == "u" else margins if name == "agent_margin" else
+                         (b[name] for _, b in self.blocks(keep, (name,), step)))
+                _stream(zf, name, shape, real, parts)
+            margins.clear()
+            _member(zf, "scenario", np.array(self.scenario.to_toml()))
+            _member(zf, "summary", np.array(json.dumps(json_safe(self.summary))))
+
+    def _derived_shape(self, name: str) -> tuple[int, ...]:
+        scn = self.scenario
+        m = len(scn.all_edges)
+        return {"u": (scn.agents, scn.dim), "errors": (m, scn.dim), "lower": (m,),
+                "upper": (m,), "agent_margin": (scn.agents,),
+                "normalized": (m, scn.dim)}[name]
 
     @classmethod
     def load(cls, path: Path) -> TimeSeries:
@@ -107,6 +202,51 @@ class TimeSeries:
         if why:
             raise ScenarioError(str(path), "file", f"damaged: {why}; run python -m sim again")
         return cls(scn, summary, **arrays)
+
+
+def _running(best: tuple | None, values: np.ndarray, rows: np.ndarray, pick) -> tuple:
+    """Fold one chunk (rows, components) into the running (value, index) of the first
+    minimum (pick=min) or maximum (pick=max) over rows, per component."""
+    if values.shape[1] == 0:
+        return (np.zeros(0), np.zeros(0, dtype=int))
+    k = (np.argmin if pick is min else np.argmax)(values, axis=0)
+    v = values[k, np.arange(values.shape[1])]
+    if best is None:
+        return v, rows[k]
+    better = v < best[0] if pick is min else v > best[0]  # strictly: the first one stays
+    return np.where(better, v, best[0]), np.where(better, rows[k], best[1])
+
+
+def _info(name: str) -> zipfile.ZipInfo:
+    info = zipfile.ZipInfo(name + ".npy", date_time=ZIP_DATE)
+    info.compress_type = zipfile.ZIP_STORED
+    return info
+
+
+def _member(zf: zipfile.ZipFile, name: str, array: np.ndarray) -> None:
+    """One .npy member written whole (small arrays and the text members)."""
+    with zf.open(_info(name), "w", force_zip64=True) as f:
+        np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+
+
+def _stream(zf: zipfile.ZipFile, name: str, shape: tuple[int, ...], dtype, parts) -> None:
+    """One .npy member of ``shape`` and ``dtype`` written from C-ordered row blocks."""
+    header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False,
+              "shape": tuple(int(v) for v in shape)}
+    with zf.open(_info(name), "w", force_zip64=True) as f:
+        np.lib.format.write_array_header_2_0(f, header) if _needs_v2(header) else \
+            np.lib.format.write_array_header_1_0(f, header)
+        written = 0
+        for part in parts:
+            block = np.ascontiguousarray(part, dtype=dtype)
+            f.write(block.data if block.size else b"")
+            written += len(block)
+        assert written == shape[0], f"{name}: {written} rows written of {shape[0]}"
+
+
+def _needs_v2(header: dict) -> bool:
+    """np.lib.format's rule: a header longer than 65,535 bytes needs format 2.0."""
+    return len(repr(header)) > 60_000
 
 
 #: the summary keys the report and the figures read
