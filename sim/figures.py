@@ -149,7 +149,7 @@ def trajectories_figure(series: TimeSeries) -> Figure:
                                              linestyles="--", lw=0.4, zorder=1))
         for i, j in scn.edges if not swarm else ():
             ax.plot(*np.array([shape[i - 1, [a, b]], shape[j - 1, [a, b]]]).T, "k--", lw=0.8)
-        ax.plot(shape[:, a], shape[:, b], "k*" if not swarm else "*", ms=8 if not swarm else 1,
+        ax.plot(shape[:, a], shape[:, b], "*", ms=8 if not swarm else 1,
                 color="k" if not swarm else "0.45", ls="none",
                 label=("desired shape" + (" at the end" if scn.moving else ""))
                 if col == 0 else None)
