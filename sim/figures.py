@@ -39,6 +39,7 @@ SWARM_POINTS = 300
 # the bands (edges, agents' u and margins) are computed at this many decimated points: a
 # chunked pass derives them (u: the controllers of every agent, 4 ms a point at N = 10,000)
 SWARM_BAND_POINTS = 800
+ZOOM_AGENTS = 5  # a 2-D swarm's trajectories: these agents again, zoomed, beside
 NAMED_EDGES = 3  # above MAX_EDGE_PANELS edges: the band of all edges and this many named ones
 
 
@@ -121,7 +122,9 @@ def trajectories_figure(series: TimeSeries) -> Figure:
         fig.tight_layout()
         return fig
     planes = [(0, 1)] if scn.dim == 2 else [(0, 1), (0, 2), (1, 2)]
-    fig, axes = plt.subplots(1, len(planes), figsize=(5.5 * len(planes), 5.2), squeeze=False)
+    zoom = scn.agents > SWARM_AGENTS and scn.dim == 2  # a panel beside: the first agents
+    fig, axes = plt.subplots(1, len(planes) + zoom, figsize=(5.5 * (len(planes) + zoom), 5.2),
+                             squeeze=False)
     shape = desired_shape(series)
     # a moving formation: its desired shape at the start and half-way too (lighter), and the
     # leader's reference trajectory
@@ -170,6 +173,8 @@ def trajectories_figure(series: TimeSeries) -> Figure:
         if len(planes) > 1:
             ax.set_title(f"{AXES[a]}-{AXES[b]} projection", fontsize=9)
     _legend(axes[0, 0], scn.agents + 3, loc="best")
+    if zoom:
+        _zoom_panel(axes[0, 1], series, shape, colours, idx)
     title = "trajectories" + (" (three projections of the 3-D motion)" if scn.dim == 3 else
                               " (first two coordinates)" if scn.dim > 3 else "")
     if swarm:
@@ -178,6 +183,28 @@ def trajectories_figure(series: TimeSeries) -> Figure:
     fig.suptitle(f"{scn.name}: {title}", fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def _zoom_panel(ax, series: TimeSeries, shape: np.ndarray, colours: list, idx: np.ndarray
+                ) -> None:
+    """A swarm's first ZOOM_AGENTS agents as the small figure draws them: their paths,
+    start and end, their desired positions and the desired edges among them."""
+    scn = series.scenario
+    pos = series.positions
+    few = list(range(min(ZOOM_AGENTS, scn.agents)))
+    for i in few:
+        ax.plot(pos[idx, i, 0], pos[idx, i, 1], lw=1, color=colours[i], label=f"agent {i + 1}")
+    ax.plot(pos[0, few, 0], pos[0, few, 1], "o", color="0.3", ms=5, ls="none", label="start")
+    ax.plot(pos[-1, few, 0], pos[-1, few, 1], "s", color="0.3", ms=5, ls="none", label="end")
+    for i, j in scn.edges:
+        if i - 1 in few and j - 1 in few:
+            ax.plot(*np.array([shape[i - 1], shape[j - 1]]).T, "k--", lw=0.8)
+    ax.plot(shape[few, 0], shape[few, 1], "k*", ms=8, ls="none", label="desired shape")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("x")
+    ax.set_title(f"agents 1-{len(few)}, zoomed", fontsize=9)
+    ax.legend(fontsize=7, loc="best")
 
 
 def _edge_span(series: TimeSeries, k: int) -> tuple[float, float]:
