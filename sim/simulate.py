@@ -319,15 +319,17 @@ def record_plan(h: Harness, settings: Settings) -> tuple[int, bool]:
     """(grid points a continuous run records, lazy): RECORD_POINTS with everything derived
     from them in memory when that fits Settings.memory_budget; else (lazy) the run records
     the resolution timeseries.npz keeps, SAVED_POINTS, or as many as fit, at least 16, and
-    the budget holds the recorded states (in double), one chunk of derived rows (CHUNK_BYTES)
-    and the C margins of the saved rows (float32, kept while u is written); the derived
-    arrays are computed a chunk at a time when needed (docs/outputs.md: below SAVED_POINTS,
-    report.json and the printed output say that fewer were kept)."""
+    the budget holds the recorded states (in double), one chunk of derived rows (CHUNK_BYTES,
+    or a quarter of a smaller budget) and the C margins of the saved rows (float32, kept
+    while u is written); the derived arrays are computed a chunk at a time when needed
+    (docs/outputs.md: below SAVED_POINTS, report.json and the printed output say that fewer
+    were kept)."""
     state = 8 * h.ny
     if RECORD_POINTS * (state + derived_row_bytes(h.scenario)) <= settings.memory_budget:
         return RECORD_POINTS, False
     per_point = state + 4 * h.scenario.agents
-    fit = (settings.memory_budget - CHUNK_BYTES) // per_point - 3 - EXTREMES
+    chunk = min(CHUNK_BYTES, settings.memory_budget // 4)  # a small budget: a small chunk
+    fit = (settings.memory_budget - chunk) // per_point - 3 - EXTREMES
     return int(np.clip(fit, 16, SAVED_POINTS)), True
 
 
