@@ -55,7 +55,7 @@ enum { EF_EVAL_OK = 0, EF_EVAL_OUTSIDE = 1, EF_EVAL_NONFINITE = 2, EF_EVAL_RHS_E
 /* 1 if every v[i] is finite: v * 0 is 0 for a finite v and NaN for +-inf or NaN, so
    branch-free sums decide (IEEE arithmetic; no -ffast-math); four partial sums, as a NaN
    reaches the total in any order, so the adds do not wait on each other */
-static int ef_all_finite(int ny, const double *v)
+static inline int ef_all_finite(int ny, const double *v)
 {
     double p0 = 0.0, p1 = 0.0, p2 = 0.0, p3 = 0.0;
     int i;
@@ -162,97 +162,100 @@ static int ef_initial_step(ef_rhs_fn f, void *ctx, int ny, double t0, double tf,
 }
 
 /*
- * One trial step of signed size h from (t, y) with K[0] = f(t, y) already set.
- * Writes K[1..6] and ynew; returns an EF_EVAL_* code.
+ * One trial step of signed size h from (t, y) with K[0] = f(t, y) already set (and checked
+ * finite). Writes K[1..6] and ynew; returns an EF_EVAL_* code.
+ *
+ * Each stage's input is one loop over the components, ((0.0 + a_s0 K_0) + a_s1 K_1) + ...
+ * in stage order, then y + h * sum: the bits of summing stage by stage into a zeroed buffer.
+ * A stage's output needs no finiteness test of its own: the next stage's input (or ynew)
+ * has a nonzero coefficient on it (a_{s,s-1}, b_5), so a non-finite output makes that input
+ * non-finite, which is rejected before the next evaluation as ef_eval would have rejected
+ * the output (the caller treats both alike: EF_EVAL_OUTSIDE or _NONFINITE, a barrier
+ * rejection, with the same right-hand sides evaluated). The last stage's output is tested.
+ * Stage 1 has zero weight in ynew (b_1 = 0): adding 0 * K_1 (finite) to a sum that starts at
+ * +0.0 changes no bit, so it is left out.
  */
 static int ef_trial_step(ef_rhs_fn f, void *ctx, int ny, double t, double t_new, double h,
                          const double *y, double *K, double *ytmp, double *ynew, ef_stats *st)
 {
-    int s, j, i, r;
     const size_t n = (size_t)ny;
-    /* the stage sums run over the components innermost (they vectorize); each component
-       still adds its terms from 0.0 in the order j = 0, 1, ...: the same bits as one
-       component at a time */
-    for (s = 1; s < EF_NSTAGES - 1; ++s) {
-        for (i = 0; i < ny; ++i) {
-            ytmp[i] = 0.0;
-        }
-        for (j = 0; j < s; ++j) {
-            const double a = ef_a[s][j], *Kj = K + (size_t)j * n;
-            for (i = 0; i < ny; ++i) {
-                ytmp[i] += a * Kj[i];
-            }
-        }
-        for (i = 0; i < ny; ++i) {
-            ytmp[i] = y[i] + h * ytmp[i];
-        }
-        r = ef_eval(f, ctx, ny, t + ef_c[s] * h, ytmp, K + (size_t)s * n, st);
-        if (r != EF_EVAL_OK) {
-            return r;
-        }
+    const double *K0 = K, *K1 = K + n, *K2 = K + 2 * n, *K3 = K + 3 * n, *K4 = K + 4 * n,
+                 *K5 = K + 5 * n;
+    double margin;
+    int i, r;
+#define EF_STAGE(s, expr)                                                                   \
+    for (i = 0; i < ny; ++i) {                                                              \
+        ytmp[i] = y[i] + h * (expr);                                                        \
+    }                                                                                       \
+    if (!ef_all_finite(ny, ytmp)) {                                                         \
+        return EF_EVAL_NONFINITE;                                                           \
+    }                                                                                       \
+    st->n_rhs += 1;                                                                         \
+    margin = (double)NAN;                                                                   \
+    if (f(ctx, t + ef_c[s] * h, ytmp, K + (size_t)(s) * n, &margin) != 0) {                 \
+        return EF_EVAL_RHS_ERROR;                                                           \
+    }                                                                                       \
+    if (!(margin > 0.0) || !isfinite(margin)) {                                             \
+        return EF_EVAL_OUTSIDE;                                                             \
     }
+    EF_STAGE(1, 0.0 + ef_a[1][0] * K0[i])
+    EF_STAGE(2, (0.0 + ef_a[2][0] * K0[i]) + ef_a[2][1] * K1[i])
+    EF_STAGE(3, ((0.0 + ef_a[3][0] * K0[i]) + ef_a[3][1] * K1[i]) + ef_a[3][2] * K2[i])
+    EF_STAGE(4, (((0.0 + ef_a[4][0] * K0[i]) + ef_a[4][1] * K1[i]) + ef_a[4][2] * K2[i])
+                + ef_a[4][3] * K3[i])
+    EF_STAGE(5, ((((0.0 + ef_a[5][0] * K0[i]) + ef_a[5][1] * K1[i]) + ef_a[5][2] * K2[i])
+                 + ef_a[5][3] * K3[i]) + ef_a[5][4] * K4[i])
+#undef EF_STAGE
     for (i = 0; i < ny; ++i) {
-        ynew[i] = 0.0;
+        ynew[i] = y[i] + h * (((((0.0 + ef_b[0] * K0[i]) + ef_b[2] * K2[i]) + ef_b[3] * K3[i])
+                               + ef_b[4] * K4[i]) + ef_b[5] * K5[i]);
     }
-    for (j = 0; j < EF_NSTAGES - 1; ++j) {
-        const double b = ef_b[j], *Kj = K + (size_t)j * n;
-        for (i = 0; i < ny; ++i) {
-            ynew[i] += b * Kj[i];
-        }
-    }
-    for (i = 0; i < ny; ++i) {
-        ynew[i] = y[i] + h * ynew[i];
-    }
-    return ef_eval(f, ctx, ny, t_new, ynew, K + (size_t)(EF_NSTAGES - 1) * n, st);
+    r = ef_eval(f, ctx, ny, t_new, ynew, K + (size_t)(EF_NSTAGES - 1) * n, st);
+    return r;
 }
 
-/* err[0..ny) is scratch: the per-component error sums (components innermost, each summed
-   in stage order as before) */
+/* err[0..ny) is scratch: each component's error sum in stage order (stage 1's weight is 0:
+   left out, the same bits as above), then the scaled error, summed in component order */
 static double ef_error_norm(int ny, double h, const double *K, const double *y,
                             const double *ynew, double rtol, double atol, double *err)
 {
     const size_t n = (size_t)ny;
+    const double *K0 = K, *K2 = K + 2 * n, *K3 = K + 3 * n, *K4 = K + 4 * n, *K5 = K + 5 * n,
+                 *K6 = K + 6 * n;
     double sum = 0.0;
-    int i, j;
+    int i;
     for (i = 0; i < ny; ++i) {
-        err[i] = 0.0;
-    }
-    for (j = 0; j < EF_NSTAGES; ++j) {
-        const double e = ef_e[j], *Kj = K + (size_t)j * n;
-        for (i = 0; i < ny; ++i) {
-            err[i] += e * Kj[i];
-        }
-    }
-    for (i = 0; i < ny; ++i) {
+        const double e = (((((0.0 + ef_e[0] * K0[i]) + ef_e[2] * K2[i]) + ef_e[3] * K3[i])
+                           + ef_e[4] * K4[i]) + ef_e[5] * K5[i]) + ef_e[6] * K6[i];
         const double ya = fabs(y[i]), yb = fabs(ynew[i]);
-        const double q = err[i] * h / (atol + rtol * (ya > yb ? ya : yb));
-        sum += q * q;
+        err[i] = e * h / (atol + rtol * (ya > yb ? ya : yb));
+    }
+    for (i = 0; i < ny; ++i) {
+        sum += err[i] * err[i];
     }
     return sqrt(sum / (double)ny);
 }
 
+/* the dense rows of the first count components; stage 1's row of P is 0 (left out: the
+   same bits, as above) */
 static void ef_dense_coeffs(int ny, int count, double h, const double *K, const double *y,
                             double *c)
 {
     const size_t n = (size_t)ny;
-    int i, j;
+    int i, j, q;
     for (i = 0; i < count; ++i) {
         c[i] = y[i];
     }
-    for (i = 0; i < count; ++i) {  /* the four sums of a component side by side, each in
-                                       stage order */
-        double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
-        for (j = 0; j < EF_NSTAGES; ++j) {
-            const double kj = K[(size_t)j * n + (size_t)i];
-            a0 += kj * ef_p[j][0];
-            a1 += kj * ef_p[j][1];
-            a2 += kj * ef_p[j][2];
-            a3 += kj * ef_p[j][3];
+    for (q = 0; q < 4; ++q) {  /* each of the four sums of a component in stage order */
+        const double p0 = ef_p[0][q], p2 = ef_p[2][q], p3 = ef_p[3][q], p4 = ef_p[4][q],
+                     p5 = ef_p[5][q], p6 = ef_p[6][q];
+        double *cq = c + (size_t)(q + 1) * n;
+        (void)j;
+        for (i = 0; i < count; ++i) {
+            const size_t k = (size_t)i;
+            cq[k] = h * ((((((0.0 + K[k] * p0) + K[2 * n + k] * p2) + K[3 * n + k] * p3)
+                           + K[4 * n + k] * p4) + K[5 * n + k] * p5) + K[6 * n + k] * p6);
         }
-        c[n + (size_t)i] = h * a0;
-        c[2 * n + (size_t)i] = h * a1;
-        c[3 * n + (size_t)i] = h * a2;
-        c[4 * n + (size_t)i] = h * a3;
     }
 }
 
@@ -449,7 +452,7 @@ int ef_integrate(ef_rhs_fn f, void *ctx, int ny, double t0, double tf, const dou
         stats->n_accepted += 1;
         t = t_new;
         stats->t_end = t;
-        {
+        if (t != tf) {  /* the next step's size (none after the last) */
             double fac = err == 0.0 ? EF_MAX_FACTOR : EF_SAFETY * pow(err, EF_ERR_EXPONENT);
             if (fac > EF_MAX_FACTOR) {
                 fac = EF_MAX_FACTOR;

@@ -361,6 +361,8 @@ typedef struct {
     double head_end;            /* 0.75 T */
     int enforce;
     int prove_inside;           /* skip the interior points of steps that provably stay in */
+    const double *beta_row;     /* ef_beta_cached: beta(beta_t) = beta_value of that bound */
+    double beta_t, beta_value;
 } ef_checker;
 
 /* margins of every edge and axis at (t, x) into c->gap / c->norm, x in the plant's
@@ -432,6 +434,53 @@ static void ef_dense_point(const ef_checker *c, const double *dense, double thet
     }
 }
 
+/* the smallest e with side(e) = P^-1(e) / beta + dl >= z for every beta in [bmin, bmax]
+ * (lower: side increases with P^-1(e) >= 0 at the larger beta, P^-1(e) < 0 at the smaller),
+ * or for upper (side(e) = du - P^-1(e) / beta) the largest e with side(e) >= z; -inf / +inf
+ * when every e qualifies, +inf / -inf when none does. P increases on (-iota, iota). The
+ * threshold moves by slack (|e| + width) toward the safe side: the rounding of P here and of
+ * P^-1 in ef_margins_at (width: the funnel's (dl + du) beta_max, its scale near e = 0). */
+static double ef_side_threshold(int fn, int upper, double slack, double a, double bmin,
+                                double bmax, double width)
+{
+    const double iota = ef_iota(fn);
+    double y, e;
+    if (!upper) { /* P^-1(e) >= a * beta_sel, a = z - dl */
+        y = a > 0.0 ? a * bmax : a * bmin;
+        if (!(y > -iota)) {
+            return y != y ? INFINITY : -INFINITY;
+        }
+        if (y >= iota) {
+            return INFINITY;
+        }
+        e = ef_P(fn, y);
+        return e + slack * (fabs(e) + width);
+    }
+    /* P^-1(e) <= b * beta_sel, b = du - z */
+    y = a >= 0.0 ? a * bmin : a * bmax;
+    if (!(y < iota)) {
+        return y != y ? -INFINITY : INFINITY;
+    }
+    if (y <= -iota) {
+        return -INFINITY;
+    }
+    e = ef_P(fn, y);
+    return e - slack * (fabs(e) + width);
+}
+
+/* beta(t) of bound b (edge_bound row), from c's one-entry cache when it holds (b, t): the
+   end of one step is the start of the next */
+static double ef_beta_cached(ef_checker *c, const double *b, double t)
+{
+    if (c->beta_row == b && c->beta_t == t) {
+        return c->beta_value;
+    }
+    c->beta_row = b;
+    c->beta_t = t;
+    c->beta_value = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+    return c->beta_value;
+}
+
 /* 1 when no interior point of the step t0 -> t1 (dense rows ds, positions-first) can be
  * outside a bound or below the run's minima so far: per edge and axis the quartic
  * e~(theta) = sum_k q_k theta^k stays within R = sum_{k>=1} |q_k| of e~(0) on theta in [0, 1]
@@ -440,15 +489,19 @@ static void ef_dense_point(const ef_checker *c, const double *dense, double thet
  *   norm >= min(P^-1(e~(0) - R) / beta + dl, du - P^-1(e~(0) + R) / beta) / (dl + du)
  * with beta the end of [beta(t1), beta(t0)] that makes each side smallest (P^-1 increases).
  * When both lower bounds are >= the minima so far (and > 0, unless a violation was already
- * found) the interior points could change neither the minima nor the first violation. */
-static int ef_step_inside(const ef_checker *c, double t0, double t1, const double *ds, long nxs)
+ * found) the interior points could change neither the minima nor the first violation.
+ * The norm's condition is tested in e~: norm >= min_norm on the lower side is
+ * e~(0) - R >= P((z - dl) beta_sel), z = min_norm (dl + du), on the upper side
+ * e~(0) + R <= P((du - z) beta_sel) (ef_side_threshold, once per run of edges with the same
+ * bound, widened by a relative EF_INSIDE_SLACK): no P^-1 or division per edge and axis. */
+static int ef_step_inside(ef_checker *c, double t0, double t1, const double *ds, long nxs)
 {
     const ef_model *m = c->m;
     const ef_sampled_stats *st = c->st;
     const int d = m->dim;
     const int seen = st->violation_t == st->violation_t;
     const double *prev = NULL;
-    double lo = 0.0, hi = 0.0, bmin = 1.0, bmax = 1.0;
+    double lo = 0.0, hi = 0.0, el = 0.0, eu = 0.0;
     int k, a, q, prev_fn = -1;
     if (m->reference != NULL) {  /* a moving formation: offsets and beta(t) are formulas of
                                     t, not the exponential this bound is made for */
@@ -457,22 +510,28 @@ static int ef_step_inside(const ef_checker *c, double t0, double t1, const doubl
     for (k = 0; k < m->edges; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
-        const double dl = b[0], du = b[1];
         const long ti = (long)m->edge_tail[k] * d, hj = (long)m->edge_head[k] * d;
         if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            const double beta0 = (b[2] - b[3]) * exp(-b[4] * t0) + b[3];
-            const double beta1 = (b[2] - b[3]) * exp(-b[4] * t1) + b[3];
-            bmin = beta0 < beta1 ? beta0 : beta1;
-            bmax = beta0 < beta1 ? beta1 : beta0;
+            const double dl = b[0], du = b[1];
+            const double beta0 = ef_beta_cached(c, b, t0), beta1 = (b[2] - b[3])
+                                 * exp(-b[4] * t1) + b[3];
+            const double bmin = beta0 < beta1 ? beta0 : beta1;
+            const double bmax = beta0 < beta1 ? beta1 : beta0;
+            const double z = st->min_norm * (dl + du), w = (dl + du) * bmax;
+            c->beta_row = b; /* t1 is the next step's t0 */
+            c->beta_t = t1;
+            c->beta_value = beta1;
             /* the bounds are narrowest at the smallest beta */
             lo = dl * bmin >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * bmin);
             hi = du * bmin >= ef_iota(fn) ? INFINITY : ef_P(fn, du * bmin);
+            el = ef_side_threshold(fn, 0, EF_INSIDE_SLACK, z - dl, bmin, bmax, w);
+            eu = ef_side_threshold(fn, 1, EF_INSIDE_SLACK, du - z, bmin, bmax, w);
             prev = b;
             prev_fn = fn;
         }
         for (a = 0; a < d; ++a) {
             const double e0 = ds[ti + a] - ds[hj + a] - m->edge_offset[k * d + a];
-            double reach = 0.0, size = fabs(ds[ti + a]) + fabs(ds[hj + a]), gap, zl, zu, pl, pu;
+            double reach = 0.0, size = fabs(ds[ti + a]) + fabs(ds[hj + a]), gap;
             for (q = 1; q < 5; ++q) {
                 const double ci = ds[q * nxs + ti + a], cj = ds[q * nxs + hj + a];
                 reach += fabs(ci - cj);
@@ -480,12 +539,7 @@ static int ef_step_inside(const ef_checker *c, double t0, double t1, const doubl
             }
             reach += EF_INSIDE_SLACK * (size + fabs(m->edge_offset[k * d + a]));
             gap = e0 - reach - lo < hi - e0 - reach ? e0 - reach - lo : hi - e0 - reach;
-            pl = ef_P_inv(fn, e0 - reach);
-            pu = ef_P_inv(fn, e0 + reach);
-            zl = pl / (pl < 0.0 ? bmin : bmax) + dl;
-            zu = du - pu / (pu > 0.0 ? bmin : bmax);
-            zl = (zl < zu ? zl : zu) / (dl + du);
-            if (!(zl >= st->min_norm) || (!seen && (!(gap > 0.0) || !(zl > 0.0)))) {
+            if (!(e0 - reach >= el) || !(e0 + reach <= eu) || (!seen && !(gap > 0.0))) {
                 return 0;
             }
         }
@@ -693,6 +747,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     chk.head_end = 0.75 * T;
     chk.enforce = opt->enforce;
     chk.prove_inside = opt->prove_inside;
+    chk.beta_row = NULL;
+    chk.beta_t = chk.beta_value = 0.0;
 
     ef_relayout(m, x, xq, 1);
     if (!ef_inside(&chk, 0.0, xq)) {
