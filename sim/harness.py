@@ -228,19 +228,19 @@ def _friction_c(scn: Scenario) -> list[str]:
             power.append(f"      const double p{len(power)} = {square} * {square};")
             square = f"p{len(power) - 1}"
     q1, q2 = ("q", out) if k1 <= k2 else (out, "q")
+    assert nu == d  # the friction's theta_i: one component per axis (phi diagonal)
     return [
         f"  double q_all[{N * d}];",
-        "  int i, a;",
-        f"  edgeform_exp_scaled({N * d}, {friction_exp_rate(scn)!r}, y + {N * d}, q_all);",
-        f"  for (i = 0; i < {N}; ++i) {{",
-        f"    for (a = 0; a < {d}; ++a) {{",
-        f"      const int j = i * {d} + a;",
-        f"      const double v = y[{N * d} + j], q = q_all[j];",
+        "  const double *restrict vel = y + " + f"{N * d}, *restrict th = theta;",
+        "  double *restrict out = w;",
+        "  int j;",
+        f"  edgeform_exp_scaled({N * d}, {friction_exp_rate(scn)!r}, vel, q_all);",
+        f"  for (j = 0; j < {N * d}; ++j) {{  /* agent j / {d}, axis j % {d}: one loop, "
+        "vectorized */",
+        "      const double v = vel[j], q = q_all[j];",
         *power,
         "      const double s = v < 0 ? -1.0 : v > 0 ? 1.0 : v;",
-        f"      w[j] = s * (2.0 * ({q1} - {q2})) / ((1.0 + {q1}) * (1.0 + {q2}))",
-        f"             * theta[i * {nu} + a];",
-        "    }",
+        f"      out[j] = s * (2.0 * ({q1} - {q2})) / ((1.0 + {q1}) * (1.0 + {q2})) * th[j];",
         "  }",
         "  return 0;",
     ]

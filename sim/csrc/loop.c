@@ -262,11 +262,18 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     }
     if (c->disturbance == NULL && !(fade > 0.0)) {  /* the held u alone (the common case) */
         double *acc = dydt + (n - 1) * block;
-        if (c->terms != NULL) {
-            memcpy(c->terms, acc, (size_t)block * sizeof(double));
+        const double *u = c->u_held;
+        if (c->terms != NULL) {  /* keep the terms, add u: one loop (no memcpy call) */
+            double *terms = c->terms;
+            for (k = 0; k < block; ++k) {
+                const double w = acc[k];
+                terms[k] = w;
+                acc[k] = w + (u[k] + 0.0);
+            }
+            return 0;
         }
         for (k = 0; k < block; ++k) {
-            acc[k] += c->u_held[k] + 0.0;  /* + 0.0: the bits of the general form below */
+            acc[k] += u[k] + 0.0;  /* + 0.0: the bits of the general form below */
         }
         return 0;
     }
@@ -607,19 +614,6 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
     return 0;
 }
 
-/* the peak |v| so far, and v^2 into the head (t < 0.75 T) or tail window's sum */
-static void ef_track(double v, double *max_all, double *sums, long *counts, int in_head)
-{
-    const double a = fabs(v);
-    if (!(a <= *max_all)) {
-        *max_all = a;
-    }
-    if (sums != NULL) {
-        sums[in_head ? 0 : 1] += v * v;
-        counts[in_head ? 0 : 1] += 1;
-    }
-}
-
 static int ef_finite(const double *v, long count)
 {
     long k;
@@ -686,7 +680,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     ef_options io;
     ef_checker chk;
     long k, r = 0, c;
-    int i, a, p, status = EF_RUN_OK, stopped = 0;
+    int i, a, p, status = EF_RUN_OK, stopped = 0, noisy = 0;
 
     memset(st, 0, sizeof(*st));
     st->min_measured_margin = st->min_gap = st->min_norm = INFINITY;
@@ -702,6 +696,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     }
     for (c = 0; c < nx; ++c) {
         noise[c] = opt->noise[c / d];
+        noisy |= noise[c] > 0.0;
     }
     x = work;
     xq = x + nxs;
@@ -775,6 +770,19 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         for (i = 0; i < N; ++i) {
             const uint64_t base = ((uint64_t)k * (uint64_t)N + (uint64_t)i)
                                   * (uint64_t)(m->max_neighbours + 1);
+            if (!noisy) {  /* x + 0.0: the bits of the noisy form with s = 0 */
+                const double *xi = x + i * nx;
+                for (c = 0; c < nx; ++c) {
+                    meas[c] = xi[c] + 0.0;
+                }
+                for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
+                    const double *xj = hist + src * nxs + (long)m->nbr[p] * nx;
+                    double *to = nbr + (long)(p - m->nbr_start[i]) * nx;
+                    for (c = 0; c < nx; ++c) {
+                        to[c] = xj[c] + 0.0;
+                    }
+                }
+            } else {
             for (c = 0; c < nx; ++c) {
                 const double s = noise[c];
                 meas[c] = x[i * nx + c]
@@ -790,6 +798,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                         + (s > 0.0 ? s * edgeform_normal(opt->seed, (base + (uint64_t)slot)
                                                          * (uint64_t)nx + (uint64_t)c) : 0.0);
                 }
+            }
             }
             if (m->agent(i, tk, meas, nbr, theta_hat + i * nu, u + i * d, thd + i * nu,
                          am + i)) {
@@ -855,13 +864,28 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 st->max_abs_u = a;
             }
         }
-        for (c = 0; c < nth; ++c) {
-            ef_track(theta_hat[c], &st->max_abs_theta_hat, squares, counts, in_head);
-        }
-        for (i = 0, c = 0; i < N; ++i) {  /* velocities and higher orders judge growth */
-            for (a = 0; a < nx; ++a, ++c) {
-                ef_track(x[c], &st->max_abs_x, a >= d ? squares : NULL, counts, in_head);
+        {   /* the peaks (NaN sticks), and the squares of theta_hat and of the velocities
+               and higher orders, which judge growth, summed in this order */
+            double *sq = squares + (in_head ? 0 : 1), sum = *sq, peak = st->max_abs_theta_hat;
+            for (c = 0; c < nth; ++c) {
+                const double v = theta_hat[c], av = fabs(v);
+                peak = av <= peak ? peak : av;
+                sum += v * v;
             }
+            st->max_abs_theta_hat = peak;
+            peak = st->max_abs_x;
+            for (c = 0; c < nxs; ++c) {
+                const double av = fabs(x[c]);
+                peak = av <= peak ? peak : av;
+            }
+            st->max_abs_x = peak;
+            for (i = 0; i < N; ++i) {
+                for (a = d; a < nx; ++a) {
+                    sum += x[i * nx + a] * x[i * nx + a];
+                }
+            }
+            *sq = sum;
+            counts[in_head ? 0 : 1] += nth + (long)N * (nx - d);
         }
         if (!in_head) {  /* the edge errors' envelope over the last quarter, per window */
             long w = (long)((tk - chk.head_end) / (T - chk.head_end) * EF_GROWTH_WINDOWS);
