@@ -369,6 +369,57 @@ def test_matches_scipy_rk45(lib: ctypes.CDLL, tol: float, problem: str) -> None:
     assert np.abs(traj(tt) - sol.sol(tt).T).max() < 0.1 * tol
 
 
+# Dormand-Prince tableau, continuous extension and error weights as dopri5.c writes them
+# (each a double quotient, as the C constant-folds it)
+_A = [[], [1 / 5], [3 / 40, 9 / 40], [44 / 45, -56 / 15, 32 / 9],
+      [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729],
+      [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656]]
+_B = [35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84]
+_P = [[1.0, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
+      [0.0, 0.0, 0.0, 0.0],
+      [0.0, 131558114200 / 32700410799, -68118460800 / 10900136933,
+       87487479700 / 32700410799],
+      [0.0, -1754552775 / 470086768, 14199869525 / 1410260304, -10690763975 / 1880347072],
+      [0.0, 127303824393 / 49829197408, -318862633887 / 49829197408,
+       701980252875 / 199316789632],
+      [0.0, -282668133 / 205662961, 2019193451 / 616988883, -1453857185 / 822651844],
+      [0.0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423]]
+
+
+def _in_order(terms: list[float]) -> float:
+    """0.0 plus the terms one at a time, in order (Python floats: IEEE doubles)."""
+    acc = 0.0
+    for term in terms:
+        acc += term
+    return acc
+
+
+def _vdp_c(y: list[float]) -> list[float]:
+    """rhs_vdp with mu = 1 in the C's order of operations."""
+    return [y[1], 1.0 * (1.0 - y[0] * y[0]) * y[1] - y[0]]
+
+
+def test_step_sums_keep_their_bits(lib: ctypes.CDLL) -> None:
+    """Every accepted step's new node and dense coefficients are, bit for bit, those of
+    summing each component's stage terms from 0.0 in stage order (zero weights included):
+    the fused per-component loops of dopri5.c (issue 21 part H) change no bit."""
+    traj = integrate(lib, "rhs_vdp", np.array([1.0]).ctypes.data, np.array([2.0, 0.0]), 0.0,
+                     5.0, rtol=1e-6, atol=1e-9)
+    assert traj.stats.status == Status.OK and traj.t.size > 20
+    for s in range(traj.t.size - 1):
+        y, h = [float(v) for v in traj.y[s]], float(traj.t[s + 1] - traj.t[s])
+        K = [_vdp_c(y)]
+        for a in _A[1:]:
+            K.append(_vdp_c([y[i] + h * _in_order([a[j] * K[j][i] for j in range(len(a))])
+                             for i in range(2)]))
+        y_new = [y[i] + h * _in_order([_B[j] * K[j][i] for j in range(6)]) for i in range(2)]
+        K.append(_vdp_c(y_new))
+        dense = [y] + [[h * _in_order([K[j][i] * _P[j][q] for j in range(7)]) for i in range(2)]
+                       for q in range(4)]
+        assert traj.y[s + 1].tolist() == y_new, s
+        assert traj.dense[s].tolist() == dense, s
+
+
 # ----------------------------------------------------------------------- (c) barriers
 
 

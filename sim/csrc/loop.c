@@ -107,11 +107,34 @@ static double ef_edge_error(const ef_model *m, const ef_ref *r, const double *x,
     return start - x[m->edge_head[k] * stride + a] - offset;
 }
 
+/* beta(t) of the bound row b: the exponential funnel, or from the one-entry cache when it
+   holds (b, t) (NULL: none); the sampled loop's step end is its node and the next step's
+   start, so one exp serves the three */
+typedef struct {
+    const double *row;
+    double t, value;
+} ef_beta_cache;
+
+static double ef_beta_of(ef_beta_cache *cache, const double *b, double t)
+{
+    double beta;
+    if (cache != NULL && cache->row == b && cache->t == t) {
+        return cache->value;
+    }
+    beta = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+    if (cache != NULL) {
+        cache->row = b;
+        cache->t = t;
+        cache->value = beta;
+    }
+    return beta;
+}
+
 /* gap and normalized margin of every edge and axis at (t, x) (agent i's position at
    x + i * stride), ref the references at t (ef_reference_at). beta(t) and the bounds are
    computed once for a run of consecutive edges with the same bound (the usual case). */
-static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const double *x,
-                          long stride, double *gap, double *norm)
+static void ef_margins_cached(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                              long stride, double *gap, double *norm, ef_beta_cache *cache)
 {
     const int d = m->dim;
     const double *prev = NULL;
@@ -123,8 +146,7 @@ static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const 
         const double dl = b[0], du = b[1];
         if (m->reference != NULL || prev == NULL || fn != prev_fn
             || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            const double beta = m->reference != NULL ? ref->beta[k]
-                                                     : (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+            const double beta = m->reference != NULL ? ref->beta[k] : ef_beta_of(cache, b, t);
             inv_beta = 1.0 / beta;
             inv_width = 1.0 / (dl + du);
             lower = dl * beta >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * beta);
@@ -151,6 +173,12 @@ static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const 
             }
         }
     }
+}
+
+static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                          long stride, double *gap, double *norm)
+{
+    ef_margins_cached(m, ref, t, x, stride, gap, norm, NULL);
 }
 
 void edgeform_edge_margins(long count, const double *t, const double *y, long stride,
@@ -368,8 +396,8 @@ typedef struct {
     double head_end;            /* 0.75 T */
     int enforce;
     int prove_inside;           /* skip the interior points of steps that provably stay in */
-    const double *beta_row;     /* ef_beta_cached: beta(beta_t) = beta_value of that bound */
-    double beta_t, beta_value;
+    ef_beta_cache beta;         /* the last beta computed (a step's end: its node, the next
+                                   step's start) */
 } ef_checker;
 
 /* margins of every edge and axis at (t, x) into c->gap / c->norm, x in the plant's
@@ -380,7 +408,7 @@ static int ef_inside(ef_checker *c, double t, const double *x)
     long k;
     ef_ref ref;
     ef_reference_at(c->m, t, &ref);
-    ef_margins_at(c->m, &ref, t, x, c->m->dim, c->gap, c->norm);
+    ef_margins_cached(c->m, &ref, t, x, c->m->dim, c->gap, c->norm, &c->beta);
     for (k = 0; k < md; ++k) {
         if (!(c->gap[k] > 0.0) || !(c->norm[k] > 0.0)) {
             return 0;
@@ -475,19 +503,6 @@ static double ef_side_threshold(int fn, int upper, double slack, double a, doubl
     return e - slack * (fabs(e) + width);
 }
 
-/* beta(t) of bound b (edge_bound row), from c's one-entry cache when it holds (b, t): the
-   end of one step is the start of the next */
-static double ef_beta_cached(ef_checker *c, const double *b, double t)
-{
-    if (c->beta_row == b && c->beta_t == t) {
-        return c->beta_value;
-    }
-    c->beta_row = b;
-    c->beta_t = t;
-    c->beta_value = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
-    return c->beta_value;
-}
-
 /* 1 when no interior point of the step t0 -> t1 (dense rows ds, positions-first) can be
  * outside a bound or below the run's minima so far: per edge and axis the quartic
  * e~(theta) = sum_k q_k theta^k stays within R = sum_{k>=1} |q_k| of e~(0) on theta in [0, 1]
@@ -520,14 +535,11 @@ static int ef_step_inside(ef_checker *c, double t0, double t1, const double *ds,
         const long ti = (long)m->edge_tail[k] * d, hj = (long)m->edge_head[k] * d;
         if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
             const double dl = b[0], du = b[1];
-            const double beta0 = ef_beta_cached(c, b, t0), beta1 = (b[2] - b[3])
-                                 * exp(-b[4] * t1) + b[3];
+            const double beta0 = ef_beta_of(&c->beta, b, t0);
+            const double beta1 = ef_beta_of(&c->beta, b, t1);
             const double bmin = beta0 < beta1 ? beta0 : beta1;
             const double bmax = beta0 < beta1 ? beta1 : beta0;
             const double z = st->min_norm * (dl + du), w = (dl + du) * bmax;
-            c->beta_row = b; /* t1 is the next step's t0 */
-            c->beta_t = t1;
-            c->beta_value = beta1;
             /* the bounds are narrowest at the smallest beta */
             lo = dl * bmin >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * bmin);
             hi = du * bmin >= ef_iota(fn) ? INFINITY : ef_P(fn, du * bmin);
@@ -742,8 +754,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     chk.head_end = 0.75 * T;
     chk.enforce = opt->enforce;
     chk.prove_inside = opt->prove_inside;
-    chk.beta_row = NULL;
-    chk.beta_t = chk.beta_value = 0.0;
+    chk.beta.row = NULL;
+    chk.beta.t = chk.beta.value = 0.0;
 
     ef_relayout(m, x, xq, 1);
     if (!ef_inside(&chk, 0.0, xq)) {
