@@ -677,13 +677,18 @@ def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
     return agents + [name for name in files if name.endswith(".c") and name not in agents]
 
 
+#: the library's sources optimized together at the link (sim.integrate.LTO_FLAGS): the
+#: loops and the generated model they call through (its sizes and calls become constants)
+LOOP_LTO = ("loop.c", "dopri5.c", "closed_loop.c")
+
+
 def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:
     """``root/lib-<SHA-256>/libclosed_loop.so`` compiled from ``files`` (the C files named in
     ``sources``, in that order), once per distinct source set and toolchain (the key hashes
     both), with the SHA-256 of the library beside it (checked by :func:`load_library`); its
     path. ``root`` lies in a :func:`private_cache`. A worker of a campaign on another
     machine compiles the shipped files here too."""
-    digest = hashlib.sha256(toolchain().encode() + b"\0")
+    digest = hashlib.sha256(toolchain().encode() + b"\0" + " ".join(LOOP_LTO).encode() + b"\0")
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
     lib_dir = Path(root) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"
@@ -694,7 +699,8 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
                 (tmp / name).write_bytes(data)
             try:
                 build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
-                                     include_dirs=(tmp,))
+                                     include_dirs=(tmp,),
+                                     lto=[tmp / name for name in LOOP_LTO if name in sources])
             except RuntimeError as exc:  # e.g. no space left for the objects: one line
                 lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
                 first = next((line for line in lines if "error" in line.lower()),

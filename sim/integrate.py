@@ -194,8 +194,14 @@ class Trajectory:
 
 # -O3 over -O2: the sampled loop of paper_tree_global at 1 kHz takes 22.4 ms instead of
 # 25.2 ms (median of 15, this machine), bitwise the same results (-std=c99 keeps
-# floating-point contraction off)
-FLAGS = ("-O3", "-fPIC", "-std=c99")
+# floating-point contraction off); -fno-semantic-interposition: calls between a library's
+# own exported functions may be inlined (nothing interposes them)
+FLAGS = ("-O3", "-fPIC", "-std=c99", "-fno-semantic-interposition")
+#: the sources build_shared_library is given as ``lto`` are compiled for link-time
+#: optimization (GCC only: the closed loop's loop.c, dopri5.c and generated model, so that
+#: the model's sizes and calls are constants inside the loops: 0.93x the sampled run, the
+#: same bits); contraction stays off at the link-time compile too
+LTO_FLAGS = ("-flto", "-ffp-contract=off")
 #: libraries every shared library links: libm, and on x86-64 glibc libmvec, whose SSE2 exp
 #: (every x86-64 has SSE2) the sampled plant calls (sim/csrc/loop.c, EF_MVEC: the same test)
 LIBS = ("-lmvec", "-lm") if (platform.machine() in ("x86_64", "AMD64")
@@ -210,7 +216,15 @@ def toolchain(compiler: str | None = None) -> str:
     cc = _compiler(compiler)
     proc = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False)
     version = proc.stdout.splitlines()[0] if proc.stdout else ""
-    return "\0".join([cc, version, *FLAGS, *LIBS])
+    return "\0".join([cc, version, *FLAGS, *LIBS, *_lto_flags(cc)])
+
+
+@functools.cache
+def _lto_flags(cc: str) -> tuple[str, ...]:
+    """LTO_FLAGS for GCC (its --version names the Free Software Foundation), else none:
+    clang's -flto needs a linker plugin the system linker may lack."""
+    proc = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False)
+    return LTO_FLAGS if "Free Software Foundation" in proc.stdout else ()
 
 
 def _compiler(compiler: str | None) -> str:
@@ -230,9 +244,11 @@ def build_shared_library(
     include_dirs: Iterable[Path] = (),
     extra_flags: Iterable[str] = (),
     compiler: str | None = None,
+    lto: Iterable[Path] = (),
 ) -> Path:
     """Compile ``sources`` into the shared library ``out`` (``FLAGS``), one object per source
-    on every core, then link them (``-shared``).
+    on every core, then link them (``-shared``). The sources also named in ``lto`` are
+    compiled with ``LTO_FLAGS`` (with GCC; optimized together at the link).
 
     The compiler is ``compiler``, else ``$CC``, else ``cc``/``gcc``; failures raise
     ``RuntimeError`` carrying the compiler's stderr.  ``out`` is replaced atomically.
@@ -242,6 +258,8 @@ def build_shared_library(
     cc = _compiler(compiler)
     flags = [*FLAGS, *(f"-I{Path(d)}" for d in include_dirs),
              *extra_flags]
+    lto_flags = list(_lto_flags(cc))
+    together = {Path(src).resolve() for src in lto} if lto_flags else set()
 
     def run(cmd: list[str]) -> None:
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
@@ -253,10 +271,13 @@ def build_shared_library(
     with tempfile.TemporaryDirectory(prefix=f".{out.name}.", dir=out.parent) as tmp:
         objects = [Path(tmp) / f"{k}_{Path(src).stem}.o" for k, src in enumerate(sources)]
         with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-            list(pool.map(run, [[cc, *flags, "-c", str(src), "-o", str(obj)]
+            list(pool.map(run, [[cc, *flags,
+                                 *(lto_flags if Path(src).resolve() in together else []),
+                                 "-c", str(src), "-o", str(obj)]
                                 for src, obj in zip(sources, objects, strict=True)]))
         linked = Path(tmp) / out.name
-        run([cc, "-shared", *flags, *map(str, objects), "-o", str(linked), *LIBS])
+        run([cc, "-shared", *flags, *(lto_flags if together else []), *map(str, objects),
+             "-o", str(linked), *LIBS])
         os.replace(linked, out)
     return out
 
