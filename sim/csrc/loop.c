@@ -156,19 +156,19 @@ static void ef_margins_cached(const ef_model *m, const ef_ref *ref, double t, co
         }
         for (a = 0; a < d; ++a) {
             const double e = ef_edge_error(m, ref, x, stride, k, a);
-            const double zeta = ef_P_inv(fn, e) * inv_beta;
             double g = e - lower < upper - e ? e - lower : upper - e;
-            double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
             if (g != g || e != e) {
                 g = -INFINITY;
-            }
-            if (z != z) {
-                z = -INFINITY;
             }
             if (gap != NULL) {
                 gap[k * d + a] = g;
             }
-            if (norm != NULL) {
+            if (norm != NULL) {  /* P^-1 only when asked for */
+                const double zeta = ef_P_inv(fn, e) * inv_beta;
+                double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
+                if (z != z) {
+                    z = -INFINITY;
+                }
                 norm[k * d + a] = z * inv_width;
             }
         }
@@ -441,6 +441,28 @@ static void ef_track_margins(ef_checker *c, double t)
     }
 }
 
+/* the gaps alone at (t, x) (no normalized margin: no P^-1), folded into the run's minimum
+   gap, a checked point as ef_inside + ef_track_margins count it */
+static void ef_gaps(ef_checker *c, double t, const double *x)
+{
+    const ef_model *m = c->m;
+    ef_sampled_stats *st = c->st;
+    const long md = (long)m->edges * m->dim;
+    long k;
+    ef_ref ref;
+    ef_reference_at(m, t, &ref);
+    ef_margins_cached(m, &ref, t, x, m->dim, c->gap, NULL, &c->beta);
+    st->checked_points += 1;
+    for (k = 0; k < md; ++k) {
+        if (c->gap[k] < st->min_gap) {
+            st->min_gap = c->gap[k];
+            st->min_gap_t = t;
+            st->min_gap_edge = (int)(k / m->dim) + 1;
+            st->min_gap_axis = (int)(k % m->dim) + 1;
+        }
+    }
+}
+
 /* the first edge and axis whose margins last computed are not > 0 */
 static void ef_note_violation(ef_checker *c, double t)
 {
@@ -580,8 +602,18 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
         const double t0 = t_out[s], h = t_out[s + 1] - t_out[s];
         const double *ds = dense + s * 5 * nxs;
         /* a step that provably stays inside, above the minima: its node only */
-        const int first = c->prove_inside && points > 1
-                          && ef_step_inside(c, t0, t_out[s + 1], ds, nxs) ? points : 1;
+        const int proven = c->prove_inside && points > 1
+                           && ef_step_inside(c, t0, t_out[s + 1], ds, nxs);
+        const int first = proven ? points : 1;
+        if (proven) {
+            /* the proof covers the node too (theta = 1): its normalized margins are >= the
+               minimum so far (the strict comparisons of ef_track_margins leave the minimum
+               and where it was found as they are) and every gap is > 0 unless a violation
+               was already found, so only the gaps' minimum can change there */
+            memcpy(c->point, y_out + (s + 1) * nxs, (size_t)positions * sizeof(double));
+            ef_gaps(c, t_out[s + 1], c->point);
+            continue;
+        }
         for (j = first; j <= points; ++j) {
             const double theta = (double)j / points;
             const double t = j == points ? t_out[s + 1] : t0 + theta * h;
@@ -672,7 +704,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     const ef_model *m = edgeform_model();
     const int N = m->agents, n = m->order, d = m->dim, nu = m->nu, nx = n * d;
     const long nxs = (long)N * nx, nth = (long)N * nu, ny = nxs + nth;
-    const long md = (long)m->edges * d, slots = opt->delay + 1;
+    const long md = (long)m->edges * d, slots = opt->delay + 1, block = (long)N * d;
     const long cap = EF_INTERVAL_CAP;
     const double interval = 1.0 / opt->rate, T = opt->duration;
     const int saturate = opt->u_max > 0.0 && isfinite(opt->u_max);
@@ -692,7 +724,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     ef_options io;
     ef_checker chk;
     long k, r = 0, c;
-    int i, a, p, status = EF_RUN_OK, stopped = 0, noisy = 0;
+    int i, a, p, q, status = EF_RUN_OK, stopped = 0, noisy = 0;
 
     memset(st, 0, sizeof(*st));
     st->min_measured_margin = st->min_gap = st->min_norm = INFINITY;
@@ -777,36 +809,41 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             status = EF_RUN_CANCELLED;
             break;
         }
-        memcpy(hist + (k % slots) * nxs, x, (size_t)nxs * sizeof(double));
+        /* the states the neighbours will see, in the plant's layout: component c = q d + a
+           of agent j at xq[q N d + j d + a] */
+        memcpy(hist + (k % slots) * nxs, xq, (size_t)nxs * sizeof(double));
         /* measure, compute, saturate */
         for (i = 0; i < N; ++i) {
             const uint64_t base = ((uint64_t)k * (uint64_t)N + (uint64_t)i)
                                   * (uint64_t)(m->max_neighbours + 1);
             if (!noisy) {  /* x + 0.0: the bits of the noisy form with s = 0 */
-                const double *xi = x + i * nx;
-                for (c = 0; c < nx; ++c) {
-                    meas[c] = xi[c] + 0.0;
+                for (q = 0; q < n; ++q) {
+                    for (a = 0; a < d; ++a) {
+                        meas[q * d + a] = xq[q * block + i * d + a] + 0.0;
+                    }
                 }
                 for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
-                    const double *xj = hist + src * nxs + (long)m->nbr[p] * nx;
+                    const double *xj = hist + src * nxs + (long)m->nbr[p] * d;
                     double *to = nbr + (long)(p - m->nbr_start[i]) * nx;
-                    for (c = 0; c < nx; ++c) {
-                        to[c] = xj[c] + 0.0;
+                    for (q = 0; q < n; ++q) {
+                        for (a = 0; a < d; ++a) {
+                            to[q * d + a] = xj[q * block + a] + 0.0;
+                        }
                     }
                 }
             } else {
             for (c = 0; c < nx; ++c) {
                 const double s = noise[c];
-                meas[c] = x[i * nx + c]
+                meas[c] = xq[(c / d) * block + i * d + c % d]
                           + (s > 0.0 ? s * edgeform_normal(opt->seed, base * (uint64_t)nx
                                                            + (uint64_t)c) : 0.0);
             }
             for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
                 const int slot = p - m->nbr_start[i] + 1;
-                const double *xj = hist + src * nxs + (long)m->nbr[p] * nx;
+                const double *xj = hist + src * nxs + (long)m->nbr[p] * d;
                 for (c = 0; c < nx; ++c) {
                     const double s = noise[c];
-                    nbr[(slot - 1) * nx + c] = xj[c]
+                    nbr[(slot - 1) * nx + c] = xj[(c / d) * block + c % d]
                         + (s > 0.0 ? s * edgeform_normal(opt->seed, (base + (uint64_t)slot)
                                                          * (uint64_t)nx + (uint64_t)c) : 0.0);
                 }
@@ -864,6 +901,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 break;
             }
             rec_t[r] = tk;
+            ef_relayout(m, x, xq, 0);
             memcpy(rec_y + r * ny, x, (size_t)nxs * sizeof(double));
             memcpy(rec_y + r * ny + nxs, theta_hat, (size_t)nth * sizeof(double));
             memcpy(rec_u + r * N * d, u, (size_t)(N * d) * sizeof(double));
@@ -876,8 +914,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 st->max_abs_u = a;
             }
         }
-        {   /* the peaks (NaN sticks), and the squares of theta_hat and of the velocities
-               and higher orders, which judge growth, summed in this order */
+        {   /* the peaks (the comparisons of before, also for a NaN), and the squares of
+               theta_hat and of the velocities and higher orders, which judge growth, summed
+               in this order (agent by agent, as x's layout) from the plant's layout */
             double *sq = squares + (in_head ? 0 : 1), sum = *sq, peak = st->max_abs_theta_hat;
             for (c = 0; c < nth; ++c) {
                 const double v = theta_hat[c], av = fabs(v);
@@ -886,14 +925,21 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             }
             st->max_abs_theta_hat = peak;
             peak = st->max_abs_x;
-            for (c = 0; c < nxs; ++c) {
-                const double av = fabs(x[c]);
-                peak = av <= peak ? peak : av;
+            for (i = 0; i < N; ++i) {
+                for (q = 0; q < n; ++q) {
+                    for (a = 0; a < d; ++a) {
+                        const double av = fabs(xq[q * block + i * d + a]);
+                        peak = av <= peak ? peak : av;
+                    }
+                }
             }
             st->max_abs_x = peak;
             for (i = 0; i < N; ++i) {
-                for (a = d; a < nx; ++a) {
-                    sum += x[i * nx + a] * x[i * nx + a];
+                for (q = 1; q < n; ++q) {
+                    for (a = 0; a < d; ++a) {
+                        const double v = xq[q * block + i * d + a];
+                        sum += v * v;
+                    }
                 }
             }
             *sq = sum;
@@ -906,7 +952,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             ef_reference_at(m, tk, &ref);
             for (c = 0; c < md; ++c) {
                 const int kk = (int)(c / d), aa = (int)(c % d);
-                const double e = fabs(ef_edge_error(m, &ref, x, nx, kk, aa));
+                const double e = fabs(ef_edge_error(m, &ref, xq, d, kk, aa));
                 if (!(e <= st->tail_error[w])) {
                     st->tail_error[w] = e;
                 }
@@ -988,11 +1034,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                         status = EF_RUN_LEFT_FUNNEL;
                         stopped = 1;
                         memcpy(xq, chk.point, (size_t)(N * d) * sizeof(double));
-                        ef_relayout(m, x, xq, 0);
                         break;
                     }
                     memcpy(xq, y_out + is.n_accepted * nxs, (size_t)nxs * sizeof(double));
-                    ef_relayout(m, x, xq, 0);
                 }
                 t = is.t_end;
                 if (rc == EF_STATUS_OK || rc == EF_STATUS_BUFFER_FULL) {
@@ -1014,6 +1058,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         }
     }
     st->t_end = status == EF_RUN_OK ? T : t_stop;
+    ef_relayout(m, x, xq, 0); /* the end state, agent by agent */
     /* the end point: the state at T (or where the run stopped) */
     if (r < opt->record_cap && status != EF_RUN_BUFFER) {
         rec_t[r] = st->t_end;
