@@ -610,8 +610,7 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
                minimum so far (the strict comparisons of ef_track_margins leave the minimum
                and where it was found as they are) and every gap is > 0 unless a violation
                was already found, so only the gaps' minimum can change there */
-            memcpy(c->point, y_out + (s + 1) * nxs, (size_t)positions * sizeof(double));
-            ef_gaps(c, t_out[s + 1], c->point);
+            ef_gaps(c, t_out[s + 1], y_out + (s + 1) * nxs); /* the positions come first */
             continue;
         }
         for (j = first; j <= points; ++j) {
@@ -804,6 +803,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         const double tk1 = k + 1 < K ? (double)(k + 1) * interval : T;
         const long src = (k > opt->delay ? k - opt->delay : 0) % slots;
         const int in_head = tk < chk.head_end;
+        const double *seen_x = slots > 1 ? hist + src * nxs : xq; /* what neighbours see */
         t_stop = tk;
         if (opt->cancel != NULL && *opt->cancel) {
             status = EF_RUN_CANCELLED;
@@ -811,7 +811,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         }
         /* the states the neighbours will see, in the plant's layout: component c = q d + a
            of agent j at xq[q N d + j d + a] */
-        memcpy(hist + (k % slots) * nxs, xq, (size_t)nxs * sizeof(double));
+        if (slots > 1) {  /* without a delay the neighbours' states are xq itself */
+            memcpy(hist + (k % slots) * nxs, xq, (size_t)nxs * sizeof(double));
+        }
         /* measure, compute, saturate */
         for (i = 0; i < N; ++i) {
             const uint64_t base = ((uint64_t)k * (uint64_t)N + (uint64_t)i)
@@ -823,7 +825,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                     }
                 }
                 for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
-                    const double *xj = hist + src * nxs + (long)m->nbr[p] * d;
+                    const double *xj = seen_x + (long)m->nbr[p] * d;
                     double *to = nbr + (long)(p - m->nbr_start[i]) * nx;
                     for (q = 0; q < n; ++q) {
                         for (a = 0; a < d; ++a) {
@@ -840,7 +842,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             }
             for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
                 const int slot = p - m->nbr_start[i] + 1;
-                const double *xj = hist + src * nxs + (long)m->nbr[p] * d;
+                const double *xj = seen_x + (long)m->nbr[p] * d;
                 for (c = 0; c < nx; ++c) {
                     const double s = noise[c];
                     nbr[(slot - 1) * nx + c] = xj[(c / d) * block + c % d]
