@@ -112,7 +112,7 @@ def run_sampled(h: Harness, scn: Scenario, deployment: Deployment, *, rtol: floa
     duration) on the controllers compiled in h; ``record=False`` keeps only the first sample
     and the end point. ``prove_inside``: the interior points of a step are checked only when
     the step cannot be proven to stay inside every bound (loop.h); off, every point."""
-    if not h.accepts(scn):
+    if scn is not h.scenario and not h.accepts(scn):  # its own: accepted (no key hashing)
         raise ValueError("the harness holds other controllers than this scenario's")
     lib = h.library
     samples = max(1, int(np.ceil(scn.duration * deployment.rate - 1e-9)))  # as loop.c
