@@ -371,11 +371,35 @@ def integrate(
     )
 
 
+#: the worker thread of run_cancellable, kept between calls (its start cost 0.2-0.3 ms of a
+#: 15 ms sampled run): the process it was started in, and its queue of calls
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_queue() -> Any:
+    """The queue of this process's integration thread (started on first use, and again in a
+    forked child, which has the queue but not the thread)."""
+    import queue
+    import threading
+
+    if _WORKER.get("pid") != os.getpid():
+        calls: Any = queue.SimpleQueue()
+
+        def serve() -> None:
+            while True:
+                calls.get()()
+
+        threading.Thread(target=serve, name="edgeform-integration", daemon=True).start()
+        _WORKER.update(pid=os.getpid(), queue=calls)
+    return _WORKER["queue"]
+
+
 def run_cancellable(call: Any, cancel: ctypes.c_int, poll_s: float = 0.05) -> Any:
     """Run ``call()`` (a long foreign call that polls ``cancel``) in a worker thread, so
     that a signal reaches the main thread within ``poll_s``: any exception raised there
     (KeyboardInterrupt from SIGINT, or a handler's exception for SIGTERM) sets ``cancel``,
-    waits for the C code to stop at its next step, and propagates."""
+    waits for the C code to stop at its next step, and propagates. The worker thread is
+    kept for the next call."""
     import threading
 
     if threading.current_thread() is not threading.main_thread():
@@ -383,21 +407,23 @@ def run_cancellable(call: Any, cancel: ctypes.c_int, poll_s: float = 0.05) -> An
         # start (a campaign worker's runs, each a fraction of a millisecond)
         return call()
     box: dict[str, Any] = {}
+    done = threading.Event()
 
     def work() -> None:
         try:
             box["value"] = call()
         except BaseException as exc:  # re-raised in the caller's thread
             box["error"] = exc
+        finally:
+            done.set()
 
-    thread = threading.Thread(target=work, name="edgeform-integration", daemon=True)
-    thread.start()
+    _worker_queue().put(work)
     try:
-        while thread.is_alive():
-            thread.join(poll_s)
+        while not done.wait(poll_s):
+            pass
     except BaseException:
         cancel.value = 1
-        thread.join()
+        done.wait()
         raise
     if "error" in box:
         raise box["error"]

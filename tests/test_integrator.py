@@ -594,3 +594,39 @@ def test_sample_and_call_shapes(lib: ctypes.CDLL) -> None:
         traj(np.array([3.5]))
     with pytest.raises(ValueError):
         traj.sample(0)
+
+
+def test_run_cancellable_keeps_its_thread_and_survives_a_fork() -> None:
+    """The worker thread is started once and reused (its start was 0.2-0.3 ms of a 15 ms
+    sampled run); a call's exception reaches the caller; a forked child, which inherits the
+    queue but not the thread, starts its own."""
+    import os
+    import threading
+
+    from sim.integrate import run_cancellable
+
+    cancel = ctypes.c_int(0)
+    first = run_cancellable(threading.get_ident, cancel)
+    assert first != threading.get_ident()
+    assert run_cancellable(threading.get_ident, cancel) == first
+
+    def fail() -> None:
+        raise ValueError("from the worker")
+
+    with pytest.raises(ValueError, match="from the worker"):
+        run_cancellable(fail, cancel)
+    assert run_cancellable(lambda: 7, cancel) == 7
+    pid = os.fork()
+    if pid == 0:  # the child: exit 0 only if the call comes back (else the parent's timeout)
+        os._exit(0 if run_cancellable(lambda: 3, cancel) == 3 else 1)
+    for _ in range(200):
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        threading.Event().wait(0.05)
+    else:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail("run_cancellable hangs in a forked child")
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert cancel.value == 0

@@ -927,11 +927,25 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             }
             st->max_abs_theta_hat = peak;
             peak = st->max_abs_x;
-            for (i = 0; i < N; ++i) {
-                for (q = 0; q < n; ++q) {
-                    for (a = 0; a < d; ++a) {
-                        const double av = fabs(xq[q * block + i * d + a]);
-                        peak = av <= peak ? peak : av;
+            {   /* in the plant's order; without a NaN (here or before) the order does not
+                   matter, with one the agent-major order decides as before */
+                double flat = peak;
+                int nan = peak != peak;
+                for (c = 0; c < nxs; ++c) {
+                    const double av = fabs(xq[c]);
+                    flat = av <= flat ? flat : av;
+                    nan |= av != av;
+                }
+                if (!nan) {
+                    peak = flat;
+                } else {
+                    for (i = 0; i < N; ++i) {
+                        for (q = 0; q < n; ++q) {
+                            for (a = 0; a < d; ++a) {
+                                const double av = fabs(xq[q * block + i * d + a]);
+                                peak = av <= peak ? peak : av;
+                            }
+                        }
                     }
                 }
             }
