@@ -231,19 +231,19 @@ def _friction_c(scn: Scenario) -> list[str]:
             power.append(f"      const double p{len(power)} = {square} * {square};")
             square = f"p{len(power) - 1}"
     q1, q2 = ("q", out) if k1 <= k2 else (out, "q")
+    assert nu == d  # the friction's theta_i: one component per axis (phi diagonal)
     return [
         f"  double q_all[{N * d}];",
-        "  int i, a;",
-        f"  edgeform_exp_scaled({N * d}, {friction_exp_rate(scn)!r}, y + {N * d}, q_all);",
-        f"  for (i = 0; i < {N}; ++i) {{",
-        f"    for (a = 0; a < {d}; ++a) {{",
-        f"      const int j = i * {d} + a;",
-        f"      const double v = y[{N * d} + j], q = q_all[j];",
+        "  const double *restrict vel = y + " + f"{N * d}, *restrict th = theta;",
+        "  double *restrict out = w;",
+        "  int j;",
+        f"  edgeform_exp_scaled({N * d}, {friction_exp_rate(scn)!r}, vel, q_all);",
+        f"  for (j = 0; j < {N * d}; ++j) {{  /* agent j / {d}, axis j % {d}: one loop, "
+        "vectorized */",
+        "      const double v = vel[j], q = q_all[j];",
         *power,
         "      const double s = v < 0 ? -1.0 : v > 0 ? 1.0 : v;",
-        f"      w[j] = s * (2.0 * ({q1} - {q2})) / ((1.0 + {q1}) * (1.0 + {q2}))",
-        f"             * theta[i * {nu} + a];",
-        "    }",
+        f"      out[j] = s * (2.0 * ({q1} - {q2})) / ((1.0 + {q1}) * (1.0 + {q2})) * th[j];",
         "  }",
         "  return 0;",
     ]
@@ -781,6 +781,11 @@ def link_order(manifest: dict, files: dict[str, bytes]) -> list[str]:
     return agents + [name for name in files if name.endswith(".c") and name not in agents]
 
 
+#: the library's sources optimized together at the link (sim.integrate.LTO_FLAGS): the
+#: loops and the generated model they call through (its sizes and calls become constants)
+LOOP_LTO = ("loop.c", "dopri5.c", "closed_loop.c")
+
+
 def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> Path:
     """``root/lib-<SHA-256>/libclosed_loop.so`` compiled from ``files`` (the C files named in
     ``sources``, in that order), once per distinct source set and toolchain (the key hashes
@@ -788,7 +793,7 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
     path. ``root`` lies in a :func:`private_cache`. A worker of a campaign on another
     machine compiles the shipped files here too."""
     digest = hashlib.sha256(toolchain().encode() + b"\0" + " ".join(LOOP_FLAGS).encode()
-                            + b"\0")
+                            + b"\0" + " ".join(LOOP_LTO).encode() + b"\0")
     for name, data in sorted(files.items()):
         digest.update(f"{name}\0{len(data)}\0".encode() + data)
     lib_dir = Path(root) / f"lib-{digest.hexdigest()[:KEY_CHARS]}"
@@ -799,7 +804,8 @@ def compile_library(files: dict[str, bytes], sources: list[str], root: Path) -> 
                 (tmp / name).write_bytes(data)
             try:
                 build_shared_library([tmp / name for name in sources], tmp / LIBRARY,
-                                     include_dirs=(tmp,), extra_flags=LOOP_FLAGS)
+                                     include_dirs=(tmp,), extra_flags=LOOP_FLAGS,
+                                     lto=[tmp / name for name in LOOP_LTO if name in sources])
             except RuntimeError as exc:  # e.g. no space left for the objects: one line
                 lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
                 first = next((line for line in lines if "error" in line.lower()),

@@ -170,11 +170,35 @@ static double ef_edge_error(const ef_model *m, const ef_ref *r, const double *x,
     return start - x[m->edge_head[k] * stride + a] - offset;
 }
 
+/* beta(t) of the bound row b: the exponential funnel, or from the one-entry cache when it
+   holds (b, t) (NULL: none); the sampled loop's step end is its node and the next step's
+   start, so one exp serves the three */
+typedef struct {
+    const double *row;
+    double t, value;
+} ef_beta_cache;
+
+static double ef_beta_of(ef_beta_cache *cache, const double *b, double t)
+{
+    double beta;
+    if (cache != NULL && cache->row == b && cache->t == t) {
+        return cache->value;
+    }
+    beta = (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+    if (cache != NULL) {
+        cache->row = b;
+        cache->t = t;
+        cache->value = beta;
+    }
+    return beta;
+}
+
 /* gap and normalized margin of every edge and axis at (t, x) (agent i's position at
    x + i * stride), ref the references at t (ef_reference_at). beta(t) and the bounds are
    computed once for a run of consecutive edges with the same bound (the usual case). */
 static void ef_margins_range(const ef_model *m, const ef_ref *ref, double t, const double *x,
-                             long stride, double *gap, double *norm, int k0, int k1)
+                             long stride, double *gap, double *norm, ef_beta_cache *cache,
+                             int k0, int k1)
 {
     const int d = m->dim;
     const double *prev = NULL;
@@ -186,8 +210,7 @@ static void ef_margins_range(const ef_model *m, const ef_ref *ref, double t, con
         const double dl = b[0], du = b[1];
         if (m->reference != NULL || prev == NULL || fn != prev_fn
             || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            const double beta = m->reference != NULL ? ref->beta[k]
-                                                     : (b[2] - b[3]) * exp(-b[4] * t) + b[3];
+            const double beta = m->reference != NULL ? ref->beta[k] : ef_beta_of(cache, b, t);
             inv_beta = 1.0 / beta;
             inv_width = 1.0 / (dl + du);
             lower = dl * beta >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * beta);
@@ -197,32 +220,33 @@ static void ef_margins_range(const ef_model *m, const ef_ref *ref, double t, con
         }
         for (a = 0; a < d; ++a) {
             const double e = ef_edge_error(m, ref, x, stride, k, a);
-            const double zeta = ef_P_inv(fn, e) * inv_beta;
             double g = e - lower < upper - e ? e - lower : upper - e;
-            double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
             if (g != g || e != e) {
                 g = -INFINITY;
-            }
-            if (z != z) {
-                z = -INFINITY;
             }
             if (gap != NULL) {
                 gap[k * d + a] = g;
             }
-            if (norm != NULL) {
+            if (norm != NULL) {  /* P^-1 only when asked for */
+                const double zeta = ef_P_inv(fn, e) * inv_beta;
+                double z = zeta + dl < du - zeta ? zeta + dl : du - zeta;
+                if (z != z) {
+                    z = -INFINITY;
+                }
                 norm[k * d + a] = z * inv_width;
             }
         }
     }
 }
 
-static void ef_margins_at(const ef_model *m, const ef_ref *ref, double t, const double *x,
-                          long stride, double *gap, double *norm)
+/* every edge's margins, beta(t) from the one-entry cache (the sampled loop) */
+static void ef_margins_cached(const ef_model *m, const ef_ref *ref, double t, const double *x,
+                              long stride, double *gap, double *norm, ef_beta_cache *cache)
 {
-    ef_margins_range(m, ref, t, x, stride, gap, norm, 0, m->edges);
+    ef_margins_range(m, ref, t, x, stride, gap, norm, cache, 0, m->edges);
 }
 
-/* ef_margins_at with the edges split into one contiguous range per thread (the continuous
+/* every edge's margins (no beta cache) with the edges split into one contiguous range per thread (the continuous
    run's checks): each range recomputes its first edge's bound, the same operations on the
    same numbers, so the same bits as one range */
 static void ef_margins_par(const ef_model *m, const ef_ref *ref, double t, const double *x,
@@ -230,7 +254,7 @@ static void ef_margins_par(const ef_model *m, const ef_ref *ref, double t, const
 {
     const int ef_nt = ef_team(m->agents);
     if (ef_nt <= 1) {
-        ef_margins_range(m, ref, t, x, stride, gap, norm, 0, m->edges);
+        ef_margins_range(m, ref, t, x, stride, gap, norm, NULL, 0, m->edges);
         return;
     }
 #ifdef _OPENMP
@@ -239,7 +263,7 @@ static void ef_margins_par(const ef_model *m, const ef_ref *ref, double t, const
         const int nt = omp_get_num_threads(), id = omp_get_thread_num();
         const int k0 = (int)((long)m->edges * id / nt);
         const int k1 = (int)((long)m->edges * (id + 1) / nt);
-        ef_margins_range(m, ref, t, x, stride, gap, norm, k0, k1);
+        ef_margins_range(m, ref, t, x, stride, gap, norm, NULL, k0, k1);
     }
 #endif
 }
@@ -382,11 +406,18 @@ int edgeform_plant_rhs(void *ctx, double t, const double *y, double *dydt, doubl
     }
     if (c->disturbance == NULL && !(fade > 0.0)) {  /* the held u alone (the common case) */
         double *acc = dydt + (n - 1) * block;
-        if (c->terms != NULL) {
-            memcpy(c->terms, acc, (size_t)block * sizeof(double));
+        const double *u = c->u_held;
+        if (c->terms != NULL) {  /* keep the terms, add u: one loop (no memcpy call) */
+            double *terms = c->terms;
+            for (k = 0; k < block; ++k) {
+                const double w = acc[k];
+                terms[k] = w;
+                acc[k] = w + (u[k] + 0.0);
+            }
+            return 0;
         }
         for (k = 0; k < block; ++k) {
-            acc[k] += c->u_held[k] + 0.0;  /* + 0.0: the bits of the general form below */
+            acc[k] += u[k] + 0.0;  /* + 0.0: the bits of the general form below */
         }
         return 0;
     }
@@ -481,6 +512,8 @@ typedef struct {
     double head_end;            /* 0.75 T */
     int enforce;
     int prove_inside;           /* skip the interior points of steps that provably stay in */
+    ef_beta_cache beta;         /* the last beta computed (a step's end: its node, the next
+                                   step's start) */
 } ef_checker;
 
 /* margins of every edge and axis at (t, x) into c->gap / c->norm, x in the plant's
@@ -491,7 +524,7 @@ static int ef_inside(ef_checker *c, double t, const double *x)
     long k;
     ef_ref ref;
     ef_reference_at(c->m, t, &ref);
-    ef_margins_at(c->m, &ref, t, x, c->m->dim, c->gap, c->norm);
+    ef_margins_cached(c->m, &ref, t, x, c->m->dim, c->gap, c->norm, &c->beta);
     for (k = 0; k < md; ++k) {
         if (!(c->gap[k] > 0.0) || !(c->norm[k] > 0.0)) {
             return 0;
@@ -524,6 +557,28 @@ static void ef_track_margins(ef_checker *c, double t)
     }
 }
 
+/* the gaps alone at (t, x) (no normalized margin: no P^-1), folded into the run's minimum
+   gap, a checked point as ef_inside + ef_track_margins count it */
+static void ef_gaps(ef_checker *c, double t, const double *x)
+{
+    const ef_model *m = c->m;
+    ef_sampled_stats *st = c->st;
+    const long md = (long)m->edges * m->dim;
+    long k;
+    ef_ref ref;
+    ef_reference_at(m, t, &ref);
+    ef_margins_cached(m, &ref, t, x, m->dim, c->gap, NULL, &c->beta);
+    st->checked_points += 1;
+    for (k = 0; k < md; ++k) {
+        if (c->gap[k] < st->min_gap) {
+            st->min_gap = c->gap[k];
+            st->min_gap_t = t;
+            st->min_gap_edge = (int)(k / m->dim) + 1;
+            st->min_gap_axis = (int)(k % m->dim) + 1;
+        }
+    }
+}
+
 /* the first edge and axis whose margins last computed are not > 0 */
 static void ef_note_violation(ef_checker *c, double t)
 {
@@ -552,6 +607,40 @@ static void ef_dense_point(const ef_checker *c, const double *dense, double thet
     }
 }
 
+/* the smallest e with side(e) = P^-1(e) / beta + dl >= z for every beta in [bmin, bmax]
+ * (lower: side increases with P^-1(e) >= 0 at the larger beta, P^-1(e) < 0 at the smaller),
+ * or for upper (side(e) = du - P^-1(e) / beta) the largest e with side(e) >= z; -inf / +inf
+ * when every e qualifies, +inf / -inf when none does. P increases on (-iota, iota). The
+ * threshold moves by slack (|e| + width) toward the safe side: the rounding of P here and of
+ * P^-1 in ef_margins_range (width: the funnel's (dl + du) beta_max, its scale near e = 0). */
+static double ef_side_threshold(int fn, int upper, double slack, double a, double bmin,
+                                double bmax, double width)
+{
+    const double iota = ef_iota(fn);
+    double y, e;
+    if (!upper) { /* P^-1(e) >= a * beta_sel, a = z - dl */
+        y = a > 0.0 ? a * bmax : a * bmin;
+        if (!(y > -iota)) {
+            return y != y ? INFINITY : -INFINITY;
+        }
+        if (y >= iota) {
+            return INFINITY;
+        }
+        e = ef_P(fn, y);
+        return e + slack * (fabs(e) + width);
+    }
+    /* P^-1(e) <= b * beta_sel, b = du - z */
+    y = a >= 0.0 ? a * bmin : a * bmax;
+    if (!(y < iota)) {
+        return y != y ? -INFINITY : INFINITY;
+    }
+    if (y <= -iota) {
+        return -INFINITY;
+    }
+    e = ef_P(fn, y);
+    return e - slack * (fabs(e) + width);
+}
+
 /* 1 when no interior point of the step t0 -> t1 (dense rows ds, positions-first) can be
  * outside a bound or below the run's minima so far: per edge and axis the quartic
  * e~(theta) = sum_k q_k theta^k stays within R = sum_{k>=1} |q_k| of e~(0) on theta in [0, 1]
@@ -560,15 +649,19 @@ static void ef_dense_point(const ef_checker *c, const double *dense, double thet
  *   norm >= min(P^-1(e~(0) - R) / beta + dl, du - P^-1(e~(0) + R) / beta) / (dl + du)
  * with beta the end of [beta(t1), beta(t0)] that makes each side smallest (P^-1 increases).
  * When both lower bounds are >= the minima so far (and > 0, unless a violation was already
- * found) the interior points could change neither the minima nor the first violation. */
-static int ef_step_inside(const ef_checker *c, double t0, double t1, const double *ds, long nxs)
+ * found) the interior points could change neither the minima nor the first violation.
+ * The norm's condition is tested in e~: norm >= min_norm on the lower side is
+ * e~(0) - R >= P((z - dl) beta_sel), z = min_norm (dl + du), on the upper side
+ * e~(0) + R <= P((du - z) beta_sel) (ef_side_threshold, once per run of edges with the same
+ * bound, widened by a relative EF_INSIDE_SLACK): no P^-1 or division per edge and axis. */
+static int ef_step_inside(ef_checker *c, double t0, double t1, const double *ds, long nxs)
 {
     const ef_model *m = c->m;
     const ef_sampled_stats *st = c->st;
     const int d = m->dim;
     const int seen = st->violation_t == st->violation_t;
     const double *prev = NULL;
-    double lo = 0.0, hi = 0.0, bmin = 1.0, bmax = 1.0;
+    double lo = 0.0, hi = 0.0, el = 0.0, eu = 0.0;
     int k, a, q, prev_fn = -1;
     if (m->reference != NULL) {  /* a moving formation: offsets and beta(t) are formulas of
                                     t, not the exponential this bound is made for */
@@ -577,22 +670,25 @@ static int ef_step_inside(const ef_checker *c, double t0, double t1, const doubl
     for (k = 0; k < m->edges; ++k) {
         const int fn = m->edge_function[k];
         const double *b = m->edge_bound + 5 * k;
-        const double dl = b[0], du = b[1];
         const long ti = (long)m->edge_tail[k] * d, hj = (long)m->edge_head[k] * d;
         if (prev == NULL || fn != prev_fn || memcmp(prev, b, 5 * sizeof(double)) != 0) {
-            const double beta0 = (b[2] - b[3]) * exp(-b[4] * t0) + b[3];
-            const double beta1 = (b[2] - b[3]) * exp(-b[4] * t1) + b[3];
-            bmin = beta0 < beta1 ? beta0 : beta1;
-            bmax = beta0 < beta1 ? beta1 : beta0;
+            const double dl = b[0], du = b[1];
+            const double beta0 = ef_beta_of(&c->beta, b, t0);
+            const double beta1 = ef_beta_of(&c->beta, b, t1);
+            const double bmin = beta0 < beta1 ? beta0 : beta1;
+            const double bmax = beta0 < beta1 ? beta1 : beta0;
+            const double z = st->min_norm * (dl + du), w = (dl + du) * bmax;
             /* the bounds are narrowest at the smallest beta */
             lo = dl * bmin >= ef_iota(fn) ? -INFINITY : -ef_P(fn, dl * bmin);
             hi = du * bmin >= ef_iota(fn) ? INFINITY : ef_P(fn, du * bmin);
+            el = ef_side_threshold(fn, 0, EF_INSIDE_SLACK, z - dl, bmin, bmax, w);
+            eu = ef_side_threshold(fn, 1, EF_INSIDE_SLACK, du - z, bmin, bmax, w);
             prev = b;
             prev_fn = fn;
         }
         for (a = 0; a < d; ++a) {
             const double e0 = ds[ti + a] - ds[hj + a] - m->edge_offset[k * d + a];
-            double reach = 0.0, size = fabs(ds[ti + a]) + fabs(ds[hj + a]), gap, zl, zu, pl, pu;
+            double reach = 0.0, size = fabs(ds[ti + a]) + fabs(ds[hj + a]), gap;
             for (q = 1; q < 5; ++q) {
                 const double ci = ds[q * nxs + ti + a], cj = ds[q * nxs + hj + a];
                 reach += fabs(ci - cj);
@@ -600,12 +696,7 @@ static int ef_step_inside(const ef_checker *c, double t0, double t1, const doubl
             }
             reach += EF_INSIDE_SLACK * (size + fabs(m->edge_offset[k * d + a]));
             gap = e0 - reach - lo < hi - e0 - reach ? e0 - reach - lo : hi - e0 - reach;
-            pl = ef_P_inv(fn, e0 - reach);
-            pu = ef_P_inv(fn, e0 + reach);
-            zl = pl / (pl < 0.0 ? bmin : bmax) + dl;
-            zu = du - pu / (pu > 0.0 ? bmin : bmax);
-            zl = (zl < zu ? zl : zu) / (dl + du);
-            if (!(zl >= st->min_norm) || (!seen && (!(gap > 0.0) || !(zl > 0.0)))) {
+            if (!(e0 - reach >= el) || !(e0 + reach <= eu) || (!seen && !(gap > 0.0))) {
                 return 0;
             }
         }
@@ -627,8 +718,17 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
         const double t0 = t_out[s], h = t_out[s + 1] - t_out[s];
         const double *ds = dense + s * 5 * nxs;
         /* a step that provably stays inside, above the minima: its node only */
-        const int first = c->prove_inside && points > 1
-                          && ef_step_inside(c, t0, t_out[s + 1], ds, nxs) ? points : 1;
+        const int proven = c->prove_inside && points > 1
+                           && ef_step_inside(c, t0, t_out[s + 1], ds, nxs);
+        const int first = proven ? points : 1;
+        if (proven) {
+            /* the proof covers the node too (theta = 1): its normalized margins are >= the
+               minimum so far (the strict comparisons of ef_track_margins leave the minimum
+               and where it was found as they are) and every gap is > 0 unless a violation
+               was already found, so only the gaps' minimum can change there */
+            ef_gaps(c, t_out[s + 1], y_out + (s + 1) * nxs); /* the positions come first */
+            continue;
+        }
         for (j = first; j <= points; ++j) {
             const double theta = (double)j / points;
             const double t = j == points ? t_out[s + 1] : t0 + theta * h;
@@ -671,19 +771,6 @@ static int ef_check_steps(ef_checker *c, long n_acc, const double *t_out, const 
         }
     }
     return 0;
-}
-
-/* the peak |v| so far, and v^2 into the head (t < 0.75 T) or tail window's sum */
-static void ef_track(double v, double *max_all, double *sums, long *counts, int in_head)
-{
-    const double a = fabs(v);
-    if (!(a <= *max_all)) {
-        *max_all = a;
-    }
-    if (sums != NULL) {
-        sums[in_head ? 0 : 1] += v * v;
-        counts[in_head ? 0 : 1] += 1;
-    }
 }
 
 static int ef_finite(const double *v, long count)
@@ -732,7 +819,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     const ef_model *m = edgeform_model();
     const int N = m->agents, n = m->order, d = m->dim, nu = m->nu, nx = n * d;
     const long nxs = (long)N * nx, nth = (long)N * nu, ny = nxs + nth;
-    const long md = (long)m->edges * d, slots = opt->delay + 1;
+    const long md = (long)m->edges * d, slots = opt->delay + 1, block = (long)N * d;
     const long cap = EF_INTERVAL_CAP;
     const double interval = 1.0 / opt->rate, T = opt->duration;
     const int saturate = opt->u_max > 0.0 && isfinite(opt->u_max);
@@ -752,7 +839,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     ef_options io;
     ef_checker chk;
     long k, r = 0, c;
-    int i, a, p, status = EF_RUN_OK, stopped = 0;
+    int i, a, p, q, status = EF_RUN_OK, stopped = 0, noisy = 0;
 
     memset(st, 0, sizeof(*st));
     st->min_measured_margin = st->min_gap = st->min_norm = INFINITY;
@@ -768,6 +855,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     }
     for (c = 0; c < nx; ++c) {
         noise[c] = opt->noise[c / d];
+        noisy |= noise[c] > 0.0;
     }
     x = work;
     xq = x + nxs;
@@ -813,6 +901,8 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
     chk.head_end = 0.75 * T;
     chk.enforce = opt->enforce;
     chk.prove_inside = opt->prove_inside;
+    chk.beta.row = NULL;
+    chk.beta.t = chk.beta.value = 0.0;
 
     ef_relayout(m, x, xq, 1);
     if (!ef_inside(&chk, 0.0, xq)) {
@@ -829,31 +919,53 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         const double tk1 = k + 1 < K ? (double)(k + 1) * interval : T;
         const long src = (k > opt->delay ? k - opt->delay : 0) % slots;
         const int in_head = tk < chk.head_end;
+        const double *seen_x = slots > 1 ? hist + src * nxs : xq; /* what neighbours see */
         t_stop = tk;
         if (opt->cancel != NULL && *opt->cancel) {
             status = EF_RUN_CANCELLED;
             break;
         }
-        memcpy(hist + (k % slots) * nxs, x, (size_t)nxs * sizeof(double));
+        /* the states the neighbours will see, in the plant's layout: component c = q d + a
+           of agent j at xq[q N d + j d + a] */
+        if (slots > 1) {  /* without a delay the neighbours' states are xq itself */
+            memcpy(hist + (k % slots) * nxs, xq, (size_t)nxs * sizeof(double));
+        }
         /* measure, compute, saturate */
         for (i = 0; i < N; ++i) {
             const uint64_t base = ((uint64_t)k * (uint64_t)N + (uint64_t)i)
                                   * (uint64_t)(m->max_neighbours + 1);
+            if (!noisy) {  /* x + 0.0: the bits of the noisy form with s = 0 */
+                for (q = 0; q < n; ++q) {
+                    for (a = 0; a < d; ++a) {
+                        meas[q * d + a] = xq[q * block + i * d + a] + 0.0;
+                    }
+                }
+                for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
+                    const double *xj = seen_x + (long)m->nbr[p] * d;
+                    double *to = nbr + (long)(p - m->nbr_start[i]) * nx;
+                    for (q = 0; q < n; ++q) {
+                        for (a = 0; a < d; ++a) {
+                            to[q * d + a] = xj[q * block + a] + 0.0;
+                        }
+                    }
+                }
+            } else {
             for (c = 0; c < nx; ++c) {
                 const double s = noise[c];
-                meas[c] = x[i * nx + c]
+                meas[c] = xq[(c / d) * block + i * d + c % d]
                           + (s > 0.0 ? s * edgeform_normal(opt->seed, base * (uint64_t)nx
                                                            + (uint64_t)c) : 0.0);
             }
             for (p = m->nbr_start[i]; p < m->nbr_start[i + 1]; ++p) {
                 const int slot = p - m->nbr_start[i] + 1;
-                const double *xj = hist + src * nxs + (long)m->nbr[p] * nx;
+                const double *xj = seen_x + (long)m->nbr[p] * d;
                 for (c = 0; c < nx; ++c) {
                     const double s = noise[c];
-                    nbr[(slot - 1) * nx + c] = xj[c]
+                    nbr[(slot - 1) * nx + c] = xj[(c / d) * block + c % d]
                         + (s > 0.0 ? s * edgeform_normal(opt->seed, (base + (uint64_t)slot)
                                                          * (uint64_t)nx + (uint64_t)c) : 0.0);
                 }
+            }
             }
             if (m->agent(i, tk, meas, nbr, theta_hat + i * nu, u + i * d, thd + i * nu,
                          am + i)) {
@@ -907,6 +1019,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 break;
             }
             rec_t[r] = tk;
+            ef_relayout(m, x, xq, 0);
             memcpy(rec_y + r * ny, x, (size_t)nxs * sizeof(double));
             memcpy(rec_y + r * ny + nxs, theta_hat, (size_t)nth * sizeof(double));
             memcpy(rec_u + r * N * d, u, (size_t)(N * d) * sizeof(double));
@@ -919,13 +1032,50 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                 st->max_abs_u = a;
             }
         }
-        for (c = 0; c < nth; ++c) {
-            ef_track(theta_hat[c], &st->max_abs_theta_hat, squares, counts, in_head);
-        }
-        for (i = 0, c = 0; i < N; ++i) {  /* velocities and higher orders judge growth */
-            for (a = 0; a < nx; ++a, ++c) {
-                ef_track(x[c], &st->max_abs_x, a >= d ? squares : NULL, counts, in_head);
+        {   /* the peaks (the comparisons of before, also for a NaN), and the squares of
+               theta_hat and of the velocities and higher orders, which judge growth, summed
+               in this order (agent by agent, as x's layout) from the plant's layout */
+            double *sq = squares + (in_head ? 0 : 1), sum = *sq, peak = st->max_abs_theta_hat;
+            for (c = 0; c < nth; ++c) {
+                const double v = theta_hat[c], av = fabs(v);
+                peak = av <= peak ? peak : av;
+                sum += v * v;
             }
+            st->max_abs_theta_hat = peak;
+            peak = st->max_abs_x;
+            {   /* in the plant's order; without a NaN (here or before) the order does not
+                   matter, with one the agent-major order decides as before */
+                double flat = peak;
+                int nan = peak != peak;
+                for (c = 0; c < nxs; ++c) {
+                    const double av = fabs(xq[c]);
+                    flat = av <= flat ? flat : av;
+                    nan |= av != av;
+                }
+                if (!nan) {
+                    peak = flat;
+                } else {
+                    for (i = 0; i < N; ++i) {
+                        for (q = 0; q < n; ++q) {
+                            for (a = 0; a < d; ++a) {
+                                const double av = fabs(xq[q * block + i * d + a]);
+                                peak = av <= peak ? peak : av;
+                            }
+                        }
+                    }
+                }
+            }
+            st->max_abs_x = peak;
+            for (i = 0; i < N; ++i) {
+                for (q = 1; q < n; ++q) {
+                    for (a = 0; a < d; ++a) {
+                        const double v = xq[q * block + i * d + a];
+                        sum += v * v;
+                    }
+                }
+            }
+            *sq = sum;
+            counts[in_head ? 0 : 1] += nth + (long)N * (nx - d);
         }
         if (!in_head) {  /* the edge errors' envelope over the last quarter, per window */
             long w = (long)((tk - chk.head_end) / (T - chk.head_end) * EF_GROWTH_WINDOWS);
@@ -934,7 +1084,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
             ef_reference_at(m, tk, &ref);
             for (c = 0; c < md; ++c) {
                 const int kk = (int)(c / d), aa = (int)(c % d);
-                const double e = fabs(ef_edge_error(m, &ref, x, nx, kk, aa));
+                const double e = fabs(ef_edge_error(m, &ref, xq, d, kk, aa));
                 if (!(e <= st->tail_error[w])) {
                     st->tail_error[w] = e;
                 }
@@ -1016,11 +1166,9 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
                         status = EF_RUN_LEFT_FUNNEL;
                         stopped = 1;
                         memcpy(xq, chk.point, (size_t)(N * d) * sizeof(double));
-                        ef_relayout(m, x, xq, 0);
                         break;
                     }
                     memcpy(xq, y_out + is.n_accepted * nxs, (size_t)nxs * sizeof(double));
-                    ef_relayout(m, x, xq, 0);
                 }
                 t = is.t_end;
                 if (rc == EF_STATUS_OK || rc == EF_STATUS_BUFFER_FULL) {
@@ -1042,6 +1190,7 @@ int edgeform_sampled(const ef_sampled_options *opt, const double *y0, const doub
         }
     }
     st->t_end = status == EF_RUN_OK ? T : t_stop;
+    ef_relayout(m, x, xq, 0); /* the end state, agent by agent */
     /* the end point: the state at T (or where the run stopped) */
     if (r < opt->record_cap && status != EF_RUN_BUFFER) {
         rec_t[r] = st->t_end;
@@ -1117,7 +1266,7 @@ static int ef_peak(double v, double *peak)
 }
 
 /* every agent's controls (ef_all_agents) and the margins of every edge and axis
-   (ef_margins_at) at (t, y) of the continuous layout, in one parallel region: the agents
+   (ef_margins_range) at (t, y) of the continuous layout, in one parallel region: the agents
    split by OpenMP's static schedule, the edges in one contiguous range per thread */
 static int ef_agents_and_margins(const ef_model *m, const ef_ref *ref, double t,
                                  const double *y, double *u, double *thd, double *am,
@@ -1130,7 +1279,7 @@ static int ef_agents_and_margins(const ef_model *m, const ef_ref *ref, double t,
         if (ef_all_agents(m, t, y, theta_hat, u, thd, am)) {
             return 1;
         }
-        ef_margins_range(m, ref, t, y, m->order * m->dim, gap, norm, 0, m->edges);
+        ef_margins_range(m, ref, t, y, m->order * m->dim, gap, norm, NULL, 0, m->edges);
         return 0;
     }
 #ifdef _OPENMP
@@ -1144,7 +1293,7 @@ static int ef_agents_and_margins(const ef_model *m, const ef_ref *ref, double t,
                 failed |= ef_one_agent(m, i, t, y, theta_hat, u, thd, am);
             }
         }
-        ef_margins_range(m, ref, t, y, m->order * m->dim, gap, norm,
+        ef_margins_range(m, ref, t, y, m->order * m->dim, gap, norm, NULL,
                          (int)((long)m->edges * id / nt), (int)((long)m->edges * (id + 1) / nt));
     }
 #endif
