@@ -53,8 +53,8 @@ NOISE_SIGMAS = 5.0  # with noise, the steady-state rate keeps this final margin 
 EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at decay * t >= this
 #: above this many states (the map's size: delay slots and estimates included) the dense path
 #: (eig O(s^3) per rate: 8.5 s per certificate at N = 200, 1,200 states) gives way to the
-#: block-circulant one for a ring of identical agents (:func:`ring_blocks`); any other loop
-#: this large is refused with :class:`TooLarge` (docs/scaling.md)
+#: block-circulant one for a ring of identical agents (:func:`ring_blocks`), and for any other
+#: loop to ARPACK on the sparse map (:func:`sparse_verdict`; docs/rate-certificate.md)
 DENSE_STATES = 1500
 #: agents' linearized blocks count as identical when they differ by at most this relative to
 #: the largest entry: the formation's positions (a least-squares solve) leave edge errors of
@@ -723,8 +723,8 @@ def too_large(scn: Scenario, delay: int, why: str) -> TooLarge:
     """The cutoff's message for scn (why: what the structured path lacks)."""
     return TooLarge(
         f"not computed: {scn.agents} agents make a {state_count(scn, delay)}-state loop, above "
-        f"the dense cutoff of {DENSE_STATES} states (O(states^3) eigenvalues), and {why}; only "
-        "a directed ring of identical agents scales (docs/scaling.md)")
+        f"the dense cutoff of {DENSE_STATES} states (O(states^3) eigenvalues), and {why} "
+        "(docs/rate-certificate.md, \"Above the dense cutoff\")")
 
 
 @dataclass(frozen=True, eq=False)
@@ -884,18 +884,345 @@ def ring_verdict(lz: Linearization, ring: RingBlocks, rate: float | None, delay:
     return RingVerdict(rate, float(value), dominant, excluded)
 
 
+# --- The sparse certificate (docs/rate-certificate.md, "Above the dense cutoff") -------------
+
+#: eigenvalues ARPACK computes per search (each of the two searches of :func:`sparse_verdict`)
+SPARSE_EIGENVALUES = 24
+#: ARPACK's relative residual tolerance (0 would be machine precision: slower, not needed for a
+#: verdict this far from its threshold; SPARSE_MARGIN keeps the threshold's neighbourhood out)
+SPARSE_TOL = 1e-12
+SPARSE_MAXITER = 20_000  # Arnoldi restarts at most, per search
+#: a sparse verdict this close to its threshold (relative: |rho - 1| sampled, |Re lambda| / the
+#: largest |lambda| found, continuous) is "not computed": ARPACK's eigenvalues are accurate to
+#: about its tolerance times the matrix norm, not to the last digit of the dense path
+SPARSE_MARGIN = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class SparseVerdict:
+    """:class:`Verdict`'s numbers for a loop above DENSE_STATES from ARPACK on the sparse map
+    (or Jacobian) taken to the quotient by the unseen subspace: the seen eigenvalue that decides,
+    the dominant mode and the excluded ones (``other``: hidden modes among the eigenvalues
+    computed, ``computed``: how many)."""
+
+    rate: float | None
+    value: float
+    dominant: dict
+    excluded: dict
+
+    @property
+    def stable(self) -> bool:
+        return self.value < 1.0 if self.rate is not None else self.value < 0.0
+
+
+def _triplets(rows: list, cols: list, vals: list, r: slice | np.ndarray, c: slice | np.ndarray,
+              block: np.ndarray) -> None:
+    """Append a dense block at rows r, columns c to COO lists."""
+    ri = np.arange(r.start, r.stop) if isinstance(r, slice) else np.asarray(r)
+    ci = np.arange(c.start, c.stop) if isinstance(c, slice) else np.asarray(c)
+    rr, cc = np.meshgrid(ri, ci, indexing="ij")
+    rows.append(rr.ravel())
+    cols.append(cc.ravel())
+    vals.append(np.asarray(block, dtype=float).ravel())
+
+
+def sparse_map(lz: Linearization, rate: float | None, delay: int = 0):
+    """:func:`sampled_map`'s Phi (or, rate None, :func:`continuous_matrix`'s Jacobian) as a
+    scipy.sparse CSR matrix, built from the agents' blocks (O(N) memory), and the layout; the
+    ZOH by :func:`zoh_batched` (equal to scipy's expm to 1e-12, tests/test_steady.py)."""
+    import scipy.sparse as sp
+    N, nx, d, nu = lz.sizes
+    delay = delay if rate is not None else 0
+    lay = Layout(N, nx, nu, delay)
+    rows: list = []
+    cols: list = []
+    vals: list = []
+    if rate is not None:
+        h = 1.0 / rate
+        ad, bd = zoh_batched(np.stack(lz.plant), d, h)
+    for i in range(N):
+        k = lz.gains[i]
+        xi, ti = lay.x(i), lay.theta(i)
+        targets = [(lay.x(i), slice(0, nx))] + [
+            (lay.x(j - 1, delay), slice(nx * (p + 1), nx * (p + 2)))
+            for p, j in enumerate(lz.neighbours[i])]
+        own = slice(nx * (1 + len(lz.neighbours[i])), nx * (1 + len(lz.neighbours[i])) + nu)
+        targets.append((ti, own))
+        if rate is None:
+            last = slice(xi.stop - d, xi.stop)
+            _triplets(rows, cols, vals, xi, xi, lz.plant[i])
+            for target, c in targets:
+                _triplets(rows, cols, vals, last, target, k[:d, c])
+                _triplets(rows, cols, vals, ti, target, k[d:, c])
+        else:
+            _triplets(rows, cols, vals, xi, xi, ad[i])
+            for target, c in targets:
+                _triplets(rows, cols, vals, xi, target, bd[i] @ k[:d, c])
+                _triplets(rows, cols, vals, ti, target, h * k[d:, c])
+            _triplets(rows, cols, vals, ti, ti, np.eye(nu))
+            for slot in range(1, delay + 1):
+                _triplets(rows, cols, vals, lay.x(i, slot), lay.x(i, slot - 1), np.eye(nx))
+    a = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(lay.size, lay.size)).tocsr()  # duplicates summed
+    a.eliminate_zeros()
+    return a, lay
+
+
+def sparse_edge_map(scn: Scenario, lay: Layout):
+    """:func:`edge_map` as a sparse matrix."""
+    import scipy.sparse as sp
+    d = scn.dim
+    rows, cols, vals = [], [], []
+    for k, (tail, head) in enumerate(scn.edges):
+        for a in range(d):
+            rows += [k * d + a, k * d + a]
+            cols += [lay.x(tail - 1).start + a, lay.x(head - 1).start + a]
+            vals += [1.0, -1.0]
+    return sp.csr_matrix((vals, (rows, cols)), shape=(scn.graph.m * d, lay.size))
+
+
+def _null_thin(m: np.ndarray, scale: float) -> np.ndarray:
+    """:func:`_null` of a tall m (rows >= columns) by the thin SVD."""
+    if m.shape[1] == 0:
+        return np.zeros((0, 0))
+    _, s, vt = np.linalg.svd(m, full_matrices=False)
+    rank = int(np.sum(s > SEEN_TOL * scale))
+    return vt[rank:].conj().T.copy()
+
+
+def _components(lay: Layout, order: int, dim: int, keep_x: np.ndarray) -> np.ndarray:
+    """Per (delay slot, order, axis) the kept x positions of every agent's coordinate:
+    (components, N) indices into the kept x coordinates."""
+    where = np.full(lay.size, -1)
+    where[keep_x] = np.arange(len(keep_x))
+    out = []
+    for slot in range(lay.delay + 1):
+        for q in range(order):
+            for a in range(dim):
+                out.append([where[lay.x(i, slot).start + q * dim + a]
+                            for i in range(lay.agents)])
+    return np.array(out, dtype=int)
+
+
+def _arpack(a, k: int, sampled: bool) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Eigenpairs of a sparse matrix from two ARPACK searches that must agree:
+
+    * by shift-invert, the k eigenvalues nearest 1 (sampled) or 0 (continuous), where a
+      ring's slow formation modes cluster (inverted, they are far apart: fast and accurate);
+    * the outermost: sampled, the k of largest |mu| of the map itself; continuous, the k of
+      largest |mu| of the Cayley transform mu = (sigma + lambda) / (sigma - lambda) with
+      sigma a quarter of the largest |lambda| (|mu| >= 1 exactly when Re lambda >= 0).
+
+    In a cluster ARPACK's outermost search can return converged Ritz values that are not the
+    outermost (seen at N = 1,000 with k = 12); when the shift-invert search finds an
+    eigenvalue further out than the outermost search's largest, the searches disagree and
+    ArpackNoConvergence is raised (the verdict is then "not computed")."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+    n = a.shape[0]
+    k = max(1, min(k, n - 2))
+    eye = sp.identity(n, format="csc")
+    near, near_w = sla.eigs(a.tocsc(), k=k, sigma=1.0 if sampled else 0.0, which="LM",
+                            tol=SPARSE_TOL, maxiter=SPARSE_MAXITER)
+    if sampled:
+        out, out_w = sla.eigs(a, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER)
+        size_out, size_near = np.abs(out), np.abs(near)
+        how = ["nearest 1 (shift-invert)", "largest |mu|"]
+    else:
+        big = float(np.max(np.abs(sla.eigs(a, k=2, which="LM", tol=1e-3,
+                                           maxiter=SPARSE_MAXITER,
+                                           return_eigenvectors=False))))
+        sigma = max(1.0, big / 4.0)
+        lu = sla.splu((sigma * eye - a).tocsc())
+        plus = (sigma * eye + a).tocsr()
+        op = sla.LinearOperator((n, n), matvec=lambda x: lu.solve(plus @ x),
+                                dtype=complex if np.iscomplexobj(a.data) else float)
+        mu, out_w = sla.eigs(op, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER)
+        out = sigma * (mu - 1.0) / (mu + 1.0)
+        size_out = np.abs(mu)
+        size_near = np.abs((sigma + near) / (sigma - near))
+        how = ["nearest 0 (shift-invert)", f"largest |mu| of the Cayley transform, sigma = "
+               f"{sigma:.6g}"]
+    if float(np.max(size_near)) > float(np.max(size_out)) * (1.0 + SPARSE_MARGIN):
+        raise sla.ArpackNoConvergence(
+            f"the outermost search's largest ({float(np.max(size_out)):.12g}) is inside an "
+            f"eigenvalue the shift-invert search found ({float(np.max(size_near)):.12g})",
+            out, out_w)
+    return np.concatenate([near, out]), np.concatenate([near_w, out_w], axis=1), how
+
+
+def _estimate_values(a, index: np.ndarray, nu: int) -> np.ndarray:
+    """Eigenvalues of the estimates' block a[index, index], which is block diagonal (an
+    agent's theta_hat' reads its own theta_hat only): one nu x nu block per agent."""
+    block = a[index][:, index].tocoo()
+    if np.any(block.row // nu != block.col // nu):
+        raise AssertionError("an agent's estimate update reads another agent's estimate")
+    dense = np.zeros((len(index) // nu, nu, nu))
+    np.add.at(dense, (block.row // nu, block.row % nu, block.col % nu), block.data)
+    return np.linalg.eigvals(dense).ravel()
+
+
+def sparse_verdict(lz: Linearization, rate: float | None, delay: int = 0) -> SparseVerdict:
+    """The verdict of :func:`verdict` for a loop above DENSE_STATES whose agents differ: the
+    sparse map (:func:`sparse_map`) taken exactly to the quotient by the dense path's unseen
+    subspace, then ARPACK (:func:`_arpack`) on the quotient.
+
+    As the dense path: a tree root's coordinates are held (its block's eigenvalues named); the
+    estimates are unseen when no state's row reads them (phi(0) = 0: they map into themselves,
+    a block per agent; else TooLarge: not decomposed); the team moving together is the
+    largest invariant subspace inside ker C of the per-(slot, order, axis) common motions (the
+    same fixed point, on a dozen columns). The quotient by it is built sparse in the
+    coordinates y_i = x_i - x_ref (i != ref) and the common motion's complement, so its
+    eigenvalues are those of Q^T A Q. A computed eigenvector that no edge error sees, or that
+    is COMMON_SHARE the team moving together, is hidden, as in :func:`modes`. ARPACK that does
+    not converge, or a verdict within SPARSE_MARGIN of its threshold, raises TooLarge."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+    scn = lz.scenario
+    sampled = rate is not None
+    delay = delay if sampled else 0
+    a, lay = sparse_map(lz, rate, delay)
+    c = sparse_edge_map(scn, lay)
+    roots = root_coordinates(lay, lz.neighbours)
+    keep = np.setdiff1d(np.arange(lay.size), roots)
+    root_values = (np.linalg.eigvals(a[roots][:, roots].toarray()) if roots.size
+                   else np.zeros(0))
+    n_x = (delay + 1) * lay.agents * lay.nx
+    keep_x, keep_t = keep[keep < n_x], keep[keep >= n_x]
+    scale = max(1.0, float(sla.norm(a, 1)))
+    if keep_t.size and float(abs(a[keep_x][:, keep_t]).sum()) > SEEN_TOL * scale:
+        raise too_large(scn, delay, "its estimates feed the loop at the operating point (the "
+                        "sparse path takes them as unseen)")
+    theta_values = _estimate_values(a, keep_t, lay.nu) if keep_t.size else np.zeros(0)
+    axx, cx = a[keep_x][:, keep_x].tocsr(), c[:, keep_x].tocsr()
+    nk = len(keep_x)
+    comps = _components(lay, scn.order, scn.dim, keep_x) if not roots.size else np.zeros((0, 0))
+    # the candidates: per component, every agent alike (orthonormal columns)
+    cand = sp.csr_matrix((np.full(comps.size, 1 / math.sqrt(lay.agents)),
+                          (comps.ravel(), np.repeat(np.arange(len(comps)), lay.agents))),
+                         shape=(nk, len(comps)))
+    c_scale = max(1.0, float(sla.norm(cx, 1)))
+    w = _null_thin(np.asarray((cx @ cand).todense()), c_scale) if len(comps) else np.zeros((0, 0))
+    v = np.asarray(cand @ w) if w.size else np.zeros((nk, 0))
+    while v.shape[1]:
+        av = np.asarray(axx @ v)
+        keep_w = _null_thin(av - v @ (v.T @ av), scale)
+        if keep_w.shape[1] == v.shape[1]:
+            break
+        v, w = v @ keep_w, w @ keep_w
+    r = v.shape[1]
+    unseen_values = [theta_values, root_values]
+    if r:
+        unseen_values.append(np.linalg.eigvals(v.T @ np.asarray(axx @ v)))
+        # coordinates y_i = x_i - x_ref (per component), and m = x_ref; S: (y, m) -> x
+        ref = comps[:, -1]
+        others = comps[:, :-1]
+        y_index = np.full(nk, -1)
+        is_ref = np.zeros(nk, dtype=bool)
+        is_ref[ref] = True
+        y_index[~is_ref] = np.arange(nk - len(ref))
+        ny = nk - len(ref)
+        # S = [S_y, S_m]: x_{i,c} = y_{i,c} + m_c, x_{ref,c} = m_c
+        s_rows = np.concatenate([np.flatnonzero(~is_ref), comps.ravel()])
+        s_cols = np.concatenate([y_index[~is_ref],
+                                 ny + np.repeat(np.arange(len(comps)), lay.agents)])
+        s_mat = sp.csr_matrix((np.ones(len(s_rows)), (s_rows, s_cols)), shape=(nk, nk))
+        # T = S^-1: y_{i,c} = x_{i,c} - x_{ref,c}, m_c = x_{ref,c}
+        t_rows = np.concatenate([y_index[others.ravel()], y_index[others.ravel()],
+                                 ny + np.arange(len(comps))])
+        t_cols = np.concatenate([others.ravel(), np.repeat(ref, others.shape[1]), ref])
+        t_vals = np.concatenate([np.ones(others.size), -np.ones(others.size),
+                                 np.ones(len(comps))])
+        t_mat = sp.csr_matrix((t_vals, (t_rows, t_cols)), shape=(nk, nk))
+        w_perp = _null(w.T, 1.0)  # the complement of W in the components' space
+        e_mat = sp.block_diag([sp.identity(ny), sp.csr_matrix(w_perp)]).tocsr()
+        quotient = (e_mat.T @ (t_mat @ axx @ s_mat) @ e_mat).tocsr()
+        back = (s_mat @ e_mat).tocsr()  # quotient coordinates -> a representative x
+    else:
+        quotient, back = axx, sp.identity(nk, format="csr")
+    try:
+        values, vectors, how = _arpack(quotient, SPARSE_EIGENVALUES, sampled)
+    except sla.ArpackNoConvergence as exc:
+        raise too_large(scn, delay, f"ARPACK did not converge on its sparse quotient "
+                        f"({exc.args[0] if exc.args else exc})") from exc
+    states = np.asarray(back @ vectors)
+    if r:
+        states = states - v @ (v.T @ states)  # the representative orthogonal to V (dense Q)
+    states /= np.maximum(np.linalg.norm(states, axis=0), 1e-300)
+    c_norm = math.sqrt(float(sla.eigsh((cx @ cx.T).tocsr(), k=1, which="LA",
+                                       return_eigenvectors=False)[0]))
+    edge = np.linalg.norm(np.asarray(cx @ states), axis=0)
+    seen = edge > HIDDEN_TOL * c_norm
+    if len(comps):
+        share = (np.sum(np.abs(np.asarray(cand.T @ states)) ** 2, axis=0)
+                 / np.maximum(np.sum(np.abs(states) ** 2, axis=0), 1e-300))
+        seen &= share < COMMON_SHARE
+    # the two searches overlap: one eigenvalue once (a conjugate pair stays a pair)
+    order = np.argsort(-(np.abs(values) if sampled else values.real))
+    distinct: list[int] = []
+    for i in order:
+        if not any(abs(values[i] - values[j]) <= 1e-9 * max(1.0, abs(values[j]))
+                   for j in distinct):
+            distinct.append(i)
+    distinct_arr = np.array(distinct, dtype=int)
+    hidden = values[distinct_arr][~seen[distinct_arr]]
+    seen_idx = distinct_arr[seen[distinct_arr]]
+    if seen_idx.size == 0:
+        raise too_large(scn, delay, f"none of the {len(distinct_arr)} eigenvalues ARPACK "
+                        "computed on its sparse quotient is seen by an edge error")
+    best = int(seen_idx[0])
+    lam = complex(values[best])
+    value = abs(lam) if sampled else lam.real
+    near = abs(value - 1.0) if sampled else abs(value) / max(1.0, float(np.max(np.abs(values))))
+    if near <= SPARSE_MARGIN:
+        raise too_large(scn, delay, f"its sparse verdict {value:.12g} is within "
+                        f"{SPARSE_MARGIN:g} of the threshold (ARPACK's accuracy)")
+    vec = np.zeros(lay.size, dtype=complex)
+    vec[keep_x] = states[:, best]
+    agent_share = np.array([np.linalg.norm(vec[lay.x(i)]) for i in range(lay.agents)])
+    edge_share = np.linalg.norm((c @ vec).reshape(scn.graph.m, scn.dim), axis=1)
+    dominant = {"agents": _named(agent_share), "edges": _named(edge_share),
+                "eigenvalue": [lam.real, lam.imag]}
+    if sampled:
+        dominant |= {"growth_per_sample": abs(lam),
+                     "frequency_hz": abs(math.atan2(lam.imag, lam.real)) * rate / (2 * math.pi)}
+    else:
+        dominant["frequency_hz"] = abs(lam.imag) / (2 * math.pi)
+    unseen = np.concatenate([*unseen_values, hidden])
+    growth = np.abs(unseen) if sampled else unseen.real
+    n_th = len(keep_t)
+    parts = []
+    if r:
+        parts.append(f"the formation's common motion ({r}: translation and its derivatives, "
+                     "every agent alike)")
+    if n_th:
+        parts.append(f"estimates the regressor does not feed at the operating point ({n_th})")
+    if roots.size:
+        parts.append(f"a tree root's own unforced motion ({roots.size}: it sees no one, its "
+                     "followers track it)")
+    if len(hidden):
+        parts.append(f"the team moving together ({len(hidden)} among the {len(distinct_arr)} "
+                     "eigenvalues computed: common motion under unequal estimates)")
+    excluded = {"count": int(r + n_th + roots.size + len(hidden)), "common_motion": r,
+                "theta_hat": n_th, "root": int(roots.size), "other": len(hidden),
+                "largest_growth": float(np.max(growth)) if len(growth) else None,
+                "description": "; ".join(parts) if parts else "none",
+                "computed": int(len(distinct_arr)), "searches": how}
+    return SparseVerdict(rate, float(value), dominant, excluded)
+
+
 def seen_verdict(lz: Linearization, rate: float | None, delay: int = 0,
                  basis: tuple[np.ndarray, np.ndarray] | None = None,
                  ring: RingBlocks | None = None) -> Verdict | RingVerdict:
     """:func:`verdict` up to DENSE_STATES states; above, :func:`ring_verdict` for a ring of
-    identical agents (``ring``: its verified blocks), else :class:`TooLarge`."""
+    identical agents (``ring``: its verified blocks), else :func:`sparse_verdict` (which
+    raises :class:`TooLarge` where it cannot decide)."""
     scn = lz.scenario
     if state_count(scn, delay if rate is not None else 0) <= DENSE_STATES:
         return verdict(lz, rate, delay, basis)
     ring = ring or ring_blocks(lz)
     if ring is None:
-        raise too_large(scn, delay, "its agents' linearized blocks are not those of a directed "
-                        "ring of identical agents (no block-circulant structure)")
+        return sparse_verdict(lz, rate, delay)
     return ring_verdict(lz, ring, rate, delay)
 
 
