@@ -1022,22 +1022,25 @@ def _arpack(a, k: int, sampled: bool) -> tuple[np.ndarray, np.ndarray, list[str]
     n = a.shape[0]
     k = max(1, min(k, n - 2))
     eye = sp.identity(n, format="csc")
+    start = np.full(n, 1.0 / math.sqrt(n))  # ARPACK's start vector: the same verdict every run
     near, near_w = sla.eigs(a.tocsc(), k=k, sigma=1.0 if sampled else 0.0, which="LM",
-                            tol=SPARSE_TOL, maxiter=SPARSE_MAXITER)
+                            tol=SPARSE_TOL, maxiter=SPARSE_MAXITER, v0=start)
     if sampled:
-        out, out_w = sla.eigs(a, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER)
+        out, out_w = sla.eigs(a, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER,
+                              v0=start)
         size_out, size_near = np.abs(out), np.abs(near)
         how = ["nearest 1 (shift-invert)", "largest |mu|"]
     else:
         big = float(np.max(np.abs(sla.eigs(a, k=2, which="LM", tol=1e-3,
-                                           maxiter=SPARSE_MAXITER,
+                                           maxiter=SPARSE_MAXITER, v0=start,
                                            return_eigenvectors=False))))
         sigma = max(1.0, big / 4.0)
         lu = sla.splu((sigma * eye - a).tocsc())
         plus = (sigma * eye + a).tocsr()
         op = sla.LinearOperator((n, n), matvec=lambda x: lu.solve(plus @ x),
                                 dtype=complex if np.iscomplexobj(a.data) else float)
-        mu, out_w = sla.eigs(op, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER)
+        mu, out_w = sla.eigs(op, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER,
+                             v0=start)
         out = sigma * (mu - 1.0) / (mu + 1.0)
         size_out = np.abs(mu)
         size_near = np.abs((sigma + near) / (sigma - near))
@@ -1454,6 +1457,7 @@ class Certificate:
     transient: dict | None = None
     periodic: dict | None = None  # a periodic manoeuvre's monodromy (certify_periodic)
     skipped: tuple[dict, ...] = ()  # estimates not certified (TooLarge), with why
+    rate_skipped: tuple[dict, ...] = ()  # estimates certified without a rate search, with why
 
     @property
     def stable(self) -> bool:
@@ -1491,6 +1495,8 @@ class Certificate:
             out["periodic"] = self.periodic
         if self.skipped:
             out["skipped"] = list(self.skipped)
+        if self.rate_skipped:
+            out["rate_skipped"] = list(self.rate_skipped)
         return out
 
     def detail(self) -> str:
@@ -1531,6 +1537,8 @@ class Certificate:
                      f"{self.dominant['agents'][:4]}")
         for skip in self.skipped:
             text += f"; theta_hat = {skip['label']} {skip['skipped']}"
+        for skip in self.rate_skipped:
+            text += f"; the rate of theta_hat = {skip['label']} {skip['reason']}"
         growth = self.excluded.get("largest_growth")
         if growth is not None and (growth > 1.0 + 1e-9 if self.rate is not None else growth > 1e-9):
             text += (f"; note: an unseen mode grows ({growth:.4g}"
@@ -1563,12 +1571,15 @@ def estimates(scn: Scenario, final: np.ndarray | None, bounds: bool = False
 def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int = 0,
             theta_hats: Sequence[tuple[str, np.ndarray]] = (), find_rate: bool = True,
             noise: Sequence[float] | None = None,
-            rate_hats: Sequence[tuple[str, np.ndarray]] | None = None) -> Certificate:
+            rate_hats: Sequence[tuple[str, np.ndarray]] | None = None,
+            sparse_search: bool = True) -> Certificate:
     """The steady-state certificate with true theta (N, nu) over the estimates
     ``theta_hats`` (label, (N, nu)); the worst decides. ``find_rate``: also the smallest
     stable rate (the largest over ``rate_hats``, default ``theta_hats``); ``noise``
     (sampled, nonzero): the stationary prediction at the first estimate (the run's own
-    operating point)."""
+    operating point). ``sparse_search`` False: an estimate whose verdict takes the sparse path
+    (:func:`sparse_verdict`, seconds per rate) gets its verdict but no rate search (listed in
+    ``rate_skipped``)."""
     scn = lin.scenario
     theta = np.asarray(theta, dtype=float).reshape(scn.agents, scn.nu)
     with threadpool_limits(1):  # small dense matrices: threads only contend
@@ -1579,18 +1590,20 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
                                          if k not in labels)]:
             try:
                 rows.append((label, *_row(lin, th, theta, rate, delay, label in labels,
-                                          find_rate, noise)))
+                                          find_rate, noise, sparse_search)))
             except TooLarge as exc:  # this estimate's blocks differ: said, never guessed
                 skipped.append({"label": label, "skipped": str(exc)})
         if not any(r[2] is not None for r in rows):
             raise TooLarge(skipped[0]["skipped"])
         bounds = [r[3] for r in rows if r[3] is not None]
         listed = tuple({"label": r[0], **({"value": r[2].value} if r[2] is not None else {}),
-                        **({"rate_hz": r[3].rate_hz} if r[3] is not None else {})}
+                        **({"rate_hz": r[3].rate_hz} if r[3] is not None else {}),
+                        **({"rate_skipped": r[4]} if r[4] else {})}
                        for r in rows) + tuple(skipped)
+        rate_skipped = tuple({"label": r[0], "reason": r[4]} for r in rows if r[4])
         rows = [r for r in rows if r[2] is not None]
         worst = max(rows, key=lambda r: r[2].value)
-        label, lz, v, _ = worst
+        label, lz, v, _, _ = worst
         bound = None
         if bounds:
             bound = (next((b for b in bounds if b.rate_hz is None), None)
@@ -1606,26 +1619,33 @@ def certify(lin: Linearizer, theta: np.ndarray, rate: float | None, delay: int =
         else:
             dominant, excluded = v.dominant, v.excluded
         return Certificate(rate, delay, v.value, label, listed, bound, dominant, excluded,
-                           prediction, skipped=tuple(skipped))
+                           prediction, skipped=tuple(skipped), rate_skipped=rate_skipped)
 
 
 def _row(lin: Linearizer, th: np.ndarray, theta: np.ndarray, rate: float | None, delay: int,
-         judge: bool, find_rate: bool, noise: Sequence[float] | None) -> tuple:
-    """(linearization, verdict if judge, rate bound if find_rate) at estimate th: a pure
-    function of its inputs, kept on the linearizer (a campaign's runs share the true
-    theta's row; each run's final estimate is its own)."""
+         judge: bool, find_rate: bool, noise: Sequence[float] | None,
+         sparse_search: bool = True) -> tuple:
+    """(linearization, verdict if judge, rate bound if find_rate, why the rate search was
+    skipped or "") at estimate th: a pure function of its inputs, kept on the linearizer (a
+    campaign's runs share the true theta's row; each run's final estimate is its own)."""
     noise = tuple(noise) if noise is not None and rate is not None else None
     th = np.asarray(th, dtype=float)
     # DENSE_STATES too: the same inputs above and below the scale cutoff are other verdicts
     key = (th.shape, th.tobytes(), theta.tobytes(), rate, delay, judge, find_rate, noise,
-           DENSE_STATES)
+           DENSE_STATES, sparse_search)
     if key not in lin._rows:
         lz = operating_point(lin, th, theta)
         v = seen_verdict(lz, rate, delay) if judge else None
+        note = ""
+        if (find_rate and not sparse_search and state_count(lin.scenario, delay) > DENSE_STATES
+                and ring_blocks(lz) is None):
+            find_rate = False
+            note = ("not searched in a run: this estimate's verdict takes the sparse path "
+                    "(ARPACK, seconds per rate at 1,000 agents); --find-rate searches it")
         bound = steady_rate(lz, delay, noise=noise) if find_rate else None
         if len(lin._rows) >= ROWS_KEPT:
             lin._rows.pop(next(iter(lin._rows)), None)
-        lin._rows[key] = (lz, v, bound)
+        lin._rows[key] = (lz, v, bound, note)
     return lin._rows[key]
 
 
@@ -1686,7 +1706,8 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
     with the deployment's noise, the stationary prediction, and along ``noise_free`` (times,
     x (K, N, n*d), theta_hat (K, N, nu) at every sample of the same run without noise) the
     propagated one. A periodic manoeuvre's rate search (tens of monodromies of T rate
-    samples each) runs only with ``periodic_search`` (``--find-rate``), not in every run."""
+    samples each) runs only with ``periodic_search`` (``--find-rate``), not in every run; so
+    does the rate search of an estimate on the sparse path (:func:`sparse_verdict`)."""
     dep = scn.deployment
     if scn.moving and not settles(scn):
         if scn.period is None:
@@ -1701,7 +1722,7 @@ def certificate(harness, scn: Scenario, final_theta_hat: np.ndarray | None = Non
     try:
         cert = certify(lin, theta, dep.rate if dep else None, dep.delay if dep else 0,
                        estimates(scn, final), find_rate, dep.noise if dep else None,
-                       estimates(scn, final, bounds=True))
+                       estimates(scn, final, bounds=True), sparse_search=periodic_search)
     except TooLarge as exc:
         return NotComputed(dep.rate if dep else None, str(exc))
     if noise_free is not None and dep is not None and any(dep.noise):

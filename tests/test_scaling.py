@@ -3,7 +3,8 @@
 * the steady certificate of a directed ring of identical agents from its N Fourier blocks
   (sim.steady.ring_verdict) against the dense eigendecomposition (sim.steady.verdict), and the
   whole certificate (rate search included) with the dense cutoff forced to 0;
-* the cutoff's message where the structure does not hold (never a silent answer);
+* the sparse certificate (sim.steady.sparse_verdict: ARPACK on the sparse quotient) against
+  the dense one on loops of 300 to 1,500 states, and "not computed" where ARPACK fails;
 * one Jacobian function per agent structure against one per agent;
 * the sparse graph analysis (Lemma 1, the gain condition, used edges, positions from offsets)
   against the dense one on the presets and random graphs.
@@ -32,6 +33,9 @@ SPARSE_RTOL = 1e-9
 #: shared Jacobians (numbers as an input) against folded constants: the same expression graph,
 #: evaluated with other rounding
 JACOBIAN_RTOL = 1e-12
+#: ARPACK (residual tolerance steady.SPARSE_TOL = 1e-12) on the sparse quotient against LAPACK
+#: on the dense one: observed <= 2e-13 relative on the cases below (300 to 1,500 states)
+SPARSE_VERDICT_RTOL = 1e-10
 RATES = (None, 30.0, 100.0, 400.0, 1000.0)
 PRESETS = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
@@ -119,36 +123,111 @@ def test_structured_certificate_equals_the_dense_one(monkeypatch: pytest.MonkeyP
         assert "fourier_mode" in ring.dominant and "fourier_mode" not in dense.dominant
 
 
-def test_unequal_blocks_are_refused_with_the_cutoff(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_unequal_blocks_take_the_sparse_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """Above the cutoff a ring whose estimates differ per agent has no block-circulant
-    structure: that estimate is named as not computed (the identical one still is), and a
-    loop with no structure at all gets the message instead of a verdict."""
-    monkeypatch.setattr(steady, "DENSE_STATES", 0)
+    structure: its verdict comes from the sparse path and equals the dense certificate; so
+    does a loop with no ring at all (a tree, its root held); with sparse_search False an
+    estimate on the sparse path gets its verdict but no rate search, and says so."""
     scn = _ring(6)
     lin = steady.linearizer(scn)
     theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
     uneven = theta * np.linspace(0.5, 1.5, scn.agents)[:, None]
-    cert = steady.certify(lin, theta, None, 0, [("final", uneven), ("true", theta)],
-                          find_rate=False)
-    assert cert.theta_hat_used == "true"
-    assert cert.value < 0 and not cert.stable  # stable where computed; not certified
-    assert [s["label"] for s in cert.skipped] == ["final"]
-    assert "dense cutoff of 0 states" in cert.skipped[0]["skipped"]
-    assert "theta_hat = final not computed" in cert.detail()
-    assert "growing mode" not in cert.detail()  # stable where computed
-    assert cert.to_dict()["skipped"][0]["label"] == "final"
-    with pytest.raises(steady.TooLarge, match="not those of a directed ring of identical"):
-        steady.certify(lin, theta, None, 0, [("final", uneven)], find_rate=False)
+    hats = [("final", uneven), ("true", theta)]
+    dense = steady.certify(lin, theta, None, 0, hats)
+    with monkeypatch.context() as m:
+        m.setattr(steady, "DENSE_STATES", 0)
+        sparse = steady.certify(lin, theta, None, 0, hats)
+        quick = steady.certify(lin, theta, None, 0, hats, sparse_search=False)
+    assert not sparse.skipped and sparse.theta_hat_used == dense.theta_hat_used
+    assert sparse.value == pytest.approx(dense.value, rel=SPARSE_VERDICT_RTOL)
+    assert sparse.stable == dense.stable
+    assert sparse.rate_hz == pytest.approx(dense.rate_hz, rel=RATE_RTOL)
+    assert [c.get("value") for c in sparse.candidates] == pytest.approx(
+        [c.get("value") for c in dense.candidates], rel=SPARSE_VERDICT_RTOL)
+    assert quick.value == pytest.approx(sparse.value, rel=SPARSE_VERDICT_RTOL)
+    assert not quick.skipped
+    assert [r["label"] for r in quick.rate_skipped] == ["final"]  # true: the ring's blocks
+    assert "the rate of theta_hat = final not searched" in quick.detail()
+    assert quick.to_dict()["rate_skipped"][0]["label"] == "final"
 
     class Fleet:  # what sim.steady.certificate reads of a harness
         def linearizer(self):
             return steady.linearizer(tree)
 
     tree = load(SCENARIO_DIR / "paper_tree_global.toml")
+    dense_tree = steady.certificate(Fleet(), tree)
+    monkeypatch.setattr(steady, "DENSE_STATES", 0)
     out = steady.certificate(Fleet(), tree)
-    assert out.applies is False and not out.stable and out.to_dict()["computed"] is False
-    assert out.reason.startswith("not computed: 5 agents make a")
-    assert "docs/scaling.md" in out.detail()
+    assert isinstance(out, steady.Certificate) and out.stable == dense_tree.stable
+    assert out.value == pytest.approx(dense_tree.value, rel=SPARSE_VERDICT_RTOL)
+    assert out.excluded["root"] == dense_tree.excluded["root"]
+
+
+def _sparse_cases():
+    """(label, scenario, estimate) of 300 to 1,500 states: the benchmark's ring of 50 with
+    per-agent estimates (the paper's friction: unstable; its friction reversed: stable), and
+    a random tree (its root held) and undirected graph of 50 agents."""
+    rng = np.random.default_rng(2121)
+    out = []
+    for label, k1, k2 in (("ring", 10.0, 100.0), ("ring reversed friction", 100.0, 10.0)):
+        raw = ring_dict(50)
+        raw["model"] = dict(raw["model"], k1=k1, k2=k2)
+        out.append((label, parse(raw, f"<{label}>"), rng.uniform(0.0, 0.2, (50, 2))))
+    for kind in ("tree", "undirected"):
+        scn = make_scenario(rng, agents=50, kind=kind)
+        out.append((kind, scn, rng.uniform(0.0, 0.5, (50, scn.nu))))
+    return out
+
+
+@pytest.mark.parametrize("label,scn,hat", _sparse_cases(), ids=lambda v: v if isinstance(
+    v, str) else "")
+def test_sparse_verdict_equals_the_dense_one(label: str, scn, hat: np.ndarray) -> None:
+    """ARPACK on the sparse quotient against the dense eigendecomposition: the deciding
+    eigenvalue, its verdict, the excluded common motion, estimates and roots, and the
+    dominant eigenvalue; continuous, sampled, with a delay."""
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    lz = steady.operating_point(lin, hat * theta, theta)
+    for rate, delay in ((None, 0), (1000.0, 0), (100.0, 1))[:3 if "ring" in label else 2]:
+        dense = steady.verdict(lz, rate, delay)
+        assert 300 <= dense.layout.size <= 1500
+        sparse = steady.sparse_verdict(lz, rate, delay)
+        assert sparse.value == pytest.approx(dense.value, rel=SPARSE_VERDICT_RTOL)
+        assert sparse.stable == dense.stable
+        unseen = steady.describe_unseen(dense)
+        for key in ("common_motion", "theta_hat", "root"):
+            assert sparse.excluded[key] == unseen[key], key
+        mode = steady._dominant(dense, scn)["eigenvalue"]
+        assert sparse.dominant["eigenvalue"][0] == pytest.approx(mode[0],
+                                                                 rel=SPARSE_VERDICT_RTOL)
+        assert abs(sparse.dominant["eigenvalue"][1]) == pytest.approx(
+            abs(mode[1]), rel=SPARSE_VERDICT_RTOL, abs=1e-9)
+
+
+def test_sparse_verdict_not_computed_when_arpack_fails(monkeypatch: pytest.MonkeyPatch) -> None:
+    """ARPACK that does not converge, or whose outermost search returns less than what the
+    shift-invert search found, gives "not computed" (TooLarge), never a verdict."""
+    import scipy.sparse.linalg as sla
+    scn = _ring(30)
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    lz = steady.operating_point(lin, theta * np.linspace(0.5, 1.0, 30)[:, None], theta)
+    assert steady.sparse_verdict(lz, 1000.0).value > 0  # converges as set
+    with monkeypatch.context() as m:
+        m.setattr(steady, "SPARSE_MAXITER", 1)
+        m.setattr(steady, "SPARSE_TOL", 1e-15)
+        with pytest.raises(steady.TooLarge, match="ARPACK did not converge"):
+            steady.sparse_verdict(lz, 1000.0)
+    eigs = sla.eigs
+
+    def short(a, k=6, **kw):  # the outermost search returning the innermost instead
+        values, vectors = eigs(a, k=k, **kw)
+        return (values * 0.5, vectors) if "sigma" not in kw and kw.get("which") == "LM" \
+            and k > 2 else (values, vectors)
+
+    monkeypatch.setattr(sla, "eigs", short)
+    with pytest.raises(steady.TooLarge, match="outermost search"):
+        steady.sparse_verdict(lz, 1000.0)
 
 
 @pytest.mark.parametrize("case", ["ring", "random"])
