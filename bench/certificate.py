@@ -316,3 +316,65 @@ def periodic_targets(rows: list[PeriodicRow]) -> list[Target]:
                    "certified rate", "PASS" if ok else "FAIL",
                    ", ".join(f"{r.real} {r.factor:g}x {'passed' if r.passed else 'failed'}"
                              for r in rows))]
+
+
+SPARSE_CHILD = """
+import json, resource, sys, time
+import numpy as np
+from bench.scenarios import ring_dict
+from codegen.scenario import parse
+from sim import steady
+agents, rate = int(sys.argv[1]), (None if sys.argv[2] == "none" else float(sys.argv[2]))
+raw = ring_dict(agents)
+raw["model"] = dict(raw["model"], k1=float(sys.argv[3]), k2=float(sys.argv[4]))
+scn = parse(raw, "<sparse bench>")
+theta = np.asarray(scn.theta, dtype=float).reshape(agents, scn.nu)
+hat = theta * np.random.default_rng(3).uniform(0.0, 0.2, theta.shape)  # per agent: no ring
+lz = steady.operating_point(steady.linearizer(scn), hat, theta)
+cpu = time.process_time()
+try:
+    v = steady.sparse_verdict(lz, rate)
+    got = {"value": v.value, "stable": v.stable, "excluded": v.excluded["count"]}
+except steady.TooLarge as exc:
+    got = {"not_computed": str(exc)}
+got |= {"cpu_s": time.process_time() - cpu,
+        "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "states": steady.state_count(scn)}
+print(json.dumps(got))
+"""
+
+
+def run_sparse(sizes: tuple[int, ...] = (1000,), rates: tuple[float | None, ...] = (None, 1000.0),
+               friction: tuple[float, float] = (100.0, 10.0)) -> list[dict]:
+    """CPU time and peak RSS of one sparse verdict (sim.steady.sparse_verdict) of the
+    benchmark's ring with a per-agent estimate (no block-circulant structure), each in a fresh
+    process (its RSS includes CasADi and the Jacobians)."""
+    rows = []
+    for agents in sizes:
+        for rate in rates:
+            proc = subprocess.run([sys.executable, "-c", SPARSE_CHILD, str(agents),
+                                   "none" if rate is None else str(rate), *map(str, friction)],
+                                  capture_output=True, text=True, check=True, cwd=ROOT)
+            row = {"agents": agents, "rate": rate} | json.loads(proc.stdout.strip()
+                                                                 .splitlines()[-1])
+            progress(f"  sparse certificate: {row}")
+            rows.append(row)
+    return rows
+
+
+def sparse_table(rows: list[dict]) -> Table:
+    return Table("Table 5f: the sparse certificate (ARPACK) of a ring with per-agent estimates",
+                 ["N", "states", "rate", "verdict", "CPU [s]", "peak RSS [MB]"],
+                 [[str(r["agents"]), str(r["states"]),
+                   "continuous" if r["rate"] is None else f"{r['rate']:g} Hz",
+                   r.get("not_computed", f"{r.get('value', 0):.9g}")[:60],
+                   f"{r['cpu_s']:.2f}", f"{r['rss_mb']:.0f}"] for r in rows], [])
+
+
+if __name__ == "__main__":
+    import argparse
+    parser = argparse.ArgumentParser(description="table 5f: the sparse certificate's cost")
+    parser.add_argument("--sparse", default="1000", help="ring sizes, comma-separated")
+    args = parser.parse_args()
+    found = run_sparse(tuple(int(v) for v in args.sparse.split(",")))
+    print(sparse_table(found).markdown())

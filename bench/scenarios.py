@@ -46,10 +46,18 @@ def pentagon_order(order: int) -> Scenario:
     return parse(raw, f"<bench pentagon n={order}>")
 
 
-def ring_dict(agents: int, duration: float = 5.0, seed: int = 1, perturbation: float = 0.1
-              ) -> dict[str, Any]:
+#: the paper's friction (k1 = 10, k2 = 100) pushes along the motion at rest (slope
+#: theta (k2 - k1) = 22.5 /s): with an estimate below theta the ring's slow formation modes are
+#: unstable from about 16 agents on and the run ends on a 4.4 Hz limit cycle (docs/benchmarks.md,
+#: issue21j); reversed, it opposes the motion at rest and the ring is certified at every N
+REVERSED_FRICTION = {"k1": 100.0, "k2": 10.0}
+
+
+def ring_dict(agents: int, duration: float = 5.0, seed: int = 1, perturbation: float = 0.1,
+              *, k1: float = 10.0, k2: float = 100.0) -> dict[str, Any]:
     """The scenario file (TOML-shaped dict) of a directed cycle 2 -> 1, 3 -> 2, ..., 1 -> N
-    (the paper's cycle pattern) of N agents: identical agents, one structure."""
+    (the paper's cycle pattern) of N agents: identical agents, one structure; the friction's
+    k1, k2 (default the paper's; ``**REVERSED_FRICTION``: certified at every N)."""
     radius = 0.5 / math.sin(math.pi / agents)  # unit side length
     positions = [[radius * math.cos(2 * k * math.pi / agents),
                   radius * math.sin(2 * k * math.pi / agents)] for k in range(agents)]
@@ -64,7 +72,7 @@ def ring_dict(agents: int, duration: float = 5.0, seed: int = 1, perturbation: f
         "formation": {"positions": positions},
         "performance": dict(GLOBAL_SQRT),
         "control": {"gains": [2.0, 5.0], "adaptation": 1.0},
-        "model": {"regressor": "friction", "k1": 10.0, "k2": 100.0, "theta": [0.25, 0.25]},
+        "model": {"regressor": "friction", "k1": k1, "k2": k2, "theta": [0.25, 0.25]},
         "initial": {"positions": x0, "velocities": [[0.0, 0.0]] * agents},
         "simulation": {"duration": duration},
     }
