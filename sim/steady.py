@@ -892,6 +892,9 @@ SPARSE_EIGENVALUES = 24
 #: verdict this far from its threshold; SPARSE_MARGIN keeps the threshold's neighbourhood out)
 SPARSE_TOL = 1e-12
 SPARSE_MAXITER = 20_000  # Arnoldi restarts at most, per search
+#: Arnoldi vectors per search (ARPACK's default 2k + 1 stalled with "no shifts could be
+#: applied" on a 30-agent ring at 1 kHz)
+SPARSE_VECTORS = 64
 #: a sparse verdict this close to its threshold (relative: |rho - 1| sampled, |Re lambda| / the
 #: largest |lambda| found, continuous) is "not computed": ARPACK's eigenvalues are accurate to
 #: about its tolerance times the matrix norm, not to the last digit of the dense path
@@ -1023,11 +1026,12 @@ def _arpack(a, k: int, sampled: bool) -> tuple[np.ndarray, np.ndarray, list[str]
     k = max(1, min(k, n - 2))
     eye = sp.identity(n, format="csc")
     start = np.full(n, 1.0 / math.sqrt(n))  # ARPACK's start vector: the same verdict every run
+    ncv = min(n, max(2 * k + 1, SPARSE_VECTORS))  # Lanczos vectors (ARPACK error 3 with 2k+1)
     near, near_w = sla.eigs(a.tocsc(), k=k, sigma=1.0 if sampled else 0.0, which="LM",
-                            tol=SPARSE_TOL, maxiter=SPARSE_MAXITER, v0=start)
+                            tol=SPARSE_TOL, maxiter=SPARSE_MAXITER, v0=start, ncv=ncv)
     if sampled:
         out, out_w = sla.eigs(a, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER,
-                              v0=start)
+                              v0=start, ncv=ncv)
         size_out, size_near = np.abs(out), np.abs(near)
         how = ["nearest 1 (shift-invert)", "largest |mu|"]
     else:
@@ -1040,7 +1044,7 @@ def _arpack(a, k: int, sampled: bool) -> tuple[np.ndarray, np.ndarray, list[str]
         op = sla.LinearOperator((n, n), matvec=lambda x: lu.solve(plus @ x),
                                 dtype=complex if np.iscomplexobj(a.data) else float)
         mu, out_w = sla.eigs(op, k=k, which="LM", tol=SPARSE_TOL, maxiter=SPARSE_MAXITER,
-                             v0=start)
+                             v0=start, ncv=ncv)
         out = sigma * (mu - 1.0) / (mu + 1.0)
         size_out = np.abs(mu)
         size_near = np.abs((sigma + near) / (sigma - near))
@@ -1145,7 +1149,7 @@ def sparse_verdict(lz: Linearization, rate: float | None, delay: int = 0) -> Spa
         quotient, back = axx, sp.identity(nk, format="csr")
     try:
         values, vectors, how = _arpack(quotient, SPARSE_EIGENVALUES, sampled)
-    except sla.ArpackNoConvergence as exc:
+    except (sla.ArpackNoConvergence, sla.ArpackError) as exc:
         raise too_large(scn, delay, f"ARPACK did not converge on its sparse quotient "
                         f"({exc.args[0] if exc.args else exc})") from exc
     states = np.asarray(back @ vectors)
