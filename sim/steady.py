@@ -898,7 +898,10 @@ SPARSE_EIGENVALUES = 24
 #: ARPACK's relative residual tolerance (0 would be machine precision: slower, not needed for a
 #: verdict this far from its threshold; SPARSE_MARGIN keeps the threshold's neighbourhood out)
 SPARSE_TOL = 1e-12
-SPARSE_MAXITER = 20_000  # Arnoldi restarts at most, per search
+#: Arnoldi restarts at most, per search: enough for every case the tests compare with the dense
+#: path (300 is not); the benchmark ring's 6,000-state loop at its final estimate does not
+#: converge within 20,000 either (42 s of CPU for "not computed"), so more only costs time
+SPARSE_MAXITER = 2_000
 #: Arnoldi vectors per search (ARPACK's default 2k + 1 stalled with "no shifts could be
 #: applied" on a 30-agent ring at 1 kHz)
 SPARSE_VECTORS = 64
