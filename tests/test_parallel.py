@@ -21,6 +21,9 @@ from sim.simulate import Settings, StreamedRun, stream_continuous
 
 SEED = 21
 POINTS = 30  # random points per comparison of controls and edge margins
+#: the random graphs' runs are cut to this: thousands of right-hand sides and checked points
+#: already compare every kernel call's bits (their full duration only cost suite time)
+HETERO_DURATION = 1.0
 ABOVE = 300  # ring agents: above loop.c's EF_PARALLEL_AGENTS (256)
 THRESHOLD = 256  # loop.c EF_PARALLEL_AGENTS
 
@@ -48,7 +51,7 @@ def short(scn, duration: float):
 @pytest.mark.parametrize("case", ["hetero_undirected", "ring"])
 def test_direct_kernels_give_the_per_agent_and_the_wrappers_bits(
         case: str, real: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    scn = heterogeneous(*RANDOM[case]) if case in RANDOM else ring(7, 2.0)
+    scn = short(heterogeneous(*RANDOM[case]), HETERO_DURATION) if case in RANDOM else ring(7, 2.0)
     options = export.ExportOptions(real=real)
     export.write(export.generate(scn, options), tmp_path / "agent")
     export.write(export.generate(scn, export.ExportOptions(real=real, layout="shared")),
@@ -85,7 +88,7 @@ def test_threads_give_one_threads_bits_on_a_ring_above_the_threshold(tmp_path: P
 def test_threads_give_one_threads_bits_on_a_heterogeneous_graph(real: str,
                                                                  tmp_path: Path) -> None:
     """Forced on (from 1 agent), 2 and 3 threads on 9 agents of different structures."""
-    scn = heterogeneous(*RANDOM["hetero_undirected"])
+    scn = short(heterogeneous(*RANDOM["hetero_undirected"]), HETERO_DURATION)
     h = harness.build(scn, tmp_path / "none", tmp_path / "build",
                       export.ExportOptions(real=real))
     assert len(json.loads((h.source_dir / "manifest.json").read_text())["kernels"]) > 1

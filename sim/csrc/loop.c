@@ -341,39 +341,57 @@ static double ef_disturbance_at(const ef_disturbance *D, int d, int i, int a, do
     return w;
 }
 
+/* agent i's part of the closed loop's right-hand side: its controls (u, thd, am: its own
+   entries) and its states' derivatives; nonzero: its call failed */
+static int ef_agent_rhs(const ef_model *m, const ef_context *c, int i, double t,
+                        const double *y, double *dydt, double *u, double *am)
+{
+    const int nx = m->order * m->dim, d = m->dim, n = m->order;
+    const double *theta_hat = y + m->agents * nx;
+    double *thd = dydt + (long)m->agents * nx; /* theta_hat_dot: the agents write it there */
+    const double *x = y + i * nx;
+    double *dx = dydt + i * nx;
+    double w[EF_MAX_DIM];
+    int q, a;
+    if (ef_one_agent(m, i, t, y, theta_hat, u, thd, am)
+        || m->plant(i, x, c->theta + i * m->nu, w)) {
+        return 1;
+    }
+    for (q = 0; q + 1 < n; ++q) {
+        for (a = 0; a < d; ++a) {
+            dx[q * d + a] = x[(q + 1) * d + a];
+        }
+    }
+    for (a = 0; a < d; ++a) {
+        dx[(n - 1) * d + a] = u[i * d + a] + w[a] + ef_disturbance_at(c->disturbance, d, i, a, t);
+    }
+    return 0;
+}
+
 int edgeform_rhs(void *ctx, double t, const double *y, double *dydt, double *margin)
 {
     const ef_model *m = edgeform_model();
     const ef_context *c = (const ef_context *)ctx;
-    const int nx = m->order * m->dim, d = m->dim, n = m->order;
-    const double *theta_hat = y + m->agents * nx;
-    double *thd = dydt + (long)m->agents * nx; /* theta_hat_dot: the agents write it there */
     double u[EF_MAX_U], am[EF_MAX_AGENTS], mm;
     const int ef_nt = ef_team(m->agents);
     int i, failed = 0;
-    /* agent i's controls and plant in one pass (one parallel region per right-hand side) */
-#ifdef _OPENMP
-#pragma omp parallel for num_threads(ef_nt) if (ef_nt > 1) schedule(static) \
-    reduction(| : failed)
-#endif
-    for (i = 0; i < m->agents; ++i) {
-        const double *x = y + i * nx;
-        double *dx = dydt + i * nx;
-        double w[EF_MAX_DIM];
-        int q, a;
-        if (failed || ef_one_agent(m, i, t, y, theta_hat, u, thd, am)
-            || m->plant(i, x, c->theta + i * m->nu, w)) {
-            failed = 1;
-            continue;
-        }
-        for (q = 0; q + 1 < n; ++q) {
-            for (a = 0; a < d; ++a) {
-                dx[q * d + a] = x[(q + 1) * d + a];
+    /* agent i's controls and plant in one pass; on threads one parallel region per
+       right-hand side. One thread takes a plain loop: a parallel region with its if clause
+       false still enters libgomp at every call (3 ms of a 5-agent run's 13, measured) */
+    if (ef_nt <= 1) {
+        for (i = 0; i < m->agents; ++i) {
+            if (ef_agent_rhs(m, c, i, t, y, dydt, u, am)) {
+                return 1;
             }
         }
-        for (a = 0; a < d; ++a) {
-            dx[(n - 1) * d + a] = u[i * d + a] + w[a]
-                                  + ef_disturbance_at(c->disturbance, d, i, a, t);
+    } else {
+#ifdef _OPENMP
+#pragma omp parallel for num_threads(ef_nt) schedule(static) reduction(| : failed)
+#endif
+        for (i = 0; i < m->agents; ++i) {
+            if (!failed) {
+                failed |= ef_agent_rhs(m, c, i, t, y, dydt, u, am);
+            }
         }
     }
     if (failed) {
