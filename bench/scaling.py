@@ -200,9 +200,10 @@ def tables(rows: list[ScaleRow], checks: list[ValidationRow]) -> list[Table]:
                   "timeseries.npz [MB]", "outcome", "load at start"], body,
                  ["wall times of one fresh process each; the machine is shared (load average "
                   "1/5/15 min at the start of each row)",
-                  "certificate: sim.steady.certificate (block-circulant at theta_hat = theta "
-                  "from 1,500 states; the final estimate's blocks differ per agent: not "
-                  "computed there, so steady_state is not certified, docs/scaling.md)"])]
+                  "certificate: sim.steady.certificate (dense up to 1,500 states; above, "
+                  "block-circulant at theta_hat = theta, and the sparse ARPACK path at the "
+                  "final estimate, whose blocks differ per agent: 'not computed' when ARPACK "
+                  "does not converge, so steady_state is not certified; docs/scaling.md)"])]
     if checks:
         vbody = []
         for c in checks:
