@@ -912,20 +912,11 @@ SPARSE_MARGIN = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
-class SparseVerdict:
+class SparseVerdict(RingVerdict):
     """:class:`Verdict`'s numbers for a loop above DENSE_STATES from ARPACK on the sparse map
     (or Jacobian) taken to the quotient by the unseen subspace: the seen eigenvalue that decides,
     the dominant mode and the excluded ones (``other``: hidden modes among the eigenvalues
-    computed, ``computed``: how many)."""
-
-    rate: float | None
-    value: float
-    dominant: dict
-    excluded: dict
-
-    @property
-    def stable(self) -> bool:
-        return self.value < 1.0 if self.rate is not None else self.value < 0.0
+    computed, ``computed``: how many). The fields and ``stable`` of :class:`RingVerdict`."""
 
 
 def _triplets(rows: list, cols: list, vals: list, r: slice | np.ndarray, c: slice | np.ndarray,

@@ -551,6 +551,23 @@ static int ef_inside(ef_checker *c, double t, const double *x)
     return 1;
 }
 
+/* fold the gaps last computed (c->gap) at time t into the run's minimum gap */
+static void ef_fold_gaps(ef_checker *c, double t)
+{
+    const ef_model *m = c->m;
+    ef_sampled_stats *st = c->st;
+    const long md = (long)m->edges * m->dim;
+    long k;
+    for (k = 0; k < md; ++k) {
+        if (c->gap[k] < st->min_gap) {
+            st->min_gap = c->gap[k];
+            st->min_gap_t = t;
+            st->min_gap_edge = (int)(k / m->dim) + 1;
+            st->min_gap_axis = (int)(k % m->dim) + 1;
+        }
+    }
+}
+
 /* fold the margins last computed by ef_inside at time t into the run's minima */
 static void ef_track_margins(ef_checker *c, double t)
 {
@@ -559,13 +576,8 @@ static void ef_track_margins(ef_checker *c, double t)
     const long md = (long)m->edges * m->dim;
     long k;
     st->checked_points += 1;
+    ef_fold_gaps(c, t);  /* the minima are independent: two passes keep each one's first */
     for (k = 0; k < md; ++k) {
-        if (c->gap[k] < st->min_gap) {
-            st->min_gap = c->gap[k];
-            st->min_gap_t = t;
-            st->min_gap_edge = (int)(k / m->dim) + 1;
-            st->min_gap_axis = (int)(k % m->dim) + 1;
-        }
         if (c->norm[k] < st->min_norm) {
             st->min_norm = c->norm[k];
             st->min_norm_t = t;
@@ -580,21 +592,11 @@ static void ef_track_margins(ef_checker *c, double t)
 static void ef_gaps(ef_checker *c, double t, const double *x)
 {
     const ef_model *m = c->m;
-    ef_sampled_stats *st = c->st;
-    const long md = (long)m->edges * m->dim;
-    long k;
     ef_ref ref;
     ef_reference_at(m, t, &ref);
     ef_margins_cached(m, &ref, t, x, m->dim, c->gap, NULL, &c->beta);
-    st->checked_points += 1;
-    for (k = 0; k < md; ++k) {
-        if (c->gap[k] < st->min_gap) {
-            st->min_gap = c->gap[k];
-            st->min_gap_t = t;
-            st->min_gap_edge = (int)(k / m->dim) + 1;
-            st->min_gap_axis = (int)(k % m->dim) + 1;
-        }
-    }
+    c->st->checked_points += 1;
+    ef_fold_gaps(c, t);
 }
 
 /* the first edge and axis whose margins last computed are not > 0 */
