@@ -741,6 +741,7 @@ def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
         raise ScenarioError(str(lib), flag, "differs from the SHA-256 recorded when it was "
                                             "built (changed or planted); it is not loaded: "
                                             f"delete {lib.parent}")
+    _check_threads_setting()
     # libgomp reads its wait policy once, when first loaded: threads that sleep at the end of
     # a parallel region instead of spinning (spinning costs 8x the CPU on a shared, loaded
     # machine; docs/scaling.md), unless the user chose otherwise
@@ -748,6 +749,20 @@ def load_library(lib: Path, flag: str = "--build") -> ctypes.CDLL:
     library = ctypes.CDLL(str(lib.resolve()))
     _LOADED[str(lib.resolve())] = library
     return library
+
+
+#: EDGEFORM_THREADS: the threads of a continuous run's loops (loop.c reads it; the same range)
+MAX_THREADS = 4096
+
+
+def _check_threads_setting() -> None:
+    """A set EDGEFORM_THREADS that loop.c would ignore is an error here, not a silent
+    default (a typo in a job script would otherwise run on every core)."""
+    value = os.environ.get("EDGEFORM_THREADS", "")
+    if value and not (value.isdigit() and 1 <= int(value) <= MAX_THREADS):
+        raise ScenarioError("environment", "EDGEFORM_THREADS",
+                            f"{value!r} is not a whole number of threads from 1 to "
+                            f"{MAX_THREADS} (unset it to use every core)")
 
 
 #: every closed-loop library loaded in this process: a forked child runs them on one thread

@@ -151,3 +151,17 @@ def test_a_large_shared_manifest_is_one_line_per_agent(monkeypatch: pytest.Monke
     agent_lines = [line for line in text.splitlines() if line.lstrip().startswith('{"id": ')]
     assert len(agent_lines) == scn.agents
     assert len(text.splitlines()) < len(indented.splitlines()) / 4
+
+
+@pytest.mark.parametrize("value", ["many", "0", "-2", "2.5", "5000", " 2"])
+def test_a_thread_count_loop_c_would_ignore_is_an_error(value: str, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """loop.c falls back to every core for such a value; the library's loader says so first,
+    naming the variable (a command prints it as its one error line)."""
+    from codegen.errors import ScenarioError
+    h = harness.build(ring(5, 1.0), tmp_path / "none", tmp_path / "build")
+    monkeypatch.setenv("EDGEFORM_THREADS", value)
+    with pytest.raises(ScenarioError, match="EDGEFORM_THREADS"):
+        harness.load_library(h.path)
+    monkeypatch.setenv("EDGEFORM_THREADS", "2")
+    harness.load_library(h.path)
