@@ -418,6 +418,58 @@ def _work_size(manifest: dict, key: str, macro: str) -> str:
     return expr
 
 
+def _agent_in_float(work: dict, nbr_x: int, nu: int, direct: bool, call: list[str]
+                    ) -> list[str]:
+    """ef_agent of a float controller set: its inputs rounded to float, its outputs widened."""
+    return [
+        "/* agent i in its own precision, double at the interface */",
+        "static int ef_agent(int i, double t, const double *x, const double *x_nbr,",
+        "                    const double *theta_hat, double *u, double *thd, double *margin) {",
+        f"  casadi_real a_t = (casadi_real)t, a_x[EF_NX], a_nbr[{max(nbr_x, 1)}], "
+        "a_th[EF_NU];",
+        "  casadi_real r_u[EF_DIM], r_thd[EF_NU], r_m;",
+        f"  const casadi_real *arg[{work['sz_arg']}];",
+        f"  casadi_real *res[{work['sz_res']}];",
+        f"  casadi_int iw[{work['sz_iw']}];",
+        f"  casadi_real w[{work['sz_w']}];",
+        "  const int nn = (ef_nbr_start[i + 1] - ef_nbr_start[i]) * EF_NX;",
+        "  int k;",
+        *(["  int rc;"] if direct else []),
+        "  for (k = 0; k < EF_NX; ++k) a_x[k] = (casadi_real)x[k];",
+        "  for (k = 0; k < nn; ++k) a_nbr[k] = (casadi_real)x_nbr[k];",
+        f"  for (k = 0; k < {nu}; ++k) a_th[k] = (casadi_real)theta_hat[k];",
+        "  arg[0] = &a_t; arg[1] = a_x; arg[2] = a_nbr; arg[3] = a_th;",
+        "  res[0] = r_u; res[1] = r_thd; res[2] = &r_m;",
+        *call,
+        "  for (k = 0; k < EF_DIM; ++k) u[k] = (double)r_u[k];",
+        f"  for (k = 0; k < {nu}; ++k) thd[k] = (double)r_thd[k];",
+        "  *margin = (double)r_m;",
+        "  return 0;",
+        "}",
+    ]
+
+
+def _agent_in_double(work: dict, direct: bool, call: list[str]) -> list[str]:
+    """ef_agent of a double controller set: the caller's arrays are the controller's own
+    inputs and outputs (copying doubles into doubles changed no bit and cost about 10 % of a
+    sampled run's controller calls)."""
+    return [
+        "/* agent i: a double controller reads and writes the caller's arrays */",
+        "static int ef_agent(int i, double t, const double *x, const double *x_nbr,",
+        "                    const double *theta_hat, double *u, double *thd, double *margin) {",
+        f"  const casadi_real *arg[{work['sz_arg']}];",
+        f"  casadi_real *res[{work['sz_res']}];",
+        f"  casadi_int iw[{work['sz_iw']}];",
+        f"  casadi_real w[{work['sz_w']}];",
+        *(["  int rc;"] if direct else []),
+        "  arg[0] = &t; arg[1] = x; arg[2] = x_nbr; arg[3] = theta_hat;",
+        "  res[0] = u; res[1] = thd; res[2] = margin;",
+        *call,
+        "  return 0;",
+        "}",
+    ]
+
+
 def closed_loop_source(scn: Scenario, manifest: dict, fleet_c: str | None = None) -> str:
     """C of the ef_model of this controller set (see sim/csrc/loop.h); fleet_c: the text of
     a shared set's fleet.c, whose tables the closed loop calls the kernels with
@@ -480,30 +532,8 @@ def closed_loop_source(scn: Scenario, manifest: dict, fleet_c: str | None = None
         _array("ef_theta_upper", "double", [v for row in scn.theta_max for v in row]),
         _array("ef_theta_axis", "int", theta_axes(scn)),
         "",
-        "/* agent i in its own precision, double at the interface */",
-        "static int ef_agent(int i, double t, const double *x, const double *x_nbr,",
-        "                    const double *theta_hat, double *u, double *thd, double *margin) {",
-        f"  casadi_real a_t = (casadi_real)t, a_x[EF_NX], a_nbr[{max(max_nbr * nx, 1)}], "
-        "a_th[EF_NU];",
-        "  casadi_real r_u[EF_DIM], r_thd[EF_NU], r_m;",
-        f"  const casadi_real *arg[{work['sz_arg']}];",
-        f"  casadi_real *res[{work['sz_res']}];",
-        f"  casadi_int iw[{work['sz_iw']}];",
-        f"  casadi_real w[{work['sz_w']}];",
-        "  const int nn = (ef_nbr_start[i + 1] - ef_nbr_start[i]) * EF_NX;",
-        "  int k;",
-        *(["  int rc;"] if direct else []),
-        "  for (k = 0; k < EF_NX; ++k) a_x[k] = (casadi_real)x[k];",
-        "  for (k = 0; k < nn; ++k) a_nbr[k] = (casadi_real)x_nbr[k];",
-        f"  for (k = 0; k < {nu}; ++k) a_th[k] = (casadi_real)theta_hat[k];",
-        "  arg[0] = &a_t; arg[1] = a_x; arg[2] = a_nbr; arg[3] = a_th;",
-        "  res[0] = r_u; res[1] = r_thd; res[2] = &r_m;",
-        *call,
-        "  for (k = 0; k < EF_DIM; ++k) u[k] = (double)r_u[k];",
-        f"  for (k = 0; k < {nu}; ++k) thd[k] = (double)r_thd[k];",
-        "  *margin = (double)r_m;",
-        "  return 0;",
-        "}",
+        *(_agent_in_float(work, max_nbr * nx, nu, direct, call) if single else
+          _agent_in_double(work, direct, call)),
         "",
         *(_reference_lines(reference_function(scn)) if scn.moving else []),
         "static int ef_plant(int i, const double *x, const double *theta, double *w) {",

@@ -359,6 +359,10 @@ def test_ctrl_c_while_the_cluster_starts_is_not_lost(build: Path, tmp_path: Path
     """The moment a terminal's Ctrl-C is most likely (just after pressing Enter) is while the
     workers start; it interrupts the command at once, which stops them."""
     path = write_campaign(tmp_path, FEASIBLE)
+    # the controllers compiled first: with a cold cache gcc (which runs while the cluster
+    # starts) can outlast the start, and the signal below then lands after the first rows
+    warm = cli(campaign_args(path, tmp_path / "warm", build, "--runs", 1), tmp_path)
+    assert warm.returncode == 0, warm.stderr
     with interruptible_children():
         proc = subprocess.Popen(
             [sys.executable, "-m", "sim.campaign",
@@ -393,6 +397,9 @@ def test_the_local_cluster_runs_in_a_session_of_its_own() -> None:
     assert not any(Path(f"/proc/{pid}").exists() for pid in pids)
 
 
+SPAWN_VISIBLE_S = 5.0  # a spawned process must show in /proc within this (it takes ms)
+
+
 def _my_local_clusters() -> set[int]:
     """The ``sim.campaign.localcluster`` processes this process started and has not reaped."""
     found = set()
@@ -415,7 +422,14 @@ def test_the_controllers_compile_while_the_cluster_starts_and_a_failure_stops_it
     seen: list[set[int]] = []
 
     def failing() -> None:
-        seen.append(_my_local_clusters())
+        # the spawned process, looked for until it shows in /proc (once, on a loaded CI
+        # machine, a scan at once did not see it)
+        deadline = time.monotonic() + SPAWN_VISIBLE_S
+        found = _my_local_clusters()
+        while not found and time.monotonic() < deadline:
+            time.sleep(0.01)
+            found = _my_local_clusters()
+        seen.append(found)
         raise RuntimeError("the compiler failed")
 
     with pytest.raises(RuntimeError, match="the compiler failed"), cluster(1, None, failing):
