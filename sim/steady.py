@@ -56,6 +56,11 @@ EXP_ZERO = 800.0  # exp(-800) is 0 in double: beta(t) = beta_inf exactly at deca
 #: block-circulant one for a ring of identical agents (:func:`ring_blocks`), and for any other
 #: loop to ARPACK on the sparse map (:func:`sparse_verdict`; docs/rate-certificate.md)
 DENSE_STATES = 1500
+#: a loop above DENSE_STATES that the sparse path cannot decide (ARPACK not converging, its
+#: searches disagreeing) gets the dense verdict up to this many states rather than "not
+#: computed": a 300-agent ring's final estimate (1,800 states) took 15.6 s continuous and
+#: 26.2 s at 1 kHz dense (measured beside a test run), one verdict, no rate search in a run
+DENSE_FALLBACK_STATES = 2400
 #: agents' linearized blocks count as identical when they differ by at most this relative to
 #: the largest entry: the formation's positions (a least-squares solve) leave edge errors of
 #: rounding size, which enter the Jacobians at ~1e-15 relative
@@ -1224,13 +1229,19 @@ def seen_verdict(lz: Linearization, rate: float | None, delay: int = 0,
                  ring: RingBlocks | None = None) -> Verdict | RingVerdict:
     """:func:`verdict` up to DENSE_STATES states; above, :func:`ring_verdict` for a ring of
     identical agents (``ring``: its verified blocks), else :func:`sparse_verdict` (which
-    raises :class:`TooLarge` where it cannot decide)."""
+    raises :class:`TooLarge` where it cannot decide; up to DENSE_FALLBACK_STATES the dense
+    :func:`verdict` decides then)."""
     scn = lz.scenario
     if state_count(scn, delay if rate is not None else 0) <= DENSE_STATES:
         return verdict(lz, rate, delay, basis)
     ring = ring or ring_blocks(lz)
     if ring is None:
-        return sparse_verdict(lz, rate, delay)
+        try:
+            return sparse_verdict(lz, rate, delay)
+        except TooLarge:
+            if state_count(scn, delay if rate is not None else 0) > DENSE_FALLBACK_STATES:
+                raise
+            return verdict(lz, rate, delay, basis)  # the reference path, slower
     return ring_verdict(lz, ring, rate, delay)
 
 

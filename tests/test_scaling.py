@@ -347,3 +347,28 @@ def test_mapped_plant_block_equals_the_unrolled_one(monkeypatch: pytest.MonkeyPa
         q = [np.exp(-rng.uniform(0.0, 5.0, mapped.size1_in(2)))] if mapped.n_in() > 2 else []
         np.testing.assert_array_equal(np.asarray(mapped(y, theta, *q)),
                                       np.asarray(unrolled(y, theta, *q)))
+
+
+def test_an_undecided_sparse_verdict_falls_back_to_the_dense_one(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Above DENSE_STATES, where ARPACK cannot decide, the dense verdict decides up to
+    DENSE_FALLBACK_STATES (the same verdict as the dense path's); above that, "not
+    computed"."""
+    scn = _ring(30)
+    lin = steady.linearizer(scn)
+    theta = np.asarray(scn.theta, dtype=float).reshape(scn.agents, scn.nu)
+    lz = steady.operating_point(lin, theta * np.linspace(0.5, 1.0, 30)[:, None], theta)
+    dense = steady.verdict(lz, 1000.0)
+    states = steady.state_count(scn, 0)
+    monkeypatch.setattr(steady, "DENSE_STATES", states - 1)  # the sparse path, failing:
+    monkeypatch.setattr(steady, "SPARSE_MAXITER", 1)
+    monkeypatch.setattr(steady, "SPARSE_TOL", 1e-15)
+    with pytest.raises(steady.TooLarge, match="ARPACK did not converge"):
+        steady.sparse_verdict(lz, 1000.0)
+    monkeypatch.setattr(steady, "DENSE_FALLBACK_STATES", states)
+    fallback = steady.seen_verdict(lz, 1000.0)
+    assert isinstance(fallback, steady.Verdict)
+    assert fallback.value == dense.value and fallback.stable == dense.stable
+    monkeypatch.setattr(steady, "DENSE_FALLBACK_STATES", states - 1)
+    with pytest.raises(steady.TooLarge, match="ARPACK did not converge"):
+        steady.seen_verdict(lz, 1000.0)
