@@ -604,22 +604,30 @@ def describe_unseen(v: Verdict) -> dict:
     values = np.concatenate([np.linalg.eigvals(basis.T @ v.matrix @ basis)
                              if basis.shape[1] else np.zeros(0), m.hidden, v.roots])
     growth = np.abs(values) if sampled else values.real
+    return excluded_modes(n_motion, n_th, len(v.roots), len(m.hidden), growth,
+                          f"the team moving together ({len(m.hidden)}: common motion under "
+                          "unequal estimates, its edge errors a small by-product)")
+
+
+def excluded_modes(motion: int, n_th: int, roots: int, other: int, growth: np.ndarray,
+                   other_text: str) -> dict:
+    """The ``excluded`` entry of a verdict (dense or sparse): the counts of each kind of
+    excluded mode, the largest growth among them, and a description (``other_text``: the
+    path's words for its other hidden modes)."""
     parts = []
-    if n_motion:
-        parts.append(f"the formation's common motion ({n_motion}: translation and its "
+    if motion:
+        parts.append(f"the formation's common motion ({motion}: translation and its "
                      "derivatives, every agent alike)")
     if n_th:
         parts.append(f"estimates the regressor does not feed at the operating point ({n_th})")
-    if len(v.roots):
-        parts.append(f"a tree root's own unforced motion ({len(v.roots)}: it sees no one, its "
+    if roots:
+        parts.append(f"a tree root's own unforced motion ({roots}: it sees no one, its "
                      "followers track it)")
-    if len(m.hidden):
-        parts.append(f"the team moving together ({len(m.hidden)}: common motion under unequal "
-                     "estimates, its edge errors a small by-product)")
-    return {"count": int(basis.shape[1] + len(m.hidden) + len(v.roots)),
-            "common_motion": n_motion, "theta_hat": n_th, "root": len(v.roots),
-            "other": len(m.hidden),
-            "largest_growth": float(np.max(growth)) if len(values) else None,
+    if other:
+        parts.append(other_text)
+    return {"count": int(motion + n_th + roots + other), "common_motion": int(motion),
+            "theta_hat": int(n_th), "root": int(roots), "other": int(other),
+            "largest_growth": float(np.max(growth)) if len(growth) else None,
             "description": "; ".join(parts) if parts else "none"}
 
 
@@ -1204,23 +1212,11 @@ def sparse_verdict(lz: Linearization, rate: float | None, delay: int = 0) -> Spa
     unseen = np.concatenate([*unseen_values, hidden])
     growth = np.abs(unseen) if sampled else unseen.real
     n_th = len(keep_t)
-    parts = []
-    if r:
-        parts.append(f"the formation's common motion ({r}: translation and its derivatives, "
-                     "every agent alike)")
-    if n_th:
-        parts.append(f"estimates the regressor does not feed at the operating point ({n_th})")
-    if roots.size:
-        parts.append(f"a tree root's own unforced motion ({roots.size}: it sees no one, its "
-                     "followers track it)")
-    if len(hidden):
-        parts.append(f"the team moving together ({len(hidden)} among the {len(distinct_arr)} "
-                     "eigenvalues computed: common motion under unequal estimates)")
-    excluded = {"count": int(r + n_th + roots.size + len(hidden)), "common_motion": r,
-                "theta_hat": n_th, "root": int(roots.size), "other": len(hidden),
-                "largest_growth": float(np.max(growth)) if len(growth) else None,
-                "description": "; ".join(parts) if parts else "none",
-                "computed": int(len(distinct_arr)), "searches": how}
+    excluded = excluded_modes(r, n_th, int(roots.size), len(hidden), growth,
+                              f"the team moving together ({len(hidden)} among the "
+                              f"{len(distinct_arr)} eigenvalues computed: common motion "
+                              "under unequal estimates)")
+    excluded.update(computed=int(len(distinct_arr)), searches=how)
     return SparseVerdict(rate, float(value), dominant, excluded)
 
 
