@@ -561,6 +561,11 @@ def exponential_growth(envelope: list[float]) -> float | None:
                     / sum(c * c for c in centred))
         if steepest * (n - 1) < math.log(GROWTH_RATIO) * GROWTH_SHORTCUT:
             return None
+    return fitted_growth(envelope)
+
+
+def fitted_growth(envelope: list[float]) -> float | None:
+    """:func:`exponential_growth` by the log-linear fit alone (no shortcut)."""
     env = np.asarray(envelope, dtype=float)
     if len(env) < 3 or not np.all(np.isfinite(env)) or np.any(env <= 0):
         return None

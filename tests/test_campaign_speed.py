@@ -272,25 +272,6 @@ def test_a_lean_run_keeps_every_row_value(deployment, tmp_path: Path) -> None:
     assert quick >= c.runs - 1  # the first run's full verdict lends its unseen subspace
 
 
-def _fitted_growth(envelope: list[float]) -> float | None:
-    """exponential_growth as it was: the fit on every envelope."""
-    import math
-
-    from sim.simulate import GROWTH_FIT, GROWTH_RATIO
-
-    env = np.asarray(envelope, dtype=float)
-    if len(env) < 3 or not np.all(np.isfinite(env)) or np.any(env <= 0):
-        return None
-    k = np.arange(len(env), dtype=float)
-    y = np.log(env)
-    if np.ptp(y) == 0:
-        return None
-    slope = float(np.polyfit(k, y, 1)[0])
-    fit = float(np.corrcoef(k, y)[0, 1])
-    ratio = math.exp(slope * (len(env) - 1))
-    return ratio if fit >= GROWTH_FIT and ratio >= GROWTH_RATIO else None
-
-
 def test_the_growth_shortcut_gives_the_fits_answer(monkeypatch: pytest.MonkeyPatch) -> None:
     """exponential_growth skips the fit only where the fit says None (random envelopes, some
     just above and below the ratio), and skips it for a converged run's flat envelope."""
@@ -306,8 +287,8 @@ def test_the_growth_shortcut_gives_the_fits_answer(monkeypatch: pytest.MonkeyPat
         cases.append(list(env))
     cases += [[1e-3, -1.0, 2e-3], [1.0, float("nan"), 2.0, 3.0], [1e-12] * 8]
     for env in cases:
-        assert simulate.exponential_growth(env) == _fitted_growth(env), env
-    assert any(_fitted_growth(env) is not None for env in cases)
+        assert simulate.exponential_growth(env) == simulate.fitted_growth(env), env
+    assert any(simulate.fitted_growth(env) is not None for env in cases)
 
     def no_fit(*args, **kwargs):
         raise AssertionError("fitted")
